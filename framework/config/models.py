@@ -1,0 +1,124 @@
+"""The whole run config: one YAML file chooses device, subject, HAL, controllers,
+gait, scheduler, simulation, dashboard and recording."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from framework.config.base import PluginSpec, StrictModel
+from framework.config.dashboard import DashboardConfig
+from framework.config.device import DeviceSpec
+from framework.config.recording import RecordingConfig, TrialMeta
+from framework.config.sim import SimConfig
+from framework.config.subject import SubjectSpec
+
+
+class ControllerSlot(StrictModel):
+    """One controller slot (``knee``, ``ankle``): the active controller, its
+    fallback, and the alternatives a clinician may swap to at run time."""
+
+    type: str = Field(min_length=1)
+    params: dict[str, object] = Field(default_factory=dict)
+    fallback: PluginSpec | None = Field(
+        default_factory=lambda: PluginSpec(type="zero_torque"),
+        description="takes over within the same tick on exception, non-finite output or stale input",
+    )
+    alternatives: list[PluginSpec] = Field(default_factory=list)
+
+    @property
+    def spec(self) -> PluginSpec:
+        return PluginSpec(type=self.type, params=dict(self.params))
+
+    def candidates(self) -> list[PluginSpec]:
+        """The active spec first, then every configured alternative."""
+        return [self.spec, *self.alternatives]
+
+
+class ControllersConfig(StrictModel):
+    slots: dict[str, ControllerSlot] = Field(default_factory=dict)
+    order: list[str] = Field(default_factory=lambda: ["ankle", "knee"],
+                             description="update order; earlier torques are known to later slots")
+    swap_ramp_s: float = Field(0.1, ge=0.0, le=2.0, description="torque blend time on a swap")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _slots_inline(cls, data: object) -> object:
+        # Let YAML say `controllers: {knee: {...}, ankle: {...}}` directly.
+        if isinstance(data, dict) and "slots" not in data:
+            reserved = {"order", "swap_ramp_s"}
+            slots = {k: v for k, v in data.items() if k not in reserved}
+            rest = {k: v for k, v in data.items() if k in reserved}
+            return {"slots": slots, **rest}
+        return data
+
+    @model_validator(mode="after")
+    def _order_matches_slots(self) -> ControllersConfig:
+        order = [s for s in self.order if s in self.slots]
+        missing = [s for s in self.slots if s not in order]
+        object.__setattr__(self, "order", order + missing)
+        return self
+
+
+class RealtimeSettings(StrictModel):
+    priority: int | None = Field(None, ge=1, le=99, description="SCHED_FIFO priority")
+    cpu_affinity: list[int] | None = None
+    mlockall: bool = False
+    gc_freeze: bool = True
+
+
+class SchedulerConfig(StrictModel):
+    rate_hz: float = Field(166.0, ge=10.0, le=5000.0)
+    realtime: bool | None = Field(
+        None, description="pace by the wall clock; default: true unless hal.mode is sim without dashboard")
+    overrun_policy: Literal["count", "skip", "stop"] = "count"
+    max_consecutive_overruns: int = Field(50, ge=1, description="with policy 'stop'")
+    spin_us: float = Field(150.0, ge=0.0, le=5000.0, description="busy-wait tail before each deadline")
+    rt: RealtimeSettings = Field(default_factory=RealtimeSettings)
+
+
+class HalConfig(StrictModel):
+    mode: Literal["sim", "emulated", "hardware"] = "sim"
+    devices: dict[str, PluginSpec] = Field(default_factory=dict)
+    stale_after_s: dict[str, float] = Field(
+        default_factory=lambda: {"joints": 0.02, "load_cell": 0.02, "insole": 0.015, "imu": 0.02},
+        description="age beyond which a device's sample counts as stale")
+
+
+class SafetyConfig(StrictModel):
+    torque_rate_limit_nm_s: float = Field(20000.0, gt=0.0)
+    estop_mode: Literal["zero_torque", "damping"] = "damping"
+    estop_damping_nm_s_rad: float = Field(3.0, ge=0.0)
+    joint_limit_margin_rad: float = Field(0.03, ge=0.0)
+    joint_limit_stiffness_nm_rad: float = Field(300.0, ge=0.0)
+    torque_limit_scale: float = Field(1.0, gt=0.0, le=1.0, description="fraction of the device peak torque")
+
+
+class TelemetryConfig(StrictModel):
+    name: str = Field("prosthesis", pattern=r"^[A-Za-z0-9_.-]{1,40}$")
+    capacity: int = Field(65536, ge=64, le=1 << 22)
+
+
+class RunConfig(StrictModel):
+    device: DeviceSpec
+    subject: SubjectSpec
+    hal: HalConfig = Field(default_factory=HalConfig)
+    controllers: ControllersConfig
+    gait: str | None = Field(None, description="gait library file (configs/gaits/...)")
+    scheduler: SchedulerConfig = Field(default_factory=SchedulerConfig)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    sim: SimConfig = Field(default_factory=SimConfig)
+    dashboard: DashboardConfig = Field(default_factory=DashboardConfig)
+    recording: RecordingConfig = Field(default_factory=RecordingConfig)
+    telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
+    trial: TrialMeta = Field(default_factory=TrialMeta)
+    duration_s: float | None = Field(None, gt=0.0, description="stop after this long (loop clock)")
+    source_file: str = Field("", description="set by the loader")
+    base_dir: str = Field("", description="set by the loader: directory for relative references")
+
+    @property
+    def paced_realtime(self) -> bool:
+        if self.scheduler.realtime is not None:
+            return self.scheduler.realtime
+        return self.hal.mode != "sim" or self.dashboard.enabled

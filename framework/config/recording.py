@@ -1,0 +1,19 @@
+"""``recording:`` and ``trial:`` sections (owned by the trial recorder)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from framework.config.base import StrictModel
+
+
+class RecordingConfig(StrictModel):
+    enabled: bool = False
+    dir: str = "trials"
+    flush_interval_s: float = Field(0.5, gt=0.0, le=1.0, description="crash-safety horizon")
+
+
+class TrialMeta(StrictModel):
+    operator: str = "unknown"
+    site: str = ""
+    notes: str = ""

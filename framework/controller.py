@@ -1,0 +1,96 @@
+"""The controller contract (plugins implement it; the loop calls it).
+
+Lifecycle, in the order the framework calls it::
+
+    ctrl = Cls(Cls.Config.model_validate(params), slot="knee")   # at load, off the loop
+    ctrl.configure(context)                                         # at load, off the loop
+    ctrl.activate(state)          # between ticks, from the measured state (bumpless)
+    out = ctrl.update(inputs)     # once per tick, must not block or allocate much
+    ctrl.deactivate()             # between ticks, when swapped out or at stop
+
+``update`` returns a :class:`ControllerOutput`; raising, or returning a
+non-finite torque or ``ok=False``, makes the manager use the slot's fallback
+within the same tick. Controllers keep no global state.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from framework.config.base import StrictModel
+from framework.config.device import DeviceSpec
+from framework.config.subject import SubjectSpec
+from framework.signals import ControllerOutput, EstimatedState, SensorFrame
+
+#: Input names a controller may declare in ``needs``.
+INPUT_KINDS: frozenset[str] = frozenset({"joints", "load_cell", "insole", "imu"})
+
+
+class EmptyConfig(StrictModel):
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerContext:
+    """What a controller gets at ``configure``: static facts of the run."""
+
+    slot: str
+    rate_hz: float
+    device: DeviceSpec
+    subject: SubjectSpec
+    gait_file: str | None = None
+    base_dir: str = ""
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class ControlInputs:
+    """Per-tick inputs. ``known_torques_nm`` holds torques already decided this
+    tick by slots earlier in the order (the ankle's torque, for the knee QP)."""
+
+    t_s: float
+    dt_s: float
+    state: EstimatedState
+    sensors: SensorFrame
+    known_torques_nm: dict[str, float]
+
+
+class Controller(ABC):
+    """Base class of every controller plugin."""
+
+    #: pydantic model of this controller's parameters (``extra="forbid"``).
+    Config: ClassVar[type[StrictModel]] = EmptyConfig
+    #: sensor inputs the controller relies on; stale or faulted ones trigger the fallback.
+    needs: ClassVar[frozenset[str]] = frozenset({"joints"})
+
+    def __init__(self, config: StrictModel, slot: str) -> None:
+        if not isinstance(config, self.Config):
+            raise TypeError(f"{type(self).__name__} expects {self.Config.__name__}, got {type(config).__name__}")
+        unknown = self.needs - INPUT_KINDS
+        if unknown:
+            raise ValueError(f"{type(self).__name__}.needs has unknown inputs {sorted(unknown)}")
+        self.config = config
+        self.slot = slot
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any], slot: str) -> Controller:
+        return cls(cls.Config.model_validate(params), slot)
+
+    def commanded_joints(self) -> tuple[str, ...]:
+        """Joints this controller commands exclusively; by default its slot's joint."""
+        return (self.slot,)
+
+    def configure(self, context: ControllerContext) -> None:  # noqa: B027 - optional hook
+        """Build models and preallocate; runs off the loop."""
+
+    def activate(self, state: EstimatedState) -> None:  # noqa: B027 - optional hook
+        """Start from the measured state (bumpless); runs between ticks."""
+
+    @abstractmethod
+    def update(self, inputs: ControlInputs) -> ControllerOutput:
+        """Decide this tick's torques."""
+
+    def deactivate(self) -> None:  # noqa: B027 - optional hook
+        """Release what activate took; runs between ticks."""

@@ -1,0 +1,223 @@
+"""Typed frames that cross module boundaries.
+
+Every frame is a frozen, slotted dataclass. Units are carried in field names
+(``_rad``, ``_n``, ``_nm``, ``_kpa``, ``_s``...). Every sensor sample carries a
+:class:`SampleMeta` with its sample time, receive time, sequence number and
+health, so the loop can check age and the safety layer can act on faults.
+
+Planar conventions (sagittal plane, used everywhere): x forward, z up, y to
+the subject's left. Pitch is rotation about +y (so a positive pitch moves a
+hanging limb backward). Knee flexion positive, ankle dorsiflexion positive;
+``docs/conventions.md`` has the details and sign of every quantity.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Joint names of the prosthesis subsystem, in model order after the base.
+JOINT_NAMES: tuple[str, ...] = ("knee", "ankle")
+#: Generalised coordinates of the prosthesis equivalent subsystem.
+SUBSYSTEM_COORDINATES: tuple[str, ...] = ("base_x", "base_z", "base_pitch", "knee", "ankle")
+
+
+class Health(enum.IntEnum):
+    """Health of one sample or device."""
+
+    OK = 0
+    STALE = 1
+    FAULT = 2
+
+
+class Domain(enum.IntEnum):
+    """Hybrid domain of the prosthesis gait."""
+
+    STANCE = 0
+    NON_STANCE = 1
+
+
+@dataclass(frozen=True, slots=True)
+class SampleMeta:
+    """Bookkeeping every sensor sample carries.
+
+    ``t_sample_s`` is when the quantity was measured and ``t_receive_s`` when the
+    loop's process received it, both on the loop clock (simulated clock in sim).
+    """
+
+    t_sample_s: float
+    t_receive_s: float
+    seq: int
+    health: Health = Health.OK
+    reason: str = ""
+
+    def age_s(self, now_s: float) -> float:
+        return now_s - self.t_sample_s
+
+
+NO_SAMPLE = SampleMeta(t_sample_s=float("-inf"), t_receive_s=float("-inf"), seq=-1,
+                       health=Health.STALE, reason="no sample yet")
+
+
+@dataclass(frozen=True, slots=True)
+class JointState:
+    """Output-side state of one actuated joint."""
+
+    name: str
+    position_rad: float
+    velocity_rad_s: float
+    torque_nm: float
+    meta: SampleMeta
+
+
+@dataclass(frozen=True, slots=True)
+class Wrench:
+    """Six-axis wrench in the sensor frame (load cell)."""
+
+    fx_n: float
+    fy_n: float
+    fz_n: float
+    mx_nm: float
+    my_nm: float
+    mz_nm: float
+    meta: SampleMeta
+
+    def as_array(self) -> FloatArray:
+        return np.array([self.fx_n, self.fy_n, self.fz_n, self.mx_nm, self.my_nm, self.mz_nm])
+
+
+@dataclass(frozen=True, slots=True)
+class InsoleFrame:
+    """Insole pressure map and its summary.
+
+    ``cells_kpa`` has one pressure per cell (101 for the Tactilus SP049).
+    ``fz_n`` is the vertical ground force (>= 0), ``my_nm`` the pitch moment of
+    the ground force about the ankle axis (positive when the CoP is in front of
+    the ankle: ``my = fz * cop_x``), and the CoP is in the foot frame with its
+    origin under the ankle (x forward, y left), metres.
+    """
+
+    cells_kpa: FloatArray
+    fz_n: float
+    my_nm: float
+    cop_x_m: float
+    cop_y_m: float
+    meta: SampleMeta
+    saturated: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """IMU on the socket adapter: orientation quaternion (w, x, y, z), rates, accel."""
+
+    quat_wxyz: FloatArray
+    gyro_rad_s: FloatArray
+    accel_m_s2: FloatArray
+    meta: SampleMeta
+
+    @property
+    def pitch_rad(self) -> float:
+        """Sagittal pitch of the sensor (rotation about y), from the quaternion."""
+        w, x, y, z = (float(v) for v in self.quat_wxyz)
+        return float(np.arctan2(2.0 * (w * y - z * x), 1.0 - 2.0 * (x * x + y * y)))
+
+    @property
+    def pitch_rate_rad_s(self) -> float:
+        return float(self.gyro_rad_s[1])
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceHealth:
+    """What every device reports about itself."""
+
+    name: str
+    health: Health
+    rate_hz: float
+    age_s: float
+    received: int
+    lost: int
+    errors: int
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class SensorFrame:
+    """Everything the loop read in one tick, snapshotted at ``t_s``."""
+
+    t_s: float
+    joints: dict[str, JointState]
+    load_cell: Wrench | None
+    insole: InsoleFrame | None
+    imu: ImuSample | None
+    devices: tuple[DeviceHealth, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatedState:
+    """State of the prosthesis equivalent subsystem.
+
+    ``q`` and ``qd`` are ordered as :data:`SUBSYSTEM_COORDINATES`
+    (socket base x, z [m], pitch [rad], knee, ankle [rad]).
+    ``socket_wrench`` is the planar interaction force F_f applied by the human
+    on the prosthesis at the socket, in the world frame: (fx [N], fz [N], my [N m]).
+    ``ground`` is the measured planar ground wrench at the ankle: (fx, fz, my);
+    fx is NaN when unmeasured (the insole sees no shear).
+    """
+
+    t_s: float
+    q: FloatArray
+    qd: FloatArray
+    domain: Domain
+    phase: float
+    socket_wrench: FloatArray
+    ground: FloatArray
+    in_contact: bool
+    valid: bool = True
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class JointCommand:
+    """Torques to write to the actuators, output side, N m."""
+
+    t_s: float
+    torque_nm: dict[str, float]
+    enabled: bool = True
+
+
+class QpStatus(enum.IntEnum):
+    """Outcome of a controller's optimisation (NOT_APPLICABLE for non-QP controllers)."""
+
+    NOT_APPLICABLE = 0
+    SOLVED = 1
+    INFEASIBLE = 2
+    FAILED = 3
+    MAX_ITER = 4
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerOutput:
+    """One controller's decision for one tick.
+
+    ``clf_v`` is V, ``clf_vdot`` its derivative, ``clf_bound`` the bound
+    ``-gamma/eps * V`` and ``delta`` the relaxation. NaN where not applicable.
+    ``desired_rad`` / ``desired_vel_rad_s`` give the tracked set-point per joint.
+    """
+
+    torque_nm: dict[str, float]
+    clf_v: float = float("nan")
+    clf_vdot: float = float("nan")
+    clf_bound: float = float("nan")
+    delta: float = float("nan")
+    qp_status: QpStatus = QpStatus.NOT_APPLICABLE
+    qp_iterations: int = 0
+    solve_time_s: float = 0.0
+    desired_rad: dict[str, float] = field(default_factory=dict)
+    desired_vel_rad_s: dict[str, float] = field(default_factory=dict)
+    ok: bool = True
+    reason: str = ""

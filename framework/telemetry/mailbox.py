@@ -1,0 +1,126 @@
+"""Non-blocking command mailbox: other processes -> the control loop.
+
+A Unix datagram socket bound by the loop. Each command is one datagram of
+JSON, so messages are atomic and many senders need no lock. The loop drains
+at most a few datagrams per tick with non-blocking ``recv``; a sender never
+waits for the loop (a full socket buffer is reported to the sender).
+
+Commands (``cmd`` field): ``estop``, ``reset``, ``swap`` (slot, type),
+``set_params`` (slot, params), ``mark`` (note), ``trial_start``,
+``trial_stop``, ``trial_meta`` (fields). Every command carries ``who`` and an
+``id``; the loop answers through the event ring (``command_applied`` /
+``command_rejected`` with the id in the detail).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import tempfile
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+COMMANDS = frozenset({"estop", "reset", "swap", "set_params", "mark", "trial_start",
+                      "trial_stop", "trial_meta", "stop"})
+MAX_DATAGRAM = 8192
+
+
+class MailboxError(Exception):
+    pass
+
+
+def runtime_dir() -> Path:
+    base = os.environ.get("PROSTHESIS_RUNTIME_DIR") or os.environ.get("XDG_RUNTIME_DIR")
+    path = Path(base) if base else Path(tempfile.gettempdir()) / f"prosthesis-{os.getuid()}"
+    path.mkdir(parents=True, exist_ok=True, mode=0o700)
+    return path
+
+
+def mailbox_path(name: str) -> Path:
+    return runtime_dir() / f"{name}.mbox"
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    cmd: str
+    who: str = "unknown"
+    id: str = ""
+    args: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_command(raw: bytes) -> Command:
+    try:
+        data = json.loads(raw.decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MailboxError(f"command is not JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise MailboxError("command must be a JSON object")
+    cmd = data.pop("cmd", None)
+    if cmd not in COMMANDS:
+        raise MailboxError(f"unknown command {cmd!r} (known: {', '.join(sorted(COMMANDS))})")
+    who = str(data.pop("who", "unknown"))[:32]
+    cid = str(data.pop("id", ""))[:40]
+    return Command(cmd=cmd, who=who, id=cid, args=data)
+
+
+class MailboxServer:
+    """The loop's end. ``poll`` never blocks."""
+
+    def __init__(self, name: str) -> None:
+        self.path = mailbox_path(name)
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._sock.bind(str(self.path))
+        self._sock.setblocking(False)
+        self.rejected: list[tuple[bytes, str]] = []
+
+    def poll(self, max_commands: int = 8) -> list[Command]:
+        commands: list[Command] = []
+        for _ in range(max_commands):
+            try:
+                raw = self._sock.recv(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            try:
+                commands.append(parse_command(raw))
+            except MailboxError as exc:
+                self.rejected.append((raw[:64], str(exc)))
+        return commands
+
+    def close(self) -> None:
+        self._sock.close()
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+
+class MailboxClient:
+    """A sender in any process (dashboard, CLI, tests)."""
+
+    def __init__(self, name: str) -> None:
+        self.path = mailbox_path(name)
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+
+    def send(self, cmd: str, who: str = "unknown", **args: Any) -> str:
+        """Send a command; returns its id. Raises MailboxError if the loop is not there."""
+        if cmd not in COMMANDS:
+            raise MailboxError(f"unknown command {cmd!r}")
+        cid = args.pop("id", None) or uuid.uuid4().hex[:12]
+        raw = json.dumps({"cmd": cmd, "who": who, "id": cid, **args}).encode()
+        if len(raw) > MAX_DATAGRAM:
+            raise MailboxError(f"command too large ({len(raw)} bytes)")
+        try:
+            self._sock.sendto(raw, str(self.path))
+        except (FileNotFoundError, ConnectionRefusedError) as exc:
+            raise MailboxError(f"no control loop listening at {self.path}") from exc
+        except BlockingIOError as exc:
+            raise MailboxError("control loop mailbox is full") from exc
+        return cid
+
+    def close(self) -> None:
+        self._sock.close()

@@ -1,0 +1,101 @@
+"""Fixed-size records of the telemetry ring.
+
+One :data:`TICK_DTYPE` record per control tick, written by the loop and read by
+the recorder and the dashboard (other processes). One :data:`EVENT_DTYPE`
+record per event (safety action, swap, mark, fault, operator command).
+
+The same field names appear in the live view, the MCAP record, the report and
+the replay. Array orders: ``q``/``qd`` as ``SUBSYSTEM_COORDINATES`` (base x, z,
+pitch, knee, ankle); joint arrays as ``JOINT_NAMES`` (knee, ankle); ``load_cell``
+as (fx, fy, fz, mx, my, mz) in the sensor frame; planar wrenches as (fx, fz, my).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+N_JOINTS = 2
+N_COORDS = 5
+N_INSOLE_CELLS = 101
+#: Device slots in ``device_*`` arrays; names are in the ring's metadata.
+MAX_DEVICES = 8
+#: Stage timing order in ``stage_us``.
+STAGES: tuple[str, ...] = ("read", "estimate", "control", "safety", "write", "publish")
+
+TICK_DTYPE = np.dtype([
+    ("seq", "<u8"),
+    ("t_s", "<f8"),               # loop clock (simulated time in sim)
+    ("wall_ns", "<i8"),           # time.time_ns() at publish, for tick-to-client latency
+    # estimated subsystem state
+    ("q", "<f8", (N_COORDS,)),
+    ("qd", "<f8", (N_COORDS,)),
+    ("domain", "u1"),             # 0 stance, 1 non-stance
+    ("phase", "<f8"),             # tau in [0, 1]
+    ("in_contact", "u1"),
+    # measured joint side
+    ("joint_pos_rad", "<f8", (N_JOINTS,)),
+    ("joint_vel_rad_s", "<f8", (N_JOINTS,)),
+    ("joint_torque_meas_nm", "<f8", (N_JOINTS,)),
+    # desired and commanded
+    ("desired_rad", "<f8", (N_JOINTS,)),
+    ("desired_vel_rad_s", "<f8", (N_JOINTS,)),
+    ("torque_ctrl_nm", "<f8", (N_JOINTS,)),   # what the controllers asked
+    ("torque_cmd_nm", "<f8", (N_JOINTS,)),    # what was written after safety
+    # knee controller internals (NaN where not applicable)
+    ("clf_v", "<f8"),
+    ("clf_vdot", "<f8"),
+    ("clf_bound", "<f8"),
+    ("delta", "<f8"),
+    ("qp_status", "u1"),          # framework.signals.QpStatus
+    ("qp_iterations", "<u4"),
+    ("solve_us", "<f4"),
+    ("active_controller", "u1", (N_JOINTS,)),  # index into metadata controller names per slot
+    ("fallback_active", "u1", (N_JOINTS,)),
+    # sensors as the controller saw them
+    ("insole_cells_kpa", "<f4", (N_INSOLE_CELLS,)),
+    ("insole_fz_n", "<f4"),
+    ("insole_my_nm", "<f4"),
+    ("insole_cop_m", "<f4", (2,)),
+    ("load_cell", "<f4", (6,)),
+    ("socket_wrench", "<f4", (3,)),           # estimated F_f used by the controller (fx, fz, my)
+    ("imu_quat_wxyz", "<f4", (4,)),
+    ("imu_gyro_rad_s", "<f4", (3,)),
+    ("imu_accel_m_s2", "<f4", (3,)),
+    # health and timing
+    ("device_health", "u1", (MAX_DEVICES,)),  # framework.signals.Health, 255 = unused slot
+    ("device_age_ms", "<f4", (MAX_DEVICES,)),
+    ("device_lost", "<u4", (MAX_DEVICES,)),
+    ("stage_us", "<f4", (len(STAGES),)),
+    ("lateness_us", "<f4"),
+    ("overruns", "<u4"),
+    ("safety_flags", "<u4"),      # bit set of SafetyFlag
+    ("estop", "u1"),
+    ("trial_active", "u1"),
+    ("steps", "<u4"),
+    # simulated truth (NaN on hardware)
+    ("true_q", "<f8", (N_COORDS,)),
+    ("true_qd", "<f8", (N_COORDS,)),
+    ("true_ground", "<f4", (3,)),             # planar ground wrench at the ankle (fx, fz, my)
+    ("true_socket_wrench", "<f4", (3,)),      # planar socket wrench (fx, fz, my)
+    ("true_cop_x_m", "<f4"),
+])
+
+EVENT_DTYPE = np.dtype([
+    ("seq", "<u8"),
+    ("t_s", "<f8"),
+    ("tick_seq", "<u8"),
+    ("wall_ns", "<i8"),
+    ("kind", "S32"),
+    ("source", "S32"),    # who: 'safety', 'loop', 'operator:<name>', 'sim'
+    ("detail", "S192"),
+])
+
+
+def empty_tick() -> np.ndarray:
+    """A zeroed tick record with NaN where 'not applicable' must be explicit."""
+    rec = np.zeros((), dtype=TICK_DTYPE)
+    for name in ("clf_v", "clf_vdot", "clf_bound", "delta", "true_q", "true_qd", "true_ground",
+                 "true_socket_wrench", "true_cop_x_m", "desired_rad", "desired_vel_rad_s"):
+        rec[name] = np.nan
+    rec["device_health"] = 255
+    return rec

@@ -1,0 +1,207 @@
+"""Single-producer shared-memory ring of fixed-size records.
+
+Layout of the segment: a 64-byte header, a metadata block (JSON, written once
+by the producer), a stamp per slot, then the records. The producer writes
+record ``seq`` into slot ``seq % capacity``: it first sets the slot's stamp to
+BUSY, copies the record, sets the stamp to ``seq`` and finally advances the
+header's ``write_seq``. A reader copies a block of slots and accepts a record
+only if its stamp equals the wanted sequence number before *and* after the
+copy, so an overwritten or half-written record is reported lost, never
+returned torn. The producer never waits for a reader.
+
+Memory order relies on x86-64 TSO (stores are seen in program order); on
+weakly ordered CPUs (aarch64) the stamp protocol needs fences: see
+docs/decisions.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from multiprocessing import resource_tracker, shared_memory
+from typing import Any
+
+import numpy as np
+
+MAGIC = b"PCRING01"
+HEADER_BYTES = 64
+META_BYTES = 8192
+BUSY = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
+#: Segments created by this process (their tracker registration must stay).
+_CREATED_HERE: set[str] = set()
+
+
+class RingError(Exception):
+    pass
+
+
+def _layout(capacity: int, dtype: np.dtype) -> tuple[int, int, int]:
+    stamps_off = HEADER_BYTES + META_BYTES
+    data_off = stamps_off + 8 * capacity
+    data_off += (-data_off) % 64
+    return stamps_off, data_off, data_off + capacity * dtype.itemsize
+
+
+@dataclass
+class ReadResult:
+    """Records read in order, and the sequence numbers that could not be read."""
+
+    records: np.ndarray
+    lost: list[int] = field(default_factory=list)
+    next_seq: int = 0
+
+
+class _RingBase:
+    def __init__(self, shm: shared_memory.SharedMemory, capacity: int, dtype: np.dtype) -> None:
+        self._shm = shm
+        self.capacity = capacity
+        self.dtype = dtype
+        buf = shm.buf
+        stamps_off, data_off, _ = _layout(capacity, dtype)
+        self._header = np.ndarray((8,), dtype="<u8", buffer=buf, offset=0)
+        self._stamps = np.ndarray((capacity,), dtype="<u8", buffer=buf, offset=stamps_off)
+        self._data = np.ndarray((capacity,), dtype=dtype, buffer=buf, offset=data_off)
+
+    @property
+    def name(self) -> str:
+        return self._shm.name
+
+    @property
+    def write_seq(self) -> int:
+        """Number of records written so far (the next sequence number)."""
+        return int(self._header[3])
+
+    def metadata(self) -> dict[str, Any]:
+        length = int(self._header[4])
+        raw = bytes(self._shm.buf[HEADER_BYTES:HEADER_BYTES + length])
+        result: dict[str, Any] = json.loads(raw.decode()) if raw else {}
+        return result
+
+
+class RingWriter(_RingBase):
+    """The single producer. Creates (and on close unlinks) the segment."""
+
+    def __init__(self, name: str, dtype: np.dtype, capacity: int, metadata: dict[str, Any] | None = None) -> None:
+        if capacity < 2:
+            raise RingError("capacity must be at least 2")
+        _, _, total = _layout(capacity, dtype)
+        try:
+            shm = shared_memory.SharedMemory(name=name, create=True, size=total)
+        except FileExistsError:
+            stale = shared_memory.SharedMemory(name=name, create=False)
+            stale.close()
+            stale.unlink()  # left by a crashed run: its readers are gone or will see a new magic
+            shm = shared_memory.SharedMemory(name=name, create=True, size=total)
+        _CREATED_HERE.add(shm._name)  # type: ignore[attr-defined]
+        super().__init__(shm, capacity, dtype)
+        self._stamps[:] = BUSY
+        self._header[1] = capacity
+        self._header[2] = dtype.itemsize
+        self._header[3] = 0
+        self._header[5] = os.getpid()
+        self.set_metadata(metadata or {})
+        shm.buf[0:8] = MAGIC
+        self._closed = False
+
+    def set_metadata(self, metadata: dict[str, Any]) -> None:
+        raw = json.dumps(metadata).encode()
+        if len(raw) > META_BYTES:
+            raise RingError(f"ring metadata is {len(raw)} bytes, more than {META_BYTES}")
+        self._shm.buf[HEADER_BYTES:HEADER_BYTES + len(raw)] = raw
+        self._header[4] = len(raw)
+
+    def publish(self, record: np.ndarray) -> int:
+        """Append one record; returns its sequence number. Never blocks."""
+        seq = int(self._header[3])
+        slot = seq % self.capacity
+        self._stamps[slot] = BUSY
+        self._data[slot] = record
+        self._stamps[slot] = seq
+        self._header[3] = seq + 1
+        return seq
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._header[6] = 1  # "producer closed" flag for readers
+        del self._header, self._stamps, self._data
+        self._shm.close()
+        _CREATED_HERE.discard(self._shm._name)  # type: ignore[attr-defined]
+        try:
+            self._shm.unlink()
+        except FileNotFoundError:
+            pass
+
+
+class RingReader(_RingBase):
+    """A reader in any process. Knows exactly which records it lost."""
+
+    def __init__(self, name: str, dtype: np.dtype) -> None:
+        try:
+            shm = shared_memory.SharedMemory(name=name, create=False)
+        except FileNotFoundError as exc:
+            raise RingError(f"no telemetry ring named '{name}' (is the control loop running?)") from exc
+        # Python < 3.13 registers attached segments with the resource tracker,
+        # which would unlink the producer's segment when this reader exits.
+        if shm._name not in _CREATED_HERE:  # type: ignore[attr-defined]
+            try:
+                resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+            except Exception:
+                pass
+        if bytes(shm.buf[0:8]) != MAGIC:
+            shm.close()
+            raise RingError(f"shared memory '{name}' is not a telemetry ring")
+        header = np.ndarray((8,), dtype="<u8", buffer=shm.buf, offset=0)
+        capacity, itemsize = int(header[1]), int(header[2])
+        del header
+        if itemsize != dtype.itemsize:
+            shm.close()
+            raise RingError(f"ring '{name}' holds {itemsize}-byte records, expected {dtype.itemsize}")
+        super().__init__(shm, capacity, dtype)
+
+    @property
+    def producer_closed(self) -> bool:
+        return bool(self._header[6])
+
+    @property
+    def producer_pid(self) -> int:
+        return int(self._header[5])
+
+    def latest(self) -> np.ndarray | None:
+        """The newest complete record, or None."""
+        head = self.write_seq
+        for seq in range(head - 1, max(head - 4, -1), -1):
+            slot = seq % self.capacity
+            if int(self._stamps[slot]) != seq:
+                continue
+            rec = self._data[slot].copy()
+            if int(self._stamps[slot]) == seq:
+                return rec
+        return None
+
+    def read(self, next_seq: int, max_records: int = 4096) -> ReadResult:
+        """Records ``next_seq ...`` up to the head (at most ``max_records``)."""
+        head = self.write_seq
+        lost: list[int] = []
+        if head - next_seq > self.capacity:
+            oldest = head - self.capacity
+            lost.extend(range(next_seq, oldest))
+            next_seq = oldest
+        end = min(head, next_seq + max_records)
+        if end <= next_seq:
+            return ReadResult(np.empty(0, dtype=self.dtype), lost, next_seq)
+        seqs = np.arange(next_seq, end, dtype=np.uint64)
+        slots = (seqs % np.uint64(self.capacity)).astype(np.intp)
+        before = self._stamps[slots].copy()
+        data = self._data[slots].copy()
+        after = self._stamps[slots]
+        good = (before == seqs) & (after == seqs)
+        if not good.all():
+            lost.extend(int(s) for s in seqs[~good])
+        return ReadResult(data[good], lost, end)
+
+    def close(self) -> None:
+        del self._header, self._stamps, self._data
+        self._shm.close()

@@ -1,0 +1,179 @@
+"""Device interfaces: small, per kind, the same for simulated, emulated and
+real devices. A driver never knows whether it talks to hardware or an emulator.
+
+Receiver threads (real drivers) fill single-slot mailboxes; ``latest()`` only
+returns the newest sample and never blocks. The loop snapshots every device
+once per tick through :class:`HardwareLayer.read` and checks ages.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+from framework.signals import (
+    DeviceHealth,
+    Health,
+    ImuSample,
+    InsoleFrame,
+    JointCommand,
+    JointState,
+    SensorFrame,
+    Wrench,
+)
+
+
+class Device(ABC):
+    """Common surface of every device."""
+
+    kind: str = "device"
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    @abstractmethod
+    def start(self) -> None:
+        """Open transports, configure the device, start receiving. Idempotent."""
+
+    @abstractmethod
+    def stop(self) -> None:
+        """Stop streaming and close transports. Idempotent, never raises."""
+
+    @abstractmethod
+    def health(self, now_s: float) -> DeviceHealth:
+        """Rate, age of the last sample, loss and error counters."""
+
+    def poll(self, now_s: float) -> None:  # noqa: B027 - optional hook
+        """Called once per tick before ``latest()`` (e.g. request a load-cell sample)."""
+
+
+class JointActuator(Device):
+    kind = "joint"
+
+    @abstractmethod
+    def latest(self) -> JointState | None: ...
+
+    @abstractmethod
+    def command_torque(self, torque_nm: float, now_s: float) -> None:
+        """Output-side torque for the next period."""
+
+    @abstractmethod
+    def enable(self) -> None: ...
+
+    @abstractmethod
+    def disable(self) -> None:
+        """Zero torque and disable the power stage."""
+
+
+class LoadCell(Device):
+    kind = "load_cell"
+
+    @abstractmethod
+    def latest(self) -> Wrench | None: ...
+
+    def zero(self) -> None:  # noqa: B027 - optional hook
+        """Take the current reading as the offset."""
+
+
+class Insole(Device):
+    kind = "insole"
+
+    @abstractmethod
+    def latest(self) -> InsoleFrame | None: ...
+
+
+class Imu(Device):
+    kind = "imu"
+
+    @abstractmethod
+    def latest(self) -> ImuSample | None: ...
+
+
+@dataclass
+class HardwareLayer:
+    """The set of devices of one run, behind one read/write surface.
+
+    ``world`` is the simulated plant in ``sim`` / ``emulated`` mode (None on
+    hardware): the loop calls :meth:`advance` after writing, so that in lockstep
+    the plant moves exactly one control period per tick.
+    """
+
+    joints: dict[str, JointActuator]
+    load_cell: LoadCell | None = None
+    insole: Insole | None = None
+    imu: Imu | None = None
+    world: Any = None
+    extra_devices: list[Device] = field(default_factory=list)
+
+    def devices(self) -> list[Device]:
+        found: list[Device] = list(self.joints.values())
+        found += [d for d in (self.load_cell, self.insole, self.imu) if d is not None]
+        return found + self.extra_devices
+
+    def start(self) -> None:
+        if self.world is not None and hasattr(self.world, "start"):
+            self.world.start()
+        for device in self.devices():
+            device.start()
+        for joint in self.joints.values():
+            joint.enable()
+
+    def stop(self) -> None:
+        for joint in self.joints.values():
+            try:
+                joint.disable()
+            except Exception:  # stopping must reach every device
+                pass
+        for device in self.devices():
+            device.stop()
+        if self.world is not None and hasattr(self.world, "stop"):
+            self.world.stop()
+
+    def read(self, now_s: float) -> SensorFrame:
+        for device in self.devices():
+            device.poll(now_s)
+        joints = {}
+        for name, joint in self.joints.items():
+            sample = joint.latest()
+            if sample is not None:
+                joints[name] = sample
+        return SensorFrame(
+            t_s=now_s,
+            joints=joints,
+            load_cell=self.load_cell.latest() if self.load_cell else None,
+            insole=self.insole.latest() if self.insole else None,
+            imu=self.imu.latest() if self.imu else None,
+            devices=tuple(device.health(now_s) for device in self.devices()),
+        )
+
+    def write(self, command: JointCommand) -> None:
+        for name, joint in self.joints.items():
+            joint.command_torque(command.torque_nm.get(name, 0.0) if command.enabled else 0.0, command.t_s)
+
+    def advance(self, t_next_s: float) -> None:
+        """Move the simulated world to ``t_next_s`` (no-op on hardware)."""
+        if self.world is not None and hasattr(self.world, "advance"):
+            self.world.advance(t_next_s)
+
+    def truth(self) -> dict[str, Any] | None:
+        """Ground truth of the simulated world for the record (None on hardware)."""
+        if self.world is not None and hasattr(self.world, "truth"):
+            result: dict[str, Any] = self.world.truth()
+            return result
+        return None
+
+    def world_events(self) -> list[tuple[str, str]]:
+        """Events of the world since the last call (e.g. ``("fall", "knee collapse")``)."""
+        if self.world is not None and hasattr(self.world, "drain_events"):
+            events: list[tuple[str, str]] = self.world.drain_events()
+            return events
+        return []
+
+
+def ok_health(name: str, rate_hz: float, age_s: float, received: int, lost: int = 0,
+              errors: int = 0, stale_after_s: float = 0.05) -> DeviceHealth:
+    """Health from counters, marking the device stale when its sample is too old."""
+    health = Health.OK if age_s <= stale_after_s else Health.STALE
+    reason = "" if health is Health.OK else f"last sample {age_s * 1e3:.1f} ms old"
+    return DeviceHealth(name, health, rate_hz, age_s, received, lost, errors, reason)
