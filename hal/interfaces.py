@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from framework.signals import (
+    FloatArray,
     DeviceHealth,
     Health,
     ImuSample,
@@ -177,3 +178,36 @@ def ok_health(name: str, rate_hz: float, age_s: float, received: int, lost: int 
     health = Health.OK if age_s <= stale_after_s else Health.STALE
     reason = "" if health is Health.OK else f"last sample {age_s * 1e3:.1f} ms old"
     return DeviceHealth(name, health, rate_hz, age_s, received, lost, errors, reason)
+
+
+class WorldSensors(Protocol):
+    """What the simulated world offers the devices that read it.
+
+    Implemented by ``hal.sim`` (the plant plus sensor models). The in-process
+    simulated devices and the wire-level emulators both read through it, so
+    the sensor models (noise, rates, delays) exist once. Times are on the
+    world's clock (seconds). Readings returned are what the sensor reports,
+    never the truth.
+    """
+
+    def now_s(self) -> float: ...
+
+    def joint_reading(self, name: str) -> tuple[float, float, float, float]:
+        """(t_sample_s, position_rad, velocity_rad_s, torque_nm) of the encoder / drive."""
+        ...
+
+    def set_joint_torque(self, name: str, torque_nm: float) -> None:
+        """Torque command the drive applies from now on (output side)."""
+        ...
+
+    def load_cell_reading(self) -> tuple[float, FloatArray]:
+        """(t_sample_s, [fx, fy, fz, mx, my, mz]) in the sensor frame."""
+        ...
+
+    def insole_reading(self) -> tuple[int, float, FloatArray]:
+        """(scan number, t_sample_s, cell pressures kPa) of the newest scan delivered."""
+        ...
+
+    def imu_reading(self) -> tuple[int, float, FloatArray, FloatArray, FloatArray]:
+        """(sample number, t_sample_s, quat wxyz, gyro rad/s, accel m/s^2)."""
+        ...

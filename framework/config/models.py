@@ -10,6 +10,7 @@ from pydantic import Field, model_validator
 from framework.config.base import PluginSpec, StrictModel
 from framework.config.dashboard import DashboardConfig
 from framework.config.device import DeviceSpec
+from framework.config.estimation import EstimationConfig
 from framework.config.recording import RecordingConfig, TrialMeta
 from framework.config.sim import SimConfig
 from framework.config.subject import SubjectSpec
@@ -106,6 +107,7 @@ class RunConfig(StrictModel):
     hal: HalConfig = Field(default_factory=HalConfig)
     controllers: ControllersConfig
     gait: str | None = Field(None, description="gait library file (configs/gaits/...)")
+    estimation: EstimationConfig = Field(default_factory=EstimationConfig)
     scheduler: SchedulerConfig = Field(default_factory=SchedulerConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
