@@ -21,6 +21,8 @@ N_INSOLE_CELLS = 101
 MAX_DEVICES = 8
 #: Stage timing order in ``stage_us``.
 STAGES: tuple[str, ...] = ("read", "estimate", "control", "safety", "write", "publish")
+#: Sensor inputs, in the order of the ``sensor_*`` arrays.
+INPUTS: tuple[str, ...] = ("joints", "load_cell", "insole", "imu")
 
 TICK_DTYPE = np.dtype([
     ("seq", "<u8"),
@@ -51,16 +53,21 @@ TICK_DTYPE = np.dtype([
     ("solve_us", "<f4"),
     ("active_controller", "u1", (N_JOINTS,)),  # index into metadata controller names per slot
     ("fallback_active", "u1", (N_JOINTS,)),
-    # sensors as the controller saw them
-    ("insole_cells_kpa", "<f4", (N_INSOLE_CELLS,)),
-    ("insole_fz_n", "<f4"),
-    ("insole_my_nm", "<f4"),
-    ("insole_cop_m", "<f4", (2,)),
-    ("load_cell", "<f4", (6,)),
-    ("socket_wrench", "<f4", (3,)),           # estimated F_f used by the controller (fx, fz, my)
-    ("imu_quat_wxyz", "<f4", (4,)),
-    ("imu_gyro_rad_s", "<f4", (3,)),
-    ("imu_accel_m_s2", "<f4", (3,)),
+    # sensors exactly as the controller saw them (float64, so a replay reproduces torques)
+    ("insole_cells_kpa", "<f8", (N_INSOLE_CELLS,)),
+    ("insole_fz_n", "<f8"),       # raw sum from the cells as received (before processing)
+    ("insole_my_nm", "<f8"),
+    ("insole_cop_m", "<f8", (2,)),
+    ("load_cell", "<f8", (6,)),
+    ("imu_quat_wxyz", "<f8", (4,)),
+    ("imu_gyro_rad_s", "<f8", (3,)),
+    ("imu_accel_m_s2", "<f8", (3,)),
+    ("sensor_seq", "<i8", (len(INPUTS),)),         # per input in INPUTS order, -1 = none
+    ("sensor_t_sample_s", "<f8", (len(INPUTS),)),
+    ("sensor_health", "u1", (len(INPUTS),)),       # framework.signals.Health
+    # estimates the controller used
+    ("est_ground", "<f8", (3,)),                   # processed ground wrench (fx, fz, my) at the ankle
+    ("socket_wrench", "<f8", (3,)),                # estimated F_f (fx, fz, my), world frame
     # health and timing
     ("device_health", "u1", (MAX_DEVICES,)),  # framework.signals.Health, 255 = unused slot
     ("device_age_ms", "<f4", (MAX_DEVICES,)),
@@ -95,7 +102,9 @@ def empty_tick() -> np.ndarray:
     """A zeroed tick record with NaN where 'not applicable' must be explicit."""
     rec = np.zeros((), dtype=TICK_DTYPE)
     for name in ("clf_v", "clf_vdot", "clf_bound", "delta", "true_q", "true_qd", "true_ground",
-                 "true_socket_wrench", "true_cop_x_m", "desired_rad", "desired_vel_rad_s"):
+                 "true_socket_wrench", "true_cop_x_m", "desired_rad", "desired_vel_rad_s",
+                 "est_ground", "socket_wrench"):
         rec[name] = np.nan
     rec["device_health"] = 255
+    rec["sensor_seq"] = -1
     return rec
