@@ -10,16 +10,25 @@ from framework.config.base import StrictModel
 
 
 class DashboardUser(StrictModel):
-    name: str
+    name: str = Field(min_length=1, max_length=24, pattern=r"^[A-Za-z0-9_.-]+$")
     role: Literal["viewer", "operator"]
-    token_sha256: str | None = Field(None, description="hex SHA-256 of the bearer token")
+    token_sha256: str | None = Field(None, pattern=r"^[0-9a-fA-F]{64}$",
+                                     description="hex SHA-256 of the bearer token")
     password_hash: str | None = Field(None, description="argon2 hash for password login")
 
 
 class DashboardConfig(StrictModel):
     enabled: bool = False
-    host: str = "127.0.0.1"
+    host: str = Field("127.0.0.1", description="public bind address; anything but 127.0.0.1 "
+                      "exposes the trial controls to the network")
     port: int = Field(8080, ge=0, le=65535)
     viser_port: int = Field(0, ge=0, le=65535, description="internal, 127.0.0.1 only; 0 = pick")
     publish_hz: float = Field(25.0, ge=1.0, le=60.0)
     users: list[DashboardUser] = Field(default_factory=list)
+    plot_window_s: float = Field(6.0, ge=1.0, le=60.0, description="time span of the live plots")
+    plot_hz: float = Field(50.0, ge=5.0, le=200.0, description="sample rate of the live plots")
+    session_ttl_s: float = Field(12 * 3600.0, ge=60.0, description="browser login lifetime")
+    attach_retry_s: float = Field(0.5, gt=0.0, le=10.0,
+                                  description="retry period while the control loop is not up")
+    loop_gone_after_s: float = Field(1.0, gt=0.0, le=30.0,
+                                     description="no new tick for this long = loop gone")

@@ -80,7 +80,7 @@ class SchedulerConfig(StrictModel):
 
 
 class HalConfig(StrictModel):
-    mode: Literal["sim", "emulated", "hardware"] = "sim"
+    mode: Literal["sim", "emulated", "hardware", "standin"] = "sim"
     devices: dict[str, PluginSpec] = Field(default_factory=dict)
     stale_after_s: dict[str, float] = Field(
         default_factory=lambda: {"joints": 0.02, "load_cell": 0.02, "insole": 0.015, "imu": 0.02},

@@ -1,0 +1,44 @@
+# make demo: simulated subject trial with the dashboard (embedded default: simulated HAL)
+# make test: the whole suite (lint, types, tests)
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test check lint typecheck pytest install clean browser-deps
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(STAMP): $(BIN)/python pyproject.toml
+	$(BIN)/python -m pip install --quiet -e ".[dev,cluster]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/prosthesis run configs/demo.yaml
+
+browser-deps:
+	@command -v chromium >/dev/null 2>&1 || [ -x /usr/bin/chromium ] || \
+	  { echo "installing Debian chromium for the browser tests"; \
+	    (apt-get update -qq && apt-get install -y -qq chromium) >/dev/null 2>&1 || \
+	    (sudo apt-get update -qq && sudo apt-get install -y -qq chromium) >/dev/null 2>&1 || \
+	    echo "could not install chromium: browser tests will fail"; }
+
+lint: $(STAMP)
+	$(BIN)/ruff check framework hal plugins dashboard tests bench
+
+typecheck: $(STAMP)
+	$(BIN)/mypy framework hal plugins dashboard
+
+pytest: $(STAMP) browser-deps
+	$(BIN)/pytest -q -p no:cacheprovider
+
+check: lint typecheck
+
+test: check pytest
+
+clean:
+	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache

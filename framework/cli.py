@@ -1,0 +1,132 @@
+"""The ``prosthesis`` command line."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from framework.config import ConfigError, load_config
+from framework.config.loader import run_config_schema
+from framework.registry import CONTROLLERS, DEVICES, GROUPS, default_registry
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Model-based control of powered prostheses: run, validate, inspect.")
+gait_app = typer.Typer(no_args_is_help=True, help="Gait library tools.")
+app.add_typer(gait_app, name="gait")
+
+SetOption = Annotated[list[str] | None, typer.Option("--set", help="override: dotted.path=value (repeatable)")]
+JsonOption = Annotated[bool, typer.Option("--json", help="machine-readable output")]
+
+
+def _fail_config(exc: ConfigError) -> None:
+    typer.echo(exc.message, err=True)
+    raise typer.Exit(2)
+
+
+def _load(config: Path, overrides: list[str] | None) -> Any:
+    try:
+        return load_config(config, overrides or [])
+    except ConfigError as exc:
+        _fail_config(exc)
+
+
+@app.command()
+def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop after S seconds (loop clock)")] = None,
+        set_: SetOption = None, as_json: JsonOption = False,
+        record: Annotated[str | None, typer.Option("--record", help="record the trial under DIR")] = None) -> None:
+    """Run a trial: the control loop, plus recorder and dashboard if configured."""
+    from framework.run import run as run_trial
+
+    overrides = list(set_ or [])
+    _load(config, overrides)  # validate fully before anything starts
+    try:
+        summary = run_trial(str(config), overrides, duration_s=duration, record_dir=record)
+    except ConfigError as exc:
+        _fail_config(exc)
+        return
+    if "trial_dir" in summary:
+        typer.echo(f"trial_dir={summary['trial_dir']}")
+    if as_json:
+        typer.echo(json.dumps(summary, default=float))
+    else:
+        lat = summary["lateness_us"]
+        typer.echo(f"{summary['ticks']} ticks in {summary['duration_s']:.2f} s at {summary['rate_hz']:.1f} Hz "
+                   f"(target {summary['target_rate_hz']:g}); lateness p99 {lat['p99']:.1f} us; "
+                   f"overruns {summary['overruns']}; stop: {summary['stop_reason']}")
+        if "walking" in summary:
+            w = summary["walking"]
+            typer.echo(f"walking: {w['steps']} steps, {w['falls']} falls, knee RMSE {w['knee_rmse_rad']}")
+
+
+@app.command()
+def validate(config: Path, set_: SetOption = None) -> None:
+    """Check a config (both phases) without starting anything."""
+    loaded = _load(config, set_)
+    slots = ", ".join(f"{name}={slot.type}" for name, slot in loaded.controllers.slots.items())
+    typer.echo(f"{config}: ok (device {loaded.device.name}, subject {loaded.subject.name}, "
+               f"hal {loaded.hal.mode}, controllers {slots})")
+
+
+@app.command()
+def plugins(as_json: JsonOption = False) -> None:
+    """List registered controller and device plugins."""
+    registry = default_registry()
+    listing = {group: [{"name": i.name, "target": i.target, "distribution": i.distribution}
+                       for i in registry.infos(group)] for group in GROUPS}
+    if as_json:
+        typer.echo(json.dumps(listing))
+        return
+    for group in (CONTROLLERS, DEVICES):
+        typer.echo(f"{group}:")
+        for item in listing[group]:
+            typer.echo(f"  {item['name']:<28} {item['target']}  [{item['distribution']}]")
+
+
+@app.command()
+def schema(out: Annotated[Path | None, typer.Option(help="write to a file")] = None) -> None:
+    """Export the JSON Schema of the run config."""
+    text = json.dumps(run_config_schema(), indent=2)
+    if out is None:
+        typer.echo(text)
+    else:
+        out.write_text(text)
+
+
+@app.command()
+def dashboard(config: Path, set_: SetOption = None) -> None:
+    """Serve the dashboard for a running trial (attaches to its telemetry)."""
+    _load(config, set_)
+    argv = [sys.executable, "-m", "dashboard", str(config)]
+    for item in set_ or []:
+        argv += ["--set", item]
+    raise typer.Exit(subprocess.call(argv))
+
+
+@app.command()
+def bench(name: Annotated[str, typer.Argument(help="benchmark script in bench/, without .py")],
+          args: Annotated[list[str] | None, typer.Argument()] = None) -> None:
+    """Run a benchmark script from bench/ (prints JSON)."""
+    root = Path(__file__).resolve().parent.parent / "bench"
+    script = root / f"{name}.py"
+    if not script.is_file():
+        known = ", ".join(sorted(p.stem for p in root.glob("*.py"))) or "none"
+        typer.echo(f"no benchmark '{name}' (known: {known})", err=True)
+        raise typer.Exit(2)
+    raise typer.Exit(subprocess.call([sys.executable, str(script), *(args or [])]))
+
+
+def main() -> None:
+    logging.basicConfig(level=os.environ.get("PROSTHESIS_LOG", "WARNING"),
+                        format="%(levelname)s %(name)s: %(message)s")
+    app()
+
+
+if __name__ == "__main__":
+    main()

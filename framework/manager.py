@@ -1,0 +1,298 @@
+"""Controller manager: loads the configured controllers, checks their joint
+claims, runs them in order each tick with same-tick fallback, and applies
+swaps atomically between ticks with a torque ramp.
+
+Every candidate of a slot (its active type and its ``alternatives``) is built
+and configured at load, off the loop, so a swap between ticks only activates.
+A gain change builds a new instance in a worker thread (off the loop) and is
+applied as a swap once ready.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+from framework.config.base import PluginSpec
+from framework.config.models import RunConfig
+from framework.controller import ControlInputs, Controller, ControllerContext
+from framework.registry import CONTROLLERS, Registry
+from framework.safety import SafetyEvent
+from framework.signals import ControllerOutput, EstimatedState, QpStatus
+
+
+class ControllerLoadError(Exception):
+    pass
+
+
+def build_controller(registry: Registry, spec: PluginSpec, slot: str, context: ControllerContext) -> Controller:
+    cls = registry.load(CONTROLLERS, spec.type)
+    if not (isinstance(cls, type) and issubclass(cls, Controller)):
+        raise ControllerLoadError(f"plugin '{spec.type}' is not a Controller subclass")
+    controller = cls.from_params(dict(spec.params), slot)
+    controller.configure(context)
+    return controller
+
+
+@dataclass
+class Ramp:
+    previous: Controller
+    start_t: float
+    duration_s: float
+
+
+@dataclass
+class SlotRuntime:
+    name: str
+    candidates: dict[str, Controller]
+    names: list[str]
+    active_name: str
+    fallback: Controller | None
+    fallback_active: bool = False
+    fallback_reason: str = ""
+    ramp: Ramp | None = None
+    pending: tuple[str, Controller, str] | None = None  # (name, instance, who)
+
+    @property
+    def active(self) -> Controller:
+        return self.candidates[self.active_name]
+
+
+@dataclass
+class TickDecision:
+    torques: dict[str, float]
+    outputs: dict[str, ControllerOutput]
+    fallback_slots: set[str] = field(default_factory=set)
+    failed_slots: set[str] = field(default_factory=set)
+
+
+def _finite(output: ControllerOutput, joints: tuple[str, ...]) -> bool:
+    return all(math.isfinite(output.torque_nm.get(j, math.nan)) for j in joints)
+
+
+class ControllerManager:
+    def __init__(self, config: RunConfig, registry: Registry) -> None:
+        self.config = config
+        self.registry = registry
+        self.order = list(config.controllers.order)
+        self.ramp_s = config.controllers.swap_ramp_s
+        self.slots: dict[str, SlotRuntime] = {}
+        self._events: list[SafetyEvent] = []
+        self._lock = threading.Lock()
+        self._context = {
+            slot: ControllerContext(slot=slot, rate_hz=config.scheduler.rate_hz, device=config.device,
+                                    subject=config.subject, gait_file=config.gait, base_dir=config.base_dir,
+                                    extras={"estimation": config.estimation})
+            for slot in config.controllers.slots
+        }
+        for slot_name, slot in config.controllers.slots.items():
+            context = self._context[slot_name]
+            candidates: dict[str, Controller] = {}
+            names: list[str] = []
+            for spec in slot.candidates():
+                if spec.type in candidates:
+                    raise ControllerLoadError(f"controllers.{slot_name}: '{spec.type}' configured twice")
+                candidates[spec.type] = build_controller(registry, spec, slot_name, context)
+                names.append(spec.type)
+            fallback = build_controller(registry, slot.fallback, slot_name, context) if slot.fallback else None
+            self.slots[slot_name] = SlotRuntime(slot_name, candidates, names, slot.type, fallback)
+        self._check_claims()
+
+    # ----- claims --------------------------------------------------------
+    def _check_claims(self) -> None:
+        owner: dict[str, str] = {}
+        for slot in self.slots.values():
+            slot_joints: set[str] = set()
+            for name, ctrl in slot.candidates.items():
+                slot_joints |= set(ctrl.commanded_joints())
+                unknown = set(ctrl.commanded_joints()) - {"knee", "ankle"}
+                if unknown:
+                    raise ControllerLoadError(f"controllers.{slot.name}: '{name}' commands unknown joints {sorted(unknown)}")
+            for joint in slot_joints:
+                if joint in owner:
+                    raise ControllerLoadError(
+                        f"joint '{joint}' is claimed by controllers.{owner[joint]} and controllers.{slot.name}: "
+                        "two controllers may not command the same joint")
+                owner[joint] = slot.name
+
+    def joint_names(self) -> tuple[str, ...]:
+        joints = [j for s in self.slots.values() for j in s.active.commanded_joints()]
+        return tuple(j for j in ("knee", "ankle") if j in joints)
+
+    def controller_names(self) -> dict[str, list[str]]:
+        return {name: list(slot.names) for name, slot in self.slots.items()}
+
+    # ----- lifecycle ----------------------------------------------------
+    def activate(self, state: EstimatedState) -> None:
+        for slot in self.slots.values():
+            slot.active.activate(state)
+
+    def deactivate(self) -> None:
+        for slot in self.slots.values():
+            slot.active.deactivate()
+            if slot.fallback_active and slot.fallback is not None:
+                slot.fallback.deactivate()
+
+    # ----- swaps (requested off the loop or from a command) -------------
+    def request_swap(self, slot_name: str, type_name: str, who: str) -> str | None:
+        """Queue a swap for the next tick; returns an error message or None."""
+        slot = self.slots.get(slot_name)
+        if slot is None:
+            return f"no controller slot '{slot_name}' (slots: {', '.join(self.slots)})"
+        if type_name not in slot.candidates:
+            return f"'{type_name}' is not configured for slot '{slot_name}' (configured: {', '.join(slot.names)})"
+        if type_name == slot.active_name:
+            return f"'{type_name}' is already active in slot '{slot_name}'"
+        with self._lock:
+            slot.pending = (type_name, slot.candidates[type_name], who)
+        return None
+
+    def request_params(self, slot_name: str, params: dict[str, Any], who: str) -> str | None:
+        """Validate new parameters now; build the instance in a worker thread; swap when ready."""
+        slot = self.slots.get(slot_name)
+        if slot is None:
+            return f"no controller slot '{slot_name}'"
+        current = slot.active
+        merged = {**current.config.model_dump(), **params}
+        try:
+            new_config = type(current).Config.model_validate(merged)
+        except Exception as exc:
+            return f"invalid parameters for {slot.active_name}: {exc}"
+        active_name = slot.active_name
+
+        def prepare() -> None:
+            try:
+                ctrl = type(current)(new_config, slot_name)
+                ctrl.configure(self._context[slot_name])
+            except Exception as exc:
+                with self._lock:
+                    self._events.append(SafetyEvent(math.nan, "params_rejected", f"{slot_name}: {exc}", who))
+                return
+            with self._lock:
+                slot.pending = (active_name, ctrl, who)
+
+        threading.Thread(target=prepare, name=f"prepare-{slot_name}", daemon=True).start()
+        return None
+
+    def apply_pending(self, t: float, state: EstimatedState) -> None:
+        """Between ticks: activate queued controllers atomically."""
+        with self._lock:
+            pending = [(s, s.pending) for s in self.slots.values() if s.pending is not None]
+            for slot, _ in pending:
+                slot.pending = None
+        for slot, item in pending:
+            assert item is not None
+            name, ctrl, who = item
+            previous = slot.active
+            ctrl.activate(state)
+            slot.candidates[name] = ctrl
+            old_name = slot.active_name
+            slot.active_name = name
+            if previous is not ctrl and self.ramp_s > 0:
+                slot.ramp = Ramp(previous, t, self.ramp_s)
+            else:
+                previous.deactivate()
+            kind = "swap" if old_name != name else "params_applied"
+            self._events.append(SafetyEvent(t, kind, f"{slot.name}: {old_name} -> {name}", who))
+
+    # ----- per tick -----------------------------------------------------
+    def update(self, base: ControlInputs, unusable: frozenset[str]) -> TickDecision:
+        torques: dict[str, float] = {}
+        outputs: dict[str, ControllerOutput] = {}
+        decision = TickDecision(torques, outputs)
+        for slot_name in self.order:
+            slot = self.slots[slot_name]
+            inputs = ControlInputs(base.t_s, base.dt_s, base.state, base.sensors, dict(torques))
+            output, used_fallback, failed = self._run_slot(slot, inputs, unusable)
+            if slot.ramp is not None:
+                output = self._blend(slot, inputs, output)
+            for joint in slot.active.commanded_joints():
+                torques[joint] = output.torque_nm.get(joint, 0.0)
+            outputs[slot_name] = output
+            if used_fallback:
+                decision.fallback_slots.add(slot_name)
+            if failed:
+                decision.failed_slots.add(slot_name)
+        return decision
+
+    def _run_slot(self, slot: SlotRuntime, inputs: ControlInputs,
+                  unusable: frozenset[str]) -> tuple[ControllerOutput, bool, bool]:
+        active = slot.active
+        joints = active.commanded_joints()
+        missing = active.needs & unusable
+        reason = ""
+        failed = False
+        if missing:
+            reason = f"inputs unusable: {', '.join(sorted(missing))}"
+        else:
+            try:
+                output = active.update(inputs)
+                if not output.ok:
+                    reason = output.reason or f"controller reported failure (qp status {QpStatus(output.qp_status).name})"
+                    failed = True
+                elif not _finite(output, joints):
+                    reason = "non-finite torque"
+                    failed = True
+                else:
+                    self._leave_fallback(slot, inputs.t_s)
+                    return output, False, False
+            except Exception as exc:
+                reason = f"{type(exc).__name__}: {exc}"
+                failed = True
+        return self._fallback_output(slot, inputs, reason, joints, failed)
+
+    def _fallback_output(self, slot: SlotRuntime, inputs: ControlInputs, reason: str,
+                         joints: tuple[str, ...], failed: bool) -> tuple[ControllerOutput, bool, bool]:
+        if not slot.fallback_active or slot.fallback_reason != reason:
+            self._events.append(SafetyEvent(inputs.t_s, "fallback",
+                                            f"{slot.name}: {slot.active_name} -> fallback ({reason})"))
+        if not slot.fallback_active and slot.fallback is not None:
+            slot.fallback.activate(inputs.state)
+        slot.fallback_active = True
+        slot.fallback_reason = reason
+        if slot.fallback is not None:
+            try:
+                output = slot.fallback.update(inputs)
+                if output.ok and _finite(output, joints):
+                    return output, True, failed
+            except Exception as exc:
+                reason = f"fallback failed too: {type(exc).__name__}: {exc}"
+        self._events.append(SafetyEvent(inputs.t_s, "fallback_failed", f"{slot.name}: {reason}; zero torque"))
+        return ControllerOutput(dict.fromkeys(joints, 0.0), ok=False, reason=reason), True, True
+
+    def _leave_fallback(self, slot: SlotRuntime, t: float) -> None:
+        if slot.fallback_active:
+            slot.fallback_active = False
+            slot.fallback_reason = ""
+            if slot.fallback is not None:
+                slot.fallback.deactivate()
+            self._events.append(SafetyEvent(t, "fallback_cleared", f"{slot.name}: {slot.active_name} back in control"))
+
+    def _blend(self, slot: SlotRuntime, inputs: ControlInputs, new: ControllerOutput) -> ControllerOutput:
+        ramp = slot.ramp
+        assert ramp is not None
+        alpha = min(1.0, (inputs.t_s - ramp.start_t) / ramp.duration_s) if ramp.duration_s > 0 else 1.0
+        if alpha >= 1.0:
+            ramp.previous.deactivate()
+            slot.ramp = None
+            return new
+        try:
+            old = ramp.previous.update(inputs)
+            old_torque = old.torque_nm if old.ok else {}
+        except Exception:
+            old_torque = {}
+        blended = {
+            joint: (1.0 - alpha) * old_torque.get(joint, value) + alpha * value
+            if math.isfinite(old_torque.get(joint, value)) else value
+            for joint, value in new.torque_nm.items()
+        }
+        return ControllerOutput(blended, new.clf_v, new.clf_vdot, new.clf_bound, new.delta, new.qp_status,
+                                new.qp_iterations, new.solve_time_s, new.desired_rad, new.desired_vel_rad_s,
+                                new.ok, new.reason)
+
+    def drain_events(self) -> list[SafetyEvent]:
+        with self._lock:
+            events, self._events = self._events, []
+        return events

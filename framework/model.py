@@ -1,0 +1,221 @@
+"""Pinocchio model of the prosthesis equivalent subsystem (paper section II).
+
+The subsystem is planar: a floating base at the socket (prismatic x, prismatic z,
+revolute pitch about +y), then the knee (revolute about +y, flexion positive) and
+the ankle (revolute about -y, dorsiflexion positive). ``q`` is ordered as
+:data:`framework.signals.SUBSYSTEM_COORDINATES`; nq = nv = 5.
+
+:class:`DeviceModel` evaluates, per tick and into preallocated arrays, the terms of
+
+    D(q) qdd + H(q, qd) = B u + J_h^T F_g + J_f^T F_f
+
+where ``F_g`` is the planar ground wrench (fx, fz, my about +y) at the ``sole``
+point and ``F_f`` the planar socket wrench at the ``socket`` frame, both in world
+axes. Reflected rotor inertia is not part of the rigid-body model; see
+:func:`armature`. Conventions: ``docs/conventions.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import pinocchio as pin
+
+from framework.config.device import DeviceSpec, LinkSpec, MountSpec
+from framework.signals import SUBSYSTEM_COORDINATES, FloatArray
+
+#: Operational frames every model has, in this order.
+FRAME_NAMES: tuple[str, ...] = ("socket", "load_cell", "imu", "knee", "ankle", "heel", "toe", "sole")
+#: Rows of a 6D LOCAL_WORLD_ALIGNED Jacobian that are planar (vx, vz, wy): slice, not fancy index.
+PLANAR_ROWS = slice(0, 6, 2)
+GRAVITY_M_S2 = 9.81
+NQ = len(SUBSYSTEM_COORDINATES)
+KNEE_INDEX = SUBSYSTEM_COORDINATES.index("knee")
+ANKLE_INDEX = SUBSYSTEM_COORDINATES.index("ankle")
+BASE_SLICE = slice(0, 3)
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass(frozen=True, slots=True)
+class ModelFrames:
+    """Pinocchio frame ids of the operational frames."""
+
+    socket: int
+    load_cell: int
+    imu: int
+    knee: int
+    ankle: int
+    heel: int
+    toe: int
+    sole: int
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: int(getattr(self, f.name)) for f in fields(self)}
+
+
+def _inertia(link: LinkSpec) -> pin.Inertia:
+    # Planar motion only sees the pitch (yy) inertia; the other axes get the same
+    # value so the 3D inertia stays physically valid (triangle inequality).
+    i = link.inertia_kgm2
+    com = np.array([link.com_m[0], 0.0, link.com_m[1]])
+    return pin.Inertia(link.mass_kg, com, np.diag([i, i, i]))
+
+
+def _placement(x: float, z: float, pitch: float = 0.0) -> pin.SE3:
+    return pin.SE3(pin.utils.rotate("y", pitch), np.array([x, 0.0, z]))
+
+
+def _mount_parent(mount: MountSpec, joints: dict[str, int]) -> int:
+    if mount.link not in joints:
+        raise ValueError(f"sensor mount link '{mount.link}' is not one of {sorted(joints)}")
+    return joints[mount.link]
+
+
+def build_pinocchio_model(device: DeviceSpec) -> tuple[pin.Model, ModelFrames]:
+    """The planar equivalent subsystem of ``device`` (no rotor inertia)."""
+    links = device.links
+    model = pin.Model()
+    model.name = device.name
+    model.gravity = pin.Motion(np.array([0.0, 0.0, -GRAVITY_M_S2, 0.0, 0.0, 0.0]))
+    ident = pin.SE3.Identity()
+    jx = model.addJoint(0, pin.JointModelPX(), ident, "base_x")
+    jz = model.addJoint(jx, pin.JointModelPZ(), ident, "base_z")
+    jp = model.addJoint(jz, pin.JointModelRY(), ident, "base_pitch")
+    model.appendBodyToJoint(jp, _inertia(links.socket), ident)
+    jk = model.addJoint(jp, pin.JointModelRY(), _placement(0.0, -links.socket.length_m), "knee")
+    model.appendBodyToJoint(jk, _inertia(links.shank), ident)
+    ja = model.addJoint(jk, pin.JointModelRevoluteUnaligned(np.array([0.0, -1.0, 0.0])),
+                        _placement(0.0, -links.shank.length_m), "ankle")
+    model.appendBodyToJoint(ja, _inertia(links.foot), ident)
+    for name, jid in (("knee", jk), ("ankle", ja)):
+        spec = getattr(device.joints, name)
+        idx = model.joints[jid].idx_q
+        model.lowerPositionLimit[idx] = spec.position_min_rad
+        model.upperPositionLimit[idx] = spec.position_max_rad
+        model.velocityLimit[idx] = spec.velocity_max_rad_s
+        model.effortLimit[idx] = spec.torque_limit_nm
+    joints = {"socket": jp, "shank": jk, "foot": ja}
+    h = device.foot.ankle_height_m
+    specs: dict[str, tuple[int, pin.SE3]] = {
+        "socket": (jp, ident),
+        "load_cell": (_mount_parent(device.load_cell, joints),
+                      _placement(device.load_cell.x_m, device.load_cell.z_m, device.load_cell.pitch_rad)),
+        "imu": (_mount_parent(device.imu, joints),
+                _placement(device.imu.x_m, device.imu.z_m, device.imu.pitch_rad)),
+        "knee": (jk, ident),
+        "ankle": (ja, ident),
+        "heel": (ja, _placement(device.foot.heel_x_m, -h)),
+        "toe": (ja, _placement(device.foot.toe_x_m, -h)),
+        "sole": (ja, _placement(0.0, -h)),
+    }
+    ids: dict[str, int] = {}
+    for name in FRAME_NAMES:
+        parent, placement = specs[name]
+        ids[name] = model.addFrame(pin.Frame(name, parent, placement, pin.FrameType.OP_FRAME))
+    if model.nq != NQ or model.nv != NQ:
+        raise AssertionError(f"subsystem model has nq={model.nq}, nv={model.nv}; expected {NQ}")
+    return model, ModelFrames(**ids)
+
+
+def armature(device: DeviceSpec) -> FloatArray:
+    """Reflected rotor inertia (rotor x ratio^2) per generalised coordinate (zero on the base)."""
+    out = np.zeros(NQ)
+    out[KNEE_INDEX] = device.joints.knee.reflected_inertia_kgm2
+    out[ANKLE_INDEX] = device.joints.ankle.reflected_inertia_kgm2
+    return out
+
+
+def actuation_matrix() -> FloatArray:
+    """B (5x2): knee and ankle torques act on their own coordinates."""
+    b = np.zeros((NQ, 2))
+    b[KNEE_INDEX, 0] = 1.0
+    b[ANKLE_INDEX, 1] = 1.0
+    return b
+
+
+def planar_pose(placement: pin.SE3) -> tuple[float, float, float]:
+    """(x, z, pitch) of an SE3 whose rotation is about y."""
+    r = placement.rotation
+    t = placement.translation
+    return float(t[0]), float(t[2]), float(np.arctan2(r[0, 2], r[0, 0]))
+
+
+class DeviceModel:
+    """Per-tick model terms with preallocated outputs.
+
+    Call :meth:`compute` once per tick, then read ``D``, ``H``, ``B``, ``J_f``,
+    ``J_h``, ``Jdot_h_qd`` and :meth:`pose`. Arrays are owned by the model and
+    overwritten by the next ``compute``; copy them to keep them.
+    ``include_armature`` adds the reflected rotor inertia to the diagonal of D.
+    """
+
+    def __init__(self, device: DeviceSpec, include_armature: bool = False) -> None:
+        self.device = device
+        self.model, self.frames = build_pinocchio_model(device)
+        self.data = self.model.createData()
+        self.include_armature = include_armature
+        self.armature = armature(device)
+        self.D = np.zeros((NQ, NQ))
+        self.H = np.zeros(NQ)
+        self.B = actuation_matrix()
+        self.J_f = np.zeros((3, NQ))
+        self.J_h = np.zeros((3, NQ))
+        self.Jdot_h_qd = np.zeros(3)
+        self._lower = np.tril_indices(NQ, -1)
+        self._diag = np.diag_indices(NQ)
+        self._q = np.zeros(NQ)
+        self._qd = np.zeros(NQ)
+        self._zero = np.zeros(NQ)
+
+    @property
+    def total_mass_kg(self) -> float:
+        return float(sum(inertia.mass for inertia in self.model.inertias))
+
+    def compute(self, q: FloatArray, qd: FloatArray) -> None:
+        """Evaluate every term at (q, qd)."""
+        model, data = self.model, self.data
+        self._q[:] = q
+        self._qd[:] = qd
+        pin.crba(model, data, self._q)
+        d = self.D
+        d[:] = data.M
+        d[self._lower] = d.T[self._lower]  # crba fills the upper triangle only
+        if self.include_armature:
+            d[self._diag] += self.armature
+        self.H[:] = pin.nonLinearEffects(model, data, self._q, self._qd)
+        pin.computeJointJacobiansTimeVariation(model, data, self._q, self._qd)
+        pin.updateFramePlacements(model, data)
+        self.J_f[:] = pin.getFrameJacobian(model, data, self.frames.socket, _LWA)[PLANAR_ROWS]
+        self.J_h[:] = pin.getFrameJacobian(model, data, self.frames.sole, _LWA)[PLANAR_ROWS]
+        dj = pin.getFrameJacobianTimeVariation(model, data, self.frames.sole, _LWA)[PLANAR_ROWS]
+        np.dot(dj, self._qd, out=self.Jdot_h_qd)
+
+    def pose(self, frame: str) -> tuple[float, float, float]:
+        """(x, z, pitch) of a frame in the world, from the last :meth:`compute`."""
+        fid = getattr(self.frames, frame)
+        return planar_pose(self.data.oMf[fid])
+
+    def poses(self) -> dict[str, tuple[float, float, float]]:
+        return {name: self.pose(name) for name in FRAME_NAMES}
+
+    def frame_jacobian(self, frame: str) -> FloatArray:
+        """Planar (x, z, pitch) Jacobian of any frame, from the last :meth:`compute` (allocates)."""
+        fid = getattr(self.frames, frame)
+        return np.array(pin.getFrameJacobian(self.model, self.data, fid, _LWA)[PLANAR_ROWS])
+
+    def frame_jdot_qd(self, frame: str) -> FloatArray:
+        """Jdot qd of a frame (classical acceleration at zero qdd), from the last compute."""
+        fid = getattr(self.frames, frame)
+        dj = pin.getFrameJacobianTimeVariation(self.model, self.data, fid, _LWA)[PLANAR_ROWS]
+        return np.asarray(dj @ self._qd)
+
+    def forward_kinematics(self, q: FloatArray) -> None:
+        """Placements only (no dynamics): for estimation's inverse kinematics."""
+        self._q[:] = q
+        pin.framesForwardKinematics(self.model, self.data, self._q)
+
+    def forward_dynamics(self, q: FloatArray, qd: FloatArray, tau: FloatArray) -> FloatArray:
+        """qdd = D^-1 (tau - H) for a generalised force ``tau`` (5,), armature included if set."""
+        self.compute(q, qd)
+        return np.asarray(np.linalg.solve(self.D, tau - self.H))

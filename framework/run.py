@@ -1,0 +1,114 @@
+"""A whole run: the control loop in this process, the recorder and the
+dashboard as child processes reading the telemetry ring.
+
+Children are started before the first tick and get the same config file and
+overrides. Losing a child never stops the loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from framework.config.loader import load_config
+from framework.loop import ControlLoop
+
+log = logging.getLogger(__name__)
+
+
+class ChildProcess:
+    """A reader process (recorder or dashboard) beside the loop."""
+
+    def __init__(self, name: str, argv: list[str]) -> None:
+        self.name = name
+        self.argv = argv
+        self.proc: subprocess.Popen[str] | None = None
+        self.first_line = ""
+
+    def start(self, wait_first_line: bool) -> None:
+        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE if wait_first_line else None,
+                                     text=True, start_new_session=False)
+        if wait_first_line and self.proc.stdout is not None:
+            self.first_line = self.proc.stdout.readline().strip()
+
+    def stop(self, timeout_s: float) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+    def wait(self, timeout_s: float) -> int | None:
+        if self.proc is None:
+            return None
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            return self.stop(2.0)
+
+
+def child_argv(module: str, config_path: str, overrides: list[str], extra: list[str]) -> list[str]:
+    argv = [sys.executable, "-m", module, config_path, *extra]
+    for item in overrides:
+        argv += ["--set", item]
+    return argv
+
+
+def run(config_path: str, overrides: list[str], duration_s: float | None = None,
+        record_dir: str | None = None) -> dict[str, Any]:
+    """Run the loop with its children; returns the summary (plus ``trial_dir``)."""
+    if duration_s is not None:
+        overrides = [*overrides, f"duration_s={duration_s}"]
+    config = load_config(config_path, overrides)
+    loop = ControlLoop.from_config(config)
+    children: list[ChildProcess] = []
+    trial_dir = None
+    try:
+        if record_dir is not None or config.recording.enabled:
+            directory = record_dir or config.recording.dir
+            recorder = ChildProcess("recorder", child_argv("framework.trial.recorder", config_path, overrides,
+                                                           ["--dir", directory]))
+            recorder.start(wait_first_line=True)
+            if recorder.first_line.startswith("trial_dir="):
+                trial_dir = recorder.first_line.split("=", 1)[1]
+            else:
+                log.error("recorder did not start: %r", recorder.first_line)
+            children.append(recorder)
+        if config.dashboard.enabled:
+            dashboard = ChildProcess("dashboard", child_argv("dashboard", config_path, overrides, []))
+            dashboard.start(wait_first_line=False)
+            children.append(dashboard)
+
+        def on_signal(signum: int, frame: FrameType | None) -> None:
+            loop.request_stop(f"signal {signal.Signals(signum).name}")
+
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            summary = loop.run()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+    finally:
+        loop.close()  # marks the ring closed: the recorder drains and finishes
+        for child in children:
+            if child.name == "recorder":
+                child.wait(timeout_s=30.0)
+            else:
+                child.stop(timeout_s=5.0)
+    if trial_dir is not None:
+        summary["trial_dir"] = trial_dir
+    summary["config_file"] = str(Path(config_path))
+    summary["pid"] = os.getpid()
+    summary["finished_wall"] = time.time()
+    return summary

@@ -1,0 +1,79 @@
+"""Trivial controllers that make the loop run end to end: ``zero_torque`` and
+a joint-space ``joint_pd`` (fixed set-point, or hold where activated).
+With ``kp: 0`` the PD is a pure damper, a sensible fallback for a knee."""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+from pydantic import Field
+
+from framework.config.base import StrictModel, bounded
+from framework.controller import ControlInputs, Controller
+from framework.signals import SUBSYSTEM_COORDINATES, ControllerOutput, EstimatedState
+
+
+class JointSelection(StrictModel):
+    joint: str | None = Field(None, description="joint commanded; default: the slot's name")
+
+
+class ZeroTorqueConfig(JointSelection):
+    pass
+
+
+class ZeroTorque(Controller):
+    """Commands zero torque: the drive is transparent (backdriven)."""
+
+    Config: ClassVar[type[StrictModel]] = ZeroTorqueConfig
+    needs: ClassVar[frozenset[str]] = frozenset()
+
+    def commanded_joints(self) -> tuple[str, ...]:
+        joint = getattr(self.config, "joint", None)
+        return (joint or self.slot,)
+
+    def update(self, inputs: ControlInputs) -> ControllerOutput:
+        return ControllerOutput(dict.fromkeys(self.commanded_joints(), 0.0))
+
+
+class JointPDConfig(JointSelection):
+    kp_nm_rad: float = bounded(40.0, ge=0.0, le=2000.0, description="stiffness")
+    kd_nm_s_rad: float = bounded(2.0, ge=0.0, le=100.0, description="damping")
+    setpoint_rad: float | None = Field(None, description="fixed target; None = hold the position at activation")
+    amplitude_rad: float = Field(0.0, ge=0.0, le=1.0, description="optional sine excursion (bench rig)")
+    frequency_hz: float = Field(0.5, gt=0.0, le=10.0)
+
+
+class JointPD(Controller):
+    """tau = kp (q* - q) - kd qd on one joint."""
+
+    Config: ClassVar[type[StrictModel]] = JointPDConfig
+    needs: ClassVar[frozenset[str]] = frozenset({"joints"})
+
+    def __init__(self, config: StrictModel, slot: str) -> None:
+        super().__init__(config, slot)
+        assert isinstance(config, JointPDConfig)
+        self.params: JointPDConfig = config
+        self.joint = config.joint or slot
+        if self.joint not in ("knee", "ankle"):
+            raise ValueError(f"joint_pd: unknown joint '{self.joint}'")
+        self.index = SUBSYSTEM_COORDINATES.index(self.joint)
+        self.target = config.setpoint_rad if config.setpoint_rad is not None else 0.0
+
+    def commanded_joints(self) -> tuple[str, ...]:
+        return (self.joint,)
+
+    def activate(self, state: EstimatedState) -> None:
+        if self.params.setpoint_rad is None:
+            self.target = float(state.q[self.index])
+
+    def update(self, inputs: ControlInputs) -> ControllerOutput:
+        p = self.params
+        q = float(inputs.state.q[self.index])
+        qd = float(inputs.state.qd[self.index])
+        omega = 2.0 * math.pi * p.frequency_hz
+        target = self.target + p.amplitude_rad * math.sin(omega * inputs.t_s)
+        target_vel = p.amplitude_rad * omega * math.cos(omega * inputs.t_s)
+        tau = p.kp_nm_rad * (target - q) + p.kd_nm_s_rad * (target_vel - qd)
+        return ControllerOutput({self.joint: tau}, desired_rad={self.joint: target},
+                                desired_vel_rad_s={self.joint: target_vel})
