@@ -24,7 +24,7 @@ def _hand_terms(device: DeviceSpec, q: np.ndarray, qd: np.ndarray) -> tuple[np.n
     Jacobians / their derivatives are taken analytically through rotation derivatives.
     """
     ls = device.links
-    x, z, phi, k, a = q
+    phi, k, a = q[2], q[3], q[4]
     angles = [phi, phi + k, phi + k - a]  # absolute pitch of socket, shank, foot
     # d(angle)/dq rows
     dang = np.array([[0, 0, 1, 0, 0], [0, 0, 1, 1, 0], [0, 0, 1, 1, -1]], dtype=float)
