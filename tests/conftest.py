@@ -1,0 +1,31 @@
+"""Shared fixtures: repo paths, unique telemetry names."""
+
+from __future__ import annotations
+
+import os
+import uuid
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIGS = REPO / "configs"
+
+
+@pytest.fixture
+def repo() -> Path:
+    return REPO
+
+
+@pytest.fixture
+def telemetry_name() -> str:
+    """A unique ring/mailbox name so parallel runs never collide."""
+    return f"t{os.getpid()}_{uuid.uuid4().hex[:8]}"
+
+
+@pytest.fixture(autouse=True)
+def _runtime_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Unix socket paths must stay short: use a short private dir per session.
+    base = Path("/tmp") / f"pc-{os.getpid()}"
+    base.mkdir(exist_ok=True)
+    monkeypatch.setenv("PROSTHESIS_RUNTIME_DIR", str(base))
