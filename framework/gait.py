@@ -1,0 +1,235 @@
+"""Gait: Bezier desired trajectories per domain, phase variable, contact guard,
+and the gait library file format (``configs/gaits/*.yaml``).
+
+A gait file holds, per domain (``stance``, ``non_stance``) and joint (``knee``,
+``ankle``), the Bezier coefficients of the desired joint angle as a function of
+the phase ``tau`` in [0, 1], plus what the phase needs: the socket travel over
+the stance foot (``p0`` -> ``p1``) and the nominal domain durations. The HZD
+optimisation the paper uses would write the same file (see ``framework.gaitfit``
+for the normative-data fit).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import Field, ValidationError, model_validator
+
+from framework.config.base import StrictModel
+from framework.config.errors import ConfigError
+from framework.config.loader import issues_from_validation, read_yaml
+from framework.signals import JOINT_NAMES, Domain, FloatArray
+
+DOMAIN_KEYS: dict[Domain, str] = {Domain.STANCE: "stance", Domain.NON_STANCE: "non_stance"}
+
+
+class Bezier:
+    """Bezier polynomial of any degree on [0, 1].
+
+    Evaluation of value and derivatives goes through the equivalent power basis
+    (Horner in plain floats: the per-tick path stays in a few hundred ns).
+    """
+
+    def __init__(self, coeffs: FloatArray | list[float]) -> None:
+        alpha = np.asarray(coeffs, dtype=float)
+        if alpha.ndim != 1 or alpha.size < 2:
+            raise ValueError(f"Bezier needs at least 2 coefficients, got shape {alpha.shape}")
+        if not np.all(np.isfinite(alpha)):
+            raise ValueError("Bezier coefficients must be finite")
+        self.alpha = alpha
+        self.degree = alpha.size - 1
+        power = bernstein_to_power(self.degree) @ alpha  # c_j, value = sum c_j t^j
+        self._c0 = [float(c) for c in power[::-1]]
+        d1 = np.array([j * power[j] for j in range(1, power.size)])
+        self._c1 = [float(c) for c in d1[::-1]]
+        d2 = np.array([j * d1[j] for j in range(1, d1.size)]) if d1.size > 1 else np.zeros(1)
+        self._c2 = [float(c) for c in d2[::-1]]
+
+    @staticmethod
+    def _horner(coeffs: list[float], t: float) -> float:
+        acc = 0.0
+        for c in coeffs:
+            acc = acc * t + c
+        return acc
+
+    def value(self, tau: float) -> float:
+        return self._horner(self._c0, tau)
+
+    def d1(self, tau: float) -> float:
+        """d/dtau."""
+        return self._horner(self._c1, tau)
+
+    def d2(self, tau: float) -> float:
+        """d^2/dtau^2."""
+        return self._horner(self._c2, tau)
+
+    def evaluate(self, tau: float) -> tuple[float, float, float]:
+        return self._horner(self._c0, tau), self._horner(self._c1, tau), self._horner(self._c2, tau)
+
+    def values(self, tau: FloatArray) -> FloatArray:
+        """Vectorised value through the Bernstein basis (for plots and fits)."""
+        return np.asarray(bernstein_basis(self.degree, np.asarray(tau, dtype=float)) @ self.alpha)
+
+
+def bernstein_basis(degree: int, tau: FloatArray) -> FloatArray:
+    """Matrix (len(tau), degree+1) of Bernstein polynomials."""
+    t = np.atleast_1d(tau)[:, None]
+    k = np.arange(degree + 1)[None, :]
+    binom = np.array([math.comb(degree, i) for i in range(degree + 1)])[None, :]
+    return np.asarray(binom * t**k * (1.0 - t) ** (degree - k))
+
+
+def bernstein_derivative_rows(degree: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Rows giving (B(0), B(1), B'(0), B'(1)) as linear maps of the coefficients."""
+    n = degree
+    v0 = np.zeros(n + 1)
+    v1 = np.zeros(n + 1)
+    v0[0] = 1.0
+    v1[n] = 1.0
+    d0 = np.zeros(n + 1)
+    d1 = np.zeros(n + 1)
+    d0[0], d0[1] = -n, n
+    d1[n - 1], d1[n] = -n, n
+    return v0, v1, d0, d1
+
+
+def bernstein_to_power(degree: int) -> FloatArray:
+    """M with power coefficients c = M @ alpha (c_j multiplies t^j)."""
+    n = degree
+    m = np.zeros((n + 1, n + 1))
+    for i in range(n + 1):
+        for j in range(i, n + 1):
+            m[j, i] = math.comb(n, j) * math.comb(j, i) * (-1.0) ** (j - i)
+    return m
+
+
+# --------------------------------------------------------------------------- file format
+
+class JointCurves(StrictModel):
+    knee: list[float] = Field(min_length=2)
+    ankle: list[float] = Field(min_length=2)
+
+
+class PhaseSpec(StrictModel):
+    """What the phase variable needs (see ``docs/conventions.md``)."""
+
+    stance_socket_x_start_m: float = Field(description="socket x over the sole point at foot strike")
+    stance_socket_x_end_m: float = Field(description="socket x over the sole point at lift-off")
+    stance_duration_s: float = Field(gt=0.0)
+    non_stance_duration_s: float = Field(gt=0.0)
+
+    @model_validator(mode="after")
+    def _travel_forward(self) -> PhaseSpec:
+        if self.stance_socket_x_end_m <= self.stance_socket_x_start_m:
+            raise ValueError("stance_socket_x_end_m must exceed stance_socket_x_start_m")
+        return self
+
+
+class GaitFile(StrictModel):
+    name: str
+    description: str = ""
+    source: str = ""
+    subject: str = ""
+    device: str = ""
+    phase: PhaseSpec
+    stance: JointCurves
+    non_stance: JointCurves
+
+
+@dataclass(frozen=True)
+class Gait:
+    """Loaded gait: Bezier curves per (domain, joint) and the phase data."""
+
+    spec: GaitFile
+    curves: dict[tuple[Domain, str], Bezier]
+
+    @classmethod
+    def from_spec(cls, spec: GaitFile) -> Gait:
+        curves: dict[tuple[Domain, str], Bezier] = {}
+        for domain, key in DOMAIN_KEYS.items():
+            joints: JointCurves = getattr(spec, key)
+            for joint in JOINT_NAMES:
+                curves[(domain, joint)] = Bezier(getattr(joints, joint))
+        return cls(spec, curves)
+
+    @property
+    def phase(self) -> PhaseSpec:
+        return self.spec.phase
+
+    def curve(self, domain: Domain, joint: str) -> Bezier:
+        return self.curves[(domain, joint)]
+
+    def desired(self, domain: Domain, joint: str, tau: float) -> tuple[float, float, float]:
+        """(y_d, dy_d/dtau, d2y_d/dtau2) of ``joint`` at ``tau``."""
+        return self.curves[(domain, joint)].evaluate(tau)
+
+
+def load_gait(path: str | Path) -> Gait:
+    """Read and validate a gait file; errors name the file and the field."""
+    p = Path(path)
+    data, lines = read_yaml(p)
+    try:
+        spec = GaitFile.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(issues_from_validation(exc, str(p), lines)) from exc
+    return Gait.from_spec(spec)
+
+
+def write_gait(spec: GaitFile, path: str | Path, header: str = "") -> None:
+    text = yaml.safe_dump(spec.model_dump(), sort_keys=False, default_flow_style=None, width=100)
+    prefix = "".join(f"# {line}\n" for line in header.splitlines())
+    Path(path).write_text(prefix + text)
+
+
+# --------------------------------------------------------------------------- phase and guard
+
+def stance_phase(socket_x_over_sole_m: float, phase: PhaseSpec) -> float:
+    """tau in stance: forward socket position over the stance foot, normalised, clipped."""
+    span = phase.stance_socket_x_end_m - phase.stance_socket_x_start_m
+    tau = (socket_x_over_sole_m - phase.stance_socket_x_start_m) / span
+    return min(1.0, max(0.0, tau))
+
+
+def non_stance_phase(time_since_lift_off_s: float, expected_duration_s: float) -> float:
+    """tau in non-stance: time since lift-off over the expected duration, clipped."""
+    return min(1.0, max(0.0, time_since_lift_off_s / expected_duration_s))
+
+
+class ContactGuard:
+    """Foot-strike / lift-off detection on the insole force with hysteresis and a
+    minimum dwell time in each domain (so noise near a threshold cannot chatter)."""
+
+    def __init__(self, on_n: float, off_n: float, min_dwell_s: float = 0.0) -> None:
+        if not off_n < on_n:
+            raise ValueError(f"contact_off_n ({off_n}) must be below contact_on_n ({on_n})")
+        self.on_n = on_n
+        self.off_n = off_n
+        self.min_dwell_s = min_dwell_s
+        self.reset()
+
+    def reset(self, in_contact: bool = False, t_s: float = float("-inf")) -> None:
+        self.in_contact = in_contact
+        self.t_switch_s = t_s
+        self.switches = 0
+
+    def update(self, fz_n: float, t_s: float) -> bool:
+        """Feed one force sample; returns True when the domain switched on this sample."""
+        if t_s - self.t_switch_s < self.min_dwell_s:
+            return False
+        if self.in_contact and fz_n < self.off_n:
+            self.in_contact = False
+        elif not self.in_contact and fz_n > self.on_n:
+            self.in_contact = True
+        else:
+            return False
+        self.t_switch_s = t_s
+        self.switches += 1
+        return True
+
+    @property
+    def domain(self) -> Domain:
+        return Domain.STANCE if self.in_contact else Domain.NON_STANCE
