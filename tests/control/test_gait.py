@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from framework.config.device import DeviceSpec
 from framework.config.errors import ConfigError
 from framework.config.subject import SubjectSpec
 from framework.gait import Bezier, ContactGuard, load_gait, non_stance_phase, stance_phase
@@ -45,7 +46,7 @@ def _subject() -> SubjectSpec:
     return SubjectSpec(name="s", height_m=1.7, mass_kg=62.0, cadence_steps_min=84.0)
 
 
-def test_fitted_gait_is_continuous_across_both_switches(device, tmp_path: Path) -> None:
+def test_fitted_gait_is_continuous_across_both_switches(device: DeviceSpec, tmp_path: Path) -> None:
     result = fit_gait(_subject(), device, degree=6)
     out = tmp_path / "g.yaml"
     from framework.gait import write_gait
@@ -65,7 +66,7 @@ def test_fitted_gait_is_continuous_across_both_switches(device, tmp_path: Path) 
     assert result.rms_rad["ankle"] < np.radians(1.5)
 
 
-def test_fit_velocity_continuity_in_time(device) -> None:
+def test_fit_velocity_continuity_in_time(device: DeviceSpec) -> None:
     # Sample the fitted gait on a dense cycle and check there is no velocity jump.
     result = fit_gait(_subject(), device, degree=6)
     from framework.gait import Gait
