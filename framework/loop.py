@@ -29,6 +29,7 @@ from framework.signals import (
     Health,
     JointCommand,
     QpStatus,
+    SampleMeta,
     SensorFrame,
 )
 from framework.telemetry import STAGES, MailboxServer, TelemetryWriter, empty_tick
@@ -233,7 +234,7 @@ class ControlLoop:
             error = self._apply_command(t, command)
             kind = "command_rejected" if error else "command_applied"
             self._event(t, kind, f"{command.id} {command.cmd}{': ' + error if error else ''}", command.who)
-        for raw, why in self.mailbox.rejected:
+        for _raw, why in self.mailbox.rejected:
             self._event(t, "command_rejected", f"malformed: {why}", "mailbox")
         self.mailbox.rejected.clear()
 
@@ -371,7 +372,7 @@ class ControlLoop:
 
     def _fill_sensors(self, frame: SensorFrame) -> None:
         rec = self.rec
-        metas = [None, None, None, None]
+        metas: list[SampleMeta | None] = [None, None, None, None]
         if frame.joints:
             metas[0] = next(iter(frame.joints.values())).meta
         if frame.load_cell is not None:

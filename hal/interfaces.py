@@ -8,13 +8,14 @@ once per tick through :class:`HardwareLayer.read` and checks ages.
 
 from __future__ import annotations
 
+import contextlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from framework.signals import (
-    FloatArray,
     DeviceHealth,
+    FloatArray,
     Health,
     ImuSample,
     InsoleFrame,
@@ -73,7 +74,7 @@ class LoadCell(Device):
     @abstractmethod
     def latest(self) -> Wrench | None: ...
 
-    def zero(self) -> None:  # noqa: B027 - optional hook
+    def zero(self) -> None:
         """Take the current reading as the offset."""
 
 
@@ -122,10 +123,8 @@ class HardwareLayer:
 
     def stop(self) -> None:
         for joint in self.joints.values():
-            try:
+            with contextlib.suppress(Exception):  # stopping must reach every device
                 joint.disable()
-            except Exception:  # stopping must reach every device
-                pass
         for device in self.devices():
             device.stop()
         if self.world is not None and hasattr(self.world, "stop"):

@@ -16,6 +16,8 @@ docs/decisions.md.
 
 from __future__ import annotations
 
+import _posixshmem  # type: ignore[import-not-found]
+import contextlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -34,6 +36,13 @@ _CREATED_HERE: set[str] = set()
 
 class RingError(Exception):
     pass
+
+
+def _untrack(shm: shared_memory.SharedMemory) -> None:
+    """Python < 3.13 registers every attached segment with the resource tracker,
+    which unlinks it when that process exits, destroying the producer's ring."""
+    with contextlib.suppress(Exception):
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
 
 
 def _layout(capacity: int, dtype: np.dtype) -> tuple[int, int, int]:
@@ -58,6 +67,8 @@ class _RingBase:
         self.capacity = capacity
         self.dtype = dtype
         buf = shm.buf
+        assert buf is not None
+        self._buf: memoryview = buf
         stamps_off, data_off, _ = _layout(capacity, dtype)
         self._header = np.ndarray((8,), dtype="<u8", buffer=buf, offset=0)
         self._stamps = np.ndarray((capacity,), dtype="<u8", buffer=buf, offset=stamps_off)
@@ -74,7 +85,7 @@ class _RingBase:
 
     def metadata(self) -> dict[str, Any]:
         length = int(self._header[4])
-        raw = bytes(self._shm.buf[HEADER_BYTES:HEADER_BYTES + length])
+        raw = bytes(self._buf[HEADER_BYTES:HEADER_BYTES + length])
         result: dict[str, Any] = json.loads(raw.decode()) if raw else {}
         return result
 
@@ -89,10 +100,14 @@ class RingWriter(_RingBase):
         try:
             shm = shared_memory.SharedMemory(name=name, create=True, size=total)
         except FileExistsError:
-            stale = shared_memory.SharedMemory(name=name, create=False)
-            stale.close()
-            stale.unlink()  # left by a crashed run: its readers are gone or will see a new magic
+            # left by a crashed run; its readers keep their mapping of the old segment
+            with contextlib.suppress(FileNotFoundError):
+                _posixshmem.shm_unlink("/" + name)
             shm = shared_memory.SharedMemory(name=name, create=True, size=total)
+        # The producer owns the segment's lifetime and unlinks it itself; keeping it out
+        # of the resource tracker stops trackers shared with reader children from
+        # double-booking it. A segment left by a kill -9 is reclaimed by the next run.
+        _untrack(shm)
         _CREATED_HERE.add(shm._name)  # type: ignore[attr-defined]
         super().__init__(shm, capacity, dtype)
         self._stamps[:] = BUSY
@@ -101,14 +116,14 @@ class RingWriter(_RingBase):
         self._header[3] = 0
         self._header[5] = os.getpid()
         self.set_metadata(metadata or {})
-        shm.buf[0:8] = MAGIC
+        self._buf[0:8] = MAGIC
         self._closed = False
 
     def set_metadata(self, metadata: dict[str, Any]) -> None:
         raw = json.dumps(metadata).encode()
         if len(raw) > META_BYTES:
             raise RingError(f"ring metadata is {len(raw)} bytes, more than {META_BYTES}")
-        self._shm.buf[HEADER_BYTES:HEADER_BYTES + len(raw)] = raw
+        self._buf[HEADER_BYTES:HEADER_BYTES + len(raw)] = raw
         self._header[4] = len(raw)
 
     def publish(self, record: np.ndarray) -> int:
@@ -126,13 +141,12 @@ class RingWriter(_RingBase):
             return
         self._closed = True
         self._header[6] = 1  # "producer closed" flag for readers
-        del self._header, self._stamps, self._data
+        del self._header, self._stamps, self._data, self._buf
         self._shm.close()
-        _CREATED_HERE.discard(self._shm._name)  # type: ignore[attr-defined]
-        try:
-            self._shm.unlink()
-        except FileNotFoundError:
-            pass
+        name = self._shm._name  # type: ignore[attr-defined]
+        _CREATED_HERE.discard(name)
+        with contextlib.suppress(FileNotFoundError):
+            _posixshmem.shm_unlink(name)
 
 
 class RingReader(_RingBase):
@@ -146,11 +160,8 @@ class RingReader(_RingBase):
         # Python < 3.13 registers attached segments with the resource tracker,
         # which would unlink the producer's segment when this reader exits.
         if shm._name not in _CREATED_HERE:  # type: ignore[attr-defined]
-            try:
-                resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-            except Exception:
-                pass
-        if bytes(shm.buf[0:8]) != MAGIC:
+            _untrack(shm)
+        if bytes(shm.buf[0:8]) != MAGIC:  # type: ignore[index]
             shm.close()
             raise RingError(f"shared memory '{name}' is not a telemetry ring")
         header = np.ndarray((8,), dtype="<u8", buffer=shm.buf, offset=0)
@@ -203,5 +214,5 @@ class RingReader(_RingBase):
         return ReadResult(data[good], lost, end)
 
     def close(self) -> None:
-        del self._header, self._stamps, self._data
+        del self._header, self._stamps, self._data, self._buf
         self._shm.close()

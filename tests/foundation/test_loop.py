@@ -3,6 +3,7 @@ ramp, e-stop through the mailbox from another process, determinism."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import multiprocessing as mp
 import time
@@ -108,7 +109,7 @@ def test_swap_applies_between_ticks_with_ramp(telemetry_name: str) -> None:
         seen.append(float(loop.rec["torque_cmd_nm"][0]))
     # 10 ms ramp at 1 kHz: decays over ~10 ticks, then exactly zero
     assert abs(seen[0]) > 0.5 * abs(before)
-    assert all(abs(a) >= abs(b) - 1e-9 for a, b in zip(seen, seen[1:], strict=False))
+    assert all(abs(a) >= abs(b) - 1e-9 for a, b in itertools.pairwise(seen))
     assert seen[-1] == 0.0 and seen[5] != 0.0
     assert loop.manager.slots["knee"].active_name == "zero_torque"
     assert any(e["kind"] == "swap" and "joint_pd -> zero_torque" in e["detail"] for e in loop.events)

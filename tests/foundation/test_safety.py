@@ -35,7 +35,7 @@ def frame(t: float = 1.0, knee_q: float = 0.5, knee_qd: float = 1.0, joint_age: 
 def test_saturation_and_rate_limit() -> None:
     safety = layer(torque_rate_limit_nm_s=10_000.0)
     f = frame()
-    out, enabled, flags = safety.apply(1.0, {"knee": 1e6, "ankle": 0.0}, f, safety.check_inputs(f))
+    out, _enabled, flags = safety.apply(1.0, {"knee": 1e6, "ankle": 0.0}, f, safety.check_inputs(f))
     assert out["knee"] == pytest.approx(10.0)  # 10 000 N m/s at 1 kHz: 10 N m per tick
     assert flags & SafetyFlag.RATE_LIMITED and flags & SafetyFlag.TORQUE_SATURATED
     for _ in range(20):

@@ -1,0 +1,99 @@
+"""Loop timing at 1 kHz on the bench-stand HAL: lateness percentiles, achieved
+rate and overruns, idle and with a reader process draining the telemetry ring.
+
+The idle run is the same-run baseline for the run with a reader attached.
+Usage: python bench/loop_jitter.py [--seconds 30] [--rate 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+import uuid
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from framework.config import load_config  # noqa: E402
+from framework.loop import ControlLoop  # noqa: E402
+from framework.telemetry import RingError, TelemetryReader  # noqa: E402
+
+
+def reader_process(name: str, stop_after_s: float, out: mp.Queue) -> None:
+    deadline = time.monotonic() + 30
+    reader = None
+    while reader is None:
+        try:
+            reader = TelemetryReader(name)
+        except RingError:
+            if time.monotonic() > deadline:
+                out.put({"error": "ring never appeared"})
+                return
+            time.sleep(0.01)
+    next_seq, got, lost = 0, 0, 0
+    end = time.monotonic() + stop_after_s
+    while time.monotonic() < end and not reader.ticks.producer_closed:
+        result = reader.ticks.read(next_seq)
+        got += len(result.records)
+        lost += len(result.lost)
+        next_seq = result.next_seq
+        time.sleep(0.02)  # a recorder-like reader: batches every 20 ms
+    out.put({"read": got, "lost": lost})
+
+
+def one_run(seconds: float, rate: float, with_reader: bool) -> dict[str, object]:
+    name = f"jit{os.getpid()}{uuid.uuid4().hex[:6]}"
+    config = load_config(ROOT / "configs" / "bench_stand.yaml",
+                         [f"scheduler.rate_hz={rate}", "scheduler.realtime=true", f"duration_s={seconds}",
+                          f"telemetry.name={name}"])
+    loop = ControlLoop.from_config(config)
+    reader_info: dict[str, object] = {}
+    proc = None
+    queue: mp.Queue = mp.get_context("spawn").Queue()
+    if with_reader:
+        proc = mp.get_context("spawn").Process(target=reader_process, args=(name, seconds + 5, queue))
+        proc.start()
+        time.sleep(1.0)  # let the reader attach and settle before timing
+    try:
+        summary = loop.run()
+    finally:
+        loop.close()
+    if proc is not None:
+        reader_info = queue.get(timeout=30)
+        proc.join(10)
+    return {
+        "ticks": summary["ticks"],
+        "target_rate_hz": summary["target_rate_hz"],
+        "rate_hz": summary["rate_hz"],
+        "rate_error_pct": 100.0 * (summary["rate_hz"] - rate) / rate,
+        "overruns": summary["overruns"],
+        "lateness_us": summary["lateness_us"],
+        "tick_us_p99": {k: v["p99"] for k, v in summary["stages_us"].items()},
+        **({"reader": reader_info} if reader_info else {}),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--rate", type=float, default=1000.0)
+    args = parser.parse_args()
+    idle = one_run(args.seconds, args.rate, with_reader=False)
+    with_reader = one_run(args.seconds, args.rate, with_reader=True)
+    p99_idle = idle["lateness_us"]["p99"]  # type: ignore[index]
+    p99_reader = with_reader["lateness_us"]["p99"]  # type: ignore[index]
+    print(json.dumps({
+        "benchmark": "loop_jitter", "seconds": args.seconds, "rate_hz": args.rate,
+        "idle": idle, "with_reader": with_reader,
+        "p99_ratio_reader_vs_idle": p99_reader / p99_idle if p99_idle else None,
+        "targets": {"p99_lateness_us": 50.0, "rate_error_pct": 0.1},
+    }))
+
+
+if __name__ == "__main__":
+    main()
