@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import struct
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -220,7 +221,7 @@ def read_record(path: Path) -> RecordData:
                         if seq in messages[topic]:
                             duplicates[topic] += 1
                         messages[topic][seq] = body
-        except (EndOfFile, CRCValidationError) as exc:
+        except (EndOfFile, CRCValidationError, struct.error) as exc:
             # A crash cut the file: keep what the complete chunks hold.
             error = f"{type(exc).__name__}: record ends early (the recorder was killed?)"
         except McapError as exc:

@@ -1,0 +1,160 @@
+"""Step-cycle scoring shared by the report, the evaluation and the run summary.
+
+A step cycle runs from one prosthesis foot strike (domain non-stance -> stance)
+to the next. The first ``warmup_cycles`` complete cycles are skipped, then
+``n_cycles`` (11, as in the paper) are scored: knee tracking RMSE
+``joint_pos_rad[0] - desired_rad[0]`` pooled over the stance samples and over
+the non-stance (swing) samples of those cycles.
+"""
+
+from __future__ import annotations
+
+import itertools
+import warnings
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from framework.signals import Domain
+
+STANCE = int(Domain.STANCE)
+SWING = int(Domain.NON_STANCE)
+PAPER_CYCLES = 11
+DEFAULT_WARMUP_CYCLES = 2
+
+
+class ScoringError(ValueError):
+    """The record cannot be scored (wrong shape, no step cycles...)."""
+
+
+@dataclass(frozen=True)
+class StepCycle:
+    """Indices into the tick array: ``[start, swing_start)`` stance, ``[swing_start, end)`` swing."""
+
+    start: int
+    swing_start: int
+    end: int
+
+
+@dataclass(frozen=True)
+class TrackingScore:
+    stance_rmse_rad: float
+    swing_rmse_rad: float
+    cycles_scored: int
+    cycles_total: int
+    steps: int
+    warmup_cycles: int
+    #: loop clock of the first and last scored sample
+    t_start_s: float
+    t_end_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def step_cycles(domain: np.ndarray) -> list[StepCycle]:
+    """Complete step cycles found in a domain sequence (0 stance, 1 swing)."""
+    d = np.asarray(domain).astype(np.int64)
+    if d.ndim != 1:
+        raise ScoringError(f"domain must be one-dimensional, got shape {d.shape}")
+    strikes = np.flatnonzero((d[1:] == STANCE) & (d[:-1] == SWING)) + 1
+    cycles = []
+    for start, end in itertools.pairwise(strikes.tolist()):
+        lift = np.flatnonzero(d[start:end] == SWING)
+        if lift.size == 0:
+            continue  # a strike without swing in between is sensor chatter, not a step
+        cycles.append(StepCycle(int(start), int(start + lift[0]), int(end)))
+    return cycles
+
+
+def count_steps(domain: np.ndarray) -> int:
+    """Foot strikes (non-stance -> stance transitions), as the loop counts steps."""
+    d = np.asarray(domain).astype(np.int64)
+    return int(np.count_nonzero((d[1:] == STANCE) & (d[:-1] == SWING)))
+
+
+def _rmse(errors: np.ndarray) -> float:
+    finite = errors[np.isfinite(errors)]
+    return float(np.sqrt(np.mean(finite**2))) if finite.size else float("nan")
+
+
+def score_arrays(t_s: np.ndarray, domain: np.ndarray, knee_rad: np.ndarray,
+                 desired_rad: np.ndarray, warmup_cycles: int = DEFAULT_WARMUP_CYCLES,
+                 n_cycles: int = PAPER_CYCLES) -> TrackingScore:
+    """Score knee tracking from per-tick arrays (any source: record, loop, replay)."""
+    arrays = [np.asarray(a) for a in (t_s, domain, knee_rad, desired_rad)]
+    if len({a.shape for a in arrays}) != 1 or arrays[0].ndim != 1:
+        raise ScoringError("t_s, domain, knee and desired must be 1-D arrays of one length, got "
+                           + ", ".join(str(a.shape) for a in arrays))
+    if warmup_cycles < 0 or n_cycles < 1:
+        raise ScoringError(f"need warmup_cycles >= 0 and n_cycles >= 1, got {warmup_cycles}, {n_cycles}")
+    t, dom, knee, desired = arrays
+    cycles = step_cycles(dom)
+    scored = cycles[warmup_cycles:warmup_cycles + n_cycles]
+    error = knee.astype(np.float64) - desired.astype(np.float64)
+    if not scored:
+        return TrackingScore(float("nan"), float("nan"), 0, len(cycles), count_steps(dom),
+                             warmup_cycles, float("nan"), float("nan"))
+    stance = np.concatenate([error[c.start:c.swing_start] for c in scored])
+    swing = np.concatenate([error[c.swing_start:c.end] for c in scored])
+    return TrackingScore(_rmse(stance), _rmse(swing), len(scored), len(cycles), count_steps(dom),
+                         warmup_cycles, float(t[scored[0].start]), float(t[scored[-1].end - 1]))
+
+
+def score_ticks(ticks: np.ndarray, warmup_cycles: int = DEFAULT_WARMUP_CYCLES,
+                n_cycles: int = PAPER_CYCLES) -> TrackingScore:
+    """Score a ``TICK_DTYPE`` array (a record read back, or the loop's own ticks)."""
+    return score_arrays(ticks["t_s"], ticks["domain"], ticks["joint_pos_rad"][:, 0],
+                        ticks["desired_rad"][:, 0], warmup_cycles, n_cycles)
+
+
+def scored_cycles(ticks: np.ndarray, warmup_cycles: int = DEFAULT_WARMUP_CYCLES,
+                  n_cycles: int = PAPER_CYCLES) -> list[StepCycle]:
+    return step_cycles(ticks["domain"])[warmup_cycles:warmup_cycles + n_cycles]
+
+
+@dataclass(frozen=True)
+class DomainProfile:
+    """Mean and standard deviation over step cycles of one signal against tau."""
+
+    tau: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    cycles: int
+
+
+def domain_profile(phase: np.ndarray, values: np.ndarray, spans: list[tuple[int, int]],
+                   n_grid: int = 101) -> DomainProfile:
+    """Resample ``values`` over ``phase`` in each ``[start, end)`` span onto a tau grid."""
+    grid = np.linspace(0.0, 1.0, n_grid)
+    rows = []
+    for start, end in spans:
+        tau = np.asarray(phase[start:end], dtype=np.float64)
+        val = np.asarray(values[start:end], dtype=np.float64)
+        keep = np.isfinite(tau) & np.isfinite(val)
+        if np.count_nonzero(keep) < 2:
+            continue
+        order = np.argsort(tau[keep], kind="stable")
+        tau_k, val_k = tau[keep][order], val[keep][order]
+        row = np.interp(grid, tau_k, val_k, left=np.nan, right=np.nan)
+        rows.append(row)
+    if not rows:
+        nan = np.full(n_grid, np.nan)
+        return DomainProfile(grid, nan, nan.copy(), 0)
+    stack = np.vstack(rows)
+    with warnings.catch_warnings():
+        # A grid point no cycle reaches is NaN, not an error.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(stack, axis=0)
+        std = np.nanstd(stack, axis=0)
+    return DomainProfile(grid, mean, std, len(rows))
+
+
+def cycle_profiles(ticks: np.ndarray, values: np.ndarray, cycles: list[StepCycle],
+                   n_grid: int = 101) -> dict[int, DomainProfile]:
+    """Per domain (stance, swing): mean/std of ``values`` over the cycles, against tau."""
+    stance = [(c.start, c.swing_start) for c in cycles]
+    swing = [(c.swing_start, c.end) for c in cycles]
+    return {STANCE: domain_profile(ticks["phase"], values, stance, n_grid),
+            SWING: domain_profile(ticks["phase"], values, swing, n_grid)}
