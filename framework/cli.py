@@ -122,6 +122,74 @@ def bench(name: Annotated[str, typer.Argument(help="benchmark script in bench/, 
     raise typer.Exit(subprocess.call([sys.executable, str(script), *(args or [])]))
 
 
+@gait_app.command("fit")
+def gait_fit(subject: Annotated[Path, typer.Argument(help="subject file (configs/subjects/...)")],
+             out: Annotated[Path, typer.Option(help="gait file to write")],
+             degree: Annotated[int, typer.Option(min=3, max=12)] = 6,
+             device: Annotated[str, typer.Option(help="device file name or path")] = "ampro3") -> None:
+    """Fit Bezier gait curves to normative kinematics for a subject."""
+    from framework.gaitfit import gait_fit_command
+
+    try:
+        result = gait_fit_command(subject, out, degree=degree, device=device)
+    except ConfigError as exc:
+        _fail_config(exc)
+        return
+    rms = ", ".join(f"{k} {v:.4f} rad" for k, v in result.rms_rad.items())
+    typer.echo(f"wrote {out} (RMS fit error: {rms})")
+
+
+@app.command("insole-sender")
+def insole_sender(host: Annotated[str, typer.Option(help="controller address")] = "127.0.0.1",
+                  port: Annotated[int, typer.Option(min=1, max=65535)] = 9870,
+                  source: Annotated[str, typer.Option(help="simulated | replay")] = "simulated",
+                  rate: Annotated[float, typer.Option(help="scan rate, Hz")] = 200.0,
+                  duration: Annotated[float | None, typer.Option(help="stop after S seconds")] = None,
+                  replay: Annotated[str | None, typer.Option(help="recording for source 'replay'")] = None) -> None:
+    """The program on the insole computer: scans to UDP frames."""
+    from framework.insole_sender import InsoleSenderError, insole_sender_main
+
+    try:
+        sent = insole_sender_main(host, port, source=source, rate_hz=rate, duration_s=duration,
+                                  replay_path=replay)
+    except InsoleSenderError as exc:
+        typer.echo(f"insole-sender: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    typer.echo(f"sent {sent} frames")
+
+
+@app.command()
+def report(trial: Annotated[Path, typer.Argument(help="trial directory")]) -> None:
+    """Write a trial's HTML report and PNG figures."""
+    from framework.trial import report_main
+
+    typer.echo(f"report: {report_main(trial)}")
+
+
+@app.command()
+def replay(trial: Annotated[Path, typer.Argument(help="trial directory")],
+           controller: Annotated[str, typer.Option(help="knee controller to replay through")],
+           set_: SetOption = None, as_json: JsonOption = False) -> None:
+    """Run a recorded sensor stream through a controller offline."""
+    from framework.trial import replay_main
+
+    result = replay_main(trial, controller, list(set_ or []))
+    typer.echo(json.dumps(result, default=float) if as_json else
+               "\n".join(f"{k}: {v}" for k, v in result.items()))
+
+
+@app.command()
+def evaluate(protocol: Annotated[Path, typer.Argument(help="protocol file (configs/protocols/...)")],
+             out: Annotated[Path, typer.Option(help="output directory")],
+             workers: Annotated[int, typer.Option(min=1)] = max(1, (os.cpu_count() or 2)),
+             executor: Annotated[str, typer.Option(help="local | ray")] = "local",
+             address: Annotated[str | None, typer.Option(help="Ray cluster address")] = None) -> None:
+    """Run the paper's evaluation protocol in simulation."""
+    from framework.trial import evaluate_main
+
+    typer.echo(f"results: {evaluate_main(protocol, out, workers, executor, address)}")
+
+
 def main() -> None:
     logging.basicConfig(level=os.environ.get("PROSTHESIS_LOG", "WARNING"),
                         format="%(levelname)s %(name)s: %(message)s")
