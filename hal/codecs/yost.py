@@ -107,6 +107,8 @@ class CommandPacket:
     response_header: bool
 
 
+_ACK_COMMANDS = frozenset({CMD_SET_STREAM_SLOTS, CMD_SET_STREAM_TIMING, CMD_START_STREAMING,
+                           CMD_STOP_STREAMING, CMD_SET_HEADER_BITS})
 _PARAM_LENGTH: dict[int, int] = {CMD_SET_STREAM_SLOTS: 8, CMD_SET_STREAM_TIMING: 12,
                                  CMD_SET_HEADER_BITS: 4}
 
@@ -265,6 +267,8 @@ class StreamParser:
         self.data_len = stream_data_length(self.slots)
         self.packet_len = self.header_len + self.data_len
         self._buffer = bytearray()
+        #: Command acknowledgements seen (header, no data, echo of a command).
+        self.acks: list[int] = []
         self.skipped_bytes = 0
         #: Times the parser lost sync (one per run of skipped bytes).
         self.resyncs = 0
@@ -275,6 +279,8 @@ class StreamParser:
         out: list[StreamSample] = []
         buf = self._buffer
         while len(buf) >= self.packet_len:
+            if self._take_ack():
+                continue
             sample = self._try_decode(bytes(buf[:self.packet_len]))
             if sample is None:
                 del buf[0]
@@ -287,6 +293,17 @@ class StreamParser:
             out.append(sample)
             del buf[:self.packet_len]
         return out
+
+    def _take_ack(self) -> bool:
+        if len(self._buffer) < self.header_len:
+            return False
+        header = decode_header(self.bits, bytes(self._buffer[:self.header_len]))
+        if (header.command_echo in _ACK_COMMANDS and header.data_length == 0
+                and header.data_checksum == 0):
+            self.acks.append(header.command_echo)
+            del self._buffer[:self.header_len]
+            return True
+        return False
 
     def _try_decode(self, raw: bytes) -> StreamSample | None:
         header = decode_header(self.bits, raw[:self.header_len])

@@ -1,0 +1,174 @@
+"""Yost 3-Space IMU over serial, 2.x binary protocol.
+
+``start()`` stops any stream, sets the response header bits (0x4F, so the
+stream can be resynchronised), the stream slots (tared quaternion, corrected
+gyro, corrected accel: 48 B per packet) and the timing, then starts
+streaming. A receiver thread feeds :class:`hal.codecs.yost.StreamParser`;
+device timestamps are mapped onto the loop clock with a minimum filter. A
+serial error (USB unplugged) closes, reopens and reconfigures the port.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import serial
+from pydantic import Field
+
+from framework.signals import DeviceHealth, Health, ImuSample, SampleMeta
+from hal.codecs import yost
+from hal.drivers.base import ClockMapper, DeviceContext, DriverConfig, DriverMixin, StreamStats
+from hal.interfaces import Imu
+from hal.transports import TransportError
+from hal.transports.receiver import ReceiverThread
+from hal.transports.serial_port import open_serial
+
+log = logging.getLogger(__name__)
+_WRAP_US = 1 << 32
+
+
+class YostImuConfig(DriverConfig):
+    port: str = Field(description="serial device path or pyserial URL")
+    baudrate: int = Field(460800, gt=0, description="48 B at 750 Hz needs >= 460800 over RS232")
+    rate_hz: float = Field(750.0, gt=0.0, le=1000.0)
+    slots: list[int] = Field(default_factory=lambda: [yost.CMD_TARED_QUATERNION,
+                                                      yost.CMD_CORRECTED_GYRO,
+                                                      yost.CMD_CORRECTED_ACCEL])
+    header_bits: int = Field(yost.HEADER_BITS_DEFAULT, ge=0, le=0x7F)
+    reopen_after_s: float = Field(0.5, gt=0.0)
+
+
+class YostImuDriver(DriverMixin, Imu):
+    Config = YostImuConfig
+
+    def __init__(self, name: str, config: YostImuConfig, context: DeviceContext) -> None:
+        super().__init__(name)
+        self.config = config
+        self._clock = context.clock
+        self.stale_after_s = config.stale_after_s or context.stale_after_s
+        self.stats = StreamStats(context.clock)
+        self.parser = yost.StreamParser(config.slots, config.header_bits)
+        self._mapper = ClockMapper(window=int(config.rate_hz * 2))
+        self._mailbox: ImuSample | None = None
+        self._serial: serial.Serial | None = None
+        self._thread: ReceiverThread | None = None
+        self._seq = 0
+        self._last_stamp_us: int | None = None
+        self._unwrapped_us = 0
+        self.reopens = 0
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._open()
+        self._thread = ReceiverThread(f"imu-rx-{self.name}", self._step)
+        self._thread.start()
+
+    def _open(self) -> None:
+        self._serial = open_serial(self.config.port, self.config.baudrate)
+        self._configure()
+
+    def _configure(self) -> None:
+        assert self._serial is not None
+        interval_us = round(1e6 / self.config.rate_hz)
+        for packet in (yost.stop_streaming(), yost.set_header_bits(self.config.header_bits),
+                       yost.set_stream_slots(self.config.slots),
+                       yost.set_stream_timing(interval_us), yost.start_streaming()):
+            self._serial.write(packet)
+        self._serial.flush()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._thread.stop()
+            self._thread = None
+        if self._serial is not None:
+            try:
+                self._serial.write(yost.stop_streaming())
+                self._serial.close()
+            except (serial.SerialException, OSError):
+                pass
+            self._serial = None
+
+    def latest(self) -> ImuSample | None:
+        return self._mailbox
+
+    def health(self, now_s: float) -> DeviceHealth:
+        sample = self._mailbox
+        fault = sample.meta.reason if sample is not None and sample.meta.health is Health.FAULT else ""
+        return self.stats.health(self.name, now_s, self.stale_after_s, fault,
+                                 extra_errors=self.parser.resyncs)
+
+    def _step(self) -> None:
+        if self._serial is None:
+            self._reopen()
+            return
+        try:
+            chunk = self._serial.read(max(1, self._serial.in_waiting))
+        except (serial.SerialException, OSError) as exc:
+            log.warning("imu %s: serial error %s; reopening", self.name, exc)
+            self._close_quietly()
+            return
+        if chunk:
+            self.handle_bytes(chunk, self._clock())
+
+    def _reopen(self) -> None:
+        time.sleep(self.config.reopen_after_s)
+        try:
+            self._open()
+            self.reopens += 1
+        except (TransportError, serial.SerialException, OSError) as exc:
+            log.debug("imu %s: reopen failed: %s", self.name, exc)
+            self._serial = None
+
+    def _close_quietly(self) -> None:
+        if self._serial is not None:
+            try:
+                self._serial.close()
+            except (serial.SerialException, OSError):
+                pass
+        self._serial = None
+
+    def handle_bytes(self, chunk: bytes, t_rx_s: float) -> list[ImuSample]:
+        """Parse bytes, stamp and publish samples (also the fuzz entry)."""
+        out = []
+        for raw in self.parser.feed(chunk):
+            sample = self._accept(raw, t_rx_s)
+            if sample is not None:
+                out.append(sample)
+        return out
+
+    def _accept(self, raw: yost.StreamSample, t_rx_s: float) -> ImuSample | None:
+        values = (*raw.quat_wxyz, *raw.gyro_rad_s, *raw.accel_m_s2)
+        if not all(np.isfinite(values)):
+            self.stats.errors += 1
+            return None
+        stamp = self._unwrap(raw.timestamp_us)
+        if stamp is None:
+            self.stats.dropped += 1  # repeated or older timestamp: a frozen stream
+            return None
+        t_remote = stamp * 1e-6
+        self._mapper.update(t_remote, t_rx_s)
+        t_sample = min(self._mapper.to_local(t_remote), t_rx_s)
+        self._seq += 1
+        health = Health.OK if raw.success else Health.FAULT
+        reason = "" if raw.success else "IMU header reports failure"
+        sample = ImuSample(np.array(raw.quat_wxyz), np.array(raw.gyro_rad_s),
+                           np.array(raw.accel_m_s2), SampleMeta(t_sample, t_rx_s, self._seq, health, reason))
+        self.stats.on_sample(t_rx_s, t_sample)
+        self._mailbox = sample
+        return sample
+
+    def _unwrap(self, stamp_us: int) -> int | None:
+        last = self._last_stamp_us
+        self._last_stamp_us = stamp_us
+        if last is None:
+            self._unwrapped_us = stamp_us
+            return stamp_us
+        step = (stamp_us - last) % _WRAP_US
+        if step == 0 or step > _WRAP_US // 2:
+            self._last_stamp_us = last  # keep the newest good stamp
+            return None
+        self._unwrapped_us += step
+        return self._unwrapped_us

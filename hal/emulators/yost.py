@@ -1,0 +1,132 @@
+"""Yost 3-Space emulator on the master side of a pseudo-terminal.
+
+Parses command packets (bad checksums ignored, as the device does), keeps
+stream slots, timing and header bits, answers with a response header when the
+command came with 0xF9, and streams the world's IMU readings at the set
+interval. Faults: frame kinds on each stream packet (corruption flips a bit:
+the driver must resynchronise), ``device_fault`` sets the header failure
+byte, ``disconnect`` goes silent, ``stale`` repeats the last packet.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import select
+import struct
+import threading
+import time
+
+from hal.codecs import yost
+from hal.faults import FaultChannel, FaultKind, FaultPlan, FaultyLink
+from hal.interfaces import WorldSensors
+from hal.transports.serial_port import PtyPair, open_pty_pair
+
+log = logging.getLogger(__name__)
+
+
+class YostEmulator:
+    def __init__(self, world: WorldSensors, faults: FaultChannel | None = None,
+                 pty: PtyPair | None = None) -> None:
+        self.world = world
+        self.pty = pty or open_pty_pair()
+        self.faults = faults or FaultPlan().channel("imu")
+        self._link = FaultyLink(self.faults, self._write)
+        self.header_bits = 0
+        self.slots: list[int] = []
+        self.interval_us = 10_000
+        self.streaming = False
+        self._rx = bytearray()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = time.monotonic()
+        self._last_packet: bytes | None = None
+        self.packets_sent = 0
+        self.commands: list[int] = []
+
+    @property
+    def port(self) -> str:
+        """Path the driver opens."""
+        return self.pty.slave_path
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="yost-emulator", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(1.0)
+            self._thread = None
+        self.pty.close()
+
+    def _write(self, data: bytes) -> None:
+        try:
+            os.write(self.pty.master_fd, data)
+        except OSError as exc:  # the buffer is full when nobody reads: drop, as a UART would
+            log.debug("yost emulator write: %s", exc)
+
+    def _timestamp_us(self) -> int:
+        return int((time.monotonic() - self._t0) * 1e6) & 0xFFFFFFFF
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            timeout = max(0.0, next_t - time.monotonic()) if self.streaming else 0.02
+            readable, _, _ = select.select([self.pty.master_fd], [], [], timeout)
+            if readable:
+                self._read_commands()
+            now = time.monotonic()
+            if self.streaming and now >= next_t:
+                self._stream_once()
+                next_t += self.interval_us * 1e-6
+                if now - next_t > 0.05:
+                    next_t = now  # fell behind: do not burst
+            elif not self.streaming:
+                next_t = now
+
+    def _read_commands(self) -> None:
+        try:
+            self._rx += os.read(self.pty.master_fd, 4096)
+        except OSError:
+            self._stop.wait(0.01)
+            return
+        for packet in yost.parse_commands(self._rx):
+            self._execute(packet)
+
+    def _execute(self, packet: yost.CommandPacket) -> None:
+        self.commands.append(packet.command)
+        cmd = packet.command
+        if cmd == yost.CMD_SET_HEADER_BITS:
+            (self.header_bits,) = struct.unpack(">I", packet.params)
+        elif cmd == yost.CMD_SET_STREAM_SLOTS:
+            self.slots = [s for s in packet.params if s != yost.EMPTY_SLOT]
+        elif cmd == yost.CMD_SET_STREAM_TIMING:
+            interval, _duration, _delay = struct.unpack(">III", packet.params)
+            self.interval_us = max(interval, 500)
+        elif cmd == yost.CMD_START_STREAMING:
+            self.streaming = True
+        elif cmd == yost.CMD_STOP_STREAMING:
+            self.streaming = False
+        if packet.response_header:
+            self._write(yost.response_packet(self.header_bits, b"", cmd, self._timestamp_us()))
+
+    def _stream_once(self) -> None:
+        self._link.flush()
+        states = self.faults.states()
+        if FaultKind.DISCONNECT in states:
+            return
+        if FaultKind.STALE in states and self._last_packet is not None:
+            self._link.send(self._last_packet)
+            return
+        _n, t_sample_s, quat, gyro, accel = self.world.imu_reading()
+        age_us = int(max(self.world.now_s() - t_sample_s, 0.0) * 1e6)
+        data = yost.encode_stream_data(self.slots, quat, gyro, accel)
+        stamp = (self._timestamp_us() - age_us) & 0xFFFFFFFF
+        packet = yost.response_packet(self.header_bits, data, yost.STREAM_ECHO, stamp,
+                                      success=FaultKind.DEVICE_FAULT not in states)
+        self._last_packet = packet
+        self._link.send(packet)
+        self.packets_sent += 1

@@ -1,0 +1,10 @@
+"""Transports: CAN (python-can), serial (pyserial, pseudo-terminals), UDP.
+
+A transport moves bytes or CAN frames and knows nothing about their meaning;
+receiver threads hand decoded samples to single-slot mailboxes so the loop
+never blocks on I/O.
+"""
+
+
+class TransportError(OSError):
+    """A transport cannot be opened or has failed (names the interface and channel)."""
