@@ -44,7 +44,8 @@ class Principal:
 
     @property
     def who(self) -> str:
-        return f"{self.role}:{self.name}"[:32]
+        """Name sent with commands (the loop records it as ``operator:<who>``)."""
+        return self.name[:24]
 
     def may(self, role: Role) -> bool:
         return ROLE_RANK[self.role] >= ROLE_RANK[role]

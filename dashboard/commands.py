@@ -192,9 +192,11 @@ class CommandService:
                 self._pending.pop(self._order.pop(0), None)
         return pending
 
-    def observe(self, events: tuple[dict[str, Any], ...] | list[dict[str, Any]]) -> None:
-        """Match the loop's answers (from the event ring) to pending commands."""
+    def observe(self, events: tuple[dict[str, Any], ...] | list[dict[str, Any]]) -> list[Pending]:
+        """Match the loop's answers (from the event ring) to pending commands;
+        returns the commands answered now."""
         now = time.time_ns()
+        answered: list[Pending] = []
         with self._lock:
             open_ids = [cid for cid in self._order if self._pending[cid].status == "sent"]
             for event in events:
@@ -202,13 +204,16 @@ class CommandService:
                 if kind not in ("command_applied", "command_rejected"):
                     continue
                 for cid in open_ids:
-                    if cid in event["detail"]:
-                        self._answer(self._pending[cid], kind, event)
+                    pending = self._pending[cid]
+                    if pending.status == "sent" and cid in event["detail"]:
+                        self._answer(pending, kind, event)
+                        answered.append(pending)
             for cid in open_ids:
                 pending = self._pending[cid]
                 if pending.status == "sent" and now - pending.sent_wall_ns > ANSWER_TIMEOUT_S * 1e9:
                     pending.status = "unanswered"
                     pending.done.set()
+        return answered
 
     def _answer(self, pending: Pending, kind: str, event: dict[str, Any]) -> None:
         pending.status = "applied" if kind == "command_applied" else "rejected"

@@ -26,6 +26,8 @@ class DashboardConfig(StrictModel):
     publish_hz: float = Field(25.0, ge=1.0, le=60.0)
     users: list[DashboardUser] = Field(default_factory=list)
     plot_window_s: float = Field(6.0, ge=1.0, le=60.0, description="time span of the live plots")
+    plot_update_hz: float = Field(10.0, ge=1.0, le=60.0,
+                                  description="plots and insole map refresh; the pose follows publish_hz")
     plot_hz: float = Field(50.0, ge=5.0, le=200.0, description="sample rate of the live plots")
     session_ttl_s: float = Field(12 * 3600.0, ge=60.0, description="browser login lifetime")
     attach_retry_s: float = Field(0.5, gt=0.0, le=10.0,
