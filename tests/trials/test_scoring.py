@@ -1,0 +1,42 @@
+"""Step-cycle cutting and RMSE scoring on hand-made domain sequences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from framework.trial.scoring import ScoringError, StepCycle, score_arrays, step_cycles
+
+
+def test_cycles_run_from_strike_to_strike() -> None:
+    domain = np.array([1, 1, 0, 0, 0, 1, 1, 0, 0, 1, 0, 1])
+    assert step_cycles(domain) == [StepCycle(2, 5, 7), StepCycle(7, 9, 10)]
+
+
+def test_rmse_pools_domains_over_scored_cycles_after_warmup() -> None:
+    # 6 cycles of 10 ticks (6 stance, 4 swing); cycle k has stance error k and swing error 10 k
+    domain = np.tile([0] * 6 + [1] * 4, 6)
+    domain = np.concatenate([[1], domain, [0]])
+    cycle = np.concatenate([[0], np.repeat(np.arange(6), 10), [0]])
+    stance = domain == 0
+    error = np.where(stance, cycle * 1.0, cycle * 10.0)
+    t = np.arange(domain.size) * 0.01
+    score = score_arrays(t, domain, error, np.zeros_like(error), warmup_cycles=2, n_cycles=3)
+    assert score.cycles_total == 6 and score.cycles_scored == 3 and score.steps == 7
+    assert score.stance_rmse_rad == pytest.approx(np.sqrt((4 + 9 + 16) / 3))
+    assert score.swing_rmse_rad == pytest.approx(10 * np.sqrt((4 + 9 + 16) / 3))
+    assert score.t_start_s == pytest.approx(t[21])
+
+
+def test_nan_desired_is_left_out_and_too_few_cycles_give_nan() -> None:
+    domain = np.array([1, 0, 0, 1, 0, 0, 1, 0])
+    knee = np.array([0.0, 1.0, np.nan, 2.0, 3.0, 3.0, 2.0, 0.0])
+    score = score_arrays(np.arange(8.0), domain, knee, np.zeros(8), warmup_cycles=0)
+    assert score.stance_rmse_rad == pytest.approx(np.sqrt((1 + 9 + 9) / 3))
+    empty = score_arrays(np.arange(8.0), domain, knee, np.zeros(8), warmup_cycles=5)
+    assert empty.cycles_scored == 0 and np.isnan(empty.stance_rmse_rad)
+
+
+def test_mismatched_arrays_are_rejected() -> None:
+    with pytest.raises(ScoringError, match="one length"):
+        score_arrays(np.zeros(3), np.zeros(4), np.zeros(3), np.zeros(3))
