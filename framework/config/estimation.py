@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from typing import Literal
+
+from pydantic import Field, model_validator
 
 from framework.config.base import StrictModel
 
@@ -13,3 +15,15 @@ class EstimationConfig(StrictModel):
     force_estimator_window: int = Field(30, ge=1, le=500, description="socket-force estimator window (ticks)")
     contact_on_n: float = Field(80.0, gt=0.0, description="foot strike above this insole force")
     contact_off_n: float = Field(40.0, gt=0.0, description="lift-off below this insole force")
+    # Added by the control stack (backwards compatible: all defaulted).
+    min_domain_s: float = Field(0.05, ge=0.0, le=1.0, description="minimum dwell in a domain before the guard may switch")
+    phase_pitch_source: Literal["imu", "kinematics"] = Field(
+        "imu", description="stance phase: socket pitch from the IMU (falls back to foot-flat kinematics)")
+    adapt_swing_duration: bool = Field(
+        True, description="scale the expected non-stance duration by the last measured stance duration")
+
+    @model_validator(mode="after")
+    def _hysteresis(self) -> EstimationConfig:
+        if self.contact_off_n >= self.contact_on_n:
+            raise ValueError("contact_off_n must be below contact_on_n")
+        return self

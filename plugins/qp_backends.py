@@ -1,0 +1,116 @@
+"""QP backends for the ID-CLF-QP: native daqp (default) or any qpsolvers solver.
+
+Problem form: min 1/2 x'Hx + f'x  s.t.  lb <= x <= ub,  A_eq x = b_eq,  a_in x <= b_in.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from framework.signals import FloatArray, QpStatus
+
+INF = 1e30  # daqp treats |bound| >= 1e30 as infinite
+
+
+@dataclass(slots=True)
+class QpResult:
+    x: FloatArray | None
+    status: QpStatus
+    iterations: int
+    solve_time_s: float
+
+
+class DaqpNative:
+    """daqp's own API: bounds first, then the equality and inequality rows."""
+
+    name = "daqp_native"
+
+    def __init__(self, n: int, n_eq: int, n_in: int, warm_start: bool) -> None:
+        import daqp
+
+        self._solve = daqp.solve
+        self.n, self.n_eq, self.n_in = n, n_eq, n_in
+        self.A = np.zeros((n_eq + n_in, n))
+        self.bu = np.zeros(n + n_eq + n_in)
+        self.bl = np.zeros(n + n_eq + n_in)
+        self.sense = np.zeros(n + n_eq + n_in, dtype=np.int32)
+        self.sense[n:n + n_eq] = 5
+        self.warm_start = warm_start
+
+    def solve(self, h: FloatArray, f: FloatArray, lb: FloatArray, ub: FloatArray,
+              a_eq: FloatArray, b_eq: FloatArray, a_in: FloatArray, b_in: FloatArray,
+              x0: FloatArray | None) -> QpResult:
+        n, ne = self.n, self.n_eq
+        self.A[:ne] = a_eq
+        self.A[ne:] = a_in
+        self.bl[:n] = lb
+        self.bu[:n] = ub
+        self.bl[n:n + ne] = b_eq
+        self.bu[n:n + ne] = b_eq
+        self.bl[n + ne:] = -INF
+        self.bu[n + ne:] = b_in
+        sense = self.sense
+        sense[:n] = np.where(lb == ub, 5, 0)
+        t0 = time.perf_counter()
+        if self.warm_start and x0 is not None:
+            x, _, flag, info = self._solve(h, f, self.A, self.bu, self.bl, sense, primal_start=x0)
+        else:
+            x, _, flag, info = self._solve(h, f, self.A, self.bu, self.bl, sense)
+        dt = time.perf_counter() - t0
+        iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+        if flag in (1, 2):
+            return QpResult(np.asarray(x), QpStatus.SOLVED, iters, dt)
+        status = {-1: QpStatus.INFEASIBLE, -4: QpStatus.MAX_ITER}.get(int(flag), QpStatus.FAILED)
+        return QpResult(None, status, iters, dt)
+
+
+class QpSolversBackend:
+    """Any solver qpsolvers knows (quadprog, proxqp, osqp, ...)."""
+
+    def __init__(self, solver: str, warm_start: bool) -> None:
+        import qpsolvers
+
+        if solver not in qpsolvers.available_solvers:
+            raise ValueError(f"QP backend '{solver}' is not installed "
+                             f"(available: daqp_native, {', '.join(qpsolvers.available_solvers)})")
+        self._qp = qpsolvers
+        self.name = solver
+        self.warm_start = warm_start
+        self.options: dict[str, Any] = {}
+        if solver == "proxqp":
+            self.options = {"eps_abs": 1e-9, "eps_rel": 0.0}
+        elif solver == "osqp":
+            self.options = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 100000, "polish": True}
+
+    def solve(self, h: FloatArray, f: FloatArray, lb: FloatArray, ub: FloatArray,
+              a_eq: FloatArray, b_eq: FloatArray, a_in: FloatArray, b_in: FloatArray,
+              x0: FloatArray | None) -> QpResult:
+        # qpsolvers dislikes lb == ub boxes for some backends: move fixed variables to equalities
+        fixed = lb == ub
+        lb_ = np.where(fixed, -np.inf, np.where(lb <= -INF, -np.inf, lb))
+        ub_ = np.where(fixed, np.inf, np.where(ub >= INF, np.inf, ub))
+        rows = np.eye(len(lb))[fixed]
+        a = np.vstack([a_eq, rows])
+        b = np.concatenate([b_eq, lb[fixed]])
+        problem = self._qp.Problem(h, f, a_in, b_in, a, b, lb_, ub_)
+        t0 = time.perf_counter()
+        try:
+            sol = self._qp.solve_problem(problem, solver=self.name,
+                                         initvals=x0 if self.warm_start else None, **self.options)
+        except Exception:  # a backend error is a failed solve, never a torque
+            return QpResult(None, QpStatus.FAILED, 0, time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        if not sol.found or sol.x is None or not np.all(np.isfinite(sol.x)):
+            return QpResult(None, QpStatus.INFEASIBLE, 0, dt)
+        return QpResult(np.asarray(sol.x), QpStatus.SOLVED, 0, dt)
+
+
+def make_backend(name: str, n: int, n_eq: int, n_in: int,
+                 warm_start: bool) -> DaqpNative | QpSolversBackend:
+    if name == "daqp_native":
+        return DaqpNative(n, n_eq, n_in, warm_start)
+    return QpSolversBackend(name, warm_start)
