@@ -6,7 +6,6 @@ login. Errors: 401 no or bad credentials, 403 role too low, 422 bad input,
 409 no control loop to take the command. All have ``{"detail": "..."}``.
 """
 
-from __future__ import annotations
 
 import asyncio
 import contextlib

@@ -57,7 +57,9 @@ def install(app: FastAPI, dash: Any,
     cache: dict[str, tuple[int, bytes, str]] = {}
 
     def who(request: Any, token: str | None) -> Principal:
-        return resolve(request, token or None, request.cookies.get(SESSION_COOKIE))
+        header = request.headers.get("authorization", "")
+        bearer = header[7:] if header.lower().startswith("bearer ") else None
+        return resolve(request, token or bearer, request.cookies.get(SESSION_COOKIE))
 
     @app.get("/viewer", include_in_schema=False)
     async def viewer_redirect(request: Request) -> RedirectResponse:
