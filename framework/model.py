@@ -211,9 +211,11 @@ class DeviceModel:
         return np.asarray(dj @ self._qd)
 
     def forward_kinematics(self, q: FloatArray) -> None:
-        """Placements only (no dynamics): for estimation's inverse kinematics."""
+        """Placements and Jacobians only (no dynamics): for estimation's inverse kinematics.
+        Afterwards :meth:`pose` and :meth:`frame_jacobian` are valid at ``q``."""
         self._q[:] = q
-        pin.framesForwardKinematics(self.model, self.data, self._q)
+        pin.computeJointJacobians(self.model, self.data, self._q)
+        pin.updateFramePlacements(self.model, self.data)
 
     def forward_dynamics(self, q: FloatArray, qd: FloatArray, tau: FloatArray) -> FloatArray:
         """qdd = D^-1 (tau - H) for a generalised force ``tau`` (5,), armature included if set."""

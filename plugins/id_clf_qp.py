@@ -47,7 +47,7 @@ class IdClfQpConfig(StrictModel):
     gamma: float | None = Field(None, gt=0.0, description="CLF rate; default c3 = lmin(Q)/lmax(P)")
     kp: float | None = Field(None, ge=0.0, description="nu_pd stiffness [1/s^2]; default from the CARE")
     kd: float | None = Field(None, ge=0.0, description="nu_pd damping [1/s]; default from the CARE")
-    sigma: float = bounded(1e-7, ge=0.0, le=1.0, description="regularisation toward the previous solution")
+    sigma: float = bounded(1e-9, ge=0.0, le=1.0, description="regularisation toward the previous solution")
     rho: float = bounded(1.0, ge=0.0, le=1e6, description="weight on delta^2")
     w_output: float = bounded(1.0, ge=0.0, le=1e4, description="weight of the output row")
     w_contact: float = bounded(100.0, ge=0.0, le=1e6, description="soft contact rows (unmeasured components)")

@@ -56,10 +56,14 @@ class DaqpNative:
         sense = self.sense
         sense[:n] = np.where(lb == ub, 5, 0)
         t0 = time.perf_counter()
+        # Forced equality reduction: with the tiny regularisation the Hessian is nearly
+        # singular off the dynamics manifold and daqp's automatic choice then misreports
+        # infeasibility in saturated swing states (docs/decisions/control.md).
         if self.warm_start and x0 is not None:
-            x, _, flag, info = self._solve(h, f, self.A, self.bu, self.bl, sense, primal_start=x0)
+            x, _, flag, info = self._solve(h, f, self.A, self.bu, self.bl, sense, primal_start=x0,
+                                           eq_reduction=1)
         else:
-            x, _, flag, info = self._solve(h, f, self.A, self.bu, self.bl, sense)
+            x, _, flag, info = self._solve(h, f, self.A, self.bu, self.bl, sense, eq_reduction=1)
         dt = time.perf_counter() - t0
         iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
         if flag in (1, 2):
