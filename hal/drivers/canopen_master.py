@@ -1,0 +1,122 @@
+"""The CANopen master side of one bus: canopen ``Network``, SYNC and the
+controller's heartbeat.
+
+One master per shared CAN bus. SYNC goes out once per control period, right
+after every drive on the bus has written its RPDO for the tick (the drives
+apply the command and sample their feedback on SYNC, so the TPDOs arrive
+before the next tick's read). The controller's heartbeat is sent from the
+same path, i.e. from the control loop itself: if the loop hangs, the
+heartbeat stops and the drives (heartbeat consumers) quick-stop. Until the
+loop's first write, a bridge thread sends the heartbeat so that drives
+enabled during start-up are not quick-stopped while the rest starts.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import canopen
+
+from hal.codecs import cia402
+from hal.transports.can_bus import SharedCanBus
+
+Clock = Callable[[], float]
+
+
+class CanopenMaster:
+    def __init__(self, bus: SharedCanBus, controller_node_id: int, heartbeat_ms: int,
+                 clock: Clock = time.monotonic) -> None:
+        self.bus = bus
+        self.controller_node_id = controller_node_id
+        self.heartbeat_s = heartbeat_ms * 1e-3
+        self._clock = clock
+        self.network = canopen.Network(bus.bus)
+        # Share the bus's notifier thread instead of letting canopen start a second reader.
+        self._listener = self.network.listeners[0]
+        bus.add_listener(self._listener)
+        self.drives: set[int] = set()
+        self._written: set[int] = set()
+        self.sync_count = 0
+        self.last_sync_s = -1.0
+        self._last_heartbeat_s = -1e9
+        self._polled_sync = -1
+        self.heartbeat_enabled = True
+        self._lock = threading.Lock()
+        self._loop_started = False
+        self._bridge_stop = threading.Event()
+        self._bridge = threading.Thread(target=self._bridge_heartbeat, name="canopen-hb-bridge",
+                                        daemon=True)
+        self._bridge.start()
+
+    def _bridge_heartbeat(self) -> None:
+        while not self._loop_started and not self._bridge_stop.wait(self.heartbeat_s):
+            self.heartbeat()
+
+    def register(self, node_id: int) -> None:
+        self.drives.add(node_id)
+
+    def first_drive(self) -> int:
+        return min(self.drives) if self.drives else -1
+
+    def unregister(self, node_id: int) -> None:
+        self.drives.discard(node_id)
+        self._written.discard(node_id)
+
+    def note_written(self, node_id: int) -> None:
+        """A drive has sent its RPDO for this tick; SYNC when all have."""
+        self._loop_started = True
+        with self._lock:
+            self._written.add(node_id)
+            ready = self._written >= self.drives
+        if ready:
+            self.sync()
+
+    def poll(self) -> None:
+        """Once per tick from the drives' ``poll``: if a whole tick went by
+        without writes (the loop only reads), SYNC anyway so feedback stays fresh."""
+        if self._polled_sync == self.sync_count:
+            self.sync()
+        self._polled_sync = self.sync_count
+
+    def sync(self) -> None:
+        with self._lock:
+            self._written.clear()
+            self.sync_count += 1
+            self.last_sync_s = self._clock()
+        self.heartbeat()
+        self.bus.send(cia402.SYNC_ID, b"")
+
+    def heartbeat(self) -> None:
+        now = self._clock()
+        if self.heartbeat_enabled and now - self._last_heartbeat_s >= self.heartbeat_s * 0.9:
+            self._last_heartbeat_s = now
+            self.bus.send(cia402.HEARTBEAT_BASE + self.controller_node_id,
+                          bytes([cia402.HB_OPERATIONAL]))
+
+    def close(self) -> None:
+        self._bridge_stop.set()
+        self.bus.remove_listener(self._listener)
+
+
+_MASTERS: dict[int, CanopenMaster] = {}
+_MASTERS_LOCK = threading.Lock()
+
+
+def master_for(bus: SharedCanBus, controller_node_id: int, heartbeat_ms: int,
+               clock: Clock) -> CanopenMaster:
+    with _MASTERS_LOCK:
+        master = _MASTERS.get(id(bus))
+        if master is None:
+            master = CanopenMaster(bus, controller_node_id, heartbeat_ms, clock)
+            _MASTERS[id(bus)] = master
+        return master
+
+
+def release_master(master: CanopenMaster) -> None:
+    with _MASTERS_LOCK:
+        if master.drives:
+            return
+        _MASTERS.pop(id(master.bus), None)
+    master.close()

@@ -1,0 +1,335 @@
+"""Elmo Gold drive over CANopen CiA 402, cyclic torque mode.
+
+``start()``: NMT pre-operational, SDO configuration (producer heartbeat
+0x1017, the controller as heartbeat consumer 0x1016 with abort option 0x6007 =
+quick stop, mode 0x6060, rated torque 0x6076 read back), PDO mapping through
+``canopen`` (RPDO1 / TPDO1 / TPDO2 of REFERENCE_DATA.md, transmission type 1),
+NMT start. ``enable()`` runs 0x06 -> 0x07 -> 0x0F until the statusword reads
+operation enabled. Every tick ``command_torque`` sends RPDO1 (the master sends
+SYNC when all drives on the bus have written). TPDO payloads are decoded by
+:mod:`hal.codecs.cia402` on the notifier thread into a single-slot mailbox.
+EMCY and the drive's heartbeat are watched; with ``auto_recover`` a fault is
+reset (rising edge of bit 7) and the drive re-enabled, otherwise it stays
+disabled until :meth:`reset_fault`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+
+import canopen
+from pydantic import Field
+
+from framework.signals import DeviceHealth, Health, JointState, SampleMeta
+from hal.codecs import cia402
+from hal.codecs.cia402 import DriveState, TorqueScale
+from hal.codecs.cia402_od import build_object_dictionary
+from hal.drivers.base import DeviceContext, DriverConfig, DriverMixin, StreamStats
+from hal.drivers.canopen_master import CanopenMaster, master_for, release_master
+from hal.interfaces import JointActuator
+from hal.transports.can_bus import CanBusConfig, SharedCanBus, acquire_bus, release_bus
+
+log = logging.getLogger(__name__)
+
+
+class DriveError(RuntimeError):
+    """A drive cannot be configured or enabled (names the joint and node)."""
+
+
+class ElmoConfig(DriverConfig):
+    can: CanBusConfig = Field(default_factory=CanBusConfig)
+    node_id: int = Field(ge=1, le=127)
+    joint: str = Field(min_length=1, description="joint of the device file (gear, rated torque)")
+    controller_node_id: int = Field(100, ge=1, le=127, description="heartbeat id of this computer")
+    controller_heartbeat_ms: int = Field(20, ge=1, le=1000)
+    consumer_timeout_ms: int = Field(100, ge=1, le=10000, description="drive quick-stops after this")
+    drive_heartbeat_ms: int = Field(50, ge=1, le=1000)
+    mode: int = Field(cia402.MODE_CYCLIC_SYNC_TORQUE, description="0x6060: 4 profile, 10 cyclic sync torque")
+    enable_timeout_s: float = Field(1.0, gt=0.0)
+    auto_recover: bool = Field(False, description="reset faults and re-enable without an operator")
+    recover_interval_s: float = Field(0.2, gt=0.0)
+    rated_torque_mnm: float | None = Field(None, gt=0.0, description="override; default: read 0x6076")
+    gear_ratio: float | None = Field(None, gt=0.0)
+    efficiency: float | None = Field(None, gt=0.0, le=1.0)
+    counts_per_rev: int | None = Field(None, gt=0)
+
+
+class ElmoDrive(DriverMixin, JointActuator):
+    Config = ElmoConfig
+
+    def __init__(self, name: str, config: ElmoConfig, context: DeviceContext) -> None:
+        super().__init__(name)
+        self.config = config
+        self._clock = context.clock
+        self.stale_after_s = config.stale_after_s or context.stale_after_s
+        self.stats = StreamStats(context.clock)
+        self.scale = self._scale(config, context)
+        self.node_id = config.node_id
+        self._bus: SharedCanBus | None = None
+        self.master: CanopenMaster | None = None
+        self.node: canopen.RemoteNode | None = None
+        self._mailbox: JointState | None = None
+        self.drive_state = DriveState.NOT_READY
+        self._want_enabled = False
+        self._last_cw = 0
+        self._tpdo1: tuple[int, int] | None = None  # (statusword, position) awaiting TPDO2
+        self._sync_base = 0
+        self._last_heartbeat_s = -math.inf
+        self.emcy: cia402.Emcy | None = None
+        self.emcy_count = 0
+        #: Set when the drive faults or quick-stops without auto_recover: stays
+        #: disabled until enable() or reset_fault().
+        self._latched = False
+        self._last_recover_s = -math.inf
+        self.recoveries = 0
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _scale(config: ElmoConfig, context: DeviceContext) -> TorqueScale:
+        spec = getattr(context.device.joints, config.joint, None) if context.device else None
+        values = {
+            "rated_torque_mnm": config.rated_torque_mnm or (spec.rated_torque_mnm if spec else None),
+            "gear_ratio": config.gear_ratio or (spec.gear_ratio if spec else None),
+            "efficiency": config.efficiency or (spec.efficiency if spec else None),
+            "counts_per_rev": config.counts_per_rev or (spec.encoder_counts_per_rev if spec else None),
+        }
+        missing = [k for k, v in values.items() if v is None]
+        if missing:
+            raise DriveError(f"drive '{config.joint}': {missing} unknown (no device file joint "
+                             f"'{config.joint}' and no override in params)")
+        return TorqueScale(float(values["rated_torque_mnm"]), float(values["gear_ratio"]),  # type: ignore[arg-type]
+                           float(values["efficiency"]), int(values["counts_per_rev"]))  # type: ignore[arg-type]
+
+    # lifecycle --------------------------------------------------------------------
+    def start(self) -> None:
+        if self._bus is not None:
+            return
+        cfg = self.config
+        self._bus = acquire_bus(cfg.can)
+        self.master = master_for(self._bus, cfg.controller_node_id, cfg.controller_heartbeat_ms,
+                                 self._clock)
+        self.node = canopen.RemoteNode(self.node_id, build_object_dictionary(self.node_id))
+        self.master.network.add_node(self.node)
+        for can_id, handler in self._subscriptions():
+            self._bus.subscribe(can_id, handler)
+        try:
+            self._configure()
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
+            self.stop()
+            raise DriveError(f"drive '{self.name}' (node {self.node_id} on {cfg.can.channel}): "
+                             f"configuration failed: {exc}") from exc
+        self.master.register(self.node_id)
+        self._sync_base = self.master.sync_count
+
+    def _subscriptions(self) -> list[tuple[int, object]]:
+        n = self.node_id
+        return [(cia402.TPDO1_BASE + n, self._on_tpdo1), (cia402.TPDO2_BASE + n, self._on_tpdo2),
+                (cia402.EMCY_BASE + n, self._on_emcy), (cia402.HEARTBEAT_BASE + n, self._on_heartbeat)]
+
+    def _configure(self) -> None:
+        node, cfg = self.node, self.config
+        assert node is not None and self.master is not None
+        node.nmt.send_command(cia402.NMT_PRE_OPERATIONAL)
+        node.sdo[0x1017].raw = cfg.drive_heartbeat_ms
+        node.sdo[0x1016][1].raw = cfg.controller_node_id << 16 | cfg.consumer_timeout_ms
+        node.sdo[0x6007].raw = 3  # abort connection -> quick stop
+        node.sdo[0x6060].raw = cfg.mode
+        rated = int(node.sdo[0x6076].raw)
+        if cfg.rated_torque_mnm is None and abs(rated - self.scale.rated_torque_mnm) > 0.5:
+            log.warning("drive %s: 0x6076 reads %d mNm, device file says %.0f; using the drive's",
+                        self.name, rated, self.scale.rated_torque_mnm)
+            self.scale = TorqueScale(float(rated), self.scale.gear_ratio, self.scale.efficiency,
+                                     self.scale.counts_per_rev)
+        self._map_pdos(node)
+        node.nmt.send_command(cia402.NMT_START)
+
+    def _map_pdos(self, node: canopen.RemoteNode) -> None:
+        layout = {("rpdo", 1): (0x6040, 0x6071, 0x6060), ("tpdo", 1): (0x6041, 0x6064),
+                  ("tpdo", 2): (0x606C, 0x6077)}
+        for (kind, number), objects in layout.items():
+            pdo_map = getattr(node, kind)[number]
+            pdo_map.clear()
+            for index in objects:
+                pdo_map.add_variable(index)
+            pdo_map.cob_id = pdo_map.predefined_cob_id
+            pdo_map.trans_type = 1
+            pdo_map.enabled = True
+            pdo_map.save()
+        # The hot path decodes TPDOs with the codec; drop canopen's own per-variable decoding.
+        assert self.master is not None
+        for number in (1, 2):
+            self.master.network.unsubscribe(node.tpdo[number].cob_id)
+
+    def stop(self) -> None:
+        if self._bus is None:
+            return
+        for can_id, handler in self._subscriptions():
+            self._bus.unsubscribe(can_id, handler)  # type: ignore[arg-type]
+        if self.master is not None:
+            if self.node is not None:
+                self._bus.send(cia402.NMT_ID, bytes([cia402.NMT_PRE_OPERATIONAL, self.node_id]))
+                self.master.network.pop(self.node_id, None)
+            self.master.unregister(self.node_id)
+            release_master(self.master)
+        release_bus(self._bus)
+        self._bus = None
+        self.master = None
+        self.node = None
+
+    def enable(self) -> None:
+        """Run the enable sequence; raises :class:`DriveError` on timeout."""
+        self._want_enabled = True
+        self._latched = False
+        deadline = time.monotonic() + self.config.enable_timeout_s
+        while time.monotonic() < deadline:
+            self._send_rpdo(0.0)
+            assert self.master is not None
+            self.master.sync()
+            time.sleep(0.004)
+            if self.drive_state is DriveState.OPERATION_ENABLED:
+                return
+        raise DriveError(f"drive '{self.name}' (node {self.node_id}) did not reach operation "
+                         f"enabled within {self.config.enable_timeout_s} s "
+                         f"(state: {self.drive_state.value})")
+
+    def disable(self) -> None:
+        """Zero torque and shut down the power stage (does not block)."""
+        self._want_enabled = False
+        if self._bus is not None and self.master is not None:
+            self._send_rpdo(0.0)
+            self.master.sync()
+
+    def reset_fault(self) -> None:
+        """Operator action: reset a fault and re-enable (non-blocking, over the next ticks)."""
+        self._latched = False
+        self._want_enabled = True
+
+    # per tick ---------------------------------------------------------------------
+    def poll(self, now_s: float) -> None:
+        if self.master is not None and self.master.first_drive() == self.node_id:
+            self.master.poll()  # once per tick per bus
+
+    def command_torque(self, torque_nm: float, now_s: float) -> None:
+        if self.master is None:
+            return
+        self._send_rpdo(torque_nm)
+        self.master.note_written(self.node_id)
+
+    def _send_rpdo(self, torque_nm: float) -> None:
+        cw = self._controlword()
+        torque = self.scale.nm_to_permille(torque_nm) if self._powered() else 0
+        self._last_cw = cw
+        assert self._bus is not None
+        self._bus.send(cia402.RPDO1_BASE + self.node_id, cia402.encode_rpdo1(cw, torque, self.config.mode))
+
+    def _powered(self) -> bool:
+        return self._want_enabled and self.drive_state is DriveState.OPERATION_ENABLED
+
+    def _controlword(self) -> int:
+        state = self.drive_state
+        if not self._want_enabled or self._latched:
+            return 0 if state is DriveState.FAULT else cia402.CW_SHUTDOWN
+        if state is DriveState.FAULT:
+            return self._fault_reset_edge()
+        if state is DriveState.QUICK_STOP_ACTIVE:
+            return cia402.CW_DISABLE_VOLTAGE  # quick stop -> switch on disabled, then re-enable
+        return {
+            DriveState.SWITCH_ON_DISABLED: cia402.CW_SHUTDOWN,
+            DriveState.READY_TO_SWITCH_ON: cia402.CW_SWITCH_ON,
+            DriveState.SWITCHED_ON: cia402.CW_ENABLE_OPERATION,
+            DriveState.OPERATION_ENABLED: cia402.CW_ENABLE_OPERATION,
+        }.get(state, cia402.CW_SHUTDOWN)
+
+    def _fault_reset_edge(self) -> int:
+        """0 then 0x80 on successive ticks (a rising edge of bit 7), rate limited."""
+        now = self._clock()
+        if self._last_cw & cia402.CW_FAULT_RESET or now - self._last_recover_s < self.config.recover_interval_s:
+            return 0
+        self._last_recover_s = now
+        self.recoveries += 1
+        return cia402.CW_FAULT_RESET
+
+    # receive path (notifier thread) -------------------------------------------------
+    def _on_tpdo1(self, can_id: int, data: bytes, timestamp: float) -> None:
+        try:
+            statusword, position = cia402.decode_tpdo1(data)
+        except ValueError:
+            self.stats.errors += 1
+            return
+        state = cia402.state_from_statusword(statusword)
+        stopped = (DriveState.FAULT, DriveState.QUICK_STOP_ACTIVE)
+        if state in stopped and self.drive_state not in stopped and not self.config.auto_recover:
+            self._latched = True
+        self.drive_state = state
+        if self._tpdo1 is not None:
+            self.stats.dropped += 1  # a TPDO1 without its TPDO2 (duplicate, or TPDO2 lost)
+        self._tpdo1 = (statusword, position)
+
+    def _on_tpdo2(self, can_id: int, data: bytes, timestamp: float) -> None:
+        # TPDOs carry no SYNC counter, so a sample is a TPDO1 followed by a TPDO2.
+        try:
+            velocity, torque = cia402.decode_tpdo2(data)
+        except ValueError:
+            self.stats.errors += 1
+            return
+        first, self._tpdo1 = self._tpdo1, None
+        master = self.master
+        if first is None or master is None:
+            self.stats.dropped += 1  # a TPDO2 without its TPDO1
+            return
+        now = self._clock()
+        scale = self.scale
+        seq = self.stats.received + 1
+        state = JointState(self.config.joint, scale.counts_to_rad(first[1]),
+                           velocity * scale.rad_per_count, scale.permille_to_nm(torque),
+                           SampleMeta(master.last_sync_s, now, seq, *self._sample_health()))
+        self.stats.on_sample(now, master.last_sync_s)
+        self._mailbox = state
+
+    def _sample_health(self) -> tuple[Health, str]:
+        reason = self._fault_reason()
+        return (Health.FAULT, reason) if reason else (Health.OK, "")
+
+    def _on_emcy(self, can_id: int, data: bytes, timestamp: float) -> None:
+        try:
+            emcy = cia402.decode_emcy(data)
+        except ValueError:
+            self.stats.errors += 1
+            return
+        if emcy.code == 0:
+            self.emcy = None  # error reset
+            return
+        self.emcy = emcy
+        self.emcy_count += 1
+        log.warning("drive %s: EMCY 0x%04X (register 0x%02X)", self.name, emcy.code, emcy.register)
+
+    def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._last_heartbeat_s = self._clock()
+
+    # state ------------------------------------------------------------------------
+    def latest(self) -> JointState | None:
+        return self._mailbox
+
+    def _fault_reason(self) -> str:
+        now = self._clock()
+        hb_limit = 3.0 * self.config.drive_heartbeat_ms * 1e-3
+        if self._bus is not None and now - self._last_heartbeat_s > hb_limit:
+            return f"drive heartbeat lost ({(now - self._last_heartbeat_s) * 1e3:.0f} ms)"
+        if self.drive_state is DriveState.FAULT:
+            code = f" (EMCY 0x{self.emcy.code:04X})" if self.emcy else ""
+            return f"drive in fault{code}"
+        if self._want_enabled and self.drive_state is not DriveState.OPERATION_ENABLED:
+            return f"drive not enabled ({self.drive_state.value})"
+        if self.emcy is not None:
+            return f"EMCY 0x{self.emcy.code:04X}"
+        return ""
+
+    def health(self, now_s: float) -> DeviceHealth:
+        if self.master is not None:
+            # every SYNC since start should have produced one sample (one may be in flight)
+            expected = self.master.sync_count - self._sync_base
+            self.stats.lost = max(0, expected - self.stats.received - 1)
+        return self.stats.health(self.name, now_s, self.stale_after_s, self._fault_reason())

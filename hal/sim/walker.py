@@ -1,0 +1,314 @@
+"""The scripted walking human (``sim.human.type: scripted``).
+
+It drives the socket through the 3-DOF interface spring-damper toward a hip /
+thigh path that is kinematically consistent with the prosthesis it wears:
+
+- Stance: the socket pose an ideal leg would have if its knee and ankle
+  followed the normative angles with the foot rolling over heel, flat foot and
+  ball (the normative thigh excursion scaled so the hip covers the subject's
+  walking speed x stance time). Vertically the human is force-driven: it puts
+  a body-weight share following the normal vertical GRF shape on the socket
+  (gated by the load it feels) and regulates hip height only through a soft
+  posture spring, so a mismatch of a centimetre costs ~100 N, not ~1000 N.
+- Swing: the hip moves on (cubic Hermite to the next heel strike, hip height
+  mirrored from the other leg's stance) and the thigh follows the normative
+  thigh angle; the interface spring is stiff here (the human carries the leg).
+- Every real touchdown re-anchors the forward position (blended over
+  ``anchor_blend_s``), so path and foot never drift apart.
+- Stride time varies with the subject's CV and the thigh by
+  ``thigh_angle_sd_deg`` per stride, seeded.
+
+The human runs on its own clock; the phase and contact the controller uses
+come from the sensors only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import Field
+
+from framework.config.base import StrictModel
+from framework.signals import FloatArray
+from hal.sim.human import (
+    GRAVITY,
+    Human,
+    HumanContext,
+    InterfaceParams,
+    register_human,
+    spring_damper,
+)
+from hal.sim.normative import FOURIER_DEG, angle_rad, vertical_grf_shape
+
+GRID = 1001
+THIGH_MEAN_RAD = math.radians(FOURIER_DEG["thigh"][0])
+
+
+class ScriptedConfig(StrictModel):
+    interface: InterfaceParams = Field(default_factory=InterfaceParams)
+    stance_fraction: float = Field(0.6, ge=0.5, le=0.7)
+    stance_drive: tuple[float, float, float] = Field(
+        (8000.0, 12000.0, 500.0), description="posture stiffness in stance (x, z N/m; pitch N m/rad)")
+    swing_drive: tuple[float, float, float] = Field(
+        (1.0e6, 1.0e6, 1.0e5), description="stiff: the interface dominates in swing")
+    weight_gate_n: float = Field(60.0, gt=0.0, description="full weight share once the foot carries this")
+    start_phase: float | None = Field(None, ge=0.0, lt=0.6, description="None: flattest foot in stance")
+    ball_fraction: float = Field(0.73, gt=0.3, lt=1.0, description="rocker over the ball, heel-to-toe")
+    anchor_blend_s: float = Field(0.12, gt=0.0)
+    anchor_window: float = Field(0.12, gt=0.0, lt=0.5,
+                                 description="touchdowns this close (cycle fraction) to heel strike re-anchor")
+    anchor_max_m: float = Field(0.25, gt=0.0, description="larger corrections are ignored (a scuff)")
+    variability: bool = True
+    speed_scaling: bool = True
+    hip_to_socket_m: float | None = Field(None, gt=0.0, description="None: 0.245 H - socket link")
+
+
+def _hermite(tau: FloatArray, p0: float, p1: float, m0: float, m1: float) -> FloatArray:
+    t2, t3 = tau * tau, tau * tau * tau
+    return np.asarray((2 * t3 - 3 * t2 + 1) * p0 + (t3 - 2 * t2 + tau) * m0
+                      + (-2 * t3 + 3 * t2) * p1 + (t3 - t2) * m1)
+
+
+def _smoothstep(x: FloatArray | float) -> FloatArray:
+    x = np.clip(x, 0.0, 1.0)
+    return np.asarray(x * x * (3.0 - 2.0 * x))
+
+
+class IdealLeg:
+    """Socket and hip of an ideal leg over stance, relative to the heel anchor."""
+
+    def __init__(self, ctx: HumanContext, config: ScriptedConfig) -> None:
+        dev = ctx.device
+        self.l_socket = dev.links.socket.length_m
+        self.l_shank = dev.links.shank.length_m
+        self.h = dev.foot.ankle_height_m
+        self.heel_x = dev.foot.heel_x_m
+        self.ball_x = dev.foot.heel_x_m + config.ball_fraction * (dev.foot.toe_x_m - dev.foot.heel_x_m)
+        self.l_upper = (config.hip_to_socket_m if config.hip_to_socket_m is not None
+                        else max(0.1, 0.245 * ctx.subject.height_m - self.l_socket))
+
+    def angles(self, s: FloatArray, thigh_offset: FloatArray | float,
+               alpha: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        thigh = THIGH_MEAN_RAD + thigh_offset + alpha * (angle_rad("thigh", s) - THIGH_MEAN_RAD)
+        return -thigh, angle_rad("knee", s), angle_rad("ankle", s)
+
+    def stance(self, s: FloatArray, thigh_offset: float, alpha: float) -> dict[str, FloatArray]:
+        pitch, knee, ankle = self.angles(s, thigh_offset, alpha)
+        shank = pitch + knee
+        foot = shank - ankle
+        heel = foot <= 0.0  # toe up: rolling over the heel; toe down: over the ball
+        px = np.where(heel, self.heel_x, self.ball_x)
+        pivot_x = px - self.heel_x
+        c, sn = np.cos(foot), np.sin(foot)
+        ankle_x = pivot_x - (c * px - sn * self.h)
+        ankle_z = -(-sn * px - c * self.h)
+        socket_x = ankle_x + np.sin(shank) * self.l_shank + np.sin(pitch) * self.l_socket
+        socket_z = ankle_z + np.cos(shank) * self.l_shank + np.cos(pitch) * self.l_socket
+        return {"socket_x": socket_x, "socket_z": socket_z, "pitch": pitch, "knee": knee,
+                "ankle": ankle, "foot": foot,
+                "hip_x": socket_x + np.sin(pitch) * self.l_upper,
+                "hip_z": socket_z + np.cos(pitch) * self.l_upper}
+
+
+@register_human("scripted")
+class ScriptedHuman(Human):
+    Config = ScriptedConfig
+
+    def __init__(self, config: ScriptedConfig, ctx: HumanContext) -> None:
+        super().__init__(config, ctx)
+        self.leg = IdealLeg(ctx, config)
+        subject = ctx.subject
+        self.s_to = config.stance_fraction
+        self.body_weight_n = subject.mass_kg * GRAVITY
+        self.stride_s = subject.stride_time_s
+        self.s_grid = np.linspace(0.0, 1.0, GRID)
+        self.stance_grid = np.linspace(0.0, self.s_to, 301)
+        self.alpha = self._speed_alpha() if config.speed_scaling else 1.0
+        load = self.body_weight_n
+        self.sink_m = ctx.law.static_depth(load / ctx.cell_area_total_m2)
+        i = config.interface
+        self.k_interface = np.array([i.k_x_n_m, i.k_z_n_m, i.k_pitch_nm_rad])
+        self.mass = np.array([ctx.prosthesis_mass_kg, ctx.prosthesis_mass_kg,
+                              ctx.prosthesis_pitch_inertia_kgm2])
+        self.k_stance = self._series(np.array(config.stance_drive))
+        self.k_swing = self._series(np.array(config.swing_drive))
+        self.c_stance = spring_damper(self.k_stance, i.damping_ratio, self.mass)
+        self.c_swing = spring_damper(self.k_swing, i.damping_ratio, self.mass)
+        # Stride bookkeeping: duration, thigh offset, anchor (heel x at strike).
+        self.durations = [self._draw_duration(), self._draw_duration()]
+        self.offsets = [self._draw_offset(), self._draw_offset()]
+        self.anchor = 0.0
+        self.stride = 0
+        self.start_phase = config.start_phase if config.start_phase is not None else self._flattest()
+        self.t_start = -self.start_phase * self.durations[0]
+        self.x_offset_from = 0.0
+        self.x_offset_to = 0.0
+        self.t_anchor = -1.0e9
+        self.table = self._build_table()
+        self._row = np.zeros(6)
+
+    # -- set-up ---------------------------------------------------------
+    def _series(self, drive: FloatArray) -> FloatArray:
+        return np.asarray(1.0 / (1.0 / self.k_interface + 1.0 / drive))
+
+    def _speed_alpha(self) -> float:
+        """Thigh excursion scale so the stance hip travel matches speed x stance time."""
+        target = self.ctx.subject.walking_speed_m_s * self.s_to * self.stride_s
+        lo, hi = 0.3, 1.6
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            hip = self.leg.stance(self.stance_grid, 0.0, mid)["hip_x"]
+            if hip[-1] - hip[0] < target:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+    def _flattest(self) -> float:
+        grid = np.linspace(0.15 * self.s_to, 0.5 * self.s_to, 200)
+        foot = self.leg.stance(grid, self.offsets[0], self.alpha)["foot"]
+        return float(grid[int(np.argmin(np.abs(foot)))])
+
+    def _draw_duration(self) -> float:
+        cv = self.ctx.subject.stride_time_cv if self.config.variability else 0.0
+        return self.stride_s * float(np.clip(1.0 + cv * self.ctx.rng.standard_normal(), 0.8, 1.2))
+
+    def _draw_offset(self) -> float:
+        sd = math.radians(self.ctx.subject.thigh_angle_sd_deg) if self.config.variability else 0.0
+        return float(np.clip(sd * self.ctx.rng.standard_normal(), -3 * sd, 3 * sd))
+
+    def _build_table(self) -> FloatArray:
+        """Socket target (x, z, pitch) and d/ds over this stride's cycle grid."""
+        s, s_to = self.s_grid, self.s_to
+        duration, next_duration = self.durations
+        offset, next_offset = self.offsets
+        speed = self.ctx.subject.walking_speed_m_s
+        stride_length = speed * duration
+        now = self.leg.stance(self.stance_grid, offset, self.alpha)
+        nxt = self.leg.stance(self.stance_grid, next_offset, self.alpha)
+        st = s <= s_to
+        sw = ~st
+        ground_now = self.ctx.ground.nominal_height(self.anchor)
+        ground_next = self.ctx.ground.nominal_height(self.anchor + stride_length)
+        hip_x = np.interp(s, self.stance_grid, now["hip_x"])
+        hip_z = np.interp(s, self.stance_grid, now["hip_z"]) + ground_now
+        # Swing hip x: Hermite to the next heel strike with matching velocities.
+        tau = (s[sw] - s_to) / (1.0 - s_to)
+        ds = self.stance_grid[1] - self.stance_grid[0]
+        m0 = (now["hip_x"][-1] - now["hip_x"][-2]) / ds * (1.0 - s_to)
+        m1 = (nxt["hip_x"][1] - nxt["hip_x"][0]) / ds * (1.0 - s_to) * duration / next_duration
+        hip_x[sw] = _hermite(tau, float(now["hip_x"][-1]), stride_length + float(nxt["hip_x"][0]), m0, m1)
+        # Swing hip height: the other leg's stance (half a cycle later), blended to both ends.
+        mirror = np.interp(s[sw] - 0.5, self.stance_grid, now["hip_z"])
+        w = _smoothstep(tau)
+        start_gap = now["hip_z"][-1] - np.interp(s_to - 0.5, self.stance_grid, now["hip_z"])
+        end_gap = nxt["hip_z"][0] - np.interp(0.5, self.stance_grid, now["hip_z"])
+        ground = ground_now + w * (ground_next - ground_now)
+        hip_z[sw] = mirror + (1.0 - w) * start_gap + w * end_gap + ground
+        thigh_offset = np.full(s.shape, offset)
+        thigh_offset[sw] = offset + (next_offset - offset) * w
+        pitch = self.leg.angles(s, thigh_offset, self.alpha)[0]
+        socket_x = hip_x + self.anchor - np.sin(pitch) * self.leg.l_upper
+        socket_z = hip_z - np.cos(pitch) * self.leg.l_upper - self.sink_m
+        table = np.empty((s.size, 6))
+        table[:, 0], table[:, 1], table[:, 2] = socket_x, socket_z, pitch
+        for i in range(3):
+            table[:, 3 + i] = np.gradient(table[:, i], s)
+        return table
+
+    # -- clock ----------------------------------------------------------
+    def phase(self, t: float) -> float:
+        """Cycle fraction of the current stride (advances strides as time passes)."""
+        s = (t - self.t_start) / self.durations[0]
+        while s >= 1.0:
+            self.t_start += self.durations[0]
+            self.anchor += self.ctx.subject.walking_speed_m_s * self.durations[0]
+            self.durations = [self.durations[1], self._draw_duration()]
+            self.offsets = [self.offsets[1], self._draw_offset()]
+            self.stride += 1
+            self.table = self._build_table()
+            s = (t - self.t_start) / self.durations[0]
+        return max(0.0, s)
+
+    def in_stance(self, t: float) -> float:
+        s = self.phase(t)
+        return s / self.s_to if s < self.s_to else -1.0
+
+    def steps(self) -> int:
+        return self.stride
+
+    def _x_offset(self, t: float) -> float:
+        w = float(_smoothstep((t - self.t_anchor) / self.config.anchor_blend_s))
+        return self.x_offset_from + (self.x_offset_to - self.x_offset_from) * w
+
+    def on_foot_strike(self, t: float, contact_x_m: float) -> None:
+        """Re-anchor the forward path on a touchdown near the expected heel
+        strike; a scuff in swing or a bounce in stance moves nothing."""
+        s = self.phase(t)
+        late_swing = s > 1.0 - self.config.anchor_window
+        if not (late_swing or s < self.config.anchor_window):
+            return
+        stride = self.ctx.subject.walking_speed_m_s * self.durations[0]
+        predicted = self.anchor + (stride if late_swing else 0.0)
+        current = self._x_offset(t)
+        correction = contact_x_m - predicted
+        if abs(correction - current) > self.config.anchor_max_m:
+            return
+        self.x_offset_from = current
+        self.x_offset_to = correction
+        self.t_anchor = t
+
+    # -- targets and wrench ---------------------------------------------
+    def target(self, t: float) -> FloatArray:
+        """(x, z, pitch, xd, zd, pitchd) of the socket target at ``t``."""
+        s = self.phase(t)
+        pos = s * (GRID - 1)
+        i = min(int(pos), GRID - 2)
+        w = pos - i
+        row = self._row
+        np.add(self.table[i] * (1.0 - w), self.table[i + 1] * w, out=row)
+        row[3:] *= 1.0 / self.durations[0]
+        row[0] += self._x_offset(t)
+        return row
+
+    def stance_weight(self, s: float) -> float:
+        """1 in stance, 0 in swing; down over +-3 % around toe-off, up over the
+        last 6 % before heel strike (so the stance posture holds at contact)."""
+        edge = 0.03
+        if s < self.s_to - edge:
+            return 1.0
+        if s < self.s_to + edge:
+            return 1.0 - float(_smoothstep((s - self.s_to + edge) / (2 * edge)))
+        if s < 1.0 - 2 * edge:
+            return 0.0
+        return float(_smoothstep((s - 1.0 + 2 * edge) / (2 * edge)))
+
+    def wrench(self, t: float, q: FloatArray, qd: FloatArray, ground_fz_n: float,
+               out: FloatArray) -> None:
+        row = self.target(t)
+        s = self.phase(t)
+        w = self.stance_weight(s)
+        k = w * self.k_stance + (1.0 - w) * self.k_swing
+        c = w * self.c_stance + (1.0 - w) * self.c_swing
+        out[:] = k * (row[0:3] - q[0:3]) + c * (row[3:6] - qd[0:3])
+        out[1] += self.ctx.prosthesis_mass_kg * GRAVITY * (1.0 - w)  # carry the leg in swing
+        if s < self.s_to:
+            share = self.body_weight_n * vertical_grf_shape(s / self.s_to) - self.ctx.prosthesis_mass_kg * GRAVITY
+            gate = min(1.0, max(0.0, ground_fz_n / self.config.weight_gate_n))
+            out[1] -= max(0.0, share) * gate
+
+    def initial_state(self) -> tuple[FloatArray, FloatArray]:
+        t0 = 0.0
+        row = self.target(t0).copy()
+        s = self.phase(t0)
+        _, knee, ankle = self.leg.angles(np.array([s, s + 1e-4]), self.offsets[0], self.alpha)
+        share = self.body_weight_n * vertical_grf_shape(s / self.s_to)
+        depth = self.ctx.law.static_depth(share / self.ctx.cell_area_total_m2)
+        q = np.array([row[0], row[1] + self.sink_m - depth, row[2], knee[0], ankle[0]])
+        rate = 1e4 / self.durations[0]
+        qd = np.array([row[3], row[4], row[5], (knee[1] - knee[0]) * rate, (ankle[1] - ankle[0]) * rate])
+        return q, qd
+
+    def nominal_socket_height_m(self) -> float:
+        return float(self.leg.stance(np.array([self.start_phase]), 0.0, self.alpha)["socket_z"][0])

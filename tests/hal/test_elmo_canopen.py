@@ -1,0 +1,191 @@
+"""Elmo driver against the CiA 402 drive emulator over python-can's virtual bus."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from pathlib import Path
+
+from framework.config.device import DeviceSpec
+from framework.config.loader import load_data_file
+from framework.signals import Health
+from hal.codecs import cia402
+from hal.codecs.cia402 import DriveState, TorqueScale
+from hal.drivers.base import DeviceContext
+from hal.drivers.elmo import DriveError, ElmoDrive
+from hal.emulators.cia402_drive import Cia402DriveEmulator
+from hal.emulators.world import LockedWorld
+from hal.faults import FaultKind, FaultPlan, FaultPlanConfig, FaultSpec
+from hal.transports.can_bus import CanBusConfig
+from tests.hal.conftest import wait_until
+
+_channels = itertools.count()
+KNEE = TorqueScale(330.0, 120.0, 0.8, 8000)
+
+
+def rig(world: LockedWorld, plan: FaultPlan, auto_recover: bool = True,
+        joints: tuple[str, ...] = ("knee",)) -> tuple[list[Cia402DriveEmulator], list[ElmoDrive]]:
+    channel = f"elmo-test-{next(_channels)}"
+    emulators, drives = [], []
+    for node_id, joint in enumerate(joints, start=1):
+        can = {"interface": "virtual", "channel": channel}
+        emulator = Cia402DriveEmulator(world, joint, node_id, can=CanBusConfig(**can),
+                                       scale=KNEE, faults=plan.channel(joint))
+        emulator.start()
+        params = {"can": can, "node_id": node_id, "joint": joint, "rated_torque_mnm": 330.0,
+                  "gear_ratio": 120.0, "efficiency": 0.8, "counts_per_rev": 8000,
+                  "auto_recover": auto_recover, "consumer_timeout_ms": 60,
+                  "drive_heartbeat_ms": 20, "recover_interval_s": 0.02}
+        drive = ElmoDrive.from_config(joint, params, DeviceContext(stale_after_s=0.02))
+        drive.start()
+        drive.enable()
+        emulators.append(emulator)
+        drives.append(drive)
+    return emulators, drives
+
+
+def tick(drives: list[ElmoDrive], torque_nm: float, n: int, period_s: float = 1 / 166) -> None:
+    for _ in range(n):
+        now = time.monotonic()
+        for d in drives:
+            d.poll(now)
+        for d in drives:
+            d.command_torque(torque_nm, now)
+        time.sleep(period_s)
+
+
+@pytest.fixture
+def knee(world: LockedWorld) -> Iterator[tuple[Cia402DriveEmulator, ElmoDrive]]:
+    emulators, drives = rig(world, FaultPlan())
+    yield emulators[0], drives[0]
+    drives[0].stop()
+    emulators[0].stop()
+
+
+def test_configuration_enable_and_torque_path(world: LockedWorld,
+                                             knee: tuple[Cia402DriveEmulator, ElmoDrive]) -> None:
+    emulator, drive = knee
+    assert emulator.mapping_ok  # the driver's SDO writes built the documented PDO maps
+    assert emulator.local is not None and emulator.local.nmt.state == "OPERATIONAL"
+    consumer = emulator._od_u32(0x1016, 1)
+    assert (consumer >> 16, consumer & 0xFFFF) == (100, 60)
+    assert emulator._od_i16(0x6007, 0) == 3
+    assert drive.drive_state is DriveState.OPERATION_ENABLED
+    tick([drive], 10.0, 20)
+    # 10 N m -> per-mille through rated torque, gear and efficiency -> the world
+    assert emulator.applied_torque_nm == pytest.approx(KNEE.permille_to_nm(KNEE.nm_to_permille(10.0)))
+    assert world.inner.torque["knee"] == pytest.approx(10.0, abs=0.02)
+    state = drive.latest()
+    assert state is not None
+    _t, q, _qd, tau = world.joint_reading("knee")
+    assert state.position_rad == pytest.approx(q, abs=0.02)
+    assert state.torque_nm == pytest.approx(tau, abs=0.05)
+    health = drive.health(time.monotonic())
+    assert health.health is Health.OK, health.reason
+    assert health.lost == 0 and health.received >= 19
+    drive.disable()
+    assert wait_until(lambda: world.inner.torque["knee"] == 0.0)
+
+
+def test_two_drives_share_one_sync(world: LockedWorld) -> None:
+    emulators, drives = rig(world, FaultPlan(), joints=("knee", "ankle"))
+    try:
+        syncs0 = [e.syncs for e in emulators]
+        tick(drives, 1.0, 30)
+        master = drives[0].master
+        assert master is drives[1].master
+        assert [e.syncs - s for e, s in zip(emulators, syncs0, strict=True)] == [30, 30]
+        assert all(d.health(time.monotonic()).health is Health.OK for d in drives)
+    finally:
+        for d in drives:
+            d.stop()
+        for e in emulators:
+            e.stop()
+
+
+def test_lost_controller_heartbeat_quick_stops_and_recovers(
+        world: LockedWorld, knee: tuple[Cia402DriveEmulator, ElmoDrive]) -> None:
+    emulator, drive = knee
+    tick([drive], 5.0, 10)
+    assert drive.master is not None
+    drive.master.heartbeat_enabled = False  # the loop "hangs": no heartbeat, no SYNC
+    assert wait_until(lambda: emulator.state is DriveState.QUICK_STOP_ACTIVE, timeout_s=1.0)
+    assert world.inner.torque["knee"] == 0.0
+    assert cia402.EMCY_HEARTBEAT_LOST in emulator.emcy_sent
+    assert wait_until(lambda: drive.emcy is not None and drive.emcy.code == 0x8130)
+    drive.master.heartbeat_enabled = True
+    tick([drive], 5.0, 20)
+    assert drive.drive_state is DriveState.OPERATION_ENABLED
+    assert world.inner.torque["knee"] == pytest.approx(5.0, abs=0.02)
+
+
+def test_drive_fault_bus_off_stale_loss_detected_and_recovered(world: LockedWorld) -> None:
+    plan = FaultPlan(FaultPlanConfig(seed=2, faults=[
+        FaultSpec(device="knee", kind=FaultKind.LOSS, probability=0.05),
+        FaultSpec(device="knee", kind=FaultKind.CORRUPT, probability=0.03),
+        FaultSpec(device="knee", kind=FaultKind.DUPLICATE, probability=0.03),
+        FaultSpec(device="knee", kind=FaultKind.DEVICE_FAULT, start_s=0.3, duration_s=0.1),
+        FaultSpec(device="knee", kind=FaultKind.DISCONNECT, start_s=0.7, duration_s=0.15),
+        FaultSpec(device="knee", kind=FaultKind.STALE, start_s=1.2, duration_s=0.1),
+    ]))
+    emulators, drives = rig(world, plan)
+    emulator, drive = emulators[0], drives[0]
+    plan.restart_clock()
+    seen: dict[str, str] = {}
+    try:
+        while plan.now_s() < 1.6:
+            tick([drive], 3.0, 1)
+            health = drive.health(time.monotonic())
+            t = plan.now_s()
+            if 0.32 < t < 0.4 and health.health is Health.FAULT:
+                seen.setdefault("device_fault", health.reason)
+            if 0.8 < t < 0.85 and health.health is Health.FAULT:
+                seen.setdefault("bus_off", health.reason)
+            if 1.24 < t < 1.3 and health.health is Health.STALE:
+                seen.setdefault("stale", health.reason)
+            if t > 1.5 and health.health is Health.OK:
+                seen.setdefault("recovered", "")
+    finally:
+        drive.stop()
+        emulator.stop()
+    assert set(seen) == {"device_fault", "bus_off", "stale", "recovered"}, seen
+    assert "EMCY 0x2310" in seen["device_fault"]
+    assert "heartbeat lost" in seen["bus_off"]
+    assert drive.recoveries >= 1
+    assert drive.stats.lost >= 1 and drive.stats.errors >= 1
+    assert world.inner.torque["knee"] == pytest.approx(3.0, abs=0.02)
+
+
+def test_without_auto_recover_the_drive_stays_off_until_reset(world: LockedWorld) -> None:
+    plan = FaultPlan(FaultPlanConfig(faults=[
+        FaultSpec(device="knee", kind=FaultKind.DEVICE_FAULT, start_s=0.3, duration_s=0.05)]))
+    emulators, drives = rig(world, plan, auto_recover=False)
+    emulator, drive = emulators[0], drives[0]
+    plan.restart_clock()
+    try:
+        tick([drive], 2.0, 10)
+        assert world.inner.torque["knee"] == pytest.approx(2.0, abs=0.02)
+        while plan.now_s() < 0.45:
+            tick([drive], 2.0, 1)
+        tick([drive], 2.0, 20)
+        assert drive.drive_state is DriveState.FAULT
+        assert world.inner.torque["knee"] == 0.0
+        drive.reset_fault()
+        tick([drive], 2.0, 10)
+        assert drive.drive_state is DriveState.OPERATION_ENABLED
+        assert world.inner.torque["knee"] == pytest.approx(2.0, abs=0.02)
+    finally:
+        drive.stop()
+        emulator.stop()
+
+
+def test_missing_drive_fails_to_start_with_a_named_error() -> None:
+    params = {"can": {"interface": "virtual", "channel": "nobody-home"}, "node_id": 9, "joint": "knee"}
+    device = load_data_file("devices", "ampro3", DeviceSpec, Path(__file__).parent)
+    drive = ElmoDrive.from_config("knee", params, DeviceContext(device=device))
+    with pytest.raises(DriveError, match=r"drive 'knee' \(node 9 on nobody-home\)"):
+        drive.start()

@@ -1,0 +1,109 @@
+"""Yost driver against the Yost emulator over a real pseudo-terminal."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from framework.signals import Health
+from hal.codecs import yost
+from hal.drivers.base import DeviceContext
+from hal.drivers.yost_imu import YostImuDriver
+from hal.emulators.world import LockedWorld
+from hal.emulators.yost import YostEmulator
+from hal.faults import FaultKind, FaultPlan, FaultPlanConfig, FaultSpec
+from tests.hal.conftest import wait_until
+
+
+@pytest.fixture
+def plan() -> FaultPlan:
+    return FaultPlan(FaultPlanConfig(seed=1, faults=[]))
+
+
+def pair(world: LockedWorld, plan: FaultPlan) -> tuple[YostEmulator, YostImuDriver]:
+    emulator = YostEmulator(world, plan.channel("imu"))
+    emulator.start()
+    driver = YostImuDriver.from_config("imu", {"port": emulator.port, "rate_hz": 750.0},
+                                       DeviceContext(stale_after_s=0.02))
+    driver.start()
+    return emulator, driver
+
+
+@pytest.fixture
+def streaming(world: LockedWorld, plan: FaultPlan) -> Iterator[tuple[YostEmulator, YostImuDriver]]:
+    emulator, driver = pair(world, plan)
+    yield emulator, driver
+    driver.stop()
+    emulator.stop()
+
+
+def test_configures_and_streams(world: LockedWorld,
+                                streaming: tuple[YostEmulator, YostImuDriver]) -> None:
+    emulator, driver = streaming
+    assert wait_until(lambda: driver.stats.received >= 300)
+    # the driver configured the device the documented way
+    assert emulator.commands[:5] == [0x56, 0xDD, 0x50, 0x52, 0x55]
+    assert emulator.header_bits == 0x4F and emulator.interval_us == 1333
+    assert emulator.slots == [0x00, 0x26, 0x27]
+    assert yost.CMD_START_STREAMING in driver.parser.acks
+    sample = driver.latest()
+    assert sample is not None
+    pitch_world = 0.2 * math.sin(world.now_s())
+    assert sample.pitch_rad == pytest.approx(pitch_world, abs=0.01)
+    assert sample.accel_m_s2[2] == pytest.approx(9.81, rel=1e-5)
+    now = time.monotonic()
+    health = driver.health(now)
+    assert health.health is Health.OK and health.errors == 0
+    assert 0.0 <= sample.meta.age_s(now) < 0.02
+
+
+def test_corruption_loss_duplicates_resync(world: LockedWorld) -> None:
+    plan = FaultPlan(FaultPlanConfig(seed=5, faults=[
+        FaultSpec(device="imu", kind=FaultKind.CORRUPT, probability=0.05),
+        FaultSpec(device="imu", kind=FaultKind.LOSS, probability=0.05),
+        FaultSpec(device="imu", kind=FaultKind.DUPLICATE, probability=0.05),
+        FaultSpec(device="imu", kind=FaultKind.DELAY, probability=0.02, delay_s=0.004),
+    ]))
+    emulator, driver = pair(world, plan)
+    try:
+        assert wait_until(lambda: driver.stats.received >= 500, timeout_s=5.0)
+    finally:
+        driver.stop()
+        emulator.stop()
+    injected = plan.injected()["imu"]
+    assert injected["corrupt"] > 5
+    # every corrupted packet costs one resync (a bit flip can also hit a dropped copy)
+    assert 1 <= driver.parser.resyncs <= injected["corrupt"] + 1
+    assert driver.stats.dropped >= injected["duplicate"] // 2  # repeated timestamps
+
+
+def test_header_failure_stream_kill_and_recovery(world: LockedWorld) -> None:
+    plan = FaultPlan(FaultPlanConfig(faults=[
+        FaultSpec(device="imu", kind=FaultKind.DEVICE_FAULT, start_s=0.15, duration_s=0.1),
+        FaultSpec(device="imu", kind=FaultKind.DISCONNECT, start_s=0.35, duration_s=0.2),
+        FaultSpec(device="imu", kind=FaultKind.STALE, start_s=0.65, duration_s=0.1),
+    ]))
+    emulator, driver = pair(world, plan)
+    plan.restart_clock()
+    seen: set[str] = set()
+    try:
+        deadline = time.monotonic() + 0.95
+        while time.monotonic() < deadline:
+            state = driver.health(time.monotonic()).health
+            t = plan.now_s()
+            if 0.18 < t < 0.24 and state is Health.FAULT:
+                seen.add("fault")
+            if 0.40 < t < 0.54 and state is Health.STALE:
+                seen.add("killed")
+            if 0.70 < t < 0.74 and state is Health.STALE:
+                seen.add("stale")
+            if t > 0.85 and state is Health.OK:
+                seen.add("recovered")
+            time.sleep(0.002)
+    finally:
+        driver.stop()
+        emulator.stop()
+    assert seen == {"fault", "killed", "stale", "recovered"}
