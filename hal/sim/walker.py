@@ -11,7 +11,7 @@ thigh path that is kinematically consistent with the prosthesis it wears:
   (gated by the load it feels) and regulates hip height only through a soft
   posture spring, so a mismatch of a centimetre costs ~100 N, not ~1000 N.
 - Swing: the hip moves on (cubic Hermite to the next heel strike, hip height
-  mirrored from the other leg's stance) and the thigh follows the normative
+  mirrored from the other leg's stance plus a hip hike for toe clearance) and the thigh follows the normative
   thigh angle; the interface spring is stiff here (the human carries the leg).
 - Every real touchdown re-anchors the forward position (blended over
   ``anchor_blend_s``), so path and foot never drift apart.
@@ -59,6 +59,9 @@ class ScriptedConfig(StrictModel):
     anchor_window: float = Field(0.12, gt=0.0, lt=0.5,
                                  description="touchdowns this close (cycle fraction) to heel strike re-anchor")
     anchor_max_m: float = Field(0.25, gt=0.0, description="larger corrections are ignored (a scuff)")
+    swing_hip_lift_m: float = Field(
+        0.025, ge=0.0, le=0.08,
+        description="hip hiking in swing (a common amputee compensation) for toe clearance")
     variability: bool = True
     speed_scaling: bool = True
     hip_to_socket_m: float | None = Field(None, gt=0.0, description="None: 0.245 H - socket link")
@@ -205,7 +208,8 @@ class ScriptedHuman(Human):
         start_gap = now["hip_z"][-1] - np.interp(s_to - 0.5, self.stance_grid, now["hip_z"])
         end_gap = nxt["hip_z"][0] - np.interp(0.5, self.stance_grid, now["hip_z"])
         ground = ground_now + w * (ground_next - ground_now)
-        hip_z[sw] = mirror + (1.0 - w) * start_gap + w * end_gap + ground
+        lift = self.config.swing_hip_lift_m * _smoothstep(tau / 0.25) * _smoothstep((1.0 - tau) / 0.25)
+        hip_z[sw] = mirror + (1.0 - w) * start_gap + w * end_gap + ground + lift
         thigh_offset = np.full(s.shape, offset)
         thigh_offset[sw] = offset + (next_offset - offset) * w
         pitch = self.leg.angles(s, thigh_offset, self.alpha)[0]
