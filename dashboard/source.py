@@ -110,7 +110,7 @@ class History:
     def _pick(self, t: np.ndarray) -> list[int]:
         picks = []
         for i, ti in enumerate(t):
-            if ti >= self._next_t:
+            if ti >= self._next_t - 1e-9 * self.period_s:  # float grid: allow rounding
                 picks.append(i)
                 base = ti if self._next_t == -np.inf else self._next_t
                 self._next_t = max(base + self.period_s, ti)
