@@ -32,7 +32,6 @@ from framework.gait import (
     stance_phase,
 )
 from framework.insole import insole_layout
-from framework.model import DeviceModel
 from framework.signals import (
     JOINT_NAMES,
     Domain,
@@ -157,7 +156,8 @@ class Estimator:
         self.config = config
         self.dt = 1.0 / rate_hz
         self.gait: Gait | None = load_gait(resolve_gait_path(gait_file, base_dir)) if gait_file else None
-        self.model = DeviceModel(device)
+        self._lengths = (device.links.socket.length_m, device.links.shank.length_m,
+                         device.foot.ankle_height_m)
         self.insole = InsoleProcessor(device, config.insole_sigma_cells, config.insole_window)
         self.guard = ContactGuard(config.contact_on_n, config.contact_off_n, config.min_domain_s)
         self.reset()
@@ -175,20 +175,29 @@ class Estimator:
 
     # ------------------------------------------------------------------ pieces
 
-    def _sole_offset(self, pitch: float, knee: float, ankle: float) -> tuple[float, float]:
-        """Sole point relative to the socket origin."""
-        self.model.forward_kinematics(np.array([0.0, 0.0, pitch, knee, ankle]))
-        x, z, _ = self.model.pose("sole")
-        return x, z
+    def _sole_offset(self, pitch: float, knee: float, ankle: float,
+                     rates: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> tuple[float, float, float, float]:
+        """Sole point relative to the socket origin and its velocity (base fixed).
+
+        Closed-form planar chain (a few float ops instead of Pinocchio calls per
+        tick); ``tests/control/test_estimation.py`` checks it against the model.
+        """
+        ls, lsh, h = self._lengths
+        a1, a2, a3 = pitch, pitch + knee, pitch + knee - ankle
+        r1, r2, r3 = rates[0], rates[0] + rates[1], rates[0] + rates[1] - rates[2]
+        s1, c1, s2, c2, s3, c3 = math.sin(a1), math.cos(a1), math.sin(a2), math.cos(a2), math.sin(a3), math.cos(a3)
+        x = -ls * s1 - lsh * s2 - h * s3
+        z = -ls * c1 - lsh * c2 - h * c3
+        vx = -ls * c1 * r1 - lsh * c2 * r2 - h * c3 * r3
+        vz = ls * s1 * r1 + lsh * s2 * r2 + h * s3 * r3
+        return x, z, vx, vz
 
     def _stance_base(self, knee: float, ankle: float, kd: float, ad: float) -> None:
         pitch, rate = ankle - knee, ad - kd  # foot flat: phi + knee - ankle = 0
-        sx, sz = self._sole_offset(pitch, knee, ankle)
-        j = self.model.frame_jacobian("sole")
-        self._q[0:3] = (self._anchor[0] - sx, self._anchor[1] - sz, pitch)
-        # sole at rest: v_base + J[:, 2] rate + J[:, 3:] qd_joints = 0 (J[:2, :2] = I)
-        v = -(j[0:2, 2] * rate + j[0:2, 3] * kd + j[0:2, 4] * ad)
-        self._qd[0:3] = (v[0], v[1], rate)
+        sx, sz, vx, vz = self._sole_offset(pitch, knee, ankle, (rate, kd, ad))
+        # the sole point is at rest on the ground: base = anchor - offset, v_base = -v_offset
+        self._q[0], self._q[1], self._q[2] = self._anchor[0] - sx, self._anchor[1] - sz, pitch
+        self._qd[0], self._qd[1], self._qd[2] = -vx, -vz, rate
 
     def _imu_pitch(self, frame: SensorFrame) -> tuple[float, float] | None:
         imu = frame.imu
@@ -205,7 +214,7 @@ class Estimator:
             pitch = float(self._q[2])
             if self.config.phase_pitch_source == "imu" and imu is not None:
                 pitch = imu[0]
-            sx, _ = self._sole_offset(pitch, float(self._q[3]), float(self._q[4]))
+            sx = self._sole_offset(pitch, float(self._q[3]), float(self._q[4]))[0]
             return stance_phase(-sx, ph)
         expected = ph.non_stance_duration_s
         if self.config.adapt_swing_duration and self._last_stance_s is not None:
@@ -259,6 +268,6 @@ class Estimator:
             self._last_stance_s = t - self._t_switch if math.isfinite(self._t_switch) else None
         else:
             # foot strike: anchor the stance foot under the current sole estimate (ground at z = 0)
-            sx, _ = self._sole_offset(float(self._q[2]), float(self._q[3]), float(self._q[4]))
+            sx = self._sole_offset(float(self._q[2]), float(self._q[3]), float(self._q[4]))[0]
             self._anchor[:] = (self._q[0] + sx, 0.0)
         self._t_switch = t

@@ -94,6 +94,8 @@ class IdClfQp(Controller):
         self._ek = np.zeros(NQ)
         self._ek[KNEE_INDEX] = 1.0
         self._w = np.zeros(3)
+        self._hq = np.zeros((NQ, NQ))
+        self._wjc = np.zeros((3, NQ))
         self.x_prev = np.zeros(N_VAR)
         self.last_x: FloatArray | None = None
         self.last_ff = np.zeros(3)
@@ -141,7 +143,8 @@ class IdClfQp(Controller):
         p = self.params
         lb, ub, w = self._lb, self._ub, self._w
         if self.force_source == "sensed":
-            if not (np.all(np.isfinite(state.socket_wrench)) and np.all(np.isfinite(state.ground[1:]))):
+            sw, gr = state.socket_wrench, state.ground
+            if not all(math.isfinite(v) for v in (sw[0], sw[1], sw[2], gr[1], gr[2])):
                 return "measured forces missing"
             self.last_ff[:] = state.socket_wrench
             lb[LAM.start] = -INF if stance else 0.0
@@ -204,9 +207,15 @@ class IdClfQp(Controller):
         v, lf, lg = clf
         h, f = self._h, self._f
         w = self._w
-        h[:] = 0.0
-        h[:NQ, :NQ] = 2.0 * (p.w_output * np.outer(jy, jy) + jc.T @ (w[:, None] * jc))
-        f[:NQ] = 2.0 * (p.w_output * (by - nu) * jy + jc.T @ (w * jdc))
+        h.fill(0.0)
+        hq = self._hq
+        np.outer(jy, jy, out=hq)
+        hq *= 2.0 * p.w_output
+        np.multiply(jc, w[:, None], out=self._wjc)
+        self._wjc *= 2.0
+        hq += jc.T @ self._wjc
+        h[:NQ, :NQ] = hq
+        f[:NQ] = (2.0 * p.w_output * (by - nu)) * jy + self._wjc.T @ jdc
         f[NQ:] = 0.0
         h[DELTA, DELTA] += 2.0 * p.rho
         h.flat[:: N_VAR + 1] += 2.0 * p.sigma
