@@ -9,7 +9,12 @@ import pytest
 
 from framework.config.device import DeviceSpec
 from framework.config.estimation import EstimationConfig
-from framework.estimation import Estimator, InsoleProcessor, SocketForceEstimator, socket_wrench_world
+from framework.estimation import (
+    Estimator,
+    InsoleProcessor,
+    SocketForceEstimator,
+    socket_wrench_world,
+)
 from framework.insole import insole_layout
 from framework.model import DeviceModel
 from framework.signals import (

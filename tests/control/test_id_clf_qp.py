@@ -15,7 +15,7 @@ from framework.controller import ControlInputs, ControllerContext
 from framework.gait import Gait, load_gait
 from framework.model import DeviceModel
 from framework.signals import EstimatedState, QpStatus, SensorFrame
-from plugins.id_clf_qp import LAM, U, IdClfQp, IdClfQpForceEstimate, IdClfQpNoSensor
+from plugins.id_clf_qp import LAM, IdClfQp, IdClfQpForceEstimate, IdClfQpNoSensor, U
 from tests.control.states import stance_state, swing_state
 
 ROOT = Path(__file__).resolve().parents[2]
