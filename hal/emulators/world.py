@@ -107,13 +107,15 @@ class RealTimeWorld:
         while not self._stop.is_set():
             target = t_world0 + (self._clock() - t_wall0)
             now = self.world.now_s()
-            if target - now > 0.05:
+            lag = target - now
+            if lag > 0.05:
                 self.lag_events += 1
-                self.max_lag_s = max(self.max_lag_s, target - now)
-            if now < target:
-                self.world.advance(min(target, now + self.step_s))
+                self.max_lag_s = max(self.max_lag_s, lag)
+            if lag >= self.step_s:
+                # whole steps only: tiny advances would spin and hold the GIL
+                self.world.advance(now + self.step_s)
             else:
-                self._stop.wait(min(self.step_s, now - target + 1e-4))
+                self._stop.wait(self.step_s - lag)
 
     def truth(self) -> dict[str, Any] | None:
         inner = self.world.inner

@@ -94,8 +94,9 @@ class LoadCellModel:
 
 class InsoleModel:
     """Tactilus-like piezoresistive cells: fixed and per-step gain errors,
-    play-operator hysteresis (width a fraction of the recent peak), white
-    noise, clipping at full scale and quantisation."""
+    play-operator hysteresis (widest, ``hysteresis`` x recent peak, at half the
+    peak; closed at zero load so an unloaded cell reads zero plus noise), white
+    noise, clipping at zero and full scale, quantisation."""
 
     def __init__(self, config: InsoleModelConfig, n_cells: int, full_scale_kpa: float, ideal: bool,
                  rng: np.random.Generator) -> None:
@@ -107,6 +108,7 @@ class InsoleModel:
         self.step_gain = np.ones(n_cells)
         self.output = np.zeros(n_cells)
         self.peak = np.zeros(n_cells)
+        self._width = np.zeros(n_cells)
         self.lsb = full_scale_kpa / (2 ** config.bits - 1)
         self.t_last: float | None = None
         self.saturated = False
@@ -126,7 +128,11 @@ class InsoleModel:
         decay = 1.0 if self.t_last is None else math.exp(-(t - self.t_last) / self.config.peak_memory_s)
         self.t_last = t
         np.maximum(self.peak * decay, p, out=self.peak)
-        width = self.config.hysteresis * self.peak
+        # Play-operator width: hysteresis x peak at half the recent peak, closing to
+        # zero at no load and at the peak (the loop of a real cell closes there).
+        width = np.multiply(p, 1.0 - p / np.maximum(self.peak, 1e-9), out=self._width)
+        width *= 4.0 * self.config.hysteresis
+        np.maximum(width, 0.0, out=width)
         np.clip(self.output, p - width, p + width, out=self.output)
         noisy = self.output + self.config.noise_fs * self.fs * self.rng.standard_normal(p.size)
         self.saturated = bool(np.any(noisy >= self.fs))

@@ -92,10 +92,14 @@ class SimWorld:
                                         cfg.ideal, rngs["insole"])
         self.imu_model = ImuModel(cfg.imu, self.device.imu, cfg.ideal, rngs["imu"])
         # Free-running sensor clocks start at a seeded phase within their period.
+        # Their scan 0 lies far enough before t = 0 to be delivered by the first read
+        # (the sensors were streaming before the trial started).
         self.insole_period = 1.0 / cfg.insole.scan_rate_hz
-        self.insole_phase = float(rngs["insole"].uniform(0.0, self.insole_period))
+        self.insole_phase = float(rngs["insole"].uniform(0.0, self.insole_period)) - self.insole_period * (
+            math.ceil(cfg.insole.delay_s / self.insole_period) + 1)
         self.imu_period = 1.0 / cfg.imu.rate_hz
-        self.imu_phase = float(rngs["imu"].uniform(0.0, self.imu_period))
+        self.imu_phase = float(rngs["imu"].uniform(0.0, self.imu_period)) - self.imu_period * (
+            math.ceil(cfg.imu.delay_s / self.imu_period) + 1)
         self._scan_done = -1
         self._scan_kpa = np.zeros(self.layout.n_cells)
         self._imu_done = -1
@@ -218,7 +222,7 @@ class SimWorld:
             "t_s": self.t,
             "q": plant.q.copy(),
             "qd": plant.qd.copy(),
-            "ground": np.array([c.fx, c.fz, -c.my]),
+            "ground": np.array([c.fx, c.fz, c.my]),
             "ground_sole": np.array([c.fx, c.fz, my_sole]),
             "socket_wrench": plant.socket_wrench.copy(),
             "cop_x_m": c.cop_x_m(),
@@ -232,9 +236,8 @@ class SimWorld:
     def truth(self) -> dict[str, object]:
         """The world at the start of the last ``advance`` (the instant the loop
         read the sensors that tick). Keys: ``q``, ``qd`` (5 each), ``ground``
-        (fx, fz, my at the ankle axis, world axes, ``my`` in the insole sign:
-        positive with the CoP ahead of the ankle, i.e. minus the moment about
-        +y), ``ground_sole`` (fx, fz, my about +y at the sole point: the F_g of
+        (fx, fz, my about +y at the ankle axis, world axes: the sign of the
+        estimator's ``est_ground``, i.e. minus the insole's ``fz * cop_x``), ``ground_sole`` (fx, fz, my about +y at the sole point: the F_g of
         :mod:`framework.model`), ``socket_wrench`` (the human's fx, fz, my
         about +y on the prosthesis at the socket), ``cop_x_m`` (foot frame),
         ``cells_kpa``, ``sinkage_m``, ``in_contact``, ``human_stance``,

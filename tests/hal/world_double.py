@@ -25,6 +25,7 @@ class WorldDouble:
         self.imu_rate_hz = imu_rate_hz
         self.layout = insole_layout(InsoleGeometry())
         self.advances = 0
+        self._lc_reads = 0
 
     # WorldSensors ---------------------------------------------------------------
     def now_s(self) -> float:
@@ -38,8 +39,11 @@ class WorldDouble:
         self.torque_log.append((self.t, name, torque_nm))
 
     def load_cell_reading(self) -> tuple[float, FloatArray]:
+        # a real cell is never bit-identical twice (noise); the counter term stands in for it
+        self._lc_reads += 1
         s = math.sin(2 * math.pi * self.t)
-        return self.t, np.array([10.0 * s, 1.0, -600.0 + 50 * s, 0.5, 3.0 * s, 0.1])
+        return self.t, np.array([10.0 * s, 1.0, -600.0 + 50 * s + 1e-3 * (self._lc_reads % 7), 0.5,
+                                 3.0 * s, 0.1])
 
     def insole_reading(self) -> tuple[int, float, FloatArray]:
         n = int(self.t * self.insole_rate_hz)
