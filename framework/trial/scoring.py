@@ -124,9 +124,9 @@ class DomainProfile:
     cycles: int
 
 
-def domain_profile(phase: np.ndarray, values: np.ndarray, spans: list[tuple[int, int]],
-                   n_grid: int = 101) -> DomainProfile:
-    """Resample ``values`` over ``phase`` in each ``[start, end)`` span onto a tau grid."""
+def resample_spans(phase: np.ndarray, values: np.ndarray, spans: list[tuple[int, int]],
+                   n_grid: int = 101) -> np.ndarray:
+    """One row per ``[start, end)`` span: ``values`` against ``phase`` on a tau grid (NaN outside)."""
     grid = np.linspace(0.0, 1.0, n_grid)
     rows = []
     for start, end in spans:
@@ -136,19 +136,26 @@ def domain_profile(phase: np.ndarray, values: np.ndarray, spans: list[tuple[int,
         if np.count_nonzero(keep) < 2:
             continue
         order = np.argsort(tau[keep], kind="stable")
-        tau_k, val_k = tau[keep][order], val[keep][order]
-        row = np.interp(grid, tau_k, val_k, left=np.nan, right=np.nan)
-        rows.append(row)
-    if not rows:
-        nan = np.full(n_grid, np.nan)
+        rows.append(np.interp(grid, tau[keep][order], val[keep][order], left=np.nan, right=np.nan))
+    return np.vstack(rows) if rows else np.empty((0, n_grid))
+
+
+def profile_of(rows: np.ndarray) -> DomainProfile:
+    """Mean and std over the rows of a resampled stack."""
+    grid = np.linspace(0.0, 1.0, rows.shape[1])
+    if rows.shape[0] == 0:
+        nan = np.full(rows.shape[1], np.nan)
         return DomainProfile(grid, nan, nan.copy(), 0)
-    stack = np.vstack(rows)
     with warnings.catch_warnings():
         # A grid point no cycle reaches is NaN, not an error.
         warnings.simplefilter("ignore", RuntimeWarning)
-        mean = np.nanmean(stack, axis=0)
-        std = np.nanstd(stack, axis=0)
-    return DomainProfile(grid, mean, std, len(rows))
+        return DomainProfile(grid, np.nanmean(rows, axis=0), np.nanstd(rows, axis=0), rows.shape[0])
+
+
+def domain_profile(phase: np.ndarray, values: np.ndarray, spans: list[tuple[int, int]],
+                   n_grid: int = 101) -> DomainProfile:
+    """Resample ``values`` over ``phase`` in each ``[start, end)`` span onto a tau grid."""
+    return profile_of(resample_spans(phase, values, spans, n_grid))
 
 
 def cycle_profiles(ticks: np.ndarray, values: np.ndarray, cycles: list[StepCycle],

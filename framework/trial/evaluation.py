@@ -1,0 +1,208 @@
+"""The evaluation: a protocol's trials -> ``results.json``, ``tables.md`` and
+figures in the paper's layout (Table A: terrains, Table B: controllers x subjects).
+
+``results.json`` is ``{"cells": [{"table", "terrain", "subject", "controller",
+"stance_rmse_rad": {"mean", "std"}, "swing_rmse_rad": {"mean", "std"},
+"steps", "falls", "seeds"}]}`` (plus ``speed_m_s``/``gains`` only for cells of
+a speed or gain sweep). Mean and sample std are over seeds; ``steps`` is the
+fewest steps any seed walked; ``falls`` the total over seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+import numpy as np
+from tqdm import tqdm
+
+from framework.trial.executors import (
+    EvaluationError,
+    TrialOutcome,
+    job_config_data,
+    run_local,
+    run_ray,
+)
+from framework.trial.protocol import (
+    CellKey,
+    Protocol,
+    TableSpec,
+    expand,
+    load_protocol,
+    unique_jobs,
+)
+from framework.trial.scoring import STANCE, SWING
+
+log = logging.getLogger(__name__)
+EXECUTORS = ("local", "ray")
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    finite = [v for v in values if math.isfinite(v)]
+    if not finite:
+        return {"mean": None, "std": None}
+    std = float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0
+    return {"mean": float(np.mean(finite)), "std": std}
+
+
+def cell_result(key: CellKey, outcomes: list[TrialOutcome]) -> dict[str, Any]:
+    cell: dict[str, Any] = {
+        "table": key.table, "terrain": key.terrain, "subject": key.subject,
+        "controller": key.controller,
+        "stance_rmse_rad": _stats([o.stance_rmse_rad for o in outcomes]),
+        "swing_rmse_rad": _stats([o.swing_rmse_rad for o in outcomes]),
+        "steps": min((o.steps for o in outcomes), default=0),
+        "falls": sum(o.falls for o in outcomes),
+        "seeds": [o.job.seed for o in outcomes],
+    }
+    if key.speed_m_s is not None:
+        cell["speed_m_s"] = key.speed_m_s
+    if key.gains:
+        cell["gains"] = dict(key.gains)
+    errors = [f"seed {o.job.seed}: {o.error}" for o in outcomes if o.error]
+    if errors:
+        cell["errors"] = errors
+    return cell
+
+
+def _fmt(stat: dict[str, float | None]) -> str:
+    mean, std = stat["mean"], stat["std"]
+    return "n/a" if mean is None else f"{mean:.4f} ± {std or 0.0:.4f}"
+
+
+def _value(cell: dict[str, Any], table: TableSpec, dim: str) -> str:
+    return str(cell[dim])
+
+
+def table_markdown(protocol: Protocol, table: TableSpec, cells: list[dict[str, Any]]) -> str:
+    """One table in the paper's layout: rows x (stance | swing) x columns."""
+    rows = getattr(table, f"{table.rows}s")
+    cols = getattr(table, f"{table.columns}s")
+    mine = [c for c in cells if c["table"] == table.name and "speed_m_s" not in c and "gains" not in c]
+    index = {(_value(c, table, table.rows), _value(c, table, table.columns)): c for c in mine}
+    head = [""] + [f"Stance {protocol.label(c)}" for c in cols] + [f"Swing {protocol.label(c)}" for c in cols]
+    lines = [f"### {table.title or table.name}", "",
+             "Knee tracking RMSE (rad), mean ± std over seeds " + str(protocol.seeds), "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        stance = [_fmt(index[(r, c)]["stance_rmse_rad"]) if (r, c) in index else "" for c in cols]
+        swing = [_fmt(index[(r, c)]["swing_rmse_rad"]) if (r, c) in index else "" for c in cols]
+        lines.append("| " + " | ".join([protocol.label(r), *stance, *swing]) + " |")
+    falls = sum(c["falls"] for c in mine)
+    lines += ["", f"Steps per trial (fewest): {min((c['steps'] for c in mine), default=0)}; "
+              f"falls: {falls}.", ""]
+    return "\n".join(lines)
+
+
+def _series_profile(outcomes: list[TrialOutcome], domain: int, signal: str) -> tuple[np.ndarray, np.ndarray]:
+    rows = [o.profiles[domain][signal] for o in outcomes if o.profiles and len(o.profiles[domain][signal])]
+    if not rows:
+        return np.full(101, np.nan), np.full(101, np.nan)
+    stack = np.vstack(rows)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(stack, axis=0), np.nanstd(stack, axis=0)
+
+
+def table_figure(protocol: Protocol, table: TableSpec, by_cell: dict[CellKey, list[TrialOutcome]],
+                 path: Path) -> Path:
+    """Torque mean +-3 std and knee tracking (mean vs desired) over tau, stance then swing."""
+    rows = getattr(table, f"{table.rows}s")
+    cols = getattr(table, f"{table.columns}s")
+    fig, axes = plt.subplots(len(rows), 2, figsize=(10, 2.6 * len(rows)), squeeze=False)
+    x = np.concatenate([np.linspace(0, 1, 101), 1 + np.linspace(0, 1, 101)])
+    for i, r in enumerate(rows):
+        torque_ax, track_ax = axes[i]
+        desired_drawn = False
+        for j, c in enumerate(cols):
+            outcomes = [o for k, v in by_cell.items() if k.table == table.name and not k.gains
+                        and k.speed_m_s is None and getattr(k, table.rows) == r
+                        and getattr(k, table.columns) == c for o in v]
+            if not outcomes:
+                continue
+            color = f"C{j}"
+            parts = [_series_profile(outcomes, d, "torque") for d in (STANCE, SWING)]
+            mean = np.concatenate([p[0] for p in parts])
+            std = np.concatenate([p[1] for p in parts])
+            torque_ax.fill_between(x, mean - 3 * std, mean + 3 * std, color=color, alpha=0.2)
+            torque_ax.plot(x, mean, color=color, label=protocol.label(c))
+            knee = np.concatenate([_series_profile(outcomes, d, "knee")[0] for d in (STANCE, SWING)])
+            track_ax.plot(x, knee, color=color, label=protocol.label(c))
+            if not desired_drawn:
+                desired = np.concatenate([_series_profile(outcomes, d, "desired")[0] for d in (STANCE, SWING)])
+                track_ax.plot(x, desired, "k--", lw=1, label="desired")
+                desired_drawn = True
+        for ax in (torque_ax, track_ax):
+            ax.axvline(1.0, color="0.7", lw=0.8)
+            ax.set_xlabel("stance tau  |  swing tau")
+        torque_ax.set_ylabel(f"{protocol.label(r)}\nknee torque [N m]")
+        track_ax.set_ylabel("knee [rad]")
+    axes[0][0].set_title("control input: mean ± 3 std")
+    axes[0][1].set_title("output tracking: mean")
+    axes[0][1].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def run_evaluation(protocol_path: Path, out: Path, workers: int = 2, executor: str = "local",
+                   address: str | None = None, progress: bool = True) -> Path:
+    """Run every trial of the protocol and write results.json, tables.md, figures."""
+    if executor not in EXECUTORS:
+        raise EvaluationError(f"unknown executor '{executor}' (choose from {', '.join(EXECUTORS)})")
+    if workers < 1:
+        raise EvaluationError(f"workers must be at least 1, got {workers}")
+    protocol = load_protocol(protocol_path)
+    out.mkdir(parents=True, exist_ok=True)
+    cells = expand(protocol)
+    jobs = unique_jobs(cells)
+    for job in jobs:  # a bad reference fails here, before any trial runs
+        job_config_data(protocol, job, "check")
+    start = time.perf_counter()
+    bar = tqdm(total=len(jobs), desc=f"{protocol.name} ({executor}, {workers} workers)",
+               unit="trial", disable=not progress)
+
+    def on_done(outcome: TrialOutcome) -> None:
+        bar.set_postfix_str(outcome.key[:40])
+        bar.update(1)
+
+    try:
+        if executor == "local":
+            outcomes = run_local(protocol, jobs, str(out), workers, on_done)
+        else:
+            outcomes = run_ray(protocol, jobs, str(out), workers, address, on_done)
+    finally:
+        bar.close()
+    by_key = {o.key: o for o in outcomes}
+    by_cell = {key: [by_key[j.key] for j in cell_jobs] for key, cell_jobs in cells.items()}
+    results = {"cells": [cell_result(key, v) for key, v in by_cell.items()]}
+    results_path = out / "results.json"
+    results_path.write_text(json.dumps(results, indent=2))
+    figures = [table_figure(protocol, t, by_cell, out / f"figure_{t.name}.png") for t in protocol.tables]
+    markdown = [f"# {protocol.name}: tracking RMSE in simulation", "", protocol.description, ""]
+    markdown += [table_markdown(protocol, t, results["cells"]) for t in protocol.tables]
+    markdown += [f"![{f.stem}]({f.name})" for f in figures]
+    (out / "tables.md").write_text("\n".join(markdown) + "\n")
+    failed = {o.key: o.error for o in outcomes if o.error}
+    run: dict[str, Any] = {"protocol": str(protocol_path), "executor": executor, "workers": workers,
+           "trials": len(jobs), "wall_s": time.perf_counter() - start,
+           "trials_detail": {o.key: {"stance_rmse_rad": o.stance_rmse_rad, "swing_rmse_rad": o.swing_rmse_rad,
+                                     "cycles_scored": o.cycles_scored, "steps": o.steps, "falls": o.falls,
+                                     "stop_reason": o.stop_reason, "wall_s": o.wall_s, "trial_dir": o.trial_dir}
+                             for o in sorted(outcomes, key=lambda o: o.key)},
+           "failed": failed}
+    (out / "run.json").write_text(json.dumps(run, indent=2))
+    if failed:
+        log.warning("%d of %d trials failed: see %s", len(failed), len(jobs), out / "run.json")
+    return results_path

@@ -1,0 +1,280 @@
+"""Running the trials of an evaluation: one simulated trial per job, through
+an executor - local worker processes (default) or a Ray cluster (optional
+extra ``cluster``). A job is deterministic for its seed, so every executor
+gives the same outcomes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import logging
+import os
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context, resource_tracker
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from framework.config.loader import find_data_file, load_config
+from framework.config.models import RunConfig
+from framework.registry import default_registry
+from framework.telemetry import TelemetryReader, decode_event
+from framework.trial.protocol import Protocol, TrialJob
+from framework.trial.scoring import (
+    STANCE,
+    SWING,
+    resample_spans,
+    score_ticks,
+    scored_cycles,
+)
+
+log = logging.getLogger(__name__)
+KNEE_SLOT = "knee"
+
+
+class EvaluationError(Exception):
+    """A protocol cannot be run (bad reference, missing executor, failed trial)."""
+
+
+@dataclass
+class TrialOutcome:
+    """What one trial contributes to the tables and figures (small, picklable)."""
+
+    key: str
+    job: TrialJob
+    stance_rmse_rad: float
+    swing_rmse_rad: float
+    cycles_scored: int
+    steps: int
+    falls: int
+    stop_reason: str
+    sim_s: float
+    wall_s: float
+    #: domain -> signal ('knee', 'desired', 'torque') -> (cycles, 101) rows over tau
+    profiles: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    trial_dir: str = ""
+    error: str = ""
+
+
+#: The project checkout: its configs/ is searched after the protocol's own directory.
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+
+def _find(kind: str, value: str, base: Path) -> Path | None:
+    return find_data_file(kind, value, base) or find_data_file(kind, value, PROJECT_ROOT)
+
+
+def _resolve(kind: str, value: str, base: Path) -> str:
+    found = _find(kind, value, base)
+    if found is None:
+        raise EvaluationError(f"protocol: no {kind} file named '{value}' (searched from {base} "
+                              f"and {PROJECT_ROOT / 'configs'})")
+    return str(found)
+
+
+def job_config_data(protocol: Protocol, job: TrialJob, telemetry_name: str) -> dict[str, Any]:
+    """The run config (as data) of one job: base + subject, terrain, seed, knee controller."""
+    base_dir = Path(protocol.source_file).resolve().parent if protocol.source_file else Path.cwd()
+    data = copy.deepcopy(protocol.base)
+    if isinstance(data.get("device"), str):
+        data["device"] = _resolve("devices", data["device"], base_dir)
+    if isinstance(data.get("gait"), str):
+        data["gait"] = _resolve("gaits", data["gait"], base_dir)
+    subject = yaml.safe_load(Path(_resolve("subjects", job.subject, base_dir)).read_text())
+    if job.speed_m_s is not None:
+        subject["walking_speed_m_s"] = job.speed_m_s
+    data["subject"] = subject
+    sim = dict(data.get("sim", {}))
+    terrain = _find("terrains", job.terrain, base_dir)
+    sim["terrain"] = str(terrain) if terrain is not None else job.terrain
+    sim["seed"] = job.seed
+    data["sim"] = sim
+    spec = protocol.controllers[job.controller]
+    plugin = default_registry().load("prosthesis.controllers", spec.type)
+    fields = set(getattr(getattr(plugin, "Config", None), "model_fields", {}))
+    params = {k: v for k, v in protocol.shared_gains.items() if k in fields}
+    params.update(spec.params)
+    params.update(dict(job.gains))
+    controllers = copy.deepcopy(data.get("controllers", {}))
+    knee = dict(controllers.get(KNEE_SLOT, {}))
+    knee.update({"type": spec.type, "params": params})
+    controllers[KNEE_SLOT] = knee
+    data["controllers"] = controllers
+    stride_s = 120.0 / float(subject["cadence_steps_min"])
+    duration = protocol.trial.cycles * stride_s * 1.15 + protocol.trial.margin_s
+    rate = float(data.get("scheduler", {}).get("rate_hz", 166.0))
+    data["duration_s"] = round(duration, 3)
+    data["scheduler"] = {**data.get("scheduler", {}), "realtime": False}
+    data["telemetry"] = {"name": telemetry_name,
+                         "capacity": int(min(1 << 22, max(1024, 2 ** np.ceil(np.log2(duration * rate + 64)))))}
+    data["dashboard"] = {**data.get("dashboard", {}), "enabled": False}
+    data["recording"] = {**data.get("recording", {}), "enabled": False}
+    return data
+
+
+def _untrack_same_process_reader(reader: TelemetryReader) -> None:
+    # The ring writer untracks its own segment, and a reader in the writer's process
+    # skips untracking, so attaching here leaves a resource-tracker registration that
+    # warns at exit. Drop it (the writer still unlinks the segment on close).
+    for ring in (reader.ticks, reader.events):
+        with contextlib.suppress(Exception):
+            resource_tracker.unregister("/" + ring.name.lstrip("/"), "shared_memory")
+
+
+def _read_all(name: str) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    reader = TelemetryReader(name)
+    _untrack_same_process_reader(reader)
+    try:
+        chunks, next_seq = [], 0
+        while True:
+            result = reader.ticks.read(next_seq, max_records=1 << 16)
+            if result.lost:
+                raise EvaluationError(f"{len(result.lost)} ticks were overwritten before scoring")
+            if len(result.records) == 0:
+                break
+            chunks.append(result.records)
+            next_seq = result.next_seq
+        events = [decode_event(rec) for rec in reader.events.read(0).records]
+    finally:
+        reader.close()
+    ticks = np.concatenate(chunks) if chunks else np.empty(0, dtype=reader.ticks.dtype)
+    return ticks, events
+
+
+def simulate(config: RunConfig) -> tuple[np.ndarray, list[dict[str, Any]], dict[str, Any]]:
+    """Run one trial in this process; returns every tick, the events and the loop summary.
+
+    The ring holds the whole trial (capacity >= its ticks), so it is read once after
+    the loop stops: nothing else runs beside the loop while it ticks.
+    """
+    from framework.loop import ControlLoop
+
+    loop = ControlLoop.from_config(config)
+    try:
+        summary = loop.run()
+        ticks, events = _read_all(config.telemetry.name)
+    finally:
+        loop.close()
+    return ticks, events, summary
+
+
+def _save_record(out_dir: Path, config: RunConfig, ticks: np.ndarray,
+                 events: list[dict[str, Any]], reason: str) -> str:
+    from framework.trial.mcap_io import TrialWriter
+    from framework.trial.model import (
+        RECORD_FILE,
+        create_trial_dir,
+        new_trial_info,
+        utc_now,
+        write_trial_info,
+    )
+
+    info = new_trial_info(config)
+    trial_dir = create_trial_dir(out_dir, info)
+    writer = TrialWriter(trial_dir / RECORD_FILE, flush_interval_s=1e9)
+    writer.write_ticks(ticks)
+    for event in events:
+        writer.write_event(event)
+    writer.finish()
+    info.stop_utc, info.stop_reason, info.ticks_recorded, info.events = utc_now(), reason, len(ticks), events
+    write_trial_info(trial_dir, info)
+    return str(trial_dir)
+
+
+def run_job(protocol: Protocol, job: TrialJob, out_dir: str) -> TrialOutcome:
+    """Run and score one job (in whichever process the executor chose)."""
+    start = time.perf_counter()
+    name = f"ev{os.getpid()}_{abs(hash(job.key)) % 10**8}"
+    out = Path(out_dir)
+    config_path = out / "configs" / f"{job.key}.yaml"
+    config_path.parent.mkdir(parents=True, exist_ok=True)
+    config_path.write_text(yaml.safe_dump(job_config_data(protocol, job, name), sort_keys=False))
+    config = load_config(config_path)
+    ticks, events, summary = simulate(config)
+    length = protocol.trial
+    score = score_ticks(ticks, length.warmup_cycles, length.scored_cycles)
+    cycles = scored_cycles(ticks, length.warmup_cycles, length.scored_cycles)
+    spans = {STANCE: [(c.start, c.swing_start) for c in cycles],
+             SWING: [(c.swing_start, c.end) for c in cycles]}
+    signals = {"knee": ticks["joint_pos_rad"][:, 0], "desired": ticks["desired_rad"][:, 0],
+               "torque": ticks["torque_cmd_nm"][:, 0]}
+    profiles = {d: {k: resample_spans(ticks["phase"], v, s) for k, v in signals.items()}
+                for d, s in spans.items()}
+    walking = summary.get("walking", {})
+    trial_dir = _save_record(out / "trials", config, ticks, events, summary.get("stop_reason", "")) \
+        if protocol.record else ""
+    return TrialOutcome(
+        key=job.key, job=job, stance_rmse_rad=score.stance_rmse_rad,
+        swing_rmse_rad=score.swing_rmse_rad, cycles_scored=score.cycles_scored,
+        steps=score.steps * length.steps_per_cycle, falls=int(walking.get("falls", 0)),
+        stop_reason=str(summary.get("stop_reason", "")), sim_s=float(summary.get("duration_s", 0.0)),
+        wall_s=time.perf_counter() - start, profiles=profiles, trial_dir=trial_dir)
+
+
+def _safe_run(protocol: Protocol, job: TrialJob, out_dir: str) -> TrialOutcome:
+    try:
+        return run_job(protocol, job, out_dir)
+    except Exception as exc:  # one failed trial must not sink the evaluation; it is reported
+        log.exception("trial %s failed", job.key)
+        nan = float("nan")
+        return TrialOutcome(job.key, job, nan, nan, 0, 0, 0, "error", 0.0, 0.0,
+                            error=f"{type(exc).__name__}: {exc}")
+
+
+Progress = Callable[[TrialOutcome], None]
+
+
+def run_local(protocol: Protocol, jobs: list[TrialJob], out_dir: str, workers: int,
+              on_done: Progress) -> list[TrialOutcome]:
+    if workers <= 1:
+        results = []
+        for job in jobs:
+            results.append(_safe_run(protocol, job, out_dir))
+            on_done(results[-1])
+        return results
+    # spawn: a fresh interpreter per worker (no forked locks or threads from the parent)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_safe_run, protocol, job, out_dir) for job in jobs]
+        results = []
+        for future in as_completed(futures):
+            results.append(future.result())
+            on_done(results[-1])
+    return results
+
+
+def run_ray(protocol: Protocol, jobs: list[TrialJob], out_dir: str, workers: int,
+            address: str | None, on_done: Progress) -> list[TrialOutcome]:
+    try:
+        import ray
+    except ImportError as exc:
+        raise EvaluationError("executor 'ray' needs the optional extra: pip install "
+                              "'prosthesis-control[cluster]'") from exc
+    started = not ray.is_initialized()
+    if started:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(_safe_run)
+        pending = [remote.remote(protocol, job, out_dir) for job in jobs]
+        results = []
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                results.append(ray.get(ref))
+                on_done(results[-1])
+        return results
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def iter_sorted(outcomes: list[TrialOutcome]) -> Iterator[TrialOutcome]:
+    yield from sorted(outcomes, key=lambda o: o.key)

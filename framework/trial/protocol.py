@@ -1,0 +1,152 @@
+"""Evaluation protocol files (``configs/protocols/*.yaml``): pure data.
+
+A protocol names a base run config (inline), the controllers with their
+parameters (one shared gain block keeps gains identical across controllers,
+as in the paper), the tables to fill (each a product of terrains x subjects x
+controllers x speeds x gain grid), the seeds and the step counts. Adding a
+terrain, subject, controller, speed or gain grid is an edit of this file.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, model_validator
+
+from framework.config.base import PluginSpec, StrictModel
+from framework.config.loader import read_yaml, validate_model
+
+
+class TrialLength(StrictModel):
+    steps: int = Field(30, ge=1, description="steps each trial walks (both legs, as the paper counts)")
+    steps_per_cycle: int = Field(2, ge=1, le=2, description="steps per prosthesis step cycle")
+    warmup_cycles: int = Field(2, ge=0)
+    scored_cycles: int = Field(11, ge=1)
+    margin_s: float = Field(3.0, ge=0.0, description="extra simulated time past the last cycle")
+
+    @property
+    def cycles(self) -> int:
+        """Prosthesis step cycles to walk: enough for the steps and for warm-up + scoring."""
+        needed_for_steps = -(-self.steps // self.steps_per_cycle)
+        return max(needed_for_steps, self.warmup_cycles + self.scored_cycles + 1)
+
+
+def _subject_speed() -> list[float | None]:
+    return [None]
+
+
+class TableSpec(StrictModel):
+    name: str = Field(pattern=r"^[a-z0-9_]+$")
+    title: str = ""
+    terrains: list[str] = Field(min_length=1)
+    subjects: list[str] = Field(min_length=1)
+    controllers: list[str] = Field(min_length=1)
+    speeds_m_s: list[float | None] = Field(default_factory=_subject_speed,
+                                           description="walking speed overrides (None: the subject's)")
+    gain_grid: dict[str, list[Any]] = Field(default_factory=dict,
+                                            description="knee param name -> values (a sweep)")
+    rows: Literal["terrain", "subject", "controller"] = "terrain"
+    columns: Literal["terrain", "subject", "controller"] = "controller"
+
+    @model_validator(mode="after")
+    def _rows_differ(self) -> TableSpec:
+        if self.rows == self.columns:
+            raise ValueError("rows and columns must be different dimensions")
+        return self
+
+
+class Protocol(StrictModel):
+    name: str
+    description: str = ""
+    base: dict[str, Any] = Field(description="run config every trial starts from")
+    controllers: dict[str, PluginSpec] = Field(min_length=1, description="label -> knee controller")
+    shared_gains: dict[str, Any] = Field(default_factory=dict,
+                                         description="knee params merged into every controller whose "
+                                                     "Config has them (identical gains)")
+    seeds: list[int] = Field(min_length=1)
+    trial: TrialLength = Field(default_factory=TrialLength)
+    tables: list[TableSpec] = Field(min_length=1)
+    labels: dict[str, str] = Field(default_factory=dict, description="name -> label in tables.md")
+    record: bool = Field(False, description="also write each trial's MCAP record under OUT/trials")
+    source_file: str = ""
+
+    @model_validator(mode="after")
+    def _tables_name_known_controllers(self) -> Protocol:
+        for table in self.tables:
+            unknown = [c for c in table.controllers if c not in self.controllers]
+            if unknown:
+                raise ValueError(f"table '{table.name}' names controllers {unknown} not defined "
+                                 f"under 'controllers' ({sorted(self.controllers)})")
+        return self
+
+    def label(self, name: str) -> str:
+        return self.labels.get(name, name)
+
+
+def load_protocol(path: Path) -> Protocol:
+    """Read and validate a protocol file; errors name the file, the field and the line."""
+    data, lines = read_yaml(path)
+    data["source_file"] = str(path)
+    return validate_model(Protocol, data, str(path), lines)
+
+
+@dataclass(frozen=True)
+class TrialJob:
+    """One simulated trial: what makes it unique (the table is not part of it)."""
+
+    terrain: str
+    subject: str
+    controller: str
+    seed: int
+    speed_m_s: float | None = None
+    gains: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def key(self) -> str:
+        parts = [self.terrain, self.subject, self.controller, f"seed{self.seed}"]
+        if self.speed_m_s is not None:
+            parts.append(f"v{self.speed_m_s:g}")
+        parts += [f"{k}={v}" for k, v in self.gains]
+        return "-".join(parts)
+
+
+@dataclass(frozen=True)
+class CellKey:
+    table: str
+    terrain: str
+    subject: str
+    controller: str
+    speed_m_s: float | None
+    gains: tuple[tuple[str, Any], ...]
+
+
+def _grid(grid: dict[str, list[Any]]) -> list[tuple[tuple[str, Any], ...]]:
+    if not grid:
+        return [()]
+    names = sorted(grid)
+    return [tuple(zip(names, values, strict=True)) for values in itertools.product(*(grid[n] for n in names))]
+
+
+def expand(protocol: Protocol) -> dict[CellKey, list[TrialJob]]:
+    """Every table cell and the trials (one per seed) that fill it."""
+    cells: dict[CellKey, list[TrialJob]] = {}
+    for table in protocol.tables:
+        for terrain, subject, controller, speed, gains in itertools.product(
+                table.terrains, table.subjects, table.controllers, table.speeds_m_s,
+                _grid(table.gain_grid)):
+            key = CellKey(table.name, terrain, subject, controller, speed, gains)
+            cells[key] = [TrialJob(terrain, subject, controller, seed, speed, gains)
+                          for seed in protocol.seeds]
+    return cells
+
+
+def unique_jobs(cells: dict[CellKey, list[TrialJob]]) -> list[TrialJob]:
+    """Each trial once, even when two tables share it (rubber floor, subject 1)."""
+    seen: dict[str, TrialJob] = {}
+    for jobs in cells.values():
+        for job in jobs:
+            seen.setdefault(job.key, job)
+    return list(seen.values())
