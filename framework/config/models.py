@@ -85,6 +85,8 @@ class HalConfig(StrictModel):
     stale_after_s: dict[str, float] = Field(
         default_factory=lambda: {"joints": 0.02, "load_cell": 0.02, "insole": 0.015, "imu": 0.02},
         description="age beyond which a device's sample counts as stale")
+    faults: dict[str, object] = Field(
+        default_factory=dict, description="emulated mode: fault plan {seed, faults: [...]} (hal.faults.FaultPlanConfig)")
 
 
 class SafetyConfig(StrictModel):
