@@ -143,6 +143,7 @@ class ControlLoop:
                                    n_stages=len(STAGES))
         self.stats: TimingStats = self.scheduler.stats
         self.rec = empty_tick()
+        self.world_us = np.zeros(self.stats.capacity)
         self.events: list[dict[str, Any]] = []
         self.events_dropped = 0
         self.walking = WalkingStats()
@@ -210,7 +211,8 @@ class ControlLoop:
         t4 = clock()
         self.hal.write(JointCommand(t, torques, enabled))
         t5 = clock()
-        self.hal.advance(t + self.dt)
+        self.hal.advance(t + self.dt)  # the simulated world (lockstep); timed apart from the loop's stages
+        t_world = clock()
         keep = self._collect_world_events(t)
         self._fill_record(t, frame, state, decision, torques, flags, lateness_us)
         if self.telemetry is not None:
@@ -218,8 +220,10 @@ class ControlLoop:
         self._publish_events(t)
         t6 = clock()
         self.stats.stages_us[stats_index] = (
-            (t1 - t0) * 1e6, (t2 - t1) * 1e6, (t3 - t2) * 1e6, (t4 - t3) * 1e6, (t5 - t4) * 1e6, (t6 - t5) * 1e6)
-        self._last_publish_us = (t6 - t5) * 1e6
+            (t1 - t0) * 1e6, (t2 - t1) * 1e6, (t3 - t2) * 1e6, (t4 - t3) * 1e6, (t5 - t4) * 1e6,
+            (t6 - t_world) * 1e6)
+        self.world_us[stats_index % self.world_us.shape[0]] = (t_world - t5) * 1e6
+        self._last_publish_us = (t6 - t_world) * 1e6
         self.seq += 1
         if self.config.duration_s is not None and t + self.dt >= self.config.duration_s - 1e-9:
             self.stop_reason = self.stop_reason or "duration reached"
@@ -451,6 +455,7 @@ class ControlLoop:
             "lateness_us": TimingStats.percentiles(self.stats.lateness_us[valid]),
             "stages_us": {name: TimingStats.percentiles(self.stats.stages_us[valid, i])
                           for i, name in enumerate(STAGES)},
+            "world_us": TimingStats.percentiles(self.world_us[valid]),
             "safety_events": self.events,
             "events_dropped": self.events_dropped,
             "stop_reason": self.stop_reason or "completed",
