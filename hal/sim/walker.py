@@ -9,7 +9,9 @@ thigh path that is kinematically consistent with the prosthesis it wears:
   walking speed x stance time). Vertically the human is force-driven: it puts
   a body-weight share following the normal vertical GRF shape on the socket
   (gated by the load it feels) and regulates hip height only through a soft
-  posture spring, so a mismatch of a centimetre costs ~100 N, not ~1000 N.
+  posture spring in double support (a centimetre of mismatch costs ~100 N, not
+  ~1000 N) and a much weaker one in single support, when nothing but the
+  prosthesis holds the body up: a knee that yields lets the body sink.
 - Swing: the hip moves on (cubic Hermite to the next heel strike, hip height
   mirrored from the other leg's stance plus a hip hike for toe clearance) and the thigh follows the normative
   thigh angle; the interface spring is stiff here (the human carries the leg).
@@ -50,6 +52,9 @@ class ScriptedConfig(StrictModel):
     stance_fraction: float = Field(0.6, ge=0.5, le=0.7)
     stance_drive: tuple[float, float, float] = Field(
         (8000.0, 12000.0, 500.0), description="posture stiffness in stance (x, z N/m; pitch N m/rad)")
+    single_support_drive: tuple[float, float] = Field(
+        (1500.0, 1500.0), description="(x, z) posture stiffness while the prosthesis alone carries "
+        "the body: weak, the body moves by its own inertia")
     swing_drive: tuple[float, float, float] = Field(
         (1.0e6, 1.0e6, 1.0e5), description="stiff: the interface dominates in swing")
     weight_gate_n: float = Field(60.0, gt=0.0, description="full weight share once the foot carries this")
@@ -135,6 +140,13 @@ class ScriptedHuman(Human):
         self.mass = np.array([ctx.prosthesis_mass_kg, ctx.prosthesis_mass_kg,
                               ctx.prosthesis_pitch_inertia_kgm2])
         self.k_stance = self._series(np.array(config.stance_drive))
+        single = np.array(config.stance_drive)
+        single[0:2] = config.single_support_drive
+        self.k_single = self._series(single)
+        self.c_single = spring_damper(self.k_single, i.damping_ratio, self.mass)
+        # Double support: the other leg lands at half a cycle, so both stand for
+        # stance_fraction - 0.5 of the cycle after each heel strike.
+        self.double_support = self.s_to - 0.5
         self.k_swing = self._series(np.array(config.swing_drive))
         self.c_stance = spring_damper(self.k_stance, i.damping_ratio, self.mass)
         self.c_swing = spring_damper(self.k_swing, i.damping_ratio, self.mass)
@@ -288,13 +300,22 @@ class ScriptedHuman(Human):
             return 0.0
         return float(_smoothstep((s - 1.0 + 2 * edge) / (2 * edge)))
 
+    def double_support_weight(self, s: float) -> float:
+        """1 while the other leg is also on the ground, 0 in single support (blended)."""
+        edge = 0.03
+        ds = self.double_support
+        rise = float(_smoothstep((s - (self.s_to - ds) + edge) / (2 * edge)))
+        fall = 1.0 - float(_smoothstep((s - ds + edge) / (2 * edge)))
+        return max(rise, fall)
+
     def wrench(self, t: float, q: FloatArray, qd: FloatArray, ground_fz_n: float,
                out: FloatArray) -> None:
         row = self.target(t)
         s = self.phase(t)
         w = self.stance_weight(s)
-        k = w * self.k_stance + (1.0 - w) * self.k_swing
-        c = w * self.c_stance + (1.0 - w) * self.c_swing
+        d = self.double_support_weight(s)
+        k = w * (d * self.k_stance + (1.0 - d) * self.k_single) + (1.0 - w) * self.k_swing
+        c = w * (d * self.c_stance + (1.0 - d) * self.c_single) + (1.0 - w) * self.c_swing
         out[:] = k * (row[0:3] - q[0:3]) + c * (row[3:6] - qd[0:3])
         out[1] += self.ctx.prosthesis_mass_kg * GRAVITY * (1.0 - w)  # carry the leg in swing
         if s < self.s_to:

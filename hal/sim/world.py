@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -211,7 +212,7 @@ class SimWorld:
         return events
 
     # -- truth ------------------------------------------------------------
-    def _snapshot(self) -> dict[str, object]:
+    def _snapshot(self) -> dict[str, Any]:
         plant = self.plant
         c = plant.contact
         pitch = plant.foot_pose()[2]
@@ -233,7 +234,7 @@ class SimWorld:
             "torque_nm": np.array([plant.applied_nm["knee"], plant.applied_nm["ankle"]]),
         }
 
-    def truth(self) -> dict[str, object]:
+    def truth(self) -> dict[str, Any]:
         """The world at the start of the last ``advance`` (the instant the loop
         read the sensors that tick). Keys: ``q``, ``qd`` (5 each), ``ground``
         (fx, fz, my about +y at the ankle axis, world axes: the sign of the
@@ -244,7 +245,7 @@ class SimWorld:
         ``torque_nm``, ``t_s``."""
         return self._tick_truth
 
-    def truth_now(self) -> dict[str, object]:
+    def truth_now(self) -> dict[str, Any]:
         return self._snapshot()
 
     # -- WorldSensors ------------------------------------------------------

@@ -1,0 +1,31 @@
+# Simulated trial on the paper's rubber floor (Gehlhar et al. RA-L 2022, section VI):
+# force-sensing ID-CLF-QP on the knee (fallback: trajectory PD), varying set-point
+# PD on the ankle, subject 1, normative gait. The controller rate is the paper's
+# 166 Hz (BeagleBone loop); the plant runs at 2 kHz underneath.
+# Compare: --set controllers.knee.type=id_clf_qp_no_sensor
+device: ampro3
+subject: subject1
+gait: normative
+hal:
+  mode: sim
+controllers:
+  knee:
+    type: id_clf_qp
+    fallback: {type: pd}
+    alternatives:
+      - {type: id_clf_qp_no_sensor}
+      - {type: id_clf_qp_force_estimate}
+      - {type: pd}
+  ankle:
+    type: ankle_setpoint_pd
+    fallback: {type: ankle_setpoint_pd}
+scheduler:
+  rate_hz: 166
+sim:
+  terrain: rubber_floor
+  seed: 1
+  plant_rate_hz: 2000
+  model_perturbation: 0.03
+  human: {type: scripted}
+telemetry:
+  name: sim_rubber_floor
