@@ -23,27 +23,25 @@ import numpy as np
 
 from framework.config.device import DeviceSpec
 from framework.config.estimation import EstimationConfig
-from framework.gait import (
-    ContactGuard,
-    Gait,
-    load_gait,
-    non_stance_phase,
-    resolve_gait_path,
-    stance_phase,
-)
+from framework.gait import ContactGuard, Gait, load_gait, resolve_gait_path
 from framework.insole import insole_layout
 from framework.signals import (
-    JOINT_NAMES,
     Domain,
     EstimatedState,
     FloatArray,
     Health,
+    ImuSample,
     InsoleFrame,
+    JointState,
     SensorFrame,
     Wrench,
 )
 
 NAN3 = np.full(3, math.nan)
+_NAN3_LIST = [math.nan, math.nan, math.nan]
+# enum members as module constants: attribute lookups on the enum class cost per tick
+_OK = Health.OK
+_STANCE, _NON_STANCE = Domain.STANCE, Domain.NON_STANCE
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,8 +52,19 @@ class InsoleSummary:
     cop_y_m: float
 
 
+_ZERO_SUMMARY = InsoleSummary(0.0, 0.0, 0.0, 0.0)
+
+
 class InsoleProcessor:
-    """Gaussian smoothing over the cell grid, moving average over scans, summary."""
+    """Gaussian smoothing over the cell grid, moving average over scans, summary.
+
+    Smoothing, the moving average and the sums behind Fz, My and the CoP are all
+    linear, so per scan only three dot products of the clipped cells with
+    precomputed weight rows are needed (``1^T S``, ``x^T S``, ``y^T S`` scaled to
+    newtons), and the moving average keeps running sums of those three numbers.
+    The full smoothed map is built on demand (:meth:`smoothed_map_kpa`), for
+    display only.
+    """
 
     def __init__(self, device: DeviceSpec, sigma_cells: float, window: int) -> None:
         layout = insole_layout(device.foot.insole)
@@ -71,44 +80,77 @@ class InsoleProcessor:
             self.smooth = w / w.sum(axis=1, keepdims=True)
         else:
             self.smooth = np.eye(layout.n_cells)
+        # rows: Fz, sum(x F), sum(y F) of the smoothed map per kPa of each raw cell
+        rows = np.stack([np.ones(layout.n_cells), layout.x_m, layout.y_m])
+        self.weights = np.ascontiguousarray(rows @ self.smooth) * (1000.0 * self.area_m2)
         self.window = window
-        self._buf = np.zeros((window, layout.n_cells))
-        self._sum = np.zeros(layout.n_cells)
-        self._count = 0
-        self._head = 0
-        self._last_seq = -1
-        self.summary = InsoleSummary(0.0, 0.0, 0.0, 0.0)
+        self.n_cells = layout.n_cells
+        self._cells = np.zeros((window, layout.n_cells))  # clipped raw scans, for the map
+        self._parts = np.zeros((window, 3))                # per-scan (Fz, sum x F, sum y F)
+        self._dot = np.zeros(3)
+        self.reset()
 
     def reset(self) -> None:
-        self._buf[:] = 0.0
-        self._sum[:] = 0.0
+        self._cells[:] = 0.0
+        self._parts[:] = 0.0
+        self._s_fz = self._s_xf = self._s_yf = 0.0
         self._count = self._head = 0
         self._last_seq = -1
-        self.summary = InsoleSummary(0.0, 0.0, 0.0, 0.0)
+        self.fz_n = self.my_nm = self.cop_x_m = self.cop_y_m = 0.0
+        self._summary: InsoleSummary | None = _ZERO_SUMMARY
+
+    @property
+    def summary(self) -> InsoleSummary:
+        """The summary after the last scan (built lazily: the per-tick path reads floats)."""
+        if self._summary is None:
+            self._summary = InsoleSummary(self.fz_n, self.my_nm, self.cop_x_m, self.cop_y_m)
+        return self._summary
 
     def update(self, frame: InsoleFrame) -> InsoleSummary:
         """Feed a frame; a repeated sequence number is not counted twice."""
-        if frame.meta.seq == self._last_seq:
-            return self.summary
-        cells = np.asarray(frame.cells_kpa, dtype=float)
-        if cells.shape != self._sum.shape:
-            raise ValueError(f"insole frame has {cells.size} cells, layout has {self._sum.size}")
-        self._last_seq = frame.meta.seq
-        smoothed = self.smooth @ np.maximum(cells, 0.0)
-        self._sum -= self._buf[self._head]
-        self._buf[self._head] = smoothed
-        self._sum += smoothed
-        self._head = (self._head + 1) % self.window
-        self._count = min(self._count + 1, self.window)
-        pressure_pa = self._sum * (1000.0 / self._count)
-        force = pressure_pa * self.area_m2
-        fz = float(force.sum())
-        my = float(force @ self.x)
-        if fz > 1e-9:
-            self.summary = InsoleSummary(fz, my, my / fz, float(force @ self.y) / fz)
-        else:
-            self.summary = InsoleSummary(0.0, 0.0, 0.0, 0.0)
+        self.ingest(frame)
         return self.summary
+
+    def ingest(self, frame: InsoleFrame) -> None:
+        """:meth:`update` without building the summary; read ``fz_n``, ``my_nm``, ``cop_*``."""
+        seq = frame.meta.seq
+        if seq == self._last_seq:
+            return
+        cells = np.asarray(frame.cells_kpa, dtype=float)
+        if cells.shape != (self.n_cells,):
+            raise ValueError(f"insole frame has {cells.size} cells, layout has {self.n_cells}")
+        self._last_seq = seq
+        head = self._head
+        row = self._cells[head]
+        np.maximum(cells, 0.0, out=row)
+        np.dot(self.weights, row, out=self._dot)
+        fz, xf, yf = self._dot.tolist()
+        old = self._parts[head]
+        ofz, oxf, oyf = old.tolist()
+        old[:] = self._dot
+        self._head = head = (head + 1) % self.window
+        if head == 0:  # once per window: exact sums, so running-sum rounding cannot drift
+            self._s_fz, self._s_xf, self._s_yf = self._parts.sum(axis=0).tolist()
+        else:
+            self._s_fz += fz - ofz
+            self._s_xf += xf - oxf
+            self._s_yf += yf - oyf
+        if self._count < self.window:
+            self._count += 1
+        inv = 1.0 / self._count
+        fz = self._s_fz * inv
+        if fz > 1e-9:
+            my = self._s_xf * inv
+            self.fz_n, self.my_nm, self.cop_x_m, self.cop_y_m = fz, my, my / fz, self._s_yf * inv / fz
+        else:
+            self.fz_n = self.my_nm = self.cop_x_m = self.cop_y_m = 0.0
+        self._summary = None
+
+    def smoothed_map_kpa(self) -> FloatArray:
+        """Smoothed, time-averaged pressure map (kPa per cell), for display (allocates)."""
+        if self._count == 0:
+            return np.zeros(self.n_cells)
+        return np.asarray(self.smooth @ (self._cells.sum(axis=0) / self._count))
 
 
 class SocketForceEstimator:
@@ -137,18 +179,35 @@ class SocketForceEstimator:
 def socket_wrench_world(wrench: Wrench, base_pitch: float, device: DeviceSpec) -> FloatArray:
     """Load-cell wrench (sensor axes) -> F_f (world axes, moment about the socket origin)."""
     mount = device.load_cell
-    th = base_pitch + mount.pitch_rad
+    return np.array(_socket_wrench(wrench, base_pitch, mount.x_m, mount.z_m, mount.pitch_rad))
+
+
+def _socket_wrench(wrench: Wrench, base_pitch: float, mx: float, mz: float,
+                   mpitch: float) -> list[float]:
+    th = base_pitch + mpitch
     c, s = math.cos(th), math.sin(th)
     fx = c * wrench.fx_n + s * wrench.fz_n
     fz = -s * wrench.fx_n + c * wrench.fz_n
     cb, sb = math.cos(base_pitch), math.sin(base_pitch)
-    rx = cb * mount.x_m + sb * mount.z_m
-    rz = -sb * mount.x_m + cb * mount.z_m
-    return np.array([fx, fz, wrench.my_nm + rz * fx - rx * fz])
+    rx = cb * mx + sb * mz
+    rz = -sb * mx + cb * mz
+    return [fx, fz, wrench.my_nm + rz * fx - rx * fz]
+
+
+def imu_pitch_rad(imu: ImuSample) -> float:
+    """:attr:`ImuSample.pitch_rad` in plain floats (same formula)."""
+    w, x, y, z = imu.quat_wxyz.tolist()
+    return math.atan2(2.0 * (w * y - z * x), 1.0 - 2.0 * (x * x + y * y))
 
 
 class Estimator:
-    """``update(frame) -> EstimatedState`` once per tick (see module docstring)."""
+    """``update(frame) -> EstimatedState`` once per tick (see module docstring).
+
+    The per-tick path works in plain floats with every configuration value cached
+    as an attribute at construction (pydantic attribute access and small numpy
+    arrays cost more than the arithmetic here); only the output arrays of the
+    :class:`EstimatedState` are created per tick, since consumers may keep them.
+    """
 
     def __init__(self, device: DeviceSpec, gait_file: str | None, rate_hz: float,
                  config: EstimationConfig, base_dir: str = "") -> None:
@@ -158,6 +217,16 @@ class Estimator:
         self.gait: Gait | None = load_gait(resolve_gait_path(gait_file, base_dir)) if gait_file else None
         self._lengths = (device.links.socket.length_m, device.links.shank.length_m,
                          device.foot.ankle_height_m)
+        lc = device.load_cell
+        self._mount = (lc.x_m, lc.z_m, lc.pitch_rad)
+        self._imu_offset = device.imu.pitch_rad
+        self._pitch_from_imu = config.phase_pitch_source == "imu"
+        self._adapt_swing = config.adapt_swing_duration
+        if self.gait is not None:
+            ph = self.gait.phase
+            self._x_start, self._x_span = (ph.stance_socket_x_start_m,
+                                           ph.stance_socket_x_end_m - ph.stance_socket_x_start_m)
+            self._stance_s, self._non_stance_s = ph.stance_duration_s, ph.non_stance_duration_s
         self.insole = InsoleProcessor(device, config.insole_sigma_cells, config.insole_window)
         self.guard = ContactGuard(config.contact_on_n, config.contact_off_n, config.min_domain_s)
         self.reset()
@@ -165,9 +234,10 @@ class Estimator:
     def reset(self) -> None:
         self.insole.reset()
         self.guard.reset()
-        self._q = np.zeros(5)
-        self._qd = np.zeros(5)
-        self._anchor = np.zeros(2)       # stance sole point (x, z) in the world
+        # q = (x, z, pitch, knee, ankle) and qd, as floats
+        self._x = self._z = self._pitch = self._knee = self._ankle = 0.0
+        self._vx = self._vz = self._rate = self._kd = self._ad = 0.0
+        self._anchor = (0.0, 0.0)       # stance sole point (x, z) in the world
         self._t_switch = -math.inf
         self._t_prev = -math.inf
         self._last_stance_s: float | None = None
@@ -192,82 +262,101 @@ class Estimator:
         vz = ls * s1 * r1 + lsh * s2 * r2 + h * s3 * r3
         return x, z, vx, vz
 
-    def _stance_base(self, knee: float, ankle: float, kd: float, ad: float) -> None:
+    def _sole_x(self, pitch: float, knee: float, ankle: float) -> float:
+        """x of :meth:`_sole_offset` alone (the phase needs nothing else)."""
+        ls, lsh, h = self._lengths
+        a2 = pitch + knee
+        return -ls * math.sin(pitch) - lsh * math.sin(a2) - h * math.sin(a2 - ankle)
+
+    def _stance_base(self) -> None:
+        knee, ankle, kd, ad = self._knee, self._ankle, self._kd, self._ad
         pitch, rate = ankle - knee, ad - kd  # foot flat: phi + knee - ankle = 0
         sx, sz, vx, vz = self._sole_offset(pitch, knee, ankle, (rate, kd, ad))
         # the sole point is at rest on the ground: base = anchor - offset, v_base = -v_offset
-        self._q[0], self._q[1], self._q[2] = self._anchor[0] - sx, self._anchor[1] - sz, pitch
-        self._qd[0], self._qd[1], self._qd[2] = -vx, -vz, rate
+        self._x, self._z, self._pitch = self._anchor[0] - sx, self._anchor[1] - sz, pitch
+        self._vx, self._vz, self._rate = -vx, -vz, rate
 
     def _imu_pitch(self, frame: SensorFrame) -> tuple[float, float] | None:
         imu = frame.imu
-        if imu is None or imu.meta.health != Health.OK:
+        if imu is None or imu.meta.health != _OK:
             return None
-        return imu.pitch_rad - self.device.imu.pitch_rad, imu.pitch_rate_rad_s
+        return imu_pitch_rad(imu) - self._imu_offset, float(imu.gyro_rad_s[1])
 
-    def _phase(self, domain: Domain, t: float, imu: tuple[float, float] | None) -> float:
-        gait = self.gait
-        if gait is None:
+    def _phase(self, stance: bool, t: float, imu: tuple[float, float] | None) -> float:
+        if self.gait is None:
             return 0.0
-        ph = gait.phase
-        if domain == Domain.STANCE:
-            pitch = float(self._q[2])
-            if self.config.phase_pitch_source == "imu" and imu is not None:
-                pitch = imu[0]
-            sx = self._sole_offset(pitch, float(self._q[3]), float(self._q[4]))[0]
-            return stance_phase(-sx, ph)
-        expected = ph.non_stance_duration_s
-        if self.config.adapt_swing_duration and self._last_stance_s is not None:
-            expected *= self._last_stance_s / ph.stance_duration_s
-        return non_stance_phase(t - self._t_switch, expected)
+        if stance:
+            pitch = imu[0] if self._pitch_from_imu and imu is not None else self._pitch
+            tau = (-self._sole_x(pitch, self._knee, self._ankle) - self._x_start) / self._x_span
+        else:
+            expected = self._non_stance_s
+            if self._adapt_swing and self._last_stance_s is not None:
+                expected *= self._last_stance_s / self._stance_s
+            tau = (t - self._t_switch) / expected
+        return min(1.0, max(0.0, tau))
+
+    def _read_joints(self, frame: SensorFrame, reasons: list[str]) -> None:
+        joints = frame.joints
+        js = joints.get("knee")
+        if js is not None and js.meta.health == _OK:
+            self._knee, self._kd = js.position_rad, js.velocity_rad_s
+        else:
+            reasons.append(_joint_reason("knee", js))
+        js = joints.get("ankle")
+        if js is not None and js.meta.health == _OK:
+            self._ankle, self._ad = js.position_rad, js.velocity_rad_s
+        else:
+            reasons.append(_joint_reason("ankle", js))
 
     # ------------------------------------------------------------------ tick
 
     def update(self, frame: SensorFrame) -> EstimatedState:
         t = frame.t_s
         reasons: list[str] = []
-        for offset, name in enumerate(JOINT_NAMES):
-            js = frame.joints.get(name)
-            if js is None or js.meta.health != Health.OK:
-                reasons.append(f"joint {name} {'missing' if js is None else js.meta.health.name.lower()}")
-                continue
-            self._q[3 + offset] = js.position_rad
-            self._qd[3 + offset] = js.velocity_rad_s
-        ground = NAN3.copy()
+        self._read_joints(frame, reasons)
         ins = frame.insole
-        if ins is None or ins.meta.health != Health.OK:
+        if ins is None or ins.meta.health != _OK:
             reasons.append("insole missing" if ins is None else f"insole {ins.meta.health.name.lower()}")
+            ground = _NAN3_LIST
         else:
-            summary = self.insole.update(ins)
-            ground[1], ground[2] = summary.fz_n, -summary.my_nm  # pitch moment about +y
+            proc = self.insole
+            proc.ingest(ins)
+            ground = [math.nan, proc.fz_n, -proc.my_nm]  # pitch moment about +y
             was_stance = self.guard.in_contact
-            if self.guard.update(summary.fz_n, t):
+            if self.guard.update(proc.fz_n, t):
                 self._on_switch(t, was_stance)
-        domain = self.guard.domain
+        stance = self.guard.in_contact
         imu = self._imu_pitch(frame)
-        knee, ankle = float(self._q[3]), float(self._q[4])
-        if domain == Domain.STANCE:
-            self._stance_base(knee, ankle, float(self._qd[3]), float(self._qd[4]))
+        if stance:
+            self._stance_base()
         elif imu is None:
             reasons.append("imu missing" if frame.imu is None else "imu unhealthy")
         else:
-            self._q[2], self._qd[2] = imu
+            self._pitch, self._rate = imu
             dt = t - self._t_prev if math.isfinite(self._t_prev) else self.dt
-            self._q[0:2] += self._qd[0:2] * dt
+            self._x += self._vx * dt
+            self._z += self._vz * dt
         self._t_prev = t
         lc = frame.load_cell
-        socket = NAN3.copy()
-        if lc is not None and lc.meta.health == Health.OK:
-            socket = socket_wrench_world(lc, float(self._q[2]), self.device)
-        self._tau = self._phase(domain, t, imu)
-        return EstimatedState(t, self._q.copy(), self._qd.copy(), domain, self._tau, socket, ground,
-                              domain == Domain.STANCE, valid=not reasons, reason="; ".join(reasons))
+        if lc is not None and lc.meta.health == _OK:
+            mx, mz, mp = self._mount
+            socket = _socket_wrench(lc, self._pitch, mx, mz, mp)
+        else:
+            socket = _NAN3_LIST
+        self._tau = self._phase(stance, t, imu)
+        return EstimatedState(t, np.array([self._x, self._z, self._pitch, self._knee, self._ankle]),
+                              np.array([self._vx, self._vz, self._rate, self._kd, self._ad]),
+                              _STANCE if stance else _NON_STANCE, self._tau, np.array(socket),
+                              np.array(ground), stance, valid=not reasons, reason="; ".join(reasons))
 
     def _on_switch(self, t: float, was_stance: bool) -> None:
         if was_stance:
             self._last_stance_s = t - self._t_switch if math.isfinite(self._t_switch) else None
         else:
             # foot strike: anchor the stance foot under the current sole estimate (ground at z = 0)
-            sx = self._sole_offset(float(self._q[2]), float(self._q[3]), float(self._q[4]))[0]
-            self._anchor[:] = (self._q[0] + sx, 0.0)
+            self._anchor = (self._x + self._sole_x(self._pitch, self._knee, self._ankle), 0.0)
         self._t_switch = t
+
+
+def _joint_reason(name: str, js: JointState | None) -> str:
+    return f"joint {name} {'missing' if js is None else js.meta.health.name.lower()}"

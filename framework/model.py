@@ -167,6 +167,20 @@ class DeviceModel:
         self._q = np.zeros(NQ)
         self._qd = np.zeros(NQ)
         self._zero = np.zeros(NQ)
+        # Per-tick fast path (REFERENCE_DATA section 7): diagonal as a strided view instead of
+        # fancy indexing, ids and the reference frame as plain attributes, and the
+        # symmetrisation only for Pinocchio versions whose crba leaves the lower triangle.
+        self._d_diag = self.D.reshape(-1)[:: NQ + 1]
+        self._socket_id = int(self.frames.socket)
+        self._sole_id = int(self.frames.sole)
+        self._crba_fills_lower = self._probe_crba_symmetry()
+
+    def _probe_crba_symmetry(self) -> bool:
+        q = pin.randomConfiguration(self.model, -np.ones(NQ), np.ones(NQ))
+        m = pin.crba(self.model, self.data, q)
+        full = bool(np.array_equal(m, m.T))
+        self.data.M[:] = 0.0
+        return full
 
     @property
     def total_mass_kg(self) -> float:
@@ -174,22 +188,22 @@ class DeviceModel:
 
     def compute(self, q: FloatArray, qd: FloatArray) -> None:
         """Evaluate every term at (q, qd)."""
-        model, data = self.model, self.data
-        self._q[:] = q
-        self._qd[:] = qd
-        pin.crba(model, data, self._q)
+        model, data, qv, vv = self.model, self.data, self._q, self._qd
+        np.copyto(qv, q)
+        np.copyto(vv, qd)
         d = self.D
-        d[:] = data.M
-        d[self._lower] = d.T[self._lower]  # crba fills the upper triangle only
+        np.copyto(d, pin.crba(model, data, qv))
+        if not self._crba_fills_lower:
+            d[self._lower] = d.T[self._lower]  # crba filled the upper triangle only
         if self.include_armature:
-            d[self._diag] += self.armature
-        self.H[:] = pin.nonLinearEffects(model, data, self._q, self._qd)
-        pin.computeJointJacobiansTimeVariation(model, data, self._q, self._qd)
+            self._d_diag += self.armature
+        np.copyto(self.H, pin.nonLinearEffects(model, data, qv, vv))
+        pin.computeJointJacobiansTimeVariation(model, data, qv, vv)
         pin.updateFramePlacements(model, data)
-        self.J_f[:] = pin.getFrameJacobian(model, data, self.frames.socket, _LWA)[PLANAR_ROWS]
-        self.J_h[:] = pin.getFrameJacobian(model, data, self.frames.sole, _LWA)[PLANAR_ROWS]
-        dj = pin.getFrameJacobianTimeVariation(model, data, self.frames.sole, _LWA)[PLANAR_ROWS]
-        np.dot(dj, self._qd, out=self.Jdot_h_qd)
+        np.copyto(self.J_f, pin.getFrameJacobian(model, data, self._socket_id, _LWA)[PLANAR_ROWS])
+        np.copyto(self.J_h, pin.getFrameJacobian(model, data, self._sole_id, _LWA)[PLANAR_ROWS])
+        dj = pin.getFrameJacobianTimeVariation(model, data, self._sole_id, _LWA)[PLANAR_ROWS]
+        np.dot(dj, vv, out=self.Jdot_h_qd)
 
     def pose(self, frame: str) -> tuple[float, float, float]:
         """(x, z, pitch) of a frame in the world, from the last :meth:`compute`."""
