@@ -2,7 +2,8 @@
 # force-sensing ID-CLF-QP on the knee (fallback: trajectory PD), varying set-point
 # PD on the ankle, subject 1, normative gait. The controller rate is the paper's
 # 166 Hz (BeagleBone loop); the plant runs at 2 kHz underneath.
-# Compare: --set controllers.knee.type=id_clf_qp_no_sensor
+# Compare: --set controllers.knee.type=id_clf_qp_no_sensor (no alternatives listed, so that
+# override never names a controller twice)
 device: ampro3
 subject: subject1
 gait: normative
@@ -12,10 +13,6 @@ controllers:
   knee:
     type: id_clf_qp
     fallback: {type: pd}
-    alternatives:
-      - {type: id_clf_qp_no_sensor}
-      - {type: id_clf_qp_force_estimate}
-      - {type: pd}
   ankle:
     type: ankle_setpoint_pd
     fallback: {type: ankle_setpoint_pd}

@@ -163,13 +163,20 @@ class SimWorld:
         row[_CELLS:] *= 1e-3  # kPa
 
     def _row_at(self, t: float) -> FloatArray:
-        """The newest history row at or before ``t`` (the oldest if all are later)."""
-        times = self.history[:, _T]
-        masked = np.where(times <= t + 1e-12, times, -math.inf)
-        index = int(np.argmax(masked))
-        if masked[index] == -math.inf:
-            index = int(np.argmin(np.where(np.isfinite(times), times, math.inf)))
-        return self.history[index]
+        """The newest history row at or before ``t`` (the oldest kept if all are later).
+
+        Rows are written in time order, so walking back from the newest is a
+        handful of steps for any sensor delay (a full scan would cost more)."""
+        history = self.history
+        index = self._head
+        for _ in range(HISTORY_ROWS - 1):
+            if history[index, _T] <= t + 1e-12:
+                return history[index]
+            previous = index - 1 if index > 0 else HISTORY_ROWS - 1
+            if history[previous, _T] == -math.inf:
+                break
+            index = previous
+        return history[index]
 
     # -- events -----------------------------------------------------------
     def _contact_events(self) -> None:
