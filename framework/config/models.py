@@ -33,8 +33,13 @@ class ControllerSlot(StrictModel):
         return PluginSpec(type=self.type, params=dict(self.params))
 
     def candidates(self) -> list[PluginSpec]:
-        """The active spec first, then every configured alternative."""
-        return [self.spec, *self.alternatives]
+        """The active spec first, then every other configured alternative (so that
+        ``--set controllers.knee.type=<an alternative>`` just promotes it)."""
+        specs = [self.spec]
+        for alt in self.alternatives:
+            if alt.type not in {s.type for s in specs}:
+                specs.append(alt)
+        return specs
 
 
 class ControllersConfig(StrictModel):

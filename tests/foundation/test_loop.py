@@ -178,3 +178,10 @@ def test_realtime_scheduler_keeps_rate(telemetry_name: str) -> None:
     # paced, not free-running: 200 ticks at 500 Hz take at least 0.4 s of wall time
     assert elapsed >= 0.39
     assert summary["stages_us"]["control"]["p50"] > 0
+
+
+def test_promoting_an_alternative_by_override_keeps_the_others(telemetry_name: str) -> None:
+    loop = make_loop(["controllers.knee.type=zero_torque", "controllers.knee.params={}"], telemetry_name)
+    slot = loop.manager.slots["knee"]
+    assert slot.active_name == "zero_torque"
+    assert slot.names == ["zero_torque"]  # the alternative equal to the active type is not built twice
