@@ -47,12 +47,11 @@ def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop 
     overrides = list(set_ or [])
     _load(config, overrides)  # validate fully before anything starts
     try:
-        summary = run_trial(str(config), overrides, duration_s=duration, record_dir=record)
+        summary = run_trial(str(config), overrides, duration_s=duration, record_dir=record,
+                            on_trial_dir=lambda path: typer.echo(f"trial_dir={path}"))
     except ConfigError as exc:
         _fail_config(exc)
         return
-    if "trial_dir" in summary:
-        typer.echo(f"trial_dir={summary['trial_dir']}")
     if as_json:
         typer.echo(json.dumps(summary, default=float))
     else:

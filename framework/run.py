@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -66,7 +67,8 @@ def child_argv(module: str, config_path: str, overrides: list[str], extra: list[
 
 
 def run(config_path: str, overrides: list[str], duration_s: float | None = None,
-        record_dir: str | None = None) -> dict[str, Any]:
+        record_dir: str | None = None,
+        on_trial_dir: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the loop with its children; returns the summary (plus ``trial_dir``)."""
     if duration_s is not None:
         overrides = [*overrides, f"duration_s={duration_s}"]
@@ -82,6 +84,8 @@ def run(config_path: str, overrides: list[str], duration_s: float | None = None,
             recorder.start(wait_first_line=True)
             if recorder.first_line.startswith("trial_dir="):
                 trial_dir = recorder.first_line.split("=", 1)[1]
+                if on_trial_dir is not None:
+                    on_trial_dir(trial_dir)
             else:
                 log.error("recorder did not start: %r", recorder.first_line)
             children.append(recorder)
