@@ -137,13 +137,16 @@ class InsoleSender:
 
     def __init__(self, target: tuple[str, int], source: InsoleSource, layout: InsoleLayout,
                  rate_hz: float = 200.0, full_scale_kpa: float = 206.8, clock_synced: bool = True,
-                 faults: FaultChannel | None = None) -> None:
+                 faults: FaultChannel | None = None, poll_factor: float = 1.0) -> None:
         if not 1.0 <= rate_hz <= 2000.0:
             raise InsoleSenderError(f"rate_hz {rate_hz} outside 1..2000")
         self.target = target
         self.source = source
         self.layout = layout
         self.rate_hz = rate_hz
+        #: Polls per scan period; > 1 when the source has its own scan clock, so
+        #: no scan is skipped by timer jitter (each scan is still sent once).
+        self.poll_factor = poll_factor
         self.full_scale_kpa = full_scale_kpa
         self.clock_synced = clock_synced
         self.faults = faults
@@ -201,7 +204,7 @@ class InsoleSender:
 
     def run(self, duration_s: float | None = None) -> None:
         """Send at ``rate_hz`` on absolute deadlines until stopped or ``duration_s``."""
-        period = 1.0 / self.rate_hz
+        period = 1.0 / (self.rate_hz * self.poll_factor)
         t0 = time.monotonic()
         k = 0
         while not self._stop.is_set():

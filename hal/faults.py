@@ -31,7 +31,7 @@ from pydantic import Field, model_validator
 from framework.config.base import StrictModel
 
 
-class FaultKind(str, enum.Enum):
+class FaultKind(enum.StrEnum):
     LOSS = "loss"
     CORRUPT = "corrupt"
     DELAY = "delay"

@@ -62,7 +62,7 @@ def decode_m8128(packet: bytes) -> RawSample:
     data = packet[6:30]
     if m8128_checksum(data) != packet[30]:
         raise CodecError(f"m8128: checksum 0x{packet[30]:02X}, data sums to 0x{m8128_checksum(data):02X}")
-    return RawSample(packet_no, _SIX_FLOATS.unpack(data))  # type: ignore[arg-type]
+    return RawSample(packet_no, _SIX_FLOATS.unpack(data))
 
 
 def split_frames(packet: bytes, size: int = 8) -> list[bytes]:

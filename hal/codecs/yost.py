@@ -16,6 +16,7 @@ import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from framework.signals import FloatArray
 from hal.codecs import CodecError
 
 START_NO_HEADER = 0xF7
@@ -204,8 +205,9 @@ class StreamSample:
     accel_m_s2: tuple[float, float, float]
 
 
-def encode_stream_data(slots: Sequence[int], quat_wxyz: Sequence[float],
-                       gyro_rad_s: Sequence[float], accel_m_s2: Sequence[float]) -> bytes:
+def encode_stream_data(slots: Sequence[int], quat_wxyz: Sequence[float] | FloatArray,
+                       gyro_rad_s: Sequence[float] | FloatArray,
+                       accel_m_s2: Sequence[float] | FloatArray) -> bytes:
     """Device side: data bytes of one stream packet for ``slots``."""
     w, x, y, z = quat_wxyz
     accel_g = [a / STANDARD_GRAVITY for a in accel_m_s2]
@@ -239,12 +241,12 @@ def decode_stream_data(slots: Sequence[int], data: bytes, timestamp_us: int,
         elif slot == CMD_CORRECTED_GYRO:
             gyro = struct.unpack(">3f", chunk)
         elif slot == CMD_CORRECTED_ACCEL:
-            accel = tuple(a * STANDARD_GRAVITY for a in struct.unpack(">3f", chunk))  # type: ignore[assignment]
+            accel = tuple(a * STANDARD_GRAVITY for a in struct.unpack(">3f", chunk))
         elif slot == CMD_ALL_CORRECTED:
             values = struct.unpack(">9f", chunk)
             gyro = values[0:3]
-            accel = tuple(a * STANDARD_GRAVITY for a in values[3:6])  # type: ignore[assignment]
-    return StreamSample(timestamp_us, success, quat, gyro, accel)  # type: ignore[arg-type]
+            accel = tuple(a * STANDARD_GRAVITY for a in values[3:6])
+    return StreamSample(timestamp_us, success, quat, gyro, accel)
 
 
 class StreamParser:
@@ -269,6 +271,7 @@ class StreamParser:
         self._buffer = bytearray()
         #: Command acknowledgements seen (header, no data, echo of a command).
         self.acks: list[int] = []
+        self._acks_expected = 0
         self.skipped_bytes = 0
         #: Times the parser lost sync (one per run of skipped bytes).
         self.resyncs = 0
@@ -294,13 +297,19 @@ class StreamParser:
             del buf[:self.packet_len]
         return out
 
+    def expect_ack(self, count: int = 1) -> None:
+        """Acknowledgements to look for (one per 0xF9 command sent); only then is
+        an 8-byte header without data taken as an ack, never mid-stream."""
+        self._acks_expected += count
+
     def _take_ack(self) -> bool:
-        if len(self._buffer) < self.header_len:
+        if self._acks_expected <= 0 or len(self._buffer) < self.header_len:
             return False
         header = decode_header(self.bits, bytes(self._buffer[:self.header_len]))
         if (header.command_echo in _ACK_COMMANDS and header.data_length == 0
                 and header.data_checksum == 0):
             self.acks.append(header.command_echo)
+            self._acks_expected -= 1
             del self._buffer[:self.header_len]
             return True
         return False

@@ -80,7 +80,9 @@ class StreamStats:
     def rate_hz(self, now_s: float) -> float:
         """Receive rate over the last >= 0.5 s window."""
         span = now_s - self._rate_mark_s
-        if span >= 0.5:
+        if span < 0.0:  # the loop clock was re-based: restart the window
+            self._rate_mark_s, self._rate_mark_n = now_s, self.received
+        elif span >= 0.5:
             self._rate_hz = (self.received - self._rate_mark_n) / span
             self._rate_mark_s, self._rate_mark_n = now_s, self.received
         return self._rate_hz

@@ -89,7 +89,8 @@ class CanopenMaster:
         self.bus.send(cia402.SYNC_ID, b"")
 
     def heartbeat(self) -> None:
-        now = self._clock()
+        # monotonic, not the loop clock: the loop clock is re-based when the loop starts
+        now = time.monotonic()
         if self.heartbeat_enabled and now - self._last_heartbeat_s >= self.heartbeat_s * 0.9:
             self._last_heartbeat_s = now
             self.bus.send(cia402.HEARTBEAT_BASE + self.controller_node_id,

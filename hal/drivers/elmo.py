@@ -30,7 +30,13 @@ from hal.codecs.cia402_od import build_object_dictionary
 from hal.drivers.base import DeviceContext, DriverConfig, DriverMixin, StreamStats
 from hal.drivers.canopen_master import CanopenMaster, master_for, release_master
 from hal.interfaces import JointActuator
-from hal.transports.can_bus import CanBusConfig, SharedCanBus, acquire_bus, release_bus
+from hal.transports.can_bus import (
+    CanBusConfig,
+    FrameCallback,
+    SharedCanBus,
+    acquire_bus,
+    release_bus,
+)
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +130,7 @@ class ElmoDrive(DriverMixin, JointActuator):
         self.master.register(self.node_id)
         self._sync_base = self.master.sync_count
 
-    def _subscriptions(self) -> list[tuple[int, object]]:
+    def _subscriptions(self) -> list[tuple[int, FrameCallback]]:
         n = self.node_id
         return [(cia402.TPDO1_BASE + n, self._on_tpdo1), (cia402.TPDO2_BASE + n, self._on_tpdo2),
                 (cia402.EMCY_BASE + n, self._on_emcy), (cia402.HEARTBEAT_BASE + n, self._on_heartbeat)]
@@ -167,7 +173,7 @@ class ElmoDrive(DriverMixin, JointActuator):
         if self._bus is None:
             return
         for can_id, handler in self._subscriptions():
-            self._bus.unsubscribe(can_id, handler)  # type: ignore[arg-type]
+            self._bus.unsubscribe(can_id, handler)
         if self.master is not None:
             if self.node is not None:
                 self._bus.send(cia402.NMT_ID, bytes([cia402.NMT_PRE_OPERATIONAL, self.node_id]))
@@ -245,7 +251,7 @@ class ElmoDrive(DriverMixin, JointActuator):
 
     def _fault_reset_edge(self) -> int:
         """0 then 0x80 on successive ticks (a rising edge of bit 7), rate limited."""
-        now = self._clock()
+        now = time.monotonic()
         if self._last_cw & cia402.CW_FAULT_RESET or now - self._last_recover_s < self.config.recover_interval_s:
             return 0
         self._last_recover_s = now
@@ -307,14 +313,14 @@ class ElmoDrive(DriverMixin, JointActuator):
         log.warning("drive %s: EMCY 0x%04X (register 0x%02X)", self.name, emcy.code, emcy.register)
 
     def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
-        self._last_heartbeat_s = self._clock()
+        self._last_heartbeat_s = time.monotonic()
 
     # state ------------------------------------------------------------------------
     def latest(self) -> JointState | None:
         return self._mailbox
 
     def _fault_reason(self) -> str:
-        now = self._clock()
+        now = time.monotonic()
         hb_limit = 3.0 * self.config.drive_heartbeat_ms * 1e-3
         if self._bus is not None and now - self._last_heartbeat_s > hb_limit:
             return f"drive heartbeat lost ({(now - self._last_heartbeat_s) * 1e3:.0f} ms)"

@@ -22,7 +22,6 @@ from hal.drivers.base import DeviceContext, DriverConfig, DriverMixin, StreamSta
 from hal.interfaces import LoadCell
 from hal.transports.can_bus import CanBusConfig, SharedCanBus, acquire_bus, release_bus
 
-
 _FROZEN_AFTER = 3
 
 
@@ -114,8 +113,8 @@ class SriLoadCellDriver(DriverMixin, LoadCell):
 
     def _on_frame(self, can_id: int, data: bytes, timestamp: float) -> None:
         if self.config.layout == "m8128":
-            for sample in self._m8128.feed(data):
-                self._publish(sample)
+            for packet in self._m8128.feed(data):
+                self._publish(packet)
         else:
             sample = self._m8123.feed(can_id, data)
             if sample is not None:
@@ -147,7 +146,8 @@ class SriLoadCellDriver(DriverMixin, LoadCell):
         self._raw = raw
         w = self.matrix @ raw - self.offset
         meta = SampleMeta(now, now, sample.packet_no, Health.OK, "")
-        self._mailbox = Wrench(*(float(v) for v in w), meta=meta)  # type: ignore[misc]
+        self._mailbox = Wrench(float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]),
+                               float(w[5]), meta)
         self.stats.on_sample(now, now)
         if self.config.zero_on_start and self.stats.received == 1:
             self.zero()

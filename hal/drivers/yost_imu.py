@@ -10,6 +10,7 @@ serial error (USB unplugged) closes, reopens and reconfigures the port.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 
@@ -73,6 +74,7 @@ class YostImuDriver(DriverMixin, Imu):
     def _configure(self) -> None:
         assert self._serial is not None
         interval_us = round(1e6 / self.config.rate_hz)
+        self.parser.expect_ack(1)  # start_streaming is sent with a response header
         for packet in (yost.stop_streaming(), yost.set_header_bits(self.config.header_bits),
                        yost.set_stream_slots(self.config.slots),
                        yost.set_stream_timing(interval_us), yost.start_streaming()):
@@ -124,10 +126,8 @@ class YostImuDriver(DriverMixin, Imu):
 
     def _close_quietly(self) -> None:
         if self._serial is not None:
-            try:
+            with contextlib.suppress(serial.SerialException, OSError):
                 self._serial.close()
-            except (serial.SerialException, OSError):
-                pass
         self._serial = None
 
     def handle_bytes(self, chunk: bytes, t_rx_s: float) -> list[ImuSample]:

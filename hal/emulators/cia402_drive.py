@@ -58,6 +58,7 @@ class Cia402DriveEmulator:
         self.applied_torque_nm = 0.0
         self.emcy_sent: list[int] = []
         self.mapping_ok = False
+        self.max_heartbeat_gap_s = 0.0
 
     # lifecycle --------------------------------------------------------------------
     def start(self) -> None:
@@ -136,7 +137,10 @@ class Cia402DriveEmulator:
             return
         consumer = self._od_u32(0x1016, 1)
         if consumer >> 16 & 0x7F == can_id - cia402.HEARTBEAT_BASE:
-            self._last_ctrl_hb = time.monotonic()
+            now = time.monotonic()
+            if self._last_ctrl_hb > 0.0:
+                self.max_heartbeat_gap_s = max(self.max_heartbeat_gap_s, now - self._last_ctrl_hb)
+            self._last_ctrl_hb = now
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         assert self.local is not None
@@ -214,6 +218,8 @@ class Cia402DriveEmulator:
             lost = time.monotonic() - self._last_ctrl_hb > timeout_s
             if lost and not self._hb_lost:
                 self._on_heartbeat_lost()
+            elif self._hb_lost and not lost:
+                self._emcy(0x0000, register=0)  # error reset: the heartbeat is back
             self._hb_lost = lost
 
     def _on_heartbeat_lost(self) -> None:

@@ -80,6 +80,7 @@ class RealTimeWorld:
         self.event_sources: list[Callable[[], list[tuple[str, str]]]] = []
         self.lag_events = 0
         self.max_lag_s = 0.0
+        self.yield_s = 5e-5
 
     def start(self) -> None:
         if self._thread is not None:
@@ -114,14 +115,18 @@ class RealTimeWorld:
             if lag >= self.step_s:
                 # whole steps only: tiny advances would spin and hold the GIL
                 self.world.advance(now + self.step_s)
+                # Python locks are not fair: yield so emulators waiting on the
+                # lock get it between steps even while the world catches up.
+                time.sleep(self.yield_s)
             else:
                 self._stop.wait(self.step_s - lag)
 
     def truth(self) -> dict[str, Any] | None:
+        # Lock-free: the world swaps in a new snapshot reference per advance, so the
+        # loop never waits behind a plant step (the snapshot is <= step_s old).
         inner = self.world.inner
         if hasattr(inner, "truth"):
-            with self.world.lock:
-                result: dict[str, Any] = inner.truth()
+            result: dict[str, Any] = inner.truth()
             return result
         return None
 
@@ -129,8 +134,7 @@ class RealTimeWorld:
         events: list[tuple[str, str]] = []
         inner = self.world.inner
         if hasattr(inner, "drain_events"):
-            with self.world.lock:
-                events += inner.drain_events()
+            events += inner.drain_events()  # an atomic list swap in the world
         for source in self.event_sources:
             events += source()
         return events

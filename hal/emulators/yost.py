@@ -41,6 +41,7 @@ class YostEmulator:
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic()
         self._last_packet: bytes | None = None
+        self._last_number = -1
         self.packets_sent = 0
         self.commands: list[int] = []
 
@@ -63,9 +64,11 @@ class YostEmulator:
         self.pty.close()
 
     def _write(self, data: bytes) -> None:
+        view = memoryview(data)
         try:
-            os.write(self.pty.master_fd, data)
-        except OSError as exc:  # the buffer is full when nobody reads: drop, as a UART would
+            while view:  # a pty may accept part of a packet; never split one
+                view = view[os.write(self.pty.master_fd, view):]
+        except OSError as exc:  # port closed
             log.debug("yost emulator write: %s", exc)
 
     def _timestamp_us(self) -> int:
@@ -81,7 +84,9 @@ class YostEmulator:
             now = time.monotonic()
             if self.streaming and now >= next_t:
                 self._stream_once()
-                next_t += self.interval_us * 1e-6
+                # poll the world three times per interval and send each new sample once:
+                # the world's IMU clock, not this thread's timer, sets the rate
+                next_t += self.interval_us * 1e-6 / 3.0
                 if now - next_t > 0.05:
                     next_t = now  # fell behind: do not burst
             elif not self.streaming:
@@ -121,7 +126,10 @@ class YostEmulator:
         if FaultKind.STALE in states and self._last_packet is not None:
             self._link.send(self._last_packet)
             return
-        _n, t_sample_s, quat, gyro, accel = self.world.imu_reading()
+        number, t_sample_s, quat, gyro, accel = self.world.imu_reading()
+        if number == self._last_number:
+            return
+        self._last_number = number
         age_us = int(max(self.world.now_s() - t_sample_s, 0.0) * 1e6)
         data = yost.encode_stream_data(self.slots, quat, gyro, accel)
         stamp = (self._timestamp_us() - age_us) & 0xFFFFFFFF

@@ -8,6 +8,7 @@ returns a reference-counted :class:`SharedCanBus` with one python-can
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 from collections.abc import Callable
@@ -40,7 +41,7 @@ class CanBusConfig(StrictModel):
 _FORBIDDEN = {"udp_multicast"}  # sends to the machine's real network
 
 
-class _Dispatch(can.Listener):  # type: ignore[misc]
+class _Dispatch(can.Listener):
     def __init__(self, owner: SharedCanBus) -> None:
         self._owner = owner
 
@@ -80,10 +81,8 @@ class SharedCanBus:
         self.notifier.add_listener(listener)
 
     def remove_listener(self, listener: can.Listener) -> None:
-        try:
+        with contextlib.suppress(ValueError):
             self.notifier.remove_listener(listener)
-        except ValueError:
-            pass
 
     def send(self, can_id: int, data: bytes) -> bool:
         """Send one standard frame; False (counted) when the bus refuses it."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tty
 from dataclasses import dataclass
@@ -34,10 +35,8 @@ class PtyPair:
 
     def close(self) -> None:
         for fd in (self.master_fd, self.slave_fd):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
 
 def open_pty_pair() -> PtyPair:

@@ -5,10 +5,9 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
-
-from pathlib import Path
 
 from framework.config.device import DeviceSpec
 from framework.config.loader import load_data_file
@@ -137,7 +136,7 @@ def test_drive_fault_bus_off_stale_loss_detected_and_recovered(world: LockedWorl
     plan.restart_clock()
     seen: dict[str, str] = {}
     try:
-        while plan.now_s() < 1.6:
+        while plan.now_s() < 1.9:
             tick([drive], 3.0, 1)
             health = drive.health(time.monotonic())
             t = plan.now_s()
@@ -152,7 +151,7 @@ def test_drive_fault_bus_off_stale_loss_detected_and_recovered(world: LockedWorl
     finally:
         drive.stop()
         emulator.stop()
-    assert set(seen) == {"device_fault", "bus_off", "stale", "recovered"}, seen
+    assert set(seen) == {"device_fault", "bus_off", "stale", "recovered"}, (seen, drive.health(time.monotonic()), drive.drive_state)
     assert "EMCY 0x2310" in seen["device_fault"]
     assert "heartbeat lost" in seen["bus_off"]
     assert drive.recoveries >= 1

@@ -44,7 +44,7 @@ def test_streaming_frames_match_the_world(world: LockedWorld) -> None:
         frame = driver.latest()
         assert frame is not None
         assert frame.cells_kpa.shape == (101,)
-        fz, my, cop_x, _ = summarize(frame.cells_kpa, LAYOUT)
+        fz, my, _, _ = summarize(frame.cells_kpa, LAYOUT)
         assert frame.fz_n == pytest.approx(fz, rel=1e-3)  # 0.1 kPa quantisation
         assert frame.my_nm == pytest.approx(my, rel=1e-2, abs=1e-3)
         now = time.monotonic()

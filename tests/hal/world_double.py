@@ -9,8 +9,8 @@ import math
 
 import numpy as np
 
-from framework.insole import insole_layout
 from framework.config.device import InsoleGeometry
+from framework.insole import insole_layout
 from framework.signals import FloatArray
 
 
