@@ -8,7 +8,7 @@ import numpy as np
 from framework.config.device import InsoleGeometry
 from framework.insole import InsoleLayout
 
-PX_PER_M = 1000.0
+PX_PER_M = 700.0
 MARGIN_PX = 12.0
 #: Colour ramp knots (fraction of full scale -> RGB), dark blue to yellow.
 _RAMP = np.array([[0.0, 235, 238, 245], [0.02, 40, 60, 150], [0.35, 30, 150, 140],
@@ -34,7 +34,7 @@ class InsoleMap:
         self.height = (outline[:, 0].max() - outline[:, 0].min()) * PX_PER_M + 2 * MARGIN_PX
         pts = " ".join(f"{u:.1f},{v:.1f}" for u, v in (self._px(x, y) for x, y in outline))
         self._outline = f'<polygon points="{pts}" fill="none" stroke="#444" stroke-width="1.5"/>'
-        half = 0.5 * layout.pitch_m * PX_PER_M - 0.5
+        half = 0.5 * layout.pitch_m * PX_PER_M - 0.4
         self._cells = [(u - half, v - half, 2 * half)
                        for u, v in (self._px(x, y) for x, y in zip(layout.x_m, layout.y_m, strict=True))]
 
@@ -55,7 +55,7 @@ class InsoleMap:
                          'stroke-width="1.5"/>')
         if cop_m is not None and np.all(np.isfinite(cop_m)):
             u, v = self._px(float(cop_m[0]), float(cop_m[1]))
-            parts.append(f'<circle id="cop" cx="{u:.1f}" cy="{v:.1f}" r="5" fill="#d22" '
+            parts.append(f'<circle id="cop" cx="{u:.1f}" cy="{v:.1f}" r="4" fill="#d22" '
                          'stroke="white" stroke-width="1.5"/>')
         parts.append("</svg>")
         return "".join(parts)

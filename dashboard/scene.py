@@ -84,6 +84,10 @@ class LiveView:
     def _build_scene(self) -> None:
         scene = self.server.scene
         scene.set_up_direction("+z")
+        # No HDRI environment (its map is costly to prefilter on software GL) and no
+        # shadows: plain lights draw a leg and a floor well enough on any laptop.
+        scene.configure_environment_map(hdri=None)
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
         scene.add_grid("/ground", width=2.0, height=1.0, plane="xy", cell_size=0.1,
                        section_size=0.5, plane_color=(225, 215, 200), plane_opacity=0.6)
         self.server.initial_camera.position = (0.4, -1.6, 0.6)
@@ -101,21 +105,21 @@ class LiveView:
     def _build_gui(self) -> None:
         gui = self.server.gui
         self._status = gui.add_markdown("**Waiting for the control loop...**")
-        tabs = gui.add_tab_group()
+        # Folders, not tabs: a clinician sees the insole, plots and health at once.
         self._plots = {}
         empty = np.zeros(2)
-        with tabs.add_tab("Plots"):
+        with gui.add_folder("Insole pressure"):
+            self._insole_html = gui.add_html(
+                self._insole.svg(np.zeros(self._insole.layout.n_cells), None, np.zeros((0, 2))))
+            self._insole_text = gui.add_markdown("")
+        with gui.add_folder("Plots"):
             for title, items in PLOTS.items():
                 scales = {"x": uplot.Scale(time=False), "y": uplot.Scale(auto=True),
                           "s": uplot.Scale(range=(0, 4))}
                 self._plots[title] = gui.add_uplot(
                     (empty,) * (1 + len(items)), _uplot_series(items), title=title,
                     scales=scales, aspect=2.2)
-        with tabs.add_tab("Insole"):
-            self._insole_html = gui.add_html(
-                self._insole.svg(np.zeros(self._insole.layout.n_cells), None, np.zeros((0, 2))))
-            self._insole_text = gui.add_markdown("")
-        with tabs.add_tab("Health"):
+        with gui.add_folder("Loop and device health"):
             self._health = gui.add_markdown("")
 
     # -- publishing --------------------------------------------------------
@@ -156,6 +160,8 @@ class LiveView:
             q = standing_q(self.device)
         q = q.copy()
         q[0] = 0.0  # follow the leg: the ground scrolls, the view does not
+        if q[1] <= 0.0:  # a clamped bench stand reports no height: hang the leg above the floor
+            q[1] = float(standing_q(self.device)[1]) + 0.1
         pose = leg_pose(self.device, q)
         self._set("links", self._links, "points", self._segments(pose).astype(np.float32))
         self._set("knee", self._knee, "position", _xz(pose.knee))

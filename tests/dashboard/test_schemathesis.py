@@ -23,7 +23,7 @@ MAX_EXAMPLES = 12
 
 def _operations(app: Any) -> list[Any]:
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, headers=dict(OP))
-    return [result.ok() for result in schema.get_all_operations()]
+    return [result.ok() for result in schema.get_all_operations()]  # type: ignore[union-attr]
 
 
 @pytest.mark.slow
@@ -50,7 +50,7 @@ def test_schema_fuzzing_finds_no_server_error(dash: Dashboard, loop: SyntheticLo
 
 def _fuzz(operation: Any, mode: GenerationMode, headers: dict[str, str],
           calls: dict[str, int]) -> None:
-    checks = [not_a_server_error]
+    checks: list[Any] = [not_a_server_error]
     if mode is GenerationMode.POSITIVE:
         checks += [status_code_conformance, response_schema_conformance]
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -63,7 +64,7 @@ def test_stream_carries_events_once(client: TestClient, loop: SyntheticLoop) -> 
     with client.websocket_connect("/ws/telemetry?format=json&fields=t_s&hz=5", headers=OP) as ws:
         ws.receive_text()
         cid = client.post("/api/trial/mark?wait_s=2", json={"note": "stream me"}, headers=OP).json()["id"]
-        seen = []
+        seen: list[dict[str, Any]] = []
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and not any(cid in e["detail"] for e in seen):
             seen += json.loads(ws.receive_text())["events"]

@@ -1,0 +1,215 @@
+"""Real browser (Debian chromium, headless, via playwright) against the
+dashboard on its one public port.
+
+1. A real trial: ``prosthesis run`` with the dashboard as its child process.
+   The page and the viser view load through the single port, the plots change,
+   the e-stop button zeroes the commanded torque from the next tick, an
+   operator's swap lands in the record and a viewer's swap is refused.
+2. The dashboard process against the synthetic loop, whose insole carries a
+   rolling heel-to-toe load: the insole map and the CoP change on the page.
+
+Screenshots go to ``artifacts/dashboard/`` (and one to ``docs/img/``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from playwright.sync_api import Browser, Page, sync_playwright
+
+from framework.telemetry import TelemetryReader, decode_event
+from tests.dashboard.conftest import OPERATOR_TOKEN, VIEWER_TOKEN, free_port, wait_for, write_config
+from tests.dashboard.synthetic import SyntheticLoop
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[2]
+ARTIFACTS = REPO / "artifacts" / "dashboard"
+DOC_IMAGE = REPO / "docs" / "img" / "dashboard.png"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+ENV_TOKENS = {"PROSTHESIS_OPERATOR_TOKEN": "env-op-token-3c1d", "PROSTHESIS_VIEWER_TOKEN": "env-view-token-55e0"}
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is required for browser tests (Debian package chromium)")
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as pw:
+        chromium = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+def _wait_http(url: str, token: str, timeout_s: float = 30.0) -> dict[str, Any]:
+    def ready() -> dict[str, Any] | None:
+        try:
+            body: dict[str, Any] = httpx.get(url, headers={"Authorization": f"Bearer {token}"},
+                                             timeout=2.0).json()
+        except (httpx.HTTPError, ValueError):
+            return None
+        return body if body.get("loop", {}).get("status") == "live" and body.get("tick") else None
+    result: dict[str, Any] = wait_for(ready, timeout_s, 0.2)
+    return result
+
+
+@contextlib.contextmanager
+def _process(argv: list[str], env: dict[str, str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
+    with log.open("wb") as out:
+        proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait(timeout=5)
+
+
+def _login(browser: Browser, base: str, token: str) -> Page:
+    page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+    page.goto(f"{base}/login")
+    page.fill("#token", token)
+    page.click("#login")
+    page.wait_for_url(f"{base}/")
+    page.goto(f"{base}/?dpr=0.5")  # software WebGL on 2 cores: render fewer pixels
+    page.wait_for_function("document.getElementById('loop-status').textContent === 'loop live'",
+                           timeout=15000)
+    return page
+
+
+def _plot_pixels(page: Page) -> list[str]:
+    frame = page.frame_locator("#view")
+    frame.locator(".uplot canvas").first.wait_for(timeout=30000)
+    return [frame.locator(".uplot canvas").nth(i).evaluate("c => c.toDataURL()") for i in range(2)]
+
+
+def _ring_events(name: str) -> list[dict[str, Any]]:
+    reader = TelemetryReader(name)
+    try:
+        return [decode_event(r) for r in reader.events.read(0).records]
+    finally:
+        reader.close()
+
+
+def _ticks(name: str, first: int, count: int) -> np.ndarray:
+    reader = TelemetryReader(name)
+    try:
+        def got() -> list[np.ndarray] | None:
+            res = reader.ticks.read(first, max_records=count)
+            return [res.records] if res.records.size == count else None
+        records: list[np.ndarray] = wait_for(got, 5.0)
+        return records[0]
+    finally:
+        reader.close()
+
+
+def _message(page: Page, needle: str) -> str:
+    page.wait_for_function(f"document.getElementById('msg').textContent.includes({needle!r})",
+                           timeout=10000)
+    return str(page.locator("#msg").text_content())
+
+
+def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_name: str) -> None:
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    env = {**os.environ, **ENV_TOKENS}
+    argv = [str(REPO / ".venv/bin/prosthesis"), "run", "configs/demo.yaml", "--duration", "60",
+            "--set", f"dashboard.port={port}", "--set", f"telemetry.name={telemetry_name}",
+            "--set", "dashboard.enabled=true", "--set", "safety.estop_mode=zero_torque",
+            # the e-stop drops the leg: keep the trial going; no MCAP needed here
+            "--set", "sim.end_on_fall=false", "--set", "recording.enabled=false"]
+    with _process(argv, env, ARTIFACTS / "real_trial.log"):
+        op_token, view_token = ENV_TOKENS["PROSTHESIS_OPERATOR_TOKEN"], ENV_TOKENS["PROSTHESIS_VIEWER_TOKEN"]
+        _wait_http(f"{base}/api/state", op_token)
+        page = _login(browser, base, op_token)
+        # the viser view comes through the same port, and its plots move
+        before = _plot_pixels(page)
+        time.sleep(1.5)
+        after = _plot_pixels(page)
+        assert before[0] != after[0] and before[1] != after[1]
+        page.screenshot(path=str(ARTIFACTS / "real_trial_live.png"))
+
+        # e-stop from the page: commanded torque is zero from the tick after it applies
+        page.click("#estop")
+        _message(page, "e-stop: applied")
+        applied = next(e for e in _ring_events(telemetry_name)
+                       if e["kind"] == "command_applied" and e["detail"].endswith(" estop"))
+        ticks = _ticks(telemetry_name, applied["tick_seq"] - 40, 80)
+        pre, post = ticks[ticks["seq"] < applied["tick_seq"]], ticks[ticks["seq"] > applied["tick_seq"]]
+        assert np.abs(pre["torque_cmd_nm"]).max() > 0.5  # the controllers were working
+        assert np.all(post["torque_cmd_nm"] == 0.0) and np.all(post["estop"] == 1)
+        page.wait_for_function("document.getElementById('estop-status').textContent.includes('LATCHED')")
+        page.screenshot(path=str(ARTIFACTS / "real_trial_estop.png"))
+        page.click("#reset")
+        _message(page, "reset: applied")
+
+        # operator swaps the knee controller: shown when applied, and in the record
+        knee = next(s for s in httpx.get(f"{base}/api/controllers", headers={
+            "Authorization": f"Bearer {op_token}"}).json() if s["slot"] == "knee")
+        before_type = knee["active"]
+        target = next(c["type"] for c in knee["candidates"] if c["type"] != before_type)
+        page.select_option("#swap-knee-select", target)
+        page.click("#swap-knee")
+        _message(page, "swap knee: applied")
+        page.wait_for_function(f"document.getElementById('slot-knee-active').textContent === {target!r}",
+                               timeout=10000)
+        swaps = [e for e in _ring_events(telemetry_name) if e["kind"] == "swap"]
+        assert len(swaps) == 1 and swaps[0]["detail"] == f"knee: {before_type} -> {target}"
+        assert swaps[0]["source"] == "operator:operator"
+
+        # a viewer's attempt is refused, and nothing changes in the record
+        page.context.close()  # one rendering page at a time on a small machine
+        viewer = _login(browser, base, view_token)
+        viewer.select_option("#swap-knee-select", before_type)
+        viewer.click("#swap-knee")
+        text = _message(viewer, "refused (403)")
+        assert "needs operator" in text
+        viewer.screenshot(path=str(ARTIFACTS / "real_trial_viewer_refused.png"))
+        time.sleep(0.3)
+        assert len([e for e in _ring_events(telemetry_name) if e["kind"] == "swap"]) == 1
+        assert viewer.locator("#slot-knee-active").text_content() == target
+        viewer.context.close()
+
+
+def test_insole_map_changes_in_the_browser(browser: Browser, tmp_path: Path,
+                                           telemetry_name: str) -> None:
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    config = write_config(tmp_path / "trial.yaml", telemetry_name, port=port)
+    with SyntheticLoop(telemetry_name, rate_hz=500), \
+            _process([sys.executable, "-m", "dashboard", str(config)], dict(os.environ),
+                     ARTIFACTS / "synthetic_dashboard.log"):
+        _wait_http(f"{base}/api/state", OPERATOR_TOKEN)
+        page = _login(browser, base, OPERATOR_TOKEN)
+        frame = page.frame_locator("#view")
+        svg = frame.locator("svg#insole")
+        svg.wait_for(timeout=30000)
+        fills = []
+        for _ in range(6):
+            fills.append(svg.evaluate("s => [...s.querySelectorAll('rect.cell')].map(r => r.getAttribute('fill')).join()"))
+            time.sleep(0.25)
+        assert len(set(fills)) >= 3  # the load moves heel to toe across 1.5 s
+        assert all(f.count("#") == 101 for f in fills)
+        wait_for(lambda: frame.locator("svg#insole #cop").count() == 1, 5.0)
+        page.screenshot(path=str(ARTIFACTS / "synthetic_insole.png"))
+        DOC_IMAGE.parent.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(DOC_IMAGE))
+        page.context.close()
