@@ -1,0 +1,92 @@
+"""The evaluation on a tiny protocol (real simulated trials): results format,
+tables, figures, local and Ray executors giving the same results."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from framework.config import ConfigError
+from framework.trial import evaluate_main
+from framework.trial.evaluation import run_evaluation
+from framework.trial.executors import EvaluationError
+from framework.trial.protocol import expand, load_protocol, unique_jobs
+from tests.trials.synthetic import REPO
+
+TINY = """\
+name: tiny
+description: two controllers, one subject, two seeds
+base:
+  device: ampro3
+  hal: {mode: sim}
+  gait: normative
+  controllers:
+    ankle: {type: ankle_setpoint_pd}
+seeds: [0, 1]
+trial: {steps: 4, steps_per_cycle: 1, warmup_cycles: 1, scored_cycles: 2, margin_s: 1.0}
+shared_gains: {epsilon: 0.1}
+controllers:
+  id_clf_qp: {type: id_clf_qp}
+  pd: {type: pd}
+tables:
+  - {name: controllers, terrains: [rubber_floor], subjects: [subject1],
+     controllers: [id_clf_qp, pd], rows: controller, columns: subject}
+labels: {id_clf_qp: Sensor, pd: PD Control, subject1: Subject 1}
+"""
+CELL_KEYS = {"table", "terrain", "subject", "controller", "stance_rmse_rad", "swing_rmse_rad",
+             "steps", "falls", "seeds"}
+
+
+@pytest.fixture
+def tiny(tmp_path: Path) -> Path:
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY)
+    return path
+
+
+def test_paper_protocol_expands_to_both_tables_with_shared_trials() -> None:
+    protocol = load_protocol(REPO / "configs/protocols/paper.yaml")
+    cells = expand(protocol)
+    tables = {k.table for k in cells}
+    assert tables == {"terrains", "controllers"}
+    assert len([k for k in cells if k.table == "terrains"]) == 8
+    assert len([k for k in cells if k.table == "controllers"]) == 8
+    # rubber floor / subject 1 / two ID-CLF-QPs are in both tables but run once per seed
+    assert len(unique_jobs(cells)) == (16 - 2) * len(protocol.seeds)
+    assert protocol.trial.cycles >= 30
+    assert protocol.shared_gains["epsilon"] == 0.1
+
+
+def test_protocol_errors_name_the_problem(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(TINY.replace("controllers: [id_clf_qp, pd]", "controllers: [id_clf_qp, nope]"))
+    with pytest.raises(ConfigError, match="nope"):
+        load_protocol(bad)
+    missing = tmp_path / "missing.yaml"
+    missing.write_text(TINY.replace("subjects: [subject1]", "subjects: [subject9]"))
+    with pytest.raises(EvaluationError, match="subject9"):
+        run_evaluation(missing, tmp_path / "out", progress=False)
+
+
+@pytest.mark.slow
+def test_tiny_evaluation_local_then_ray_gives_identical_results(tiny: Path, tmp_path: Path) -> None:
+    local = evaluate_main(tiny, tmp_path / "local", 2, "local", None)
+    results = json.loads(local.read_text())
+    cells = results["cells"]
+    assert [c["controller"] for c in cells] == ["id_clf_qp", "pd"]
+    for cell in cells:
+        assert set(cell) == CELL_KEYS
+        assert set(cell["stance_rmse_rad"]) == {"mean", "std"}
+        assert cell["seeds"] == [0, 1]
+        assert cell["steps"] >= 4
+        assert 0.0 < cell["stance_rmse_rad"]["mean"] < 1.0
+    detail = json.loads((tmp_path / "local" / "run.json").read_text())["trials_detail"]
+    sensor = [d["stance_rmse_rad"] for k, d in detail.items() if "-id_clf_qp-" in k]
+    assert cells[0]["stance_rmse_rad"]["mean"] == pytest.approx(sum(sensor) / 2)
+    tables = (tmp_path / "local" / "tables.md").read_text()
+    assert "| Sensor |" in tables and "| PD Control |" in tables and "Stance Subject 1" in tables
+    assert (tmp_path / "local" / "figure_controllers.png").stat().st_size > 10_000
+    ray_results = evaluate_main(tiny, tmp_path / "ray", 2, "ray", None)
+    assert json.loads(ray_results.read_text()) == results
