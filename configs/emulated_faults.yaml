@@ -1,11 +1,7 @@
-# Emulated trial with a fault plan (5 % of insole frames lost, the IMU stream killed
-# for 200 ms at 8 s). Otherwise as configs/emulated_rubber_floor.yaml: the REAL drivers over REAL transports in
-# real time - Elmo drives over CANopen and the SRI load cell over CAN
-# (python-can virtual bus), the Yost IMU's binary protocol over a
-# pseudo-terminal, insole frames over UDP on 127.0.0.1 - talking to device
-# emulators driven by the simulated world (hal/build.py). Same controllers as
-# configs/sim_rubber_floor.yaml. Per-device overrides: hal.devices.<name>.params
-# (knee, ankle, load_cell, imu, insole) are merged over the emulated defaults.
+# Emulated trial with a fault plan: 5 % of insole frames lost, the IMU stream
+# killed for 200 ms at 8 s (plan clock: seconds since the emulators started).
+# Everything else as configs/emulated_rubber_floor.yaml. The record shows each
+# fault window (fault_start / fault_end events) and the safety layer's response.
 device: ampro3
 subject: subject1
 gait: normative

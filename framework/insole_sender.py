@@ -151,7 +151,7 @@ class InsoleSender:
         self.clock_synced = clock_synced
         self.faults = faults
         self._sock = open_udp_sender()
-        self._link = FaultyLink(faults, self._transmit) if faults is not None else None
+        self.link = self._link = FaultyLink(faults, self._transmit) if faults is not None else None
         self._seq = 0
         self._last_scan = -1
         self._last_datagram: bytes | None = None

@@ -213,6 +213,8 @@ class FaultyLink:
         self._delayed: list[tuple[float, int, bytes]] = []
         self._n = 0
         self.sent = 0
+        #: Called with each frame actually emitted (benchmarks time the send here).
+        self.observer: Callable[[bytes], None] | None = None
 
     def send(self, data: bytes) -> None:
         action = self.channel.frame_action()
@@ -240,5 +242,7 @@ class FaultyLink:
             self._emit(heapq.heappop(self._delayed)[2])
 
     def _emit(self, data: bytes) -> None:
+        if self.observer is not None:
+            self.observer(data)
         self._transmit(data)
         self.sent += 1

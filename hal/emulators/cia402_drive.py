@@ -73,7 +73,7 @@ class Cia402DriveEmulator:
         network.add_node(self.local)
         self.local.nmt.state = "PRE-OPERATIONAL"
         self.state = DriveState.SWITCH_ON_DISABLED
-        self._links = {
+        self.links = self._links = {
             cob: FaultyLink(self.faults, self._sender(cob), corrupt=lambda d: d[:-1])
             for cob in (cia402.TPDO1_BASE + self.node_id, cia402.TPDO2_BASE + self.node_id)
         }

@@ -46,7 +46,7 @@ class SriLoadCellEmulator:
         self._bus = SharedCanBus(self.can, open_bus(self.can))
         ids = [self.data_id] if self.layout == "m8128" else [self.data_id + i for i in range(3)]
         corrupt = None if self.layout == "m8128" else (lambda d: d[:-1])
-        self._links = {i: FaultyLink(self.faults, self._sender(i), corrupt=corrupt) for i in ids}
+        self.links = self._links = {i: FaultyLink(self.faults, self._sender(i), corrupt=corrupt) for i in ids}
         self._bus.subscribe(self.request_id, self._on_request)
         self._stop.clear()
         self._thread = threading.Thread(target=self._stream_loop, name="sri-emulator", daemon=True)

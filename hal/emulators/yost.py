@@ -31,7 +31,7 @@ class YostEmulator:
         self.world = world
         self.pty = pty or open_pty_pair()
         self.faults = faults or FaultPlan().channel("imu")
-        self._link = FaultyLink(self.faults, self._write)
+        self.link = self._link = FaultyLink(self.faults, self._write)
         self.header_bits = 0
         self.slots: list[int] = []
         self.interval_us = 10_000
