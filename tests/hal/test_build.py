@@ -10,7 +10,12 @@ import pytest
 
 from framework.config.loader import load_config
 from framework.signals import Health, JointCommand
-from hal.build import ClockedHardwareLayer, HalBuildConfigError, build_emulated_hal, build_hardware_hal
+from hal.build import (
+    ClockedHardwareLayer,
+    HalBuildConfigError,
+    build_emulated_hal,
+    build_hardware_hal,
+)
 from hal.drivers.insole_udp import InsoleUdpDriver
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -24,7 +29,7 @@ def test_hardware_mode_builds_from_the_registry() -> None:
     assert isinstance(hal.insole, InsoleUdpDriver) and hal.joints == {}
     assert hal.insole.stale_after_s == pytest.approx(config.hal.stale_after_s["insole"])
     empty = load_config(ROOT / "configs/emulated_rubber_floor.yaml", ["hal.mode=hardware"])
-    with pytest.raises(HalBuildConfigError, match="needs hal.devices"):
+    with pytest.raises(HalBuildConfigError, match=r"needs hal\.devices"):
         build_hardware_hal(empty)
 
 
