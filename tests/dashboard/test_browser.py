@@ -29,7 +29,7 @@ import pytest
 from playwright.sync_api import Browser, Page, sync_playwright
 
 from framework.telemetry import TelemetryReader, decode_event
-from tests.dashboard.conftest import OPERATOR_TOKEN, VIEWER_TOKEN, free_port, wait_for, write_config
+from tests.dashboard.conftest import OPERATOR_TOKEN, free_port, wait_for, write_config
 from tests.dashboard.synthetic import SyntheticLoop
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
