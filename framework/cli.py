@@ -46,12 +46,19 @@ def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop 
 
     overrides = list(set_ or [])
     _load(config, overrides)  # validate fully before anything starts
+    from framework.loop import HalBuildError
+    from framework.manager import ControllerLoadError
+    from framework.registry import PluginError
+
     try:
         summary = run_trial(str(config), overrides, duration_s=duration, record_dir=record,
                             on_trial_dir=lambda path: typer.echo(f"trial_dir={path}"))
     except ConfigError as exc:
         _fail_config(exc)
         return
+    except (HalBuildError, ControllerLoadError, PluginError) as exc:
+        typer.echo(f"cannot start the run: {exc}", err=True)
+        raise typer.Exit(2) from exc
     if as_json:
         typer.echo(json.dumps(summary, default=float))
     else:
