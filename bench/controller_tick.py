@@ -1,9 +1,15 @@
 """Cost of one force-sensing ID-CLF-QP controller update (estimation, model terms,
-QP) over synthetic gait states, against the same-run floor (raw model terms plus
-one raw native daqp call on the same problems), and every installed QP backend
-against a reference solver (quadprog) on those problems.
+QP) over synthetic gait states, against the same-run floor (the raw Pinocchio
+model terms plus one raw native daqp call on the same problems), and every
+installed QP backend against a reference solver (quadprog) on those problems.
 
-Usage: python bench/controller_tick.py [--strides 6] [--rate 166]
+The full update and the floor are measured tick by tick, interleaved, so both
+see the same machine noise (the machine is shared: read the ratios). The
+breakdown splits the measured update into the estimator, the controller's model
+terms (``DeviceModel.compute`` timed on the same state), the QP solve (the
+controller's own ``solve_time_s``) and the rest (assembly and per-tick overhead).
+
+Usage: python bench/controller_tick.py [--strides 30] [--rate 166]
 Prints one JSON object.
 """
 
@@ -13,14 +19,18 @@ import argparse
 import gc
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+import pinocchio as pin  # noqa: E402
 
 from framework.config.device import DeviceSpec  # noqa: E402
 from framework.config.estimation import EstimationConfig  # noqa: E402
@@ -28,10 +38,9 @@ from framework.config.loader import load_data_file  # noqa: E402
 from framework.config.subject import SubjectSpec  # noqa: E402
 from framework.controller import ControlInputs, ControllerContext  # noqa: E402
 from framework.estimation import Estimator  # noqa: E402
-from framework.gait import load_gait  # noqa: E402
 from framework.gaitfit import normative_angle  # noqa: E402
 from framework.insole import insole_layout  # noqa: E402
-from framework.model import DeviceModel  # noqa: E402
+from framework.model import PLANAR_ROWS, DeviceModel  # noqa: E402
 from framework.signals import (  # noqa: E402
     ImuSample,
     InsoleFrame,
@@ -44,6 +53,9 @@ from plugins.id_clf_qp import IdClfQp  # noqa: E402
 from plugins.qp_backends import make_backend  # noqa: E402
 
 GAIT = ROOT / "configs/gaits/normative.yaml"
+TARGET_P99_US = 150.0
+TARGET_RATIO_P99 = 4.0
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 def synthetic_frames(device: DeviceSpec, subject: SubjectSpec, rate: float, strides: int,
@@ -54,14 +66,16 @@ def synthetic_frames(device: DeviceSpec, subject: SubjectSpec, rate: float, stri
     stride = subject.stride_time_s
     weight = subject.mass_kg * 9.81
     n = int(strides * stride * rate)
+    t_all = np.arange(n) / rate
+    s_all = (t_all / stride) % 1.0
+    ds = 1e-4
+    ang = {j: normative_angle(j, s_all) for j in ("thigh", "knee", "ankle")}
+    vel = {j: (normative_angle(j, s_all + ds) - ang[j]) / ds / stride for j in ang}
     frames = []
     for i in range(n):
-        t = i / rate
-        s = (t / stride) % 1.0
-        ds = 1e-4
-        th, k, a = (float(normative_angle(j, np.array([s]))[0]) for j in ("thigh", "knee", "ankle"))
-        kd, ad, thd = ((float(normative_angle(j, np.array([s + ds]))[0]) - v) / ds / stride
-                       for j, v in (("knee", k), ("ankle", a), ("thigh", th)))
+        t, s = float(t_all[i]), float(s_all[i])
+        th, k, a = float(ang["thigh"][i]), float(ang["knee"][i]), float(ang["ankle"][i])
+        kd, ad, thd = float(vel["knee"][i]), float(vel["ankle"][i]), float(vel["thigh"][i])
         meta = SampleMeta(t, t, i)
         joints = {"knee": JointState("knee", k + rng.normal(0, 0.003), kd + rng.normal(0, 0.05), 0.0, meta),
                   "ankle": JointState("ankle", a + rng.normal(0, 0.003), ad + rng.normal(0, 0.05), 0.0, meta)}
@@ -74,78 +88,71 @@ def synthetic_frames(device: DeviceSpec, subject: SubjectSpec, rate: float, stri
         pitch = -th + rng.normal(0, 0.005)
         imu = ImuSample(np.array([math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0]),
                         np.array([0.0, -thd + rng.normal(0, 0.02), 0.0]), np.zeros(3), meta)
-        lc = Wrench(rng.normal(20, 10), 0.0, -0.9 * load - 50.0 + rng.normal(0, 10), 0.0,
-                    rng.normal(0, 5), 0.0, meta)
+        lc = Wrench(float(rng.normal(20, 10)), 0.0, float(-0.9 * load - 50.0 + rng.normal(0, 10)), 0.0,
+                    float(rng.normal(0, 5)), 0.0, meta)
         frames.append(SensorFrame(t, joints, lc, insole, imu))
     return frames
 
 
-def pct(values: list[float]) -> dict[str, float]:
-    arr = np.array(values) * 1e6
+def pct(values_s: list[float] | np.ndarray) -> dict[str, float]:
+    arr = np.asarray(values_s) * 1e6
     return {"p50": round(float(np.percentile(arr, 50)), 2), "p99": round(float(np.percentile(arr, 99)), 2)}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--strides", type=int, default=6)
-    parser.add_argument("--rate", type=float, default=166.0)
-    args = parser.parse_args()
-    device = load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
-    subject = load_data_file("subjects", "subject1", SubjectSpec, ROOT / "configs")
-    frames = synthetic_frames(device, subject, args.rate, args.strides)
-    est = Estimator(device, str(GAIT), args.rate, EstimationConfig())
-    ctrl = IdClfQp.from_params({}, "knee")
-    assert isinstance(ctrl, IdClfQp)
-    ctrl.configure(ControllerContext("knee", args.rate, device, subject, str(GAIT)))
-    load_gait(GAIT)
-    import daqp
+class RawFloor:
+    """The floor: the raw Pinocchio calls behind the model terms (no copies, no wrapper)
+    plus one raw native daqp call (cold, forced equality reduction) on a captured problem."""
 
-    model = DeviceModel(device, include_armature=True)
-    problems = []
-    full: list[float] = []
-    floor: list[float] = []
-    failures = 0
-    gc.collect()
-    gc.freeze()
-    for repeat in range(2):  # the first pass warms caches and captures the problems
-        est.reset()
-        ctrl.activate(est.update(frames[0]))
-        for i, frame in enumerate(frames):
-            t0 = time.perf_counter()
-            state = est.update(frame)
-            out = ctrl.update(ControlInputs(frame.t_s, 1 / args.rate, state, frame, {"ankle": 10.0}))
-            dt = time.perf_counter() - t0
-            if repeat == 0:
-                failures += not out.ok
-                problems.append((state, tuple(a.copy() for a in (
-                    ctrl._h, ctrl._f, ctrl._lb, ctrl._ub, ctrl._a_eq, ctrl._b_eq, ctrl._a_in,
-                    ctrl._b_in, ctrl.x_prev))))
-                continue
-            full.append(dt)
-            # floor, interleaved so both see the same machine noise: raw model terms plus
-            # one raw native daqp call on this tick's problem
-            st, (h, f, lb, ub, a_eq, b_eq, a_in, b_in, _) = problems[i]
-            a = np.vstack([a_eq, a_in])
-            bu = np.concatenate([ub, b_eq, b_in])
-            bl = np.concatenate([lb, b_eq, np.full(1, -1e30)])
-            sense = np.concatenate([np.where(lb == ub, 5, 0), np.full(5, 5), np.zeros(1)]).astype(np.int32)
-            t0 = time.perf_counter()
-            model.compute(st.q, st.qd)
-            daqp.solve(h, f, a, bu, bl, sense, eq_reduction=1)
-            floor.append(time.perf_counter() - t0)
-    # backends against the reference
+    def __init__(self, model: DeviceModel) -> None:
+        import daqp
+
+        self.solve = daqp.solve
+        self.model = model.model
+        self.data = self.model.createData()
+        self.socket, self.sole = int(model.frames.socket), int(model.frames.sole)
+
+    def run(self, q: np.ndarray, qd: np.ndarray, qp: tuple[np.ndarray, ...]) -> None:
+        m, d = self.model, self.data
+        pin.crba(m, d, q)
+        pin.nonLinearEffects(m, d, q, qd)
+        pin.computeJointJacobiansTimeVariation(m, d, q, qd)
+        pin.updateFramePlacements(m, d)
+        pin.getFrameJacobian(m, d, self.socket, _LWA)
+        pin.getFrameJacobian(m, d, self.sole, _LWA)
+        pin.getFrameJacobianTimeVariation(m, d, self.sole, _LWA)[PLANAR_ROWS] @ qd
+        h, f, a, bu, bl, sense = qp
+        self.solve(h, f, a, bu, bl, sense, eq_reduction=1)
+
+
+def capture_problem(ctrl: IdClfQp) -> tuple[np.ndarray, ...]:
+    """The last QP in daqp's form (H, f, A, bu, bl, sense), copied."""
+    lb, ub = ctrl._lb, ctrl._ub
+    a = np.vstack([ctrl._a_eq, ctrl._a_in])
+    bu = np.concatenate([ub, ctrl._b_eq, ctrl._b_in])
+    bl = np.concatenate([lb, ctrl._b_eq, np.full(ctrl._b_in.size, -1e30)])
+    sense = np.concatenate([np.where(lb == ub, 5, 0), np.full(ctrl._b_eq.size, 5),
+                            np.zeros(ctrl._b_in.size)]).astype(np.int32)
+    return ctrl._h.copy(), ctrl._f.copy(), a, bu, bl, sense
+
+
+def generic_problem(ctrl: IdClfQp) -> tuple[np.ndarray, ...]:
+    """The last QP in the backend-independent form (H, f, lb, ub, A_eq, b_eq, a_in, b_in, x0)."""
+    return tuple(a.copy() for a in (ctrl._h, ctrl._f, ctrl._lb, ctrl._ub, ctrl._a_eq, ctrl._b_eq,
+                                    ctrl._a_in, ctrl._b_in, ctrl.x_prev))
+
+
+def compare_backends(problems: list[tuple[np.ndarray, ...]]) -> dict[str, dict[str, float]]:
     import qpsolvers
 
     names = ["daqp_native", *[s for s in ("daqp", "quadprog", "proxqp", "osqp", "clarabel")
                               if s in qpsolvers.available_solvers]]
     ref_backend = make_backend("quadprog", 10, 5, 1, warm_start=False)
-    refs = [ref_backend.solve(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], None).x
-            for _, p in problems]
-    backends: dict[str, dict[str, float]] = {}
+    refs = [ref_backend.solve(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], None).x for p in problems]
+    out: dict[str, dict[str, float]] = {}
     for name in names:
         b = make_backend(name, 10, 5, 1, warm_start=True)
         times, diff = [], 0.0
-        for (_, p), ref in zip(problems, refs, strict=True):
+        for p, ref in zip(problems, refs, strict=True):
             t0 = time.perf_counter()
             res = b.solve(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8])
             times.append(time.perf_counter() - t0)
@@ -153,17 +160,88 @@ def main() -> None:
                 diff = math.inf
             else:
                 diff = max(diff, float(np.max(np.abs(res.x - ref))))
-        backends[name] = {**pct(times), "max_abs_diff": diff}
-    full_p, floor_p = pct(full), pct(floor)
+        out[name] = {**pct(times), "max_abs_diff": diff}
+    return out
+
+
+def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: RawFloor,
+            terms: DeviceModel, rate: float) -> dict[str, Any]:
+    """Capture pass (warm-up, problems), then the measured pass, interleaved per state."""
+    dt_s = 1.0 / rate
+    known = {"ankle": 10.0}
+    states, qps, generic = [], [], []
+    failures = 0
+    est.reset()
+    ctrl.activate(est.update(frames[0]))
+    for frame in frames:
+        state = est.update(frame)
+        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known))
+        failures += not out.ok
+        states.append(state)
+        qps.append(capture_problem(ctrl))
+        generic.append(generic_problem(ctrl))
+    n = len(frames)
+    full, flo, t_est, t_solve, t_terms, t_rest = (np.zeros(n) for _ in range(6))
+    est.reset()
+    ctrl.activate(est.update(frames[0]))
+    pc = time.perf_counter
+    for i, frame in enumerate(frames):
+        t0 = pc()
+        state = est.update(frame)
+        t1 = pc()
+        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known))
+        t2 = pc()
+        st = states[i]
+        t3 = pc()
+        floor.run(st.q, st.qd, qps[i])
+        t4 = pc()
+        terms.compute(st.q, st.qd)
+        t5 = pc()
+        full[i], flo[i], t_est[i], t_terms[i] = t2 - t0, t4 - t3, t1 - t0, t5 - t4
+        t_solve[i] = out.solve_time_s
+        t_rest[i] = (t2 - t1) - out.solve_time_s - (t5 - t4)
+    return {"full": full, "floor": flo, "estimator": t_est, "model_terms": t_terms,
+            "solve": t_solve, "assembly_and_overhead": t_rest, "failures": failures,
+            "generic": generic}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--strides", type=int, default=30, help="30 strides at 166 Hz: ~5500 updates")
+    parser.add_argument("--rate", type=float, default=166.0)
+    args = parser.parse_args()
+    load_start = os.getloadavg()[0]
+    device = load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
+    subject = load_data_file("subjects", "subject1", SubjectSpec, ROOT / "configs")
+    frames = synthetic_frames(device, subject, args.rate, args.strides)
+    est = Estimator(device, str(GAIT), args.rate, EstimationConfig())
+    ctrl = IdClfQp.from_params({}, "knee")
+    assert isinstance(ctrl, IdClfQp)
+    ctrl.configure(ControllerContext("knee", args.rate, device, subject, str(GAIT)))
+    terms = DeviceModel(device, include_armature=True)
+    floor = RawFloor(terms)
+    gc.collect()
+    gc.freeze()  # as the loop does after set-up (REFERENCE_DATA section 7)
+    r = measure(frames, est, ctrl, floor, terms, args.rate)
+    full_p, floor_p = pct(r["full"]), pct(r["floor"])
+    backends = compare_backends(r["generic"])
     print(json.dumps({
         "controller_update_us": full_p,
         "floor_us": floor_p,
         "ratio_p99": round(full_p["p99"] / floor_p["p99"], 2),
+        "ratio_p50": round(full_p["p50"] / floor_p["p50"], 2),
+        "breakdown_us": {k: pct(r[k]) for k in ("estimator", "model_terms", "assembly_and_overhead",
+                                                 "solve")},
         "backends": backends,
         "reference": "quadprog",
-        "ticks": len(full),
-        "failed_updates": failures,
+        "ticks": len(frames),
+        "failed_updates": r["failures"],
         "rate_hz": args.rate,
+        "target": {"p99_us": TARGET_P99_US, "ratio_p99": TARGET_RATIO_P99,
+                   "met": full_p["p99"] <= TARGET_P99_US
+                   and full_p["p99"] <= TARGET_RATIO_P99 * floor_p["p99"]},
+        "load_average_1min": [round(load_start, 2), round(os.getloadavg()[0], 2)],
+        "cpus": os.cpu_count(),
     }))
 
 

@@ -174,6 +174,9 @@ class DeviceModel:
         self._socket_id = int(self.frames.socket)
         self._sole_id = int(self.frames.sole)
         self._crba_fills_lower = self._probe_crba_symmetry()
+        self._jf_constant = self._socket_is_base_origin()
+        if self._jf_constant:
+            self.J_f[:, BASE_SLICE] = np.eye(3)  # J_f = [I3 0] at every q (see _socket_is_base_origin)
 
     def _probe_crba_symmetry(self) -> bool:
         q = pin.randomConfiguration(self.model, -np.ones(NQ), np.ones(NQ))
@@ -186,22 +189,30 @@ class DeviceModel:
     def total_mass_kg(self) -> float:
         return float(sum(inertia.mass for inertia in self.model.inertias))
 
+    def _socket_is_base_origin(self) -> bool:
+        # The socket frame sits at the origin of the base pitch joint (x, z, pitch in world
+        # axes), so its planar Jacobian is constant: skip one Pinocchio call per tick.
+        frame = self.model.frames[self._socket_id]
+        pitch_joint = self.model.getJointId("base_pitch")
+        return bool(frame.parentJoint == pitch_joint and frame.placement.isIdentity())
+
     def compute(self, q: FloatArray, qd: FloatArray) -> None:
         """Evaluate every term at (q, qd)."""
         model, data, qv, vv = self.model, self.data, self._q, self._qd
-        np.copyto(qv, q)
-        np.copyto(vv, qd)
+        qv[:] = q  # slice assignment: cheaper than np.copyto for arrays this small
+        vv[:] = qd
         d = self.D
-        np.copyto(d, pin.crba(model, data, qv))
+        d[:] = pin.crba(model, data, qv)
         if not self._crba_fills_lower:
             d[self._lower] = d.T[self._lower]  # crba filled the upper triangle only
         if self.include_armature:
             self._d_diag += self.armature
-        np.copyto(self.H, pin.nonLinearEffects(model, data, qv, vv))
+        self.H[:] = pin.nonLinearEffects(model, data, qv, vv)
         pin.computeJointJacobiansTimeVariation(model, data, qv, vv)
         pin.updateFramePlacements(model, data)
-        np.copyto(self.J_f, pin.getFrameJacobian(model, data, self._socket_id, _LWA)[PLANAR_ROWS])
-        np.copyto(self.J_h, pin.getFrameJacobian(model, data, self._sole_id, _LWA)[PLANAR_ROWS])
+        if not self._jf_constant:
+            self.J_f[:] = pin.getFrameJacobian(model, data, self._socket_id, _LWA)[PLANAR_ROWS]
+        self.J_h[:] = pin.getFrameJacobian(model, data, self._sole_id, _LWA)[PLANAR_ROWS]
         dj = pin.getFrameJacobianTimeVariation(model, data, self._sole_id, _LWA)[PLANAR_ROWS]
         np.dot(dj, vv, out=self.Jdot_h_qd)
 

@@ -32,13 +32,14 @@ from framework.config.base import StrictModel, bounded
 from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.estimation import SocketForceEstimator
 from framework.gait import Gait, load_gait, resolve_gait_path
-from framework.model import KNEE_INDEX, NQ, DeviceModel
+from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins.qp_backends import INF, make_backend
 
 N_VAR = NQ + 1 + 3 + 1
 U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
 ForceSource = Literal["sensed", "holonomic_zero", "holonomic_estimate"]
+_STANCE = Domain.STANCE
 
 
 class IdClfQpConfig(StrictModel):
@@ -56,7 +57,8 @@ class IdClfQpConfig(StrictModel):
     clf_mode: Literal["constraint", "cost"] = Field("constraint", description="CLF row as inequality or cost")
     w_clf_cost: float = bounded(1e-3, ge=0.0, le=1e3, description="weight on Vdot in cost mode")
     backend: str = Field("daqp_native", description="daqp_native or a qpsolvers solver name")
-    warm_start: bool = True
+    warm_start: bool = Field(False, description="warm start the solver from the previous solution "
+                             "(native daqp: 1 iteration either way on gait problems, ~2 us slower)")
     include_armature: bool = Field(True, description="add reflected rotor inertia to the model's D")
     phase_in_jacobian: bool = Field(True, description="J_y includes -dy_d/dtau * dtau/dq")
     swing_socket: Literal["zero", "pinned"] = Field(
@@ -83,19 +85,16 @@ class IdClfQp(Controller):
         self.kd = float(kd[0, 0]) if config.kd is None else config.kd
         self.scalar = ScalarClf.of(self.clf)
         self.backend = make_backend(config.backend, N_VAR, NQ, 1, config.warm_start)
+        # The constraint arrays are the backend's own buffers (views into what native daqp
+        # reads): assembly writes them in place and nothing is copied before the solve.
+        buf = self.backend.buffers
+        assert buf is not None
+        self._lb, self._ub, self._a_eq, self._b_eq, self._a_in, self._b_in = (
+            buf.lb, buf.ub, buf.a_eq, buf.b_eq, buf.a_in, buf.b_in)
         self._h = np.zeros((N_VAR, N_VAR))
         self._f = np.zeros(N_VAR)
-        self._lb = np.full(N_VAR, -INF)
-        self._ub = np.full(N_VAR, INF)
-        self._a_eq = np.zeros((NQ, N_VAR))
-        self._b_eq = np.zeros(NQ)
-        self._a_in = np.zeros((1, N_VAR))
-        self._b_in = np.zeros(1)
         self._ek = np.zeros(NQ)
         self._ek[KNEE_INDEX] = 1.0
-        self._w = np.zeros(3)
-        self._hq = np.zeros((NQ, NQ))
-        self._wjc = np.zeros((3, NQ))
         self.x_prev = np.zeros(N_VAR)
         self.last_x: FloatArray | None = None
         self.last_ff = np.zeros(3)
@@ -107,6 +106,55 @@ class IdClfQp(Controller):
         self._u_prev = np.zeros(2)
         self._jc_prev = np.zeros((3, NQ))
         self._dt = 0.006
+        self._init_fast_path(config)
+
+    def _init_fast_path(self, p: IdClfQpConfig) -> None:
+        """Cache parameters as plain floats and preallocate the per-tick scratch arrays.
+
+        The whole cost is one stacked least-squares form 1/2 |R x + r|^2 (constant terms
+        dropped): R rows are the output row sqrt(2 w_out) J_y, the contact rows
+        sqrt(2 w_c) J_c, the regularisation sqrt(2 sigma) I and sqrt(2 rho) on delta;
+        r = (sqrt(2 w_out)(b_y - nu), sqrt(2 w_c) Jdot_c qd, -sqrt(2 sigma) x_prev, 0).
+        Then H = R^T R and f = R^T r: two products instead of a dozen small updates.
+        """
+        self._rate = self.scalar.rate
+        self._c_out = math.sqrt(2.0 * p.w_output)
+        self._clf_cost = p.clf_mode == "cost"
+        self._w_clf_cost = p.w_clf_cost
+        self._phase_in_jacobian = p.phase_in_jacobian
+        self._pinned_swing = p.swing_socket == "pinned"
+        self._sensed = self.force_source == "sensed"
+        self._estimate = self.force_source == "holonomic_estimate"
+        self._sw_sensed_stance = np.sqrt(2.0 * np.array(
+            [p.w_contact, p.w_contact_measured, p.w_contact_measured]))
+        self._sw_contact = np.full(3, math.sqrt(2.0 * p.w_contact))
+        self._sw_zero = np.zeros(3)
+        self._sw = np.zeros(3)
+        self._sw_col = self._sw[:, None]
+        n_rows = 4 + N_VAR + 1
+        self._r = np.zeros((n_rows, N_VAR))
+        self._rv = np.zeros(n_rows)
+        self._r_out, self._r_c = self._r[0, :NQ], self._r[1:4, :NQ]
+        self._rv_c, self._rv_reg = self._rv[1:4], self._rv[4:4 + N_VAR]
+        self._neg_sqrt_2sigma = -math.sqrt(2.0 * p.sigma)
+        self._r[4:4 + N_VAR] = math.sqrt(2.0 * p.sigma) * np.eye(N_VAR)
+        self._r[4 + N_VAR, DELTA] = math.sqrt(2.0 * p.rho)
+        self._f5 = self._f[:NQ]
+        self._tmp5 = np.zeros(NQ)
+        self._grad = np.zeros(NQ)
+        self._jy = np.zeros(NQ)
+        self._zero3 = np.zeros(3)
+        self._a_eq_d = self._a_eq[:, :NQ]
+        self._a_eq_lam = self._a_eq[:, LAM]
+        self._a_in_q = self._a_in[0, :NQ]
+        # constant parts of A_in and the delta bounds (parameters are frozen)
+        if self._clf_cost:
+            self._a_in[0, :] = 0.0
+            self._b_in[0] = INF
+            self._lb[DELTA] = self._ub[DELTA] = 0.0
+        else:
+            self._a_in[0, DELTA] = -1.0
+            self._lb[DELTA], self._ub[DELTA] = 0.0, INF
 
     def commanded_joints(self) -> tuple[str, ...]:
         return ("knee",)
@@ -123,6 +171,12 @@ class IdClfQp(Controller):
             est = context.extras.get("estimation")
             window = int(getattr(est, "force_estimator_window", 30))
         self.force_estimator = SocketForceEstimator(window)
+        ph = self.gait.phase
+        self._span = ph.stance_socket_x_end_m - ph.stance_socket_x_start_m
+        self._non_stance_s = ph.non_stance_duration_s
+        self._knee_curves = (self.gait.curve(Domain.STANCE, "knee"),
+                             self.gait.curve(Domain.NON_STANCE, "knee"))
+        self._a_eq[:, U] = -self.model.B[:, 0]
 
     def activate(self, state: EstimatedState) -> None:
         self.x_prev[:] = 0.0
@@ -139,30 +193,30 @@ class IdClfQp(Controller):
                                 solve_time_s=solve_time_s, ok=False, reason=reason)
 
     def _forces(self, state: EstimatedState, stance: bool, model: DeviceModel) -> str:
-        """Set lambda bounds, contact weights and F_f; returns an error reason or ''."""
-        p = self.params
-        lb, ub, w = self._lb, self._ub, self._w
-        if self.force_source == "sensed":
+        """Set lambda bounds, contact-row weights and F_f; returns an error reason or ''."""
+        lb, ub = self._lb, self._ub
+        if self._sensed:
             sw, gr = state.socket_wrench, state.ground
-            if not all(math.isfinite(v) for v in (sw[0], sw[1], sw[2], gr[1], gr[2])):
+            f0, f1, f2 = sw.tolist()
+            g1, g2 = gr.item(1), gr.item(2)
+            isfinite = math.isfinite
+            if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
                 return "measured forces missing"
-            self.last_ff[:] = state.socket_wrench
-            lb[LAM.start] = -INF if stance else 0.0
-            ub[LAM.start] = INF if stance else 0.0
-            lb[LAM.start + 1:LAM.stop] = state.ground[1:]
-            ub[LAM.start + 1:LAM.stop] = state.ground[1:]
-            w[:] = (p.w_contact if stance else 0.0, p.w_contact_measured, p.w_contact_measured)
-            if not stance:
-                w[1:] = 0.0
+            np.copyto(self.last_ff, sw)
+            i = LAM.start
+            lb[i], ub[i] = (-INF, INF) if stance else (0.0, 0.0)
+            lb[i + 1] = ub[i + 1] = g1
+            lb[i + 2] = ub[i + 2] = g2
+            np.copyto(self._sw, self._sw_sensed_stance if stance else self._sw_zero)
             return ""
-        free = stance or p.swing_socket == "pinned"
+        free = stance or self._pinned_swing
         lb[LAM] = -INF if free else 0.0
         ub[LAM] = INF if free else 0.0
-        w[:] = p.w_contact if free else 0.0
-        if self.force_source == "holonomic_zero":
-            self.last_ff[:] = 0.0
-        else:
+        np.copyto(self._sw, self._sw_contact if free else self._sw_zero)
+        if self._estimate:
             self.last_ff[:] = self._estimate_ff(state, model)
+        else:
+            self.last_ff[:] = 0.0
         return ""
 
     def _estimate_ff(self, state: EstimatedState, model: DeviceModel) -> FloatArray:
@@ -178,64 +232,63 @@ class IdClfQp(Controller):
 
     def _output(self, state: EstimatedState, model: DeviceModel,
                 stance: bool) -> tuple[float, float, float, float, FloatArray, float]:
-        """(y, ydot, y_d, yd_dot, J_y, b_y) of the knee output."""
-        assert self.gait is not None
-        ph = self.gait.phase
+        """(y, ydot, y_d, yd_dot, J_y, b_y) of the knee output.
+
+        ``J_y`` is a buffer owned by the controller, overwritten by the next call.
+        """
         tau = state.phase
-        yd, dyd, ddyd = self.gait.desired(state.domain, "knee", tau)
+        yd, dyd, ddyd = self._knee_curves[0 if stance else 1].evaluate(tau)
         inside = 0.0 < tau < 1.0
-        jy = self._ek.copy()
+        jy = self._jy
+        jy[:] = self._ek
+        drift = 0.0
         if stance:
-            span = ph.stance_socket_x_end_m - ph.stance_socket_x_start_m
-            grad = (model.J_f[0] - model.J_h[0]) / span if inside else np.zeros(NQ)
-            taud = float(grad @ state.qd)
-            drift = -float(model.Jdot_h_qd[0]) / span if inside else 0.0
+            taud = 0.0
+            if inside:
+                span = self._span
+                grad = self._grad  # d tau / d q, unscaled: (J_f,x - J_h,x)
+                np.subtract(model.J_f[0], model.J_h[0], out=grad)
+                taud = float(np.dot(grad, state.qd)) / span
+                drift = -model.Jdot_h_qd.item(0) / span
+                if self._phase_in_jacobian:
+                    grad *= dyd / span
+                    jy -= grad
         else:
-            grad = np.zeros(NQ)
-            taud = 1.0 / ph.non_stance_duration_s if inside else 0.0
-            drift = 0.0
+            taud = 1.0 / self._non_stance_s if inside else 0.0
         by = -ddyd * taud * taud
-        if self.params.phase_in_jacobian:
-            jy -= dyd * grad
+        if self._phase_in_jacobian:
             by -= dyd * drift
-        q, qd = state.q, state.qd
-        return (float(q[KNEE_INDEX]) - yd, float(qd[KNEE_INDEX]) - dyd * taud, yd, dyd * taud, jy, by)
+        return (state.q.item(KNEE_INDEX) - yd, state.qd.item(KNEE_INDEX) - dyd * taud, yd,
+                dyd * taud, jy, by)
 
     def _assemble(self, model: DeviceModel, jc: FloatArray, jdc: FloatArray, jy: FloatArray,
                   by: float, nu: float, u_ankle: float, clf: tuple[float, float, float]) -> None:
-        p = self.params
         v, lf, lg = clf
-        h, f = self._h, self._f
-        w = self._w
-        h.fill(0.0)
-        hq = self._hq
-        np.outer(jy, jy, out=hq)
-        hq *= 2.0 * p.w_output
-        np.multiply(jc, w[:, None], out=self._wjc)
-        self._wjc *= 2.0
-        hq += jc.T @ self._wjc
-        h[:NQ, :NQ] = hq
-        f[:NQ] = (2.0 * p.w_output * (by - nu)) * jy + self._wjc.T @ jdc
-        f[NQ:] = 0.0
-        h[DELTA, DELTA] += 2.0 * p.rho
-        h.flat[:: N_VAR + 1] += 2.0 * p.sigma
-        f -= 2.0 * p.sigma * self.x_prev
-        a = self._a_eq
-        a[:, :NQ] = model.D
-        a[:, U] = -model.B[:, 0]
-        a[:, LAM] = -jc.T
-        self._b_eq[:] = -model.H + model.B[:, 1] * u_ankle + model.J_f.T @ self.last_ff
+        c_out = self._c_out
+        self._r_out[:] = jy
+        self._r_out *= c_out
+        np.multiply(self._sw_col, jc, self._r_c)
+        rv = self._rv
+        rv[0] = c_out * (by - nu)
+        np.multiply(self._sw, jdc, self._rv_c)
+        np.multiply(self.x_prev, self._neg_sqrt_2sigma, self._rv_reg)
+        r = self._r
+        np.dot(r.T, r, out=self._h)
+        np.dot(r.T, rv, out=self._f)
+        # dynamics: D qdd - B_knee u - J_c^T lambda = -H + B_ankle u_ankle + J_f^T F_f
+        self._a_eq_d[:] = model.D
+        self._a_eq_lam[:] = -jc.T
+        b_eq = self._b_eq
+        np.dot(model.J_f.T, self.last_ff, out=self._tmp5)
+        np.subtract(self._tmp5, model.H, b_eq)
+        b_eq[ANKLE_INDEX] += u_ankle  # B[:, 1] is the ankle unit column
         self._lb[U], self._ub[U] = -self.u_max, self.u_max
-        if p.clf_mode == "constraint":
-            self._a_in[0, :NQ] = lg * jy
-            self._a_in[0, DELTA] = -1.0
-            self._b_in[0] = -self.scalar.rate * v - lf - lg * by
-            self._lb[DELTA], self._ub[DELTA] = 0.0, INF
+        if self._clf_cost:
+            np.multiply(jy, self._w_clf_cost * lg, self._tmp5)
+            self._f5 += self._tmp5
         else:
-            f[:NQ] += p.w_clf_cost * lg * jy
-            self._a_in[0, :] = 0.0
-            self._b_in[0] = INF
-            self._lb[DELTA] = self._ub[DELTA] = 0.0
+            np.multiply(jy, lg, self._a_in_q)
+            self._b_in[0] = -self._rate * v - lf - lg * by
 
     # ------------------------------------------------------------------ tick
 
@@ -247,33 +300,34 @@ class IdClfQp(Controller):
         if not state.valid:
             return self._fail(QpStatus.NOT_APPLICABLE, f"state invalid: {state.reason}")
         model.compute(state.q, state.qd)
-        stance = state.domain == Domain.STANCE
+        stance = state.domain == _STANCE
         reason = self._forces(state, stance, model)
         if reason:
             return self._fail(QpStatus.NOT_APPLICABLE, reason)
-        pinned = not stance and self.force_source != "sensed" and self.params.swing_socket == "pinned"
+        pinned = not stance and not self._sensed and self._pinned_swing
         jc = model.J_f if pinned else model.J_h
-        jdc = np.zeros(3) if pinned else model.Jdot_h_qd
+        jdc = self._zero3 if pinned else model.Jdot_h_qd
         y, ydot, yd, yd_dot, jy, by = self._output(state, model, stance)
         nu = -self.kp * y - self.kd * ydot
         clf = self.scalar.terms(y, ydot)
         u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
         self._assemble(model, jc, jdc, jy, by, nu, u_ankle, clf)
-        res = self.backend.solve(self._h, self._f, self._lb, self._ub, self._a_eq, self._b_eq,
-                                 self._a_in, self._b_in, self.x_prev)
+        res = self.backend.solve_buffers(self._h, self._f, self.x_prev)
         v, lf, lg = clf
-        bound = -self.scalar.rate * v
+        bound = -self._rate * v
         if res.x is None:
             return self._fail(res.status, f"QP {res.status.name.lower()} ({self.backend.name})",
                               clf_v=v, clf_bound=bound, solve_time_s=res.solve_time_s)
         x = res.x
         self.x_prev[:] = x
         self.last_x = x
-        self._u_prev[:] = (x[U], u_ankle)
-        self._jc_prev[:] = jc
-        vdot = lf + lg * (float(jy @ x[:NQ]) + by)
-        return ControllerOutput({"knee": float(x[U])}, clf_v=v, clf_vdot=vdot, clf_bound=bound,
-                                delta=float(x[DELTA]), qp_status=res.status,
+        u = x.item(U)
+        if self._estimate:
+            self._u_prev[0], self._u_prev[1] = u, u_ankle
+            np.copyto(self._jc_prev, jc)
+        vdot = lf + lg * (float(np.dot(jy, x[:NQ])) + by)
+        return ControllerOutput({"knee": u}, clf_v=v, clf_vdot=vdot, clf_bound=bound,
+                                delta=x.item(DELTA), qp_status=res.status,
                                 qp_iterations=res.iterations, solve_time_s=res.solve_time_s,
                                 desired_rad={"knee": yd}, desired_vel_rad_s={"knee": yd_dot})
 
