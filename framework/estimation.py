@@ -53,6 +53,8 @@ class InsoleSummary:
 
 
 _ZERO_SUMMARY = InsoleSummary(0.0, 0.0, 0.0, 0.0)
+#: Scans between exact recomputations of the running sums.
+_EXACT_SUM_EVERY = 1000
 
 
 class InsoleProcessor:
@@ -94,7 +96,7 @@ class InsoleProcessor:
         self._cells[:] = 0.0
         self._parts[:] = 0.0
         self._s_fz = self._s_xf = self._s_yf = 0.0
-        self._count = self._head = 0
+        self._count = self._head = self._since_exact = 0
         self._last_seq = -1
         self.fz_n = self.my_nm = self.cop_x_m = self.cop_y_m = 0.0
         self._summary: InsoleSummary | None = _ZERO_SUMMARY
@@ -128,8 +130,10 @@ class InsoleProcessor:
         old = self._parts[head]
         ofz, oxf, oyf = old.tolist()
         old[:] = self._dot
-        self._head = head = (head + 1) % self.window
-        if head == 0:  # once per window: exact sums, so running-sum rounding cannot drift
+        self._head = (head + 1) % self.window
+        self._since_exact += 1
+        if self._since_exact >= _EXACT_SUM_EVERY:  # exact sums now and then: no rounding drift
+            self._since_exact = 0
             self._s_fz, self._s_xf, self._s_yf = self._parts.sum(axis=0).tolist()
         else:
             self._s_fz += fz - ofz
