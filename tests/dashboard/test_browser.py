@@ -101,6 +101,17 @@ def _plot_pixels(page: Page) -> list[str]:
     return [frame.locator(".uplot canvas").nth(i).evaluate("c => c.toDataURL()") for i in range(2)]
 
 
+def _insole_fills(page: Page, samples: int) -> list[str]:
+    svg = page.frame_locator("#view").locator("svg#insole")
+    svg.wait_for(timeout=30000)
+    fills = []
+    for _ in range(samples):
+        fills.append(svg.evaluate(
+            "s => [...s.querySelectorAll('rect.cell')].map(r => r.getAttribute('fill')).join()"))
+        time.sleep(0.25)
+    return fills
+
+
 def _ring_events(name: str) -> list[dict[str, Any]]:
     reader = TelemetryReader(name)
     try:
@@ -145,7 +156,11 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         time.sleep(1.5)
         after = _plot_pixels(page)
         assert before[0] != after[0] and before[1] != after[1]
+        fills = _insole_fills(page, 5)  # the simulated insole is physics: it changes with gait
+        assert len(set(fills)) >= 2 and all(f.count("#") == 101 for f in fills)
         page.screenshot(path=str(ARTIFACTS / "real_trial_live.png"))
+        DOC_IMAGE.parent.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(DOC_IMAGE))
 
         # e-stop from the page: commanded torque is zero from the tick after it applies
         page.click("#estop")
@@ -200,16 +215,9 @@ def test_insole_map_changes_in_the_browser(browser: Browser, tmp_path: Path,
         _wait_http(f"{base}/api/state", OPERATOR_TOKEN)
         page = _login(browser, base, OPERATOR_TOKEN)
         frame = page.frame_locator("#view")
-        svg = frame.locator("svg#insole")
-        svg.wait_for(timeout=30000)
-        fills = []
-        for _ in range(6):
-            fills.append(svg.evaluate("s => [...s.querySelectorAll('rect.cell')].map(r => r.getAttribute('fill')).join()"))
-            time.sleep(0.25)
+        fills = _insole_fills(page, 6)
         assert len(set(fills)) >= 3  # the load moves heel to toe across 1.5 s
         assert all(f.count("#") == 101 for f in fills)
         wait_for(lambda: frame.locator("svg#insole #cop").count() == 1, 5.0)
         page.screenshot(path=str(ARTIFACTS / "synthetic_insole.png"))
-        DOC_IMAGE.parent.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(DOC_IMAGE))
         page.context.close()
