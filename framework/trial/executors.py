@@ -204,8 +204,8 @@ def run_job(protocol: Protocol, job: TrialJob, out_dir: str) -> TrialOutcome:
              SWING: [(c.swing_start, c.end) for c in cycles]}
     signals = {"knee": ticks["joint_pos_rad"][:, 0], "desired": ticks["desired_rad"][:, 0],
                "torque": ticks["torque_cmd_nm"][:, 0]}
-    profiles = {d: {k: resample_spans(ticks["phase"], v, s) for k, v in signals.items()}
-                for d, s in spans.items()}
+    profiles = {d: {k: resample_spans(ticks["phase"], v, s, mask=ticks["domain"] == d)
+                    for k, v in signals.items()} for d, s in spans.items()}
     walking = summary.get("walking", {})
     trial_dir = _save_record(out / "trials", config, ticks, events, summary.get("stop_reason", "")) \
         if protocol.record else ""

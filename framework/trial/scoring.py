@@ -53,11 +53,38 @@ class TrackingScore:
         return asdict(self)
 
 
-def step_cycles(domain: np.ndarray) -> list[StepCycle]:
-    """Complete step cycles found in a domain sequence (0 stance, 1 swing)."""
+#: A domain shorter than this is a contact blip (a scuffing toe in swing), not a step.
+MIN_DOMAIN_S = 0.1
+
+
+def debounce_domain(domain: np.ndarray, min_run: int) -> np.ndarray:
+    """Merge runs shorter than ``min_run`` ticks into the run before them."""
+    d = np.asarray(domain).astype(np.int64).copy()
+    if min_run <= 1 or d.size == 0:
+        return d
+    changes = np.flatnonzero(np.diff(d)) + 1
+    starts = np.concatenate([[0], changes])
+    ends = np.concatenate([changes, [d.size]])
+    for start, end in zip(starts.tolist(), ends.tolist(), strict=True):
+        if start > 0 and end - start < min_run:
+            d[start:end] = d[start - 1]
+    return d
+
+
+def min_run_ticks(t_s: np.ndarray, min_domain_s: float = MIN_DOMAIN_S) -> int:
+    """``min_domain_s`` in ticks of the record's own rate."""
+    dt = np.diff(np.asarray(t_s, dtype=np.float64))
+    dt = dt[np.isfinite(dt) & (dt > 0)]
+    return max(1, round(min_domain_s / float(np.median(dt)))) if dt.size else 1
+
+
+def step_cycles(domain: np.ndarray, min_run: int = 1) -> list[StepCycle]:
+    """Complete step cycles found in a domain sequence (0 stance, 1 swing), after
+    merging domains shorter than ``min_run`` ticks into their predecessor."""
     d = np.asarray(domain).astype(np.int64)
     if d.ndim != 1:
         raise ScoringError(f"domain must be one-dimensional, got shape {d.shape}")
+    d = debounce_domain(d, min_run)
     strikes = np.flatnonzero((d[1:] == STANCE) & (d[:-1] == SWING)) + 1
     cycles = []
     for start, end in itertools.pairwise(strikes.tolist()):
@@ -68,9 +95,9 @@ def step_cycles(domain: np.ndarray) -> list[StepCycle]:
     return cycles
 
 
-def count_steps(domain: np.ndarray) -> int:
-    """Foot strikes (non-stance -> stance transitions), as the loop counts steps."""
-    d = np.asarray(domain).astype(np.int64)
+def count_steps(domain: np.ndarray, min_run: int = 1) -> int:
+    """Foot strikes (non-stance -> stance transitions) after debouncing."""
+    d = debounce_domain(np.asarray(domain), min_run)
     return int(np.count_nonzero((d[1:] == STANCE) & (d[:-1] == SWING)))
 
 
@@ -81,7 +108,7 @@ def _rmse(errors: np.ndarray) -> float:
 
 def score_arrays(t_s: np.ndarray, domain: np.ndarray, knee_rad: np.ndarray,
                  desired_rad: np.ndarray, warmup_cycles: int = DEFAULT_WARMUP_CYCLES,
-                 n_cycles: int = PAPER_CYCLES) -> TrackingScore:
+                 n_cycles: int = PAPER_CYCLES, min_domain_s: float = MIN_DOMAIN_S) -> TrackingScore:
     """Score knee tracking from per-tick arrays (any source: record, loop, replay)."""
     arrays = [np.asarray(a) for a in (t_s, domain, knee_rad, desired_rad)]
     if len({a.shape for a in arrays}) != 1 or arrays[0].ndim != 1:
@@ -90,15 +117,16 @@ def score_arrays(t_s: np.ndarray, domain: np.ndarray, knee_rad: np.ndarray,
     if warmup_cycles < 0 or n_cycles < 1:
         raise ScoringError(f"need warmup_cycles >= 0 and n_cycles >= 1, got {warmup_cycles}, {n_cycles}")
     t, dom, knee, desired = arrays
-    cycles = step_cycles(dom)
+    min_run = min_run_ticks(t, min_domain_s)
+    cycles = step_cycles(dom, min_run)
     scored = cycles[warmup_cycles:warmup_cycles + n_cycles]
     error = knee.astype(np.float64) - desired.astype(np.float64)
     if not scored:
-        return TrackingScore(float("nan"), float("nan"), 0, len(cycles), count_steps(dom),
+        return TrackingScore(float("nan"), float("nan"), 0, len(cycles), count_steps(dom, min_run),
                              warmup_cycles, float("nan"), float("nan"))
     stance = np.concatenate([error[c.start:c.swing_start] for c in scored])
     swing = np.concatenate([error[c.swing_start:c.end] for c in scored])
-    return TrackingScore(_rmse(stance), _rmse(swing), len(scored), len(cycles), count_steps(dom),
+    return TrackingScore(_rmse(stance), _rmse(swing), len(scored), len(cycles), count_steps(dom, min_run),
                          warmup_cycles, float(t[scored[0].start]), float(t[scored[-1].end - 1]))
 
 
@@ -111,7 +139,8 @@ def score_ticks(ticks: np.ndarray, warmup_cycles: int = DEFAULT_WARMUP_CYCLES,
 
 def scored_cycles(ticks: np.ndarray, warmup_cycles: int = DEFAULT_WARMUP_CYCLES,
                   n_cycles: int = PAPER_CYCLES) -> list[StepCycle]:
-    return step_cycles(ticks["domain"])[warmup_cycles:warmup_cycles + n_cycles]
+    cycles = step_cycles(ticks["domain"], min_run_ticks(ticks["t_s"]))
+    return cycles[warmup_cycles:warmup_cycles + n_cycles]
 
 
 @dataclass(frozen=True)
@@ -125,14 +154,17 @@ class DomainProfile:
 
 
 def resample_spans(phase: np.ndarray, values: np.ndarray, spans: list[tuple[int, int]],
-                   n_grid: int = 101) -> np.ndarray:
-    """One row per ``[start, end)`` span: ``values`` against ``phase`` on a tau grid (NaN outside)."""
+                   n_grid: int = 101, mask: np.ndarray | None = None) -> np.ndarray:
+    """One row per ``[start, end)`` span: ``values`` against ``phase`` on a tau grid (NaN
+    outside); samples where ``mask`` is False are left out."""
     grid = np.linspace(0.0, 1.0, n_grid)
     rows = []
     for start, end in spans:
         tau = np.asarray(phase[start:end], dtype=np.float64)
         val = np.asarray(values[start:end], dtype=np.float64)
         keep = np.isfinite(tau) & np.isfinite(val)
+        if mask is not None:
+            keep &= np.asarray(mask[start:end], dtype=bool)
         if np.count_nonzero(keep) < 2:
             continue
         order = np.argsort(tau[keep], kind="stable")
@@ -153,9 +185,9 @@ def profile_of(rows: np.ndarray) -> DomainProfile:
 
 
 def domain_profile(phase: np.ndarray, values: np.ndarray, spans: list[tuple[int, int]],
-                   n_grid: int = 101) -> DomainProfile:
+                   n_grid: int = 101, mask: np.ndarray | None = None) -> DomainProfile:
     """Resample ``values`` over ``phase`` in each ``[start, end)`` span onto a tau grid."""
-    return profile_of(resample_spans(phase, values, spans, n_grid))
+    return profile_of(resample_spans(phase, values, spans, n_grid, mask))
 
 
 def cycle_profiles(ticks: np.ndarray, values: np.ndarray, cycles: list[StepCycle],
@@ -163,5 +195,6 @@ def cycle_profiles(ticks: np.ndarray, values: np.ndarray, cycles: list[StepCycle
     """Per domain (stance, swing): mean/std of ``values`` over the cycles, against tau."""
     stance = [(c.start, c.swing_start) for c in cycles]
     swing = [(c.swing_start, c.end) for c in cycles]
-    return {STANCE: domain_profile(ticks["phase"], values, stance, n_grid),
-            SWING: domain_profile(ticks["phase"], values, swing, n_grid)}
+    domain = ticks["domain"]
+    return {STANCE: domain_profile(ticks["phase"], values, stance, n_grid, domain == STANCE),
+            SWING: domain_profile(ticks["phase"], values, swing, n_grid, domain == SWING)}

@@ -21,7 +21,8 @@ def test_rmse_pools_domains_over_scored_cycles_after_warmup() -> None:
     stance = domain == 0
     error = np.where(stance, cycle * 1.0, cycle * 10.0)
     t = np.arange(domain.size) * 0.01
-    score = score_arrays(t, domain, error, np.zeros_like(error), warmup_cycles=2, n_cycles=3)
+    score = score_arrays(t, domain, error, np.zeros_like(error), warmup_cycles=2, n_cycles=3,
+                         min_domain_s=0.0)
     assert score.cycles_total == 6 and score.cycles_scored == 3 and score.steps == 7
     assert score.stance_rmse_rad == pytest.approx(np.sqrt((4 + 9 + 16) / 3))
     assert score.swing_rmse_rad == pytest.approx(10 * np.sqrt((4 + 9 + 16) / 3))
@@ -31,7 +32,7 @@ def test_rmse_pools_domains_over_scored_cycles_after_warmup() -> None:
 def test_nan_desired_is_left_out_and_too_few_cycles_give_nan() -> None:
     domain = np.array([1, 0, 0, 1, 0, 0, 1, 0])
     knee = np.array([0.0, 1.0, np.nan, 2.0, 3.0, 3.0, 2.0, 0.0])
-    score = score_arrays(np.arange(8.0), domain, knee, np.zeros(8), warmup_cycles=0)
+    score = score_arrays(np.arange(8.0), domain, knee, np.zeros(8), warmup_cycles=0, min_domain_s=0)
     assert score.stance_rmse_rad == pytest.approx(np.sqrt((1 + 9 + 9) / 3))
     empty = score_arrays(np.arange(8.0), domain, knee, np.zeros(8), warmup_cycles=5)
     assert empty.cycles_scored == 0 and np.isnan(empty.stance_rmse_rad)
@@ -40,3 +41,16 @@ def test_nan_desired_is_left_out_and_too_few_cycles_give_nan() -> None:
 def test_mismatched_arrays_are_rejected() -> None:
     with pytest.raises(ScoringError, match="one length"):
         score_arrays(np.zeros(3), np.zeros(4), np.zeros(3), np.zeros(3))
+
+
+def test_short_contact_blips_in_swing_are_not_steps() -> None:
+    # per cycle: 20 stance, 6 swing, a 2-tick toe scuff read as stance, 12 swing
+    one = [0] * 20 + [1] * 6 + [0] * 2 + [1] * 12
+    domain = np.array([1] * 5 + one * 5 + [0])
+    t = np.arange(domain.size) * 0.01
+    knee = np.zeros(domain.size)
+    raw = score_arrays(t, domain, knee, knee, warmup_cycles=0, min_domain_s=0.0)
+    merged = score_arrays(t, domain, knee, knee, warmup_cycles=0, min_domain_s=0.05)
+    assert raw.steps == 11 and merged.steps == 5  # raw: two per cycle plus the final strike
+    assert merged.cycles_total == 4
+    assert step_cycles(domain, min_run=5)[0] == StepCycle(5, 25, 45)

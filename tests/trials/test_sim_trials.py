@@ -34,7 +34,7 @@ def sim_config(path: Path, name: str, extra: str = "") -> Path:
         "controllers:\n"
         "  knee: {type: id_clf_qp, alternatives: [{type: id_clf_qp_no_sensor}]}\n"
         "  ankle: {type: ankle_setpoint_pd}\n"
-        "sim: {terrain: rubber_floor, seed: 4}\n"
+        f"sim: {{terrain: {REPO / 'configs/terrains/rubber_floor.yaml'}, seed: 4}}\n"
         "recording: {flush_interval_s: 0.25}\n"
         f"telemetry: {{name: {name}}}\n" + extra)
     return path
