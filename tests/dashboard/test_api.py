@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import uuid
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from dashboard.api import create_app
 from dashboard.server import Dashboard
-from tests.dashboard.conftest import OP, VIEW, VIEWER_PASSWORD, live, wait_for
+from framework.config.loader import load_config
+from tests.dashboard.conftest import OP, VIEW, VIEWER_PASSWORD, live, wait_for, write_config
 from tests.dashboard.synthetic import SyntheticLoop
 
 # (method, path, json body, least role)
@@ -36,19 +40,29 @@ def call(client: TestClient, method: str, path: str, body: dict[str, Any] | None
     return client.request(method, path, json=body, headers=headers or {})
 
 
+@pytest.fixture(scope="module")
+def shared_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    """One app for the credential checks (they need no loop and change nothing)."""
+    path = write_config(tmp_path_factory.mktemp("auth") / "trial.yaml", f"auth{uuid.uuid4().hex[:8]}")
+    board = Dashboard(load_config(path), with_viewer=False, environ={})
+    with TestClient(create_app(board)) as test_client:
+        yield test_client
+    board.stop()
+
+
 @pytest.mark.parametrize(("method", "path", "body", "role"), ENDPOINTS)
-def test_no_credentials_is_401(client: TestClient, method: str, path: str,
+def test_no_credentials_is_401(shared_client: TestClient, method: str, path: str,
                                body: dict[str, Any] | None, role: str) -> None:
-    resp = call(client, method, path, body)
+    resp = call(shared_client, method, path, body)
     assert resp.status_code == 401
     assert "authentication required" in resp.json()["detail"]
     assert resp.headers["www-authenticate"] == "Bearer"
 
 
 @pytest.mark.parametrize(("method", "path", "body", "role"), ENDPOINTS)
-def test_wrong_token_is_401(client: TestClient, method: str, path: str,
+def test_wrong_token_is_401(shared_client: TestClient, method: str, path: str,
                             body: dict[str, Any] | None, role: str) -> None:
-    resp = call(client, method, path, body, {"Authorization": "Bearer not-a-token"})
+    resp = call(shared_client, method, path, body, {"Authorization": "Bearer not-a-token"})
     assert resp.status_code == 401
     assert resp.json()["detail"] == "invalid bearer token"
 
