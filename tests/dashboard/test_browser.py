@@ -159,8 +159,9 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         fills = _insole_fills(page, 5)  # the simulated insole is physics: it changes with gait
         assert len(set(fills)) >= 2 and all(f.count("#") == 101 for f in fills)
         page.screenshot(path=str(ARTIFACTS / "real_trial_live.png"))
-        DOC_IMAGE.parent.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(DOC_IMAGE))
+        if os.environ.get("PROSTHESIS_UPDATE_DOC_IMAGES"):  # refresh the README's screenshot on request only
+            DOC_IMAGE.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(DOC_IMAGE))
 
         # e-stop from the page: commanded torque is zero from the tick after it applies
         page.click("#estop")
