@@ -7,6 +7,15 @@ tangential spring anchored where the cell touched down, clipped at mu F_n, so
 static friction is real and nothing creeps), and, on plastic terrain, its own
 permanent set. The pressure map, F_z, M_y and CoP therefore come from the
 physics. Forces are in world axes; the moment is about +y at the ankle axis.
+
+Speed (this is the plant's hot path, once per sub-step): the work is done in
+the terrain's tangent / normal frame, where every per-cell quantity that is
+affine in the cell's position comes out of one small matrix product
+(positions, Hunt-Crossley rate, bristle spring and damper terms), and the
+force totals and moments from one more. All buffers are preallocated; when
+the sole is clear of the ground nothing is computed (the bristle anchors are
+re-laid lazily at the next touchdown from the last airborne pose, which is
+what resetting them every airborne step gave).
 """
 
 from __future__ import annotations
@@ -17,7 +26,11 @@ import numpy as np
 
 from framework.insole import InsoleLayout
 from framework.signals import FloatArray
-from hal.sim.terrain import ContactLaw, GroundProfile
+from hal.sim.terrain import ContactLaw, GroundProfile, clip, interp
+
+# Rows of the per-cell geometry buffer ``_geo``: 1, normal coordinate, tangent
+# coordinate (and world x on a slope, for the roughness table).
+_ONE, _PN, _PT, _PX = 0, 1, 2, 3
 
 
 class FootContact:
@@ -37,121 +50,180 @@ class FootContact:
         self.c_b = 2.0 * bristle_damping_ratio * math.sqrt(self.k_b * cell_mass_kg)
         self.sin_a = math.sin(ground.slope_rad)
         self.cos_a = math.cos(ground.slope_rad)
-        self.anchor_k = np.zeros(self.n)
+        self.sloped = self.sin_a != 0.0
+        self.plastic = law.plastic
+        # Plain floats of the hot path (no dataclass / property access per step).
+        self._hunt_crossley = law.damping_s_m
+        self._mu_area = law.friction * self.area
+        self._tan_slope = ground.tan_slope
+        self._clearance = ground.rough_max_m + 0.002
+        self.anchor_k = np.zeros(self.n)  # k_b x the bristle anchor's tangent coordinate
         self.set_m = np.zeros(self.n)
-        # Work buffers of the hot path (no allocation per step).
-        self._px, self._pz, self._vx, self._vz = (np.zeros(self.n) for _ in range(4))
-        self._depth, self._tmp, self._fn, self._kpt = (np.zeros(self.n) for _ in range(4))
-        self._raw, self._limit, self._ft, self._zeros = (np.zeros(self.n) for _ in range(4))
-        self._slip = np.zeros(self.n, dtype=bool)
-        self.depth = np.zeros(self.n)
-        self.pressure_pa = np.zeros(self.n)
-        self.fn = np.zeros(self.n)
-        self.ft = np.zeros(self.n)
+        self._init_buffers()
         self.fx = 0.0
         self.fz = 0.0
         self.my = 0.0
         self.in_contact = False
 
+    def _init_buffers(self) -> None:
+        n = self.n
+        # Heel and toe cells bound the sole along x (the airborne test uses them).
+        self._x_heel = float(self.x[int(np.argmin(self.x))])
+        self._x_toe = float(self.x[int(np.argmax(self.x))])
+        self._basis = np.vstack([np.ones(n), self.x])  # (1, x) per cell
+        rows = 4 if self.sloped else 3
+        self._geo_map = np.zeros((rows, 2))  # geometry = map @ basis
+        self._geo_map[_ONE, 0] = 1.0
+        self._geo_flat = self._geo_map.reshape(-1)  # a view: one slice write per step
+        self._geo = np.zeros((rows, n))
+        self._lin_map = np.zeros((3, 3))  # (rate, k_b pt, c_b vt) = map @ geo[:3]
+        self._lin_flat = self._lin_map.reshape(-1)
+        self._lin = np.zeros((3, n))
+        self._forces = np.zeros((2, n))  # (ft, pressure) per cell
+        self._totals = np.zeros((2, 3))
+        self._depth, self._raw, self._limit, self._neg, self._tmp = (np.zeros(n) for _ in range(5))
+        self._slip = np.zeros(n, dtype=bool)
+        self._zeros = np.zeros(n)
+        self._unloaded_depth = np.full(n, -1.0)  # a placeholder "well above the ground"
+        self._stale_pose: tuple[float, float, float, float] | None = None
+        self._set_clear = True
+        self.depth = self._unloaded_depth
+        self.pressure_pa = self._zeros
+        self.ft = self._zeros
+
     def reset_anchors(self, ax: float, az: float, pitch: float) -> None:
         """Anchor every bristle at the current cell positions (zero shear)."""
-        c, s = math.cos(pitch), math.sin(pitch)
-        px = ax + c * self.x - s * self.h  # R_y(pitch) applied to (x, -h)
+        self._stale_pose = None
+        self._lay_anchors(ax, az, math.cos(pitch), math.sin(pitch))
+
+    def _lay_anchors(self, ax: float, az: float, c: float, s: float) -> None:
+        # Tangent coordinate of each cell (R_y(pitch) applied to (x, -h)), times k_b.
+        px = ax + c * self.x - s * self.h
         pz = az - s * self.x - c * self.h
         self.anchor_k[:] = self.k_b * (px * self.cos_a + pz * self.sin_a)
 
     def compute(self, ax: float, az: float, pitch: float, vax: float, vaz: float,
                 omega: float) -> None:
         """Cell forces for the ankle at (ax, az) with foot ``pitch``, ankle
-        velocity (vax, vaz) and foot pitch rate ``omega``.
-
-        Written as scalar-folded ufuncs (about 30 passes over 101 cells): this
-        is the plant's hot path."""
+        velocity (vax, vaz) and foot pitch rate ``omega``."""
         c, s = math.cos(pitch), math.sin(pitch)
-        h = self.h
-        # Cell positions px = ax + c x - s h, pz = az - s x - c h; velocities from omega x r.
-        px = np.multiply(self.x, c, out=self._px)
-        px += ax - s * h
-        pz = np.multiply(self.x, -s, out=self._pz)
-        pz += az - c * h
-        if self._airborne(float(pz[0]), float(pz[-1]), float(px[0]), float(px[-1])):
-            self._clear(px)
+        if self._airborne(ax, az, c, s):
+            self._clear(ax, az, c, s)
             return
-        vx = np.multiply(pz, omega, out=self._vx)
-        vx += vax - omega * az
-        vz = np.multiply(px, -omega, out=self._vz)
-        vz += vaz + omega * ax
+        if self._stale_pose is not None:
+            self._lay_anchors(*self._stale_pose)
+            self._stale_pose = None
         sa, ca = self.sin_a, self.cos_a
-        depth = np.subtract(self.ground.height(px), pz, out=self._depth)
-        if sa != 0.0:
-            depth *= ca
+        # Ankle position and velocity in the terrain frame (t along, n out of the surface).
+        at, an = ca * ax + sa * az, ca * az - sa * ax
+        vat, van = ca * vax + sa * vaz, ca * vaz - sa * vax
+        geo = self._cell_geometry(ax, c, s, at, an)
+        pn, pt = geo[_PN], geo[_PT]
+        # Penetration along the normal: roughness (world x) minus the normal coordinate.
+        rough = interp(geo[_PX] if self.sloped else pt, self.ground.x, self.ground.rough)
+        depth = self._depth
+        if self.sloped:
+            np.multiply(rough, ca, out=depth)
+            depth -= pn
+        else:
+            np.subtract(rough, pn, out=depth)
         law = self.law
-        p = law.elastic_pressure(depth, self.set_m)
-        if law.plastic:
-            law.update_set(depth, p, self.set_m)
+        elastic = law.elastic_pressure(depth, self.set_m)
+        if self.plastic:
+            law.update_set(depth, elastic, self.set_m)
+            self._set_clear = False
+        lin = self._affine_terms(omega, at, an, vat, van)
+        forces = self._forces
+        p = forces[1]  # pressures (Pa) live in the force buffer: area is applied to the totals
         if self.damping:
-            # Hunt-Crossley factor (1 + c d_dot), d_dot along the normal, never pulling.
-            rate = np.multiply(vz, -ca * law.damping_s_m, out=self._tmp)
-            if sa != 0.0:
-                rate += (sa * law.damping_s_m) * vx
-            rate += 1.0
-            np.maximum(rate, 0.0, out=rate)
-            p *= rate
-        fn = np.multiply(p, self.area, out=self._fn)
-        # Bristle in tangent coordinates; ``a`` is k_b x anchor. A slipping (or
-        # airborne, F_n = 0) cell drags its anchor so its spring sits at mu F_n.
-        if sa != 0.0:
-            pt = px * ca + pz * sa
-            vt = vx * ca + vz * sa
+            # Hunt-Crossley factor (1 + c d_dot) with d_dot = -v_n, never pulling.
+            np.maximum(lin[0], 0.0, out=lin[0])
+            np.multiply(elastic, lin[0], out=p)
         else:
-            pt, vt = px, vx
-        kpt = np.multiply(pt, self.k_b, out=self._kpt)
-        raw = np.subtract(self.anchor_k, kpt, out=self._raw)
-        raw -= self.c_b * vt
-        limit = np.multiply(fn, law.friction, out=self._limit)
-        ft = np.minimum(raw, limit, out=self._ft)
-        np.negative(limit, out=limit)
-        np.maximum(ft, limit, out=ft)
-        slipping = np.not_equal(ft, raw, out=self._slip)
-        np.add(kpt, ft, out=self._tmp)
-        np.copyto(self.anchor_k, self._tmp, where=slipping)
-        if sa != 0.0:
-            fx_cells = ft * ca - fn * sa
-            fz_cells = fn * ca + ft * sa
-        else:
-            fx_cells, fz_cells = ft, fn
-        fx = float(fx_cells.sum())
-        fz = float(fz_cells.sum())
-        # Moment about the ankle: sum (rz fx - rx fz) with r = p - ankle.
-        self.my = float(pz @ fx_cells) - az * fx - float(px @ fz_cells) + ax * fz
-        self.fx, self.fz = fx, fz
-        self.in_contact = fz > 0.0
-        if law.plastic and not self.in_contact:
+            np.copyto(p, elastic)
+        ft = self._bristles(lin[1], lin[2], p, forces[0])
+        self._totals_from(forces, geo, at, an, sa, ca)
+        if self.plastic and not self.in_contact:
             self.set_m[:] = 0.0  # a new footprint on fresh ground
+            self._set_clear = True
         self.depth = depth
         self.pressure_pa = p
-        self.fn = fn
         self.ft = ft
 
-    def _airborne(self, z_heel: float, z_toe: float, x_heel: float, x_toe: float) -> bool:
-        """True when no cell can touch: the sole's ends clear the highest ground nearby."""
-        top = max(self.ground.nominal_height(x_heel), self.ground.nominal_height(x_toe))
-        return min(z_heel, z_toe) > top + self.ground.rough_max_m + 0.002
+    def _cell_geometry(self, ax: float, c: float, s: float, at: float, an: float) -> FloatArray:
+        """Rows (1, p_n, p_t[, p_x]) per cell, from one matrix product with (1, x)."""
+        sa, ca = self.sin_a, self.cos_a
+        h = self.h
+        # p_t = a_t + x cos(pitch + a) - h sin(pitch + a); p_n = a_n - x sin(pitch + a) - h cos(pitch + a)
+        cr, sr = c * ca - s * sa, s * ca + c * sa
+        if self.sloped:
+            self._geo_flat[2:] = (an - h * cr, -sr, at - h * sr, cr, ax - s * h, c)
+        else:
+            self._geo_flat[2:] = (an - h * cr, -sr, at - h * sr, cr)
+        return np.matmul(self._geo_map, self._basis, out=self._geo)
 
-    def _clear(self, px: FloatArray) -> None:
-        np.multiply(px, self.k_b * self.cos_a, out=self.anchor_k)
-        if self.sin_a != 0.0:
-            self.anchor_k += (self.k_b * self.sin_a) * self._pz
-        self.fn = self._fn
-        self.fn[:] = 0.0
-        self.ft = self._ft
-        self.ft[:] = 0.0
-        self.pressure_pa = self._zeros
-        self.depth = self._pz - self._pz - 1.0
+    def _affine_terms(self, omega: float, at: float, an: float, vat: float,
+                      van: float) -> FloatArray:
+        """Rows (1 + c d_dot, k_b p_t, c_b v_t) per cell, from one matrix product.
+
+        Cell velocity in the terrain frame: v_t = v_at + omega (p_n - a_n),
+        v_n = v_an - omega (p_t - a_t) (planar omega x r)."""
+        hc, cb = self._hunt_crossley, self.c_b
+        self._lin_flat[:] = (1.0 - hc * (van + omega * at), 0.0, hc * omega,
+                             0.0, 0.0, self.k_b,
+                             cb * (vat - omega * an), cb * omega, 0.0)
+        return np.matmul(self._lin_map, self._geo[:3], out=self._lin)
+
+    def _bristles(self, kpt: FloatArray, cbvt: FloatArray, p: FloatArray,
+                  ft: FloatArray) -> FloatArray:
+        """Tangential cell forces (spring + damper, clipped at mu F_n). A slipping
+        (or unloaded, F_n = 0) cell drags its anchor so its spring sits at the limit."""
+        raw = np.subtract(self.anchor_k, kpt, out=self._raw)
+        raw -= cbvt
+        limit = np.multiply(p, self._mu_area, out=self._limit)
+        clip(raw, np.negative(limit, out=self._neg), limit, out=ft)
+        slipping = np.not_equal(ft, raw, out=self._slip)
+        np.copyto(self.anchor_k, np.add(kpt, ft, out=self._tmp), where=slipping)
+        return ft
+
+    def _totals_from(self, forces: FloatArray, geo: FloatArray, at: float, an: float,
+                     sa: float, ca: float) -> None:
+        """Force totals (world axes) and the moment about the ankle (+y)."""
+        (f_t, ft_pn, _), (p_sum, _, p_pt) = np.dot(forces, geo[:3].T, out=self._totals).tolist()
+        f_n, fn_pt = p_sum * self.area, p_pt * self.area
+        # The planar cross product r x f is the same in any rotated frame.
+        self.my = ft_pn - an * f_t - fn_pt + at * f_n
+        if self.sloped:
+            self.fx, self.fz = ca * f_t - sa * f_n, ca * f_n + sa * f_t
+        else:
+            self.fx, self.fz = f_t, f_n
+        self.in_contact = self.fz > 0.0
+
+    def _airborne(self, ax: float, az: float, c: float, s: float) -> bool:
+        """True when no cell can touch: the sole's ends clear the highest ground nearby."""
+        h = self.h
+        x_heel = self._x_heel * c + (ax - s * h)
+        x_toe = self._x_toe * c + (ax - s * h)
+        z_heel = self._x_heel * -s + (az - c * h)
+        z_toe = self._x_toe * -s + (az - c * h)
+        top = max(self._tan_slope * x_heel, self._tan_slope * x_toe)  # the plane, no roughness
+        return min(z_heel, z_toe) > top + self._clearance
+
+    def _clear(self, ax: float, az: float, c: float, s: float) -> None:
+        # The anchors follow the cells while airborne; lay them at the next touchdown.
+        self._stale_pose = (ax, az, c, s)
+        self.ft = self.pressure_pa = self._zeros
+        self.depth = self._unloaded_depth
         self.fx = self.fz = self.my = 0.0
         self.in_contact = False
-        if self.law.plastic:
+        if self.plastic and not self._set_clear:
             self.set_m[:] = 0.0
+            self._set_clear = True
+
+    @property
+    def fn(self) -> FloatArray:
+        """Normal force per cell (N)."""
+        return self.pressure_pa * self.area
 
     @property
     def max_depth_m(self) -> float:
@@ -159,10 +231,12 @@ class FootContact:
 
     def sinkage_m(self) -> float:
         """Force-weighted mean penetration (shoe + terrain), 0 when unloaded."""
-        total = float(self.fn.sum())
-        return float(self.fn @ self.depth) / total if total > 0.0 else 0.0
+        p = self.pressure_pa  # the cell area cancels
+        total = float(p.sum())
+        return float(p @ self.depth) / total if total > 0.0 else 0.0
 
     def cop_x_m(self) -> float:
         """Centre of pressure along the foot (foot frame, from the ankle), NaN unloaded."""
-        total = float(self.fn.sum())
-        return float(self.fn @ self.x) / total if total > 0.0 else float("nan")
+        p = self.pressure_pa
+        total = float(p.sum())
+        return float(p @ self.x) / total if total > 0.0 else float("nan")

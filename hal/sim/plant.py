@@ -31,7 +31,6 @@ from framework.signals import FloatArray
 from hal.sim.contact import FootContact
 from hal.sim.terrain import ContactLaw, GroundProfile, TerrainSpec
 
-_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 JOINT_INDEX = {"knee": KNEE_INDEX, "ankle": ANKLE_INDEX}
 
 
@@ -70,8 +69,16 @@ class JointPhysics:
     q_max: float
 
 
+#: Layout of :attr:`Plant.state` (one contiguous buffer, so a history row is one copy).
+STATE_Q, STATE_QD, STATE_QDD, STATE_SOCKET, STATE_TORQUE, STATE_SIZE = 0, 5, 10, 15, 18, 20
+
+
 class Plant:
-    """State ``q``, ``qd`` (SUBSYSTEM_COORDINATES order), ``qdd`` of the last step."""
+    """State ``q``, ``qd`` (SUBSYSTEM_COORDINATES order), ``qdd`` of the last
+    step, the human's ``socket_wrench`` and the applied joint torques, all views
+    into :attr:`state` (layout ``STATE_*``). ``tau`` is the last step's total
+    generalised force (socket wrench, joint torques, friction, stops and the
+    ground contact mapped through the foot Jacobian)."""
 
     def __init__(self, device: DeviceSpec, terrain: TerrainSpec, ground: GroundProfile,
                  config: PlantConfig) -> None:
@@ -84,17 +91,18 @@ class Plant:
         self._arm = self.model.armature  # writable view into the model
         self.joints = {name: self._joint_physics(name) for name in JOINT_INDEX}
         self.ankle_joint = self.model.getJointId("ankle")
-        self.q = np.zeros(self.model.nq)
-        self.qd = np.zeros(self.model.nv)
-        self.qdd = np.zeros(self.model.nv)
+        self.state = np.zeros(STATE_SIZE)
+        self.q = self.state[STATE_Q:STATE_QD]
+        self.qd = self.state[STATE_QD:STATE_QDD]
+        self.qdd = self.state[STATE_QDD:STATE_SOCKET]
+        self.socket_wrench = self.state[STATE_SOCKET:STATE_TORQUE]
+        self.applied = self.state[STATE_TORQUE:STATE_SIZE]
         self.tau = np.zeros(self.model.nv)
+        self._dv = np.zeros(self.model.nv)
         self.command_nm = {name: 0.0 for name in JOINT_INDEX}
         self.applied_nm = {name: 0.0 for name in JOINT_INDEX}
-        self.socket_wrench = np.zeros(3)
-        self.fext = pin.StdVec_Force()
-        for _ in range(self.model.njoints):
-            self.fext.append(pin.Force.Zero())
         self.mass_kg = float(sum(inertia.mass for inertia in self.model.inertias))
+        self._init_chain()
         layout = insole_layout(device.foot.insole)
         law = ContactLaw.from_spec(terrain)
         self.contact = FootContact(layout, device.foot.ankle_height_m, law, ground,
@@ -110,11 +118,27 @@ class Plant:
                             spec.viscous_friction_nm_s_rad if friction else 0.0,
                             spec.reflected_inertia_kgm2, spec.position_min_rad, spec.position_max_rad)
 
+    def _init_chain(self) -> None:
+        """Link lengths of the planar chain and plain-float copies of the
+        per-joint constants, read once (no pydantic or dataclass access per step)."""
+        model = self.model
+        if [j.shortname() for j in model.joints][1:] != [
+                "JointModelPX", "JointModelPZ", "JointModelRY", "JointModelRY",
+                "JointModelRevoluteUnaligned"]:
+            raise ValueError("the plant's closed-form kinematics expect base x, z, pitch, knee, ankle")
+        self.socket_length_m = -float(model.jointPlacements[model.getJointId("knee")].translation[2])
+        self.shank_length_m = -float(model.jointPlacements[self.ankle_joint].translation[2])
+        cfg = self.config
+        self._stop = (cfg.stop_stiffness_nm_rad, cfg.stop_damping_nm_s_rad)
+        self._coulomb_scale = cfg.coulomb_velocity_scale_rad_s
+        self._joint_consts = tuple(
+            (name, j.index, j.torque_limit_nm, j.coulomb_nm, j.viscous_nm_s_rad, j.reflected_kgm2,
+             j.q_min, j.q_max) for name, j in self.joints.items())
+
     # ------------------------------------------------------------------
     def set_state(self, q: FloatArray, qd: FloatArray) -> None:
         self.q[:] = q
         self.qd[:] = qd
-        self.foot_pose()
         pose = self.foot_pose()
         self.contact.reset_anchors(pose[0], pose[1], pose[2])
 
@@ -125,56 +149,78 @@ class Plant:
 
     def foot_pose(self) -> tuple[float, float, float]:
         """(x, z, pitch) of the ankle joint frame in the world, at the current q."""
-        pin.forwardKinematics(self.model, self.data, self.q)
-        placement = self.data.oMi[self.ankle_joint]
-        r = placement.rotation
-        t = placement.translation
-        return float(t[0]), float(t[2]), float(math.atan2(r[0, 2], r[0, 0]))
+        x, z, pitch, knee, ankle = self.q.tolist()
+        thigh = pitch + knee
+        ls, lk = self.socket_length_m, self.shank_length_m
+        foot = thigh - ankle
+        return (x - math.sin(pitch) * ls - math.sin(thigh) * lk,
+                z - math.cos(pitch) * ls - math.cos(thigh) * lk,
+                math.atan2(math.sin(foot), math.cos(foot)))
 
     def step(self, dt: float) -> None:
-        """One semi-implicit Euler step of ``dt`` seconds."""
-        model, data, q, qd, tau = self.model, self.data, self.q, self.qd, self.tau
-        pin.forwardKinematics(model, data, q, qd)
-        placement = data.oMi[self.ankle_joint]
-        rot = placement.rotation
-        pos = placement.translation
-        vel = pin.getVelocity(model, data, self.ankle_joint, _LWA)
-        lin = vel.linear
-        contact = self.contact
-        contact.compute(float(pos[0]), float(pos[2]), math.atan2(rot[0, 2], rot[0, 0]),
-                        float(lin[0]), float(lin[2]), float(vel.angular[1]))
-        # The contact wrench in world axes about the ankle origin, to the joint frame.
-        f_world = np.array([contact.fx, 0.0, contact.fz])
-        m_world = np.array([0.0, contact.my, 0.0])
-        self.fext[self.ankle_joint] = pin.Force(rot.T @ f_world, rot.T @ m_world)
-        tau[0:3] = self.socket_wrench
-        arm = self._arm
-        for name, joint in self.joints.items():
-            i = joint.index
-            applied = min(max(self.command_nm[name], -joint.torque_limit_nm), joint.torque_limit_nm)
-            self.applied_nm[name] = applied
-            extra_torque, extra_damping = self._joint_passive(joint, float(q[i]), float(qd[i]), dt)
-            tau[i] = applied + extra_torque
-            arm[i] = joint.reflected_kgm2 + dt * extra_damping
-        self.qdd[:] = pin.aba(model, data, q, qd, tau, self.fext)
-        qd += dt * self.qdd
-        q += dt * qd
+        """One semi-implicit Euler step of ``dt`` seconds.
 
-    def _joint_passive(self, joint: JointPhysics, q: float, qd: float, dt: float) -> tuple[float, float]:
+        Closed-form planar kinematics give the ankle pose and velocity for the
+        contact, whose wrench enters as generalised forces through the foot
+        Jacobian (what ABA does with it as an external force), so the step
+        costs one ``pin.aba`` and no other Pinocchio call."""
+        q = self.q.tolist()
+        qd = self.qd.tolist()
+        x, z, pitch, knee, ankle = q
+        xd, zd, pitch_d, knee_d, ankle_d = qd
+        ls, lk = self.socket_length_m, self.shank_length_m
+        thigh = pitch + knee
+        thigh_d = pitch_d + knee_d
+        # Ankle relative to the knee (rk) and to the socket origin (rb), world x / z.
+        rkx, rkz = -math.sin(thigh) * lk, -math.cos(thigh) * lk
+        rbx, rbz = -math.sin(pitch) * ls + rkx, -math.cos(pitch) * ls + rkz
+        contact = self.contact
+        # Ankle velocity: the sum of omega x r (planar: (w rz, -w rx)) along the chain.
+        contact.compute(x + rbx, z + rbz, thigh - ankle,
+                        xd + pitch_d * (rbz - rkz) + thigh_d * rkz,
+                        zd - pitch_d * (rbx - rkx) - thigh_d * rkx, thigh_d - ankle_d)
+        fx, fz, my = contact.fx, contact.fz, contact.my
+        sx, sz, sm = self.socket_wrench.tolist()
+        knee_tau, ankle_tau = self._joint_torques(q, qd, dt)
+        tau = self.tau
+        tau[:] = (sx + fx, sz + fz, sm + my + rbz * fx - rbx * fz,
+                  knee_tau + my + rkz * fx - rkx * fz, ankle_tau - my)
+        qdd = pin.aba(self.model, self.data, self.q, self.qd, tau).tolist()
+        qd = [v + dt * a for v, a in zip(qd, qdd, strict=True)]
+        q = [p + dt * v for p, v in zip(q, qd, strict=True)]
+        self.state[STATE_Q:STATE_SOCKET] = q + qd + qdd
+
+    def _joint_torques(self, q: list[float], qd: list[float], dt: float) -> tuple[float, float]:
+        """Clipped motor torque plus friction and stops per joint; their
+        derivative goes into the armature for the step (linearly implicit)."""
+        arm = self._arm
+        out = [0.0, 0.0]
+        for k, (name, i, limit, coulomb, viscous, reflected, q_min, q_max) in enumerate(self._joint_consts):
+            applied = min(max(self.command_nm[name], -limit), limit)
+            self.applied_nm[name] = applied
+            self.applied[k] = applied
+            torque, damping = self._passive(coulomb, viscous, q_min, q_max, q[i], qd[i], dt)
+            out[k] = applied + torque
+            arm[i] = reflected + dt * damping
+        return out[0], out[1]
+
+    def _passive(self, coulomb: float, viscous: float, q_min: float, q_max: float, q: float,
+                 qd: float, dt: float) -> tuple[float, float]:
         """(torque, d(-torque)/d(qd) incl. dt x stiffness) of friction and stops."""
         torque = 0.0
         damping = 0.0
-        if joint.coulomb_nm > 0.0 or joint.viscous_nm_s_rad > 0.0:
-            vs = self.config.coulomb_velocity_scale_rad_s
+        if coulomb > 0.0 or viscous > 0.0:
+            vs = self._coulomb_scale
             th = math.tanh(qd / vs)
-            torque -= joint.viscous_nm_s_rad * qd + joint.coulomb_nm * th
-            damping += joint.viscous_nm_s_rad + joint.coulomb_nm / vs * (1.0 - th * th)
-        k, b = self.config.stop_stiffness_nm_rad, self.config.stop_damping_nm_s_rad
-        if q < joint.q_min:
-            torque += max(0.0, k * (joint.q_min - q) - b * qd)
+            torque -= viscous * qd + coulomb * th
+            damping += viscous + coulomb / vs * (1.0 - th * th)
+        if q < q_min:
+            k, b = self._stop
+            torque += max(0.0, k * (q_min - q) - b * qd)
             damping += b + k * dt
-        elif q > joint.q_max:
-            torque += min(0.0, k * (joint.q_max - q) - b * qd)
+        elif q > q_max:
+            k, b = self._stop
+            torque += min(0.0, k * (q_max - q) - b * qd)
             damping += b + k * dt
         return torque, damping
 

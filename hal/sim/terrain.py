@@ -11,15 +11,23 @@ A user adds a terrain by writing one YAML file; names resolve through
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import numpy._core.multiarray as np_multiarray
+import numpy._core.umath as np_umath
 from pydantic import Field, model_validator
 
 from framework.config.base import StrictModel
 from framework.config.loader import load_data_file
 from framework.signals import FloatArray
+
+# The compiled kernels behind ``np.interp`` and ``np.clip``: the public wrappers
+# re-check dtypes on every call, which costs more than the work on 101 cells.
+interp: Callable[..., FloatArray] = np_multiarray.interp
+clip: np.ufunc = np_umath.clip  # type: ignore[attr-defined]  # present, not in the stubs
 
 #: Extent and resolution of the tabulated ground profile (metres along x).
 PROFILE_START_M = -10.0
@@ -107,16 +115,18 @@ class ContactLaw:
 
     def elastic_pressure(self, depth_m: FloatArray, set_m: FloatArray) -> FloatArray:
         """Pressure (Pa) before damping for penetration below the original surface."""
-        p = np.interp(depth_m, self.load_d, self.load_p)
+        p = interp(depth_m, self.load_d, self.load_p)
         if self.unload_d is not None and self.unload_p is not None:
             # min() picks the unloading branch below the previous maximum depth.
-            np.minimum(p, np.interp(depth_m - set_m, self.unload_d, self.unload_p), out=p)
+            np.minimum(p, interp(depth_m - set_m, self.unload_d, self.unload_p), out=p)
         return p
 
     def update_set(self, depth_m: FloatArray, pressure_pa: FloatArray, set_m: FloatArray) -> None:
         """Grow the permanent set in place from the terrain's share of the deflection."""
-        terrain_deflection = depth_m - pressure_pa / self.shoe_stiffness
-        np.maximum(set_m, self.set_fraction * terrain_deflection, out=set_m)
+        terrain_deflection = np.divide(pressure_pa, self.shoe_stiffness)
+        np.subtract(depth_m, terrain_deflection, out=terrain_deflection)
+        terrain_deflection *= self.set_fraction
+        np.maximum(set_m, terrain_deflection, out=set_m)
 
     def static_depth(self, pressure_pa: float) -> float:
         """Penetration (m) under a steady uniform pressure (on the loading branch)."""
@@ -136,7 +146,7 @@ class GroundProfile:
         self.rough_max_m = float(np.abs(self.rough).max()) if self.rough.size else 0.0
 
     def height(self, x_m: FloatArray) -> FloatArray:
-        z = np.interp(x_m, self.x, self.rough)
+        z = interp(x_m, self.x, self.rough)
         if self.tan_slope != 0.0:
             z += self.tan_slope * x_m
         return z

@@ -27,12 +27,13 @@ from framework.config.subject import SubjectSpec
 from framework.insole import insole_layout
 from framework.signals import FloatArray
 from hal.sim.human import HumanContext, build_human
-from hal.sim.plant import JOINT_INDEX, Plant, perturb_device
+from hal.sim.plant import JOINT_INDEX, STATE_SIZE, Plant, perturb_device
 from hal.sim.sensors import EncoderModel, ImuModel, InsoleModel, LoadCellModel
 from hal.sim.terrain import ContactLaw, GroundProfile, load_terrain
 
 # History row layout.
 _T, _Q, _QD, _QDD, _SW, _TAU, _CELLS = 0, 1, 6, 11, 16, 19, 21
+assert _CELLS - _Q == STATE_SIZE, "history row and plant state layouts differ"
 HISTORY_ROWS = 512
 CONTACT_ON_N = 30.0
 CONTACT_OFF_N = 10.0
@@ -151,16 +152,10 @@ class SimWorld:
     def _record(self, t: float) -> None:
         self._head = (self._head + 1) % HISTORY_ROWS
         row = self.history[self._head]
-        plant = self.plant
         row[_T] = t
-        row[_Q:_QD] = plant.q
-        row[_QD:_QDD] = plant.qd
-        row[_QDD:_SW] = plant.qdd
-        row[_SW:_TAU] = plant.socket_wrench
-        row[_TAU] = plant.applied_nm["knee"]
-        row[_TAU + 1] = plant.applied_nm["ankle"]
-        row[_CELLS:] = plant.contact.pressure_pa
-        row[_CELLS:] *= 1e-3  # kPa
+        # q, qd, qdd, socket wrench, knee and ankle torque: the plant's contiguous state.
+        row[_Q:_CELLS] = self.plant.state
+        np.multiply(self.plant.contact.pressure_pa, 1e-3, out=row[_CELLS:])  # kPa
 
     def _row_at(self, t: float) -> FloatArray:
         """The newest history row at or before ``t`` (the oldest kept if all are later).
