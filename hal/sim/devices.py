@@ -14,7 +14,15 @@ import math
 import numpy as np
 
 from framework.insole import InsoleLayout
-from framework.signals import DeviceHealth, ImuSample, InsoleFrame, JointState, SampleMeta, Wrench
+from framework.signals import (
+    DeviceHealth,
+    FloatArray,
+    ImuSample,
+    InsoleFrame,
+    JointState,
+    SampleMeta,
+    Wrench,
+)
 from hal.interfaces import Imu, Insole, JointActuator, LoadCell, WorldSensors, ok_health
 
 
@@ -97,10 +105,10 @@ class SimLoadCell(LoadCell):
     def poll(self, now_s: float) -> None:
         t_sample, values = self.world.load_cell_reading()
         self._raw = np.asarray(values, dtype=float)
-        w = self._raw - self.offset
+        fx, fy, fz, mx, my, mz = (self._raw - self.offset).tolist()
         self.count.received += 1
         self.count.t_sample = t_sample
-        self._latest = Wrench(float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]), float(w[5]),
+        self._latest = Wrench(fx, fy, fz, mx, my, mz,
                               SampleMeta(t_sample, self.world.now_s(), self.count.received))
 
     def latest(self) -> Wrench | None:
@@ -110,16 +118,22 @@ class SimLoadCell(LoadCell):
         return self.count.counted_health(self.name, now_s)
 
 
+def summary_weights(layout: InsoleLayout) -> FloatArray:
+    """Rows (A, A x, A y) x 1e3 per cell: Fz, My and the lateral moment of a map in kPa."""
+    area = 1e3 * layout.cell_area_m2
+    return np.vstack([np.full(layout.n_cells, area), area * layout.x_m, area * layout.y_m])
+
+
 def insole_frame(cells_kpa: np.ndarray, layout: InsoleLayout, full_scale_kpa: float,
-                 meta: SampleMeta) -> InsoleFrame:
+                 meta: SampleMeta, weights: FloatArray | None = None) -> InsoleFrame:
     """Fz = sum p A, my = sum p A x (= Fz CoP_x, positive with the CoP ahead of
-    the ankle), CoP in the foot frame; NaN CoP when unloaded."""
-    forces = cells_kpa * (1e3 * layout.cell_area_m2)
-    fz = float(forces.sum())
-    my = float(forces @ layout.x_m)
+    the ankle), CoP in the foot frame; NaN CoP when unloaded. ``weights`` is
+    :func:`summary_weights` of ``layout`` (computed here when not given)."""
+    rows = summary_weights(layout) if weights is None else weights
+    fz, my, mx = np.dot(rows, cells_kpa).tolist()
     cop_x = my / fz if fz > 0.0 else math.nan
-    cop_y = float(forces @ layout.y_m) / fz if fz > 0.0 else math.nan
-    saturated = bool(np.any(cells_kpa >= full_scale_kpa))
+    cop_y = mx / fz if fz > 0.0 else math.nan
+    saturated = bool(cells_kpa.max() >= full_scale_kpa)
     return InsoleFrame(cells_kpa.copy(), fz, my, cop_x, cop_y, meta, saturated)
 
 
@@ -132,6 +146,7 @@ class SimInsole(Insole):
         self.world = world
         self.layout = layout
         self.full_scale_kpa = full_scale_kpa
+        self._weights = summary_weights(layout)
         self.delay_s = delay_s
         self.count = _Counted(rate_hz, stale_after_s)
         self._seq = -1
@@ -151,7 +166,8 @@ class SimInsole(Insole):
         self.count.received += 1
         self.count.t_sample = t_sample
         meta = SampleMeta(t_sample, t_sample + self.delay_s, seq)
-        self._latest = insole_frame(np.asarray(cells, dtype=float), self.layout, self.full_scale_kpa, meta)
+        self._latest = insole_frame(np.asarray(cells, dtype=float), self.layout, self.full_scale_kpa, meta,
+                                    self._weights)
 
     def latest(self) -> InsoleFrame | None:
         return self._latest

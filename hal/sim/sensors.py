@@ -16,6 +16,7 @@ import numpy as np
 from framework.config.device import JointSpec, MountSpec
 from framework.config.sim import ImuModelConfig, InsoleModelConfig, LoadCellModelConfig
 from framework.signals import FloatArray
+from hal.sim.terrain import clip
 
 GRAVITY = 9.81
 
@@ -67,29 +68,43 @@ class LoadCellModel:
         self.bias = np.zeros(6)
         self.t_last: float | None = None
         self.saturated = False
+        # Plain floats and work buffers of the per-tick path.
+        self._mount = (mount.x_m, mount.z_m, mount.pitch_rad)
+        self._neg_fs = -self.fs
+        self._true = np.zeros(6)
+        self._draw = np.zeros(6)
+        self._scaled = np.zeros(6)
 
     def sample(self, t: float, socket_wrench: FloatArray, socket_pitch: float) -> FloatArray:
         """Reading at ``t`` for the human's wrench on the prosthesis (world fx,
         fz, my about +y at the socket origin) with the socket at ``socket_pitch``."""
-        fx, fz, my = float(socket_wrench[0]), float(socket_wrench[1]), float(socket_wrench[2])
-        pitch = socket_pitch + self.mount.pitch_rad
+        fx, fz, my = socket_wrench.tolist()
+        mx, mz, mount_pitch = self._mount
+        pitch = socket_pitch + mount_pitch
         # Moment about the sensor point, offset (x_m, z_m) in the socket frame.
         c, s = math.cos(socket_pitch), math.sin(socket_pitch)
-        rx = c * self.mount.x_m + s * self.mount.z_m
-        rz = -s * self.mount.x_m + c * self.mount.z_m
+        rx = c * mx + s * mz
+        rz = -s * mx + c * mz
         my_p = my - rz * fx + rx * fz
         sx, sz = planar_to_sensor(fx, fz, pitch)
-        true = np.array([sx, 0.0, sz, 0.0, my_p, 0.0])
+        true = self._true
+        true[:] = (sx, 0.0, sz, 0.0, my_p, 0.0)
         if self.ideal:
-            return true
+            return true.copy()
+        draw = self._draw
         if self.t_last is not None and t > self.t_last:
             step = math.sqrt((t - self.t_last) / 60.0)
-            self.bias += self.drift_sd * step * self.rng.standard_normal(6)
+            self.rng.standard_normal(out=draw)
+            draw *= np.multiply(self.drift_sd, step, out=self._scaled)
+            self.bias += draw
         self.t_last = t
-        y = self.gain @ true + self.bias + self.noise_sd * self.rng.standard_normal(6)
-        clipped = np.clip(y, -self.fs, self.fs)
-        self.saturated = bool(np.any(clipped != y))
-        return np.asarray(clipped)
+        y = np.dot(self.gain, true)
+        y += self.bias
+        self.rng.standard_normal(out=draw)
+        draw *= self.noise_sd
+        y += draw
+        self.saturated = bool(np.greater(np.abs(y, out=self._scaled), self.fs).any())
+        return np.asarray(clip(y, self._neg_fs, self.fs, out=y))
 
 
 class InsoleModel:
@@ -108,10 +123,14 @@ class InsoleModel:
         self.step_gain = np.ones(n_cells)
         self.output = np.zeros(n_cells)
         self.peak = np.zeros(n_cells)
-        self._width = np.zeros(n_cells)
         self.lsb = full_scale_kpa / (2 ** config.bits - 1)
         self.t_last: float | None = None
         self.saturated = False
+        # Plain floats and work buffers of the scan (no config access or temporaries per scan).
+        self._peak_memory_s = config.peak_memory_s
+        self._width_scale = 4.0 * config.hysteresis
+        self._noise_kpa = config.noise_fs * full_scale_kpa
+        self._p, self._width, self._lo, self._hi, self._noise = (np.zeros(n_cells) for _ in range(5))
 
     def new_step(self) -> None:
         """Redraw the per-step gain (called at every foot strike)."""
@@ -121,23 +140,35 @@ class InsoleModel:
     def scan(self, t: float, true_kpa: FloatArray) -> FloatArray:
         """One scan of the true cell pressures (kPa); returns the reported map."""
         if self.ideal:
-            out = np.clip(true_kpa, 0.0, self.fs)
-            self.saturated = bool(np.any(true_kpa > self.fs))
+            out = clip(true_kpa, 0.0, self.fs)
+            self.saturated = bool(true_kpa.max() > self.fs)
             return np.asarray(out)
-        p = true_kpa * self.gain * self.step_gain
-        decay = 1.0 if self.t_last is None else math.exp(-(t - self.t_last) / self.config.peak_memory_s)
+        p = np.multiply(true_kpa, self.gain, out=self._p)
+        p *= self.step_gain
+        decay = 1.0 if self.t_last is None else math.exp(-(t - self.t_last) / self._peak_memory_s)
         self.t_last = t
-        np.maximum(self.peak * decay, p, out=self.peak)
+        peak = self.peak
+        peak *= decay
+        np.maximum(peak, p, out=peak)
         # Play-operator width: hysteresis x peak at half the recent peak, closing to
         # zero at no load and at the peak (the loop of a real cell closes there).
-        width = np.multiply(p, 1.0 - p / np.maximum(self.peak, 1e-9), out=self._width)
-        width *= 4.0 * self.config.hysteresis
+        width = np.maximum(peak, 1e-9, out=self._width)
+        np.divide(p, width, out=width)
+        np.subtract(1.0, width, out=width)
+        width *= p
+        width *= self._width_scale
         np.maximum(width, 0.0, out=width)
-        np.clip(self.output, p - width, p + width, out=self.output)
-        noisy = self.output + self.config.noise_fs * self.fs * self.rng.standard_normal(p.size)
-        self.saturated = bool(np.any(noisy >= self.fs))
-        clipped = np.clip(noisy, 0.0, self.fs)
-        return np.asarray(np.round(clipped / self.lsb) * self.lsb)
+        clip(self.output, np.subtract(p, width, out=self._lo), np.add(p, width, out=self._hi),
+             out=self.output)
+        noisy = self.rng.standard_normal(out=self._noise)
+        noisy *= self._noise_kpa
+        noisy += self.output
+        self.saturated = bool(noisy.max() >= self.fs)
+        clip(noisy, 0.0, self.fs, out=noisy)
+        noisy /= self.lsb
+        reading = np.rint(noisy)
+        reading *= self.lsb
+        return reading
 
 
 class ImuModel:
@@ -160,6 +191,7 @@ class ImuModel:
         self.accel_bias = config.accel_bias_mg * 1e-3 * GRAVITY * rng.uniform(-1.0, 1.0, 3)
         self.orientation_sd = math.radians(config.orientation_noise_deg)
         self.t_last: float | None = None
+        self._mount = (mount.x_m, mount.z_m, mount.pitch_rad)
         if ideal:
             self.gyro_bias[:] = 0.0
             self.accel_bias[:] = 0.0
@@ -168,12 +200,13 @@ class ImuModel:
                qdd: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(quat wxyz, gyro rad/s, accel m/s^2) for socket state (q, qd, qdd)."""
         pitch, rate, alpha = float(q[2]), float(qd[2]), float(qdd[2])
+        mx, mz, mount_pitch = self._mount
         c, s = math.cos(pitch), math.sin(pitch)
-        rx = c * self.mount.x_m + s * self.mount.z_m
-        rz = -s * self.mount.x_m + c * self.mount.z_m
+        rx = c * mx + s * mz
+        rz = -s * mx + c * mz
         ax = float(qdd[0]) + alpha * rz - rate * rate * rx
         az = float(qdd[1]) - alpha * rx - rate * rate * rz
-        sensor_pitch = pitch + self.mount.pitch_rad
+        sensor_pitch = pitch + mount_pitch
         fx, fz = planar_to_sensor(ax, az + GRAVITY, sensor_pitch)
         gyro = np.array([0.0, rate, 0.0])
         accel = np.array([fx, 0.0, fz])
