@@ -9,7 +9,10 @@ breakdown splits the measured update into the estimator, the controller's model
 terms (``DeviceModel.compute`` timed on the same state), the QP solve (the
 controller's own ``solve_time_s``) and the rest (assembly and per-tick overhead).
 
-Usage: python bench/controller_tick.py [--strides 30] [--rate 166]
+Usage: python bench/controller_tick.py [--strides 30] [--rate 166] [--priority N] [--cpu K]
+``--priority`` / ``--cpu`` apply the control loop's own real-time settings (SCHED_FIFO,
+affinity; ``framework.scheduler``) to the measurement, as a deployed loop runs; off by
+default, since on a shared machine they take a core from everyone else.
 Prints one JSON object.
 """
 
@@ -35,12 +38,14 @@ import pinocchio as pin  # noqa: E402
 from framework.config.device import DeviceSpec  # noqa: E402
 from framework.config.estimation import EstimationConfig  # noqa: E402
 from framework.config.loader import load_data_file  # noqa: E402
+from framework.config.models import RealtimeSettings  # noqa: E402
 from framework.config.subject import SubjectSpec  # noqa: E402
 from framework.controller import ControlInputs, ControllerContext  # noqa: E402
 from framework.estimation import Estimator  # noqa: E402
 from framework.gaitfit import normative_angle  # noqa: E402
 from framework.insole import insole_layout  # noqa: E402
 from framework.model import PLANAR_ROWS, DeviceModel  # noqa: E402
+from framework.scheduler import apply_realtime_settings  # noqa: E402
 from framework.signals import (  # noqa: E402
     ImuSample,
     InsoleFrame,
@@ -209,6 +214,8 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--strides", type=int, default=30, help="30 strides at 166 Hz: ~5500 updates")
     parser.add_argument("--rate", type=float, default=166.0)
+    parser.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority (1-99)")
+    parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
     args = parser.parse_args()
     load_start = os.getloadavg()[0]
     device = load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
@@ -222,7 +229,13 @@ def main() -> None:
     floor = RawFloor(terms)
     gc.collect()
     gc.freeze()  # as the loop does after set-up (REFERENCE_DATA section 7)
-    r = measure(frames, est, ctrl, floor, terms, args.rate)
+    rt = apply_realtime_settings(RealtimeSettings(
+        priority=args.priority, cpu_affinity=None if args.cpu is None else [args.cpu]))
+    try:
+        r = measure(frames, est, ctrl, floor, terms, args.rate)
+    finally:
+        if args.priority is not None:  # back to normal before the (slow) backend comparison
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     full_p, floor_p = pct(r["full"]), pct(r["floor"])
     backends = compare_backends(r["generic"])
     print(json.dumps({
@@ -241,6 +254,7 @@ def main() -> None:
                    "met": full_p["p99"] <= TARGET_P99_US
                    and full_p["p99"] <= TARGET_RATIO_P99 * floor_p["p99"]},
         "load_average_1min": [round(load_start, 2), round(os.getloadavg()[0], 2)],
+        "realtime": {"applied": list(rt.applied), "not_applied": list(rt.not_applied)},
         "cpus": os.cpu_count(),
     }))
 

@@ -174,7 +174,8 @@ class DeviceModel:
         self._socket_id = int(self.frames.socket)
         self._sole_id = int(self.frames.sole)
         self._crba_fills_lower = self._probe_crba_symmetry()
-        self._jf_constant = self._socket_is_base_origin()
+        #: True when J_f is the constant [I3 0] (socket frame at the base origin): set once here.
+        self.jf_constant = self._jf_constant = self._socket_is_base_origin()
         if self._jf_constant:
             self.J_f[:, BASE_SLICE] = np.eye(3)  # J_f = [I3 0] at every q (see _socket_is_base_origin)
 

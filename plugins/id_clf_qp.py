@@ -125,24 +125,27 @@ class IdClfQp(Controller):
         self._pinned_swing = p.swing_socket == "pinned"
         self._sensed = self.force_source == "sensed"
         self._estimate = self.force_source == "holonomic_estimate"
-        self._sw_sensed_stance = np.sqrt(2.0 * np.array(
-            [p.w_contact, p.w_contact_measured, p.w_contact_measured]))
-        self._sw_contact = np.full(3, math.sqrt(2.0 * p.w_contact))
-        self._sw_zero = np.zeros(3)
+        # sqrt(2 w) of the three contact rows per case
+        self._sw_sensed_stance = (math.sqrt(2.0 * p.w_contact), math.sqrt(2.0 * p.w_contact_measured),
+                                  math.sqrt(2.0 * p.w_contact_measured))
+        self._sw_contact = (math.sqrt(2.0 * p.w_contact),) * 3
+        self._sw_zero = (0.0, 0.0, 0.0)
         self._sw = np.zeros(3)
         self._sw_col = self._sw[:, None]
+        self._sw_f: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._ff: tuple[float, float, float] = (0.0, 0.0, 0.0)
         n_rows = 4 + N_VAR + 1
         self._r = np.zeros((n_rows, N_VAR))
         self._rv = np.zeros(n_rows)
         self._r_out, self._r_c = self._r[0, :NQ], self._r[1:4, :NQ]
-        self._rv_c, self._rv_reg = self._rv[1:4], self._rv[4:4 + N_VAR]
+        self._rv_head, self._rv_reg = self._rv[0:4], self._rv[4:4 + N_VAR]
         self._neg_sqrt_2sigma = -math.sqrt(2.0 * p.sigma)
         self._r[4:4 + N_VAR] = math.sqrt(2.0 * p.sigma) * np.eye(N_VAR)
         self._r[4 + N_VAR, DELTA] = math.sqrt(2.0 * p.rho)
         self._f5 = self._f[:NQ]
         self._tmp5 = np.zeros(NQ)
-        self._grad = np.zeros(NQ)
         self._jy = np.zeros(NQ)
+        self._grad = np.zeros(NQ)
         self._zero3 = np.zeros(3)
         self._a_eq_d = self._a_eq[:, :NQ]
         self._a_eq_lam = self._a_eq[:, LAM]
@@ -194,30 +197,35 @@ class IdClfQp(Controller):
 
     def _forces(self, state: EstimatedState, stance: bool, model: DeviceModel) -> str:
         """Set lambda bounds, contact-row weights and F_f; returns an error reason or ''."""
-        lb, ub = self._lb, self._ub
         if self._sensed:
-            sw, gr = state.socket_wrench, state.ground
+            sw = state.socket_wrench
             f0, f1, f2 = sw.tolist()
-            g1, g2 = gr.item(1), gr.item(2)
+            _, g1, g2 = state.ground.tolist()
             isfinite = math.isfinite
             if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
                 return "measured forces missing"
-            np.copyto(self.last_ff, sw)
-            i = LAM.start
-            lb[i], ub[i] = (-INF, INF) if stance else (0.0, 0.0)
-            lb[i + 1] = ub[i + 1] = g1
-            lb[i + 2] = ub[i + 2] = g2
-            np.copyto(self._sw, self._sw_sensed_stance if stance else self._sw_zero)
+            self.last_ff[:] = sw
+            self._ff = (f0, f1, f2)
+            # lambda_x free in stance (held by the soft x contact row), measured Fz, My fixed
+            self._lb[LAM] = (-INF if stance else 0.0, g1, g2)
+            self._ub[LAM] = (INF if stance else 0.0, g1, g2)
+            self._set_weights(self._sw_sensed_stance if stance else self._sw_zero)
             return ""
         free = stance or self._pinned_swing
-        lb[LAM] = -INF if free else 0.0
-        ub[LAM] = INF if free else 0.0
-        np.copyto(self._sw, self._sw_contact if free else self._sw_zero)
+        self._lb[LAM] = -INF if free else 0.0
+        self._ub[LAM] = INF if free else 0.0
+        self._set_weights(self._sw_contact if free else self._sw_zero)
         if self._estimate:
             self.last_ff[:] = self._estimate_ff(state, model)
         else:
             self.last_ff[:] = 0.0
+        f0, f1, f2 = self.last_ff.tolist()
+        self._ff = (f0, f1, f2)
         return ""
+
+    def _set_weights(self, sqrt_2w: tuple[float, float, float]) -> None:
+        self._sw[:] = sqrt_2w
+        self._sw_f = sqrt_2w
 
     def _estimate_ff(self, state: EstimatedState, model: DeviceModel) -> FloatArray:
         """Socket rows of the dynamics residual with the previous tick's torque and wrench."""
@@ -246,8 +254,8 @@ class IdClfQp(Controller):
             taud = 0.0
             if inside:
                 span = self._span
-                grad = self._grad  # d tau / d q, unscaled: (J_f,x - J_h,x)
-                np.subtract(model.J_f[0], model.J_h[0], out=grad)
+                grad = self._grad  # span * d tau / d q = J_f,x - J_h,x
+                np.subtract(model.J_f[0], model.J_h[0], grad)
                 taud = float(np.dot(grad, state.qd)) / span
                 drift = -model.Jdot_h_qd.item(0) / span
                 if self._phase_in_jacobian:
@@ -263,26 +271,33 @@ class IdClfQp(Controller):
 
     def _assemble(self, model: DeviceModel, jc: FloatArray, jdc: FloatArray, jy: FloatArray,
                   by: float, nu: float, u_ankle: float, clf: tuple[float, float, float]) -> None:
+        """Write the QP of this tick into H, f and the backend's buffers."""
         v, lf, lg = clf
-        c_out = self._c_out
-        self._r_out[:] = jy
-        self._r_out *= c_out
+        c = self._c_out
+        np.multiply(jy, c, self._r_out)
         np.multiply(self._sw_col, jc, self._r_c)
-        rv = self._rv
-        rv[0] = c_out * (by - nu)
-        np.multiply(self._sw, jdc, self._rv_c)
+        s0, s1, s2 = self._sw_f
+        d0, d1, d2 = jdc.tolist()
+        self._rv_head[:] = (c * (by - nu), s0 * d0, s1 * d1, s2 * d2)
         np.multiply(self.x_prev, self._neg_sqrt_2sigma, self._rv_reg)
         r = self._r
         np.dot(r.T, r, out=self._h)
-        np.dot(r.T, rv, out=self._f)
+        np.dot(r.T, self._rv, out=self._f)
         # dynamics: D qdd - B_knee u - J_c^T lambda = -H + B_ankle u_ankle + J_f^T F_f
         self._a_eq_d[:] = model.D
-        self._a_eq_lam[:] = -jc.T
-        b_eq = self._b_eq
-        np.dot(model.J_f.T, self.last_ff, out=self._tmp5)
-        np.subtract(self._tmp5, model.H, b_eq)
-        b_eq[ANKLE_INDEX] += u_ankle  # B[:, 1] is the ankle unit column
-        self._lb[U], self._ub[U] = -self.u_max, self.u_max
+        np.negative(jc.T, self._a_eq_lam)
+        if model.jf_constant:  # J_f^T F_f = (F_f, 0, 0)
+            f0, f1, f2 = self._ff
+            h0, h1, h2, h3, h4 = model.H.tolist()
+            b = [f0 - h0, f1 - h1, f2 - h2, -h3, -h4]
+            b[ANKLE_INDEX] += u_ankle  # B[:, 1] is the ankle unit column
+            self._b_eq[:] = b
+        else:
+            np.dot(model.J_f.T, self.last_ff, out=self._tmp5)
+            np.subtract(self._tmp5, model.H, self._b_eq)
+            self._b_eq[ANKLE_INDEX] += u_ankle
+        self._lb[U] = -self.u_max
+        self._ub[U] = self.u_max
         if self._clf_cost:
             np.multiply(jy, self._w_clf_cost * lg, self._tmp5)
             self._f5 += self._tmp5
@@ -321,13 +336,14 @@ class IdClfQp(Controller):
         x = res.x
         self.x_prev[:] = x
         self.last_x = x
-        u = x.item(U)
+        xs = x.tolist()
+        u = xs[U]
         if self._estimate:
             self._u_prev[0], self._u_prev[1] = u, u_ankle
             np.copyto(self._jc_prev, jc)
         vdot = lf + lg * (float(np.dot(jy, x[:NQ])) + by)
         return ControllerOutput({"knee": u}, clf_v=v, clf_vdot=vdot, clf_bound=bound,
-                                delta=x.item(DELTA), qp_status=res.status,
+                                delta=xs[DELTA], qp_status=res.status,
                                 qp_iterations=res.iterations, solve_time_s=res.solve_time_s,
                                 desired_rad={"knee": yd}, desired_vel_rad_s={"knee": yd_dot})
 
