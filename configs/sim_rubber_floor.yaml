@@ -2,8 +2,6 @@
 # force-sensing ID-CLF-QP on the knee (fallback: trajectory PD), varying set-point
 # PD on the ankle, subject 1, normative gait. The controller rate is the paper's
 # 166 Hz (BeagleBone loop); the plant runs at 2 kHz underneath.
-# Compare: --set controllers.knee.type=id_clf_qp_no_sensor (no alternatives listed, so that
-# override never names a controller twice)
 device: ampro3
 subject: subject1
 gait: normative
@@ -13,6 +11,13 @@ controllers:
   knee:
     type: id_clf_qp
     fallback: {type: pd}
+    # Swap at run time, or start with one: --set controllers.knee.type=id_clf_qp_no_sensor
+    # (an alternative named as the type is promoted, not configured twice). All three QP
+    # variants run with identical (default) gains and QP terms, as in the paper.
+    alternatives:
+      - {type: id_clf_qp_no_sensor}
+      - {type: id_clf_qp_force_estimate}
+      - {type: pd}
   ankle:
     type: ankle_setpoint_pd
     fallback: {type: ankle_setpoint_pd}

@@ -38,6 +38,8 @@ from framework.signals import (
 )
 
 NAN3 = np.full(3, math.nan)
+#: Foot pitch within which a rigid sole counts as flat (IMU orientation noise is ~0.1 deg).
+FLAT_FOOT_RAD = 0.02
 _NAN3_LIST = [math.nan, math.nan, math.nan]
 # enum members as module constants: attribute lookups on the enum class cost per tick
 _OK = Health.OK
@@ -225,6 +227,8 @@ class Estimator:
         self._mount = (lc.x_m, lc.z_m, lc.pitch_rad)
         self._imu_offset = device.imu.pitch_rad
         self._pitch_from_imu = config.phase_pitch_source == "imu"
+        self._stance_imu = config.stance_pitch_source == "imu"
+        self._heel_x, self._toe_x = device.foot.heel_x_m, device.foot.toe_x_m
         self._adapt_swing = config.adapt_swing_duration
         if self.gait is not None:
             ph = self.gait.phase
@@ -241,7 +245,8 @@ class Estimator:
         # q = (x, z, pitch, knee, ankle) and qd, as floats
         self._x = self._z = self._pitch = self._knee = self._ankle = 0.0
         self._vx = self._vz = self._rate = self._kd = self._ad = 0.0
-        self._anchor = (0.0, 0.0)       # stance sole point (x, z) in the world
+        self._anchor = (0.0, 0.0)       # stance pivot point (x, z) in the world
+        self._pivot_x = 0.0             # pivot in the foot frame: heel, sole point (0) or toe
         self._t_switch = -math.inf
         self._t_prev = -math.inf
         self._last_stance_s: float | None = None
@@ -272,12 +277,40 @@ class Estimator:
         a2 = pitch + knee
         return -ls * math.sin(pitch) - lsh * math.sin(a2) - h * math.sin(a2 - ankle)
 
-    def _stance_base(self) -> None:
+    def _point_offset(self, px: float, pitch: float, knee: float, ankle: float,
+                      rates: tuple[float, float, float]) -> tuple[float, float, float, float]:
+        """Sole-plane point ``px`` ahead of the ankle (foot frame) relative to the socket
+        origin, and its velocity (base fixed); ``px = 0`` is :meth:`_sole_offset`."""
+        x, z, vx, vz = self._sole_offset(pitch, knee, ankle, rates)
+        if px == 0.0:
+            return x, z, vx, vz
+        a3 = pitch + knee - ankle
+        r3 = rates[0] + rates[1] - rates[2]
+        s3, c3 = math.sin(a3), math.cos(a3)
+        return x + px * c3, z - px * s3, vx - px * s3 * r3, vz - px * c3 * r3
+
+    def _pivot(self, pitch: float) -> float:
+        """Where a rigid sole rests: heel when toe-up, toe when toe-down, else under the ankle."""
+        foot = pitch + self._knee - self._ankle  # > 0: toe down (docs/conventions.md)
+        if foot < -FLAT_FOOT_RAD:
+            return self._heel_x
+        return self._toe_x if foot > FLAT_FOOT_RAD else 0.0
+
+    def _stance_base(self, imu: tuple[float, float] | None) -> None:
         knee, ankle, kd, ad = self._knee, self._ankle, self._kd, self._ad
-        pitch, rate = ankle - knee, ad - kd  # foot flat: phi + knee - ankle = 0
-        sx, sz, vx, vz = self._sole_offset(pitch, knee, ankle, (rate, kd, ad))
-        # the sole point is at rest on the ground: base = anchor - offset, v_base = -v_offset
-        self._x, self._z, self._pitch = self._anchor[0] - sx, self._anchor[1] - sz, pitch
+        if self._stance_imu and imu is not None:
+            # The foot rolls over heel and toe: foot-flat kinematics would misread the socket
+            # pitch by the foot's own pitch (0.2 rad at heel strike, more at push-off).
+            pitch, rate = imu
+        else:
+            pitch, rate = ankle - knee, ad - kd  # foot flat: phi + knee - ankle = 0
+        px = self._pivot(pitch) if self._stance_imu and imu is not None else 0.0
+        ox, oz, vx, vz = self._point_offset(px, pitch, knee, ankle, (rate, kd, ad))
+        if px != self._pivot_x:  # rolled onto another point: anchor it where it is now
+            self._anchor = (self._x + ox, self._z + oz)
+            self._pivot_x = px
+        # the pivot is at rest on the ground: base = anchor - offset, v_base = -v_offset
+        self._x, self._z, self._pitch = self._anchor[0] - ox, self._anchor[1] - oz, pitch
         self._vx, self._vz, self._rate = -vx, -vz, rate
 
     def _imu_pitch(self, frame: SensorFrame) -> tuple[float, float] | None:
@@ -332,7 +365,7 @@ class Estimator:
         stance = self.guard.in_contact
         imu = self._imu_pitch(frame)
         if stance:
-            self._stance_base()
+            self._stance_base(imu)
         elif imu is None:
             reasons.append("imu missing" if frame.imu is None else "imu unhealthy")
         else:
@@ -357,8 +390,11 @@ class Estimator:
         if was_stance:
             self._last_stance_s = t - self._t_switch if math.isfinite(self._t_switch) else None
         else:
-            # foot strike: anchor the stance foot under the current sole estimate (ground at z = 0)
-            self._anchor = (self._x + self._sole_x(self._pitch, self._knee, self._ankle), 0.0)
+            # foot strike: anchor the touching point (heel, sole or toe) where it is (ground z = 0)
+            px = self._pivot(self._pitch) if self._stance_imu else 0.0
+            ox = self._point_offset(px, self._pitch, self._knee, self._ankle, (0.0, 0.0, 0.0))[0]
+            self._anchor = (self._x + ox, 0.0)
+            self._pivot_x = px
         self._t_switch = t
 
 

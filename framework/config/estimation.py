@@ -19,6 +19,9 @@ class EstimationConfig(StrictModel):
     min_domain_s: float = Field(0.05, ge=0.0, le=1.0, description="minimum dwell in a domain before the guard may switch")
     phase_pitch_source: Literal["imu", "kinematics"] = Field(
         "imu", description="stance phase: socket pitch from the IMU (falls back to foot-flat kinematics)")
+    stance_pitch_source: Literal["imu", "kinematics"] = Field(
+        "imu", description="stance base: socket pitch and rate from the IMU with the foot rolling on "
+        "heel, sole or toe (kinematics: foot-flat inverse kinematics, as in the paper)")
     adapt_swing_duration: bool = Field(
         True, description="scale the expected non-stance duration by the last measured stance duration")
 

@@ -32,6 +32,7 @@ import numpy as np
 from pydantic import Field
 
 from framework.config.base import StrictModel
+from framework.gaitfit import TOE_PIVOT_FRACTION, NormativeLeg
 from framework.signals import FloatArray
 from hal.sim.human import (
     GRAVITY,
@@ -41,10 +42,9 @@ from hal.sim.human import (
     register_human,
     spring_damper,
 )
-from hal.sim.normative import FOURIER_DEG, angle_rad, vertical_grf_shape
+from hal.sim.normative import vertical_grf_shape
 
 GRID = 1001
-THIGH_MEAN_RAD = math.radians(FOURIER_DEG["thigh"][0])
 
 
 class ScriptedConfig(StrictModel):
@@ -59,14 +59,20 @@ class ScriptedConfig(StrictModel):
         (1.0e6, 1.0e6, 1.0e5), description="stiff: the interface dominates in swing")
     weight_gate_n: float = Field(60.0, gt=0.0, description="full weight share once the foot carries this")
     start_phase: float | None = Field(None, ge=0.0, lt=0.6, description="None: flattest foot in stance")
-    ball_fraction: float = Field(0.73, gt=0.3, lt=1.0, description="rocker over the ball, heel-to-toe")
+    ball_fraction: float = Field(
+        TOE_PIVOT_FRACTION, gt=0.3, le=1.0,
+        description="toe-down pivot, heel-to-toe fraction (1: the toe edge, where a rigid sole rolls)")
     anchor_blend_s: float = Field(0.12, gt=0.0)
     anchor_window: float = Field(0.12, gt=0.0, lt=0.5,
                                  description="touchdowns this close (cycle fraction) to heel strike re-anchor")
     anchor_max_m: float = Field(0.25, gt=0.0, description="larger corrections are ignored (a scuff)")
+    late_contact_window: float = Field(
+        0.25, gt=0.0, lt=0.5, description="touchdowns up to this cycle fraction after heel strike re-anchor")
+    anchor_max_z_m: float = Field(0.03, ge=0.0, description="stance height re-anchoring at touchdown, at most")
     swing_hip_lift_m: float = Field(
         0.025, ge=0.0, le=0.08,
         description="hip hiking in swing (a common amputee compensation) for toe clearance")
+    rephase_on_contact: bool = Field(True, description="a touchdown in late swing starts the human's stance")
     variability: bool = True
     speed_scaling: bool = True
     hip_to_socket_m: float | None = Field(None, gt=0.0, description="None: 0.245 H - socket link")
@@ -83,40 +89,13 @@ def _smoothstep(x: FloatArray | float) -> FloatArray:
     return np.asarray(x * x * (3.0 - 2.0 * x))
 
 
-class IdealLeg:
-    """Socket and hip of an ideal leg over stance, relative to the heel anchor."""
+class IdealLeg(NormativeLeg):
+    """The shared :class:`framework.gaitfit.NormativeLeg` with this human's settings."""
 
     def __init__(self, ctx: HumanContext, config: ScriptedConfig) -> None:
-        dev = ctx.device
-        self.l_socket = dev.links.socket.length_m
-        self.l_shank = dev.links.shank.length_m
-        self.h = dev.foot.ankle_height_m
-        self.heel_x = dev.foot.heel_x_m
-        self.ball_x = dev.foot.heel_x_m + config.ball_fraction * (dev.foot.toe_x_m - dev.foot.heel_x_m)
-        self.l_upper = (config.hip_to_socket_m if config.hip_to_socket_m is not None
-                        else max(0.1, 0.245 * ctx.subject.height_m - self.l_socket))
-
-    def angles(self, s: FloatArray, thigh_offset: FloatArray | float,
-               alpha: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        thigh = THIGH_MEAN_RAD + thigh_offset + alpha * (angle_rad("thigh", s) - THIGH_MEAN_RAD)
-        return -thigh, angle_rad("knee", s), angle_rad("ankle", s)
-
-    def stance(self, s: FloatArray, thigh_offset: float, alpha: float) -> dict[str, FloatArray]:
-        pitch, knee, ankle = self.angles(s, thigh_offset, alpha)
-        shank = pitch + knee
-        foot = shank - ankle
-        heel = foot <= 0.0  # toe up: rolling over the heel; toe down: over the ball
-        px = np.where(heel, self.heel_x, self.ball_x)
-        pivot_x = px - self.heel_x
-        c, sn = np.cos(foot), np.sin(foot)
-        ankle_x = pivot_x - (c * px - sn * self.h)
-        ankle_z = -(-sn * px - c * self.h)
-        socket_x = ankle_x + np.sin(shank) * self.l_shank + np.sin(pitch) * self.l_socket
-        socket_z = ankle_z + np.cos(shank) * self.l_shank + np.cos(pitch) * self.l_socket
-        return {"socket_x": socket_x, "socket_z": socket_z, "pitch": pitch, "knee": knee,
-                "ankle": ankle, "foot": foot,
-                "hip_x": socket_x + np.sin(pitch) * self.l_upper,
-                "hip_z": socket_z + np.cos(pitch) * self.l_upper}
+        upper = (config.hip_to_socket_m if config.hip_to_socket_m is not None
+                 else NormativeLeg.default_upper_length(ctx.subject, ctx.device))
+        super().__init__(ctx.device, upper, config.ball_fraction)
 
 
 @register_human("scripted")
@@ -159,6 +138,9 @@ class ScriptedHuman(Human):
         self.t_start = -self.start_phase * self.durations[0]
         self.x_offset_from = 0.0
         self.x_offset_to = 0.0
+        self.z_offset_from = 0.0
+        self.z_offset_to = 0.0
+        self._socket_z = 0.0  # where the human feels its socket (last wrench call)
         self.t_anchor = -1.0e9
         self.table = self._build_table()
         self._row = np.zeros(6)
@@ -168,17 +150,10 @@ class ScriptedHuman(Human):
         return np.asarray(1.0 / (1.0 / self.k_interface + 1.0 / drive))
 
     def _speed_alpha(self) -> float:
-        """Thigh excursion scale so the stance hip travel matches speed x stance time."""
-        target = self.ctx.subject.walking_speed_m_s * self.s_to * self.stride_s
-        lo, hi = 0.3, 1.6
-        for _ in range(30):
-            mid = 0.5 * (lo + hi)
-            hip = self.leg.stance(self.stance_grid, 0.0, mid)["hip_x"]
-            if hip[-1] - hip[0] < target:
-                lo = mid
-            else:
-                hi = mid
-        return 0.5 * (lo + hi)
+        """Thigh excursion scale so the stance hip travel matches speed x stance time
+        (the same function the gait fit uses, so the controller's phase range matches)."""
+        return self.leg.speed_thigh_scale(self.ctx.subject.walking_speed_m_s,
+                                          self.s_to * self.stride_s, self.s_to)
 
     def _flattest(self) -> float:
         grid = np.linspace(0.15 * self.s_to, 0.5 * self.s_to, 200)
@@ -258,19 +233,39 @@ class ScriptedHuman(Human):
         w = float(_smoothstep((t - self.t_anchor) / self.config.anchor_blend_s))
         return self.x_offset_from + (self.x_offset_to - self.x_offset_from) * w
 
+    def _z_offset(self, t: float) -> float:
+        w = float(_smoothstep((t - self.t_anchor) / self.config.anchor_blend_s))
+        return self.z_offset_from + (self.z_offset_to - self.z_offset_from) * w
+
     def on_foot_strike(self, t: float, contact_x_m: float) -> None:
         """Re-anchor the forward path on a touchdown near the expected heel
         strike; a scuff in swing or a bounce in stance moves nothing."""
         s = self.phase(t)
         late_swing = s > 1.0 - self.config.anchor_window
-        if not (late_swing or s < self.config.anchor_window):
+        if not (late_swing or s < self.config.late_contact_window):
             return
+        if late_swing and self.config.rephase_on_contact:
+            # The foot is down before the clock said so: this stride ends now and stance
+            # (weight share, stance posture) starts at the real contact. Without this the
+            # stiff swing drive held the leg up after an early touchdown and the foot
+            # bounced (two or three domain switches per step).
+            self.durations[0] = max(t - self.t_start - 1e-9, 1e-3)
+            s = self.phase(t)
+            late_swing = False
         stride = self.ctx.subject.walking_speed_m_s * self.durations[0]
         predicted = self.anchor + (stride if late_swing else 0.0)
         current = self._x_offset(t)
         correction = contact_x_m - predicted
         if abs(correction - current) > self.config.anchor_max_m:
             return
+        # Height too: the stance posture is referred to where the socket really is at
+        # contact, so a leg a centimetre lower than the path is loaded, not lifted off
+        # again by the posture spring (which made the foot bounce at loading response).
+        z_now = self._z_offset(t)
+        row = self.target(t)
+        z_gap = self._socket_z - (row[1] - z_now)
+        self.z_offset_from = z_now
+        self.z_offset_to = float(np.clip(z_gap, -self.config.anchor_max_z_m, self.config.anchor_max_z_m))
         self.x_offset_from = current
         self.x_offset_to = correction
         self.t_anchor = t
@@ -286,16 +281,24 @@ class ScriptedHuman(Human):
         np.add(self.table[i] * (1.0 - w), self.table[i + 1] * w, out=row)
         row[3:] *= 1.0 / self.durations[0]
         row[0] += self._x_offset(t)
+        # Height correction of the last touchdown, faded out over stance: each stride starts
+        # from its own path (a correction kept through swing held a foot off the ground for
+        # the rest of the walk after one bad touchdown).
+        row[1] += self._z_offset(t) * max(0.0, 1.0 - s / self.s_to)
         return row
 
     def stance_weight(self, s: float) -> float:
-        """1 in stance, 0 in swing; down over +-3 % around toe-off, up over the
-        last 6 % before heel strike (so the stance posture holds at contact)."""
+        """1 in stance, 0 in swing; down over the 6 % after toe-off, up over the
+        last 6 % before heel strike (so the stance posture holds at contact).
+
+        The swing drive only takes over once the weight share has ended at toe-off:
+        blending it in earlier lifted the foot at 93 % of the human's stance, so the
+        prosthesis left the ground before its phase reached the end of stance."""
         edge = 0.03
-        if s < self.s_to - edge:
+        if s < self.s_to:
             return 1.0
-        if s < self.s_to + edge:
-            return 1.0 - float(_smoothstep((s - self.s_to + edge) / (2 * edge)))
+        if s < self.s_to + 2 * edge:
+            return 1.0 - float(_smoothstep((s - self.s_to) / (2 * edge)))
         if s < 1.0 - 2 * edge:
             return 0.0
         return float(_smoothstep((s - 1.0 + 2 * edge) / (2 * edge)))
@@ -310,6 +313,7 @@ class ScriptedHuman(Human):
 
     def wrench(self, t: float, q: FloatArray, qd: FloatArray, ground_fz_n: float,
                out: FloatArray) -> None:
+        self._socket_z = float(q[1])
         row = self.target(t)
         s = self.phase(t)
         w = self.stance_weight(s)

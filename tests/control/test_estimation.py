@@ -102,7 +102,8 @@ def test_socket_wrench_rotation_and_offset(device: DeviceSpec) -> None:
 
 
 def test_stance_base_from_foot_flat_kinematics(device: DeviceSpec) -> None:
-    est = Estimator(device, GAIT, 200.0, EstimationConfig())
+    # the paper's foot-flat inverse kinematics (the frames' IMU pitch 0 is ignored here)
+    est = Estimator(device, GAIT, 200.0, EstimationConfig(stance_pitch_source="kinematics"))
     cells = uniform_cells(device, 600.0)
     knee, ankle, kd, ad = 0.2, 0.1, 0.5, -0.3
     st = None
