@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+import msgspec
 import numpy as np
 from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
@@ -213,7 +214,7 @@ def read_record(path: Path) -> RecordData:
                     complete = True
                 elif isinstance(record, Message):
                     topic = channels[record.channel_id].topic
-                    body = json.loads(record.data)
+                    body = msgspec.json.decode(record.data)
                     if topic == EVENT_TOPIC:
                         events.append(body)
                     elif topic in specs:

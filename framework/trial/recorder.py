@@ -166,12 +166,16 @@ class Recorder:
         """Read and write everything available now; returns the number of ticks."""
         total = 0
         while True:
-            result = reader.ticks.read(self._next_tick)
+            result = reader.ticks.read(self._next_tick, max_records=512)
             self._next_tick = result.next_seq
             if result.lost:
                 self.info.loss.add_ticks(result.lost)
             writer.write_ticks(result.records)
             total += len(result.records)
+            # flush inside a long catch-up too: the crash horizon holds while behind
+            if writer.maybe_flush() and self._events_dirty:
+                write_trial_info(self.trial_dir, self.info)
+                self._events_dirty = False
             if len(result.records) == 0 and not result.lost:
                 break
         events = reader.events.read(self._next_event)

@@ -4,18 +4,17 @@ JSON schemas, and the exact encode/decode of tick blocks.
 Every :data:`~framework.telemetry.record.TICK_DTYPE` field is on exactly one
 channel (checked at import), so a record decodes back to the tick array that
 the loop published, bit for bit: floats are written with Python's shortest
-round-trip ``repr``. JSON has no NaN or infinity, so NaN is written as
+round-trip representation (msgspec). JSON has no NaN or infinity, so NaN is written as
 ``null`` and +-infinity as the strings ``"Infinity"``/``"-Infinity"``
 (Foxglove then shows a gap instead of refusing the message).
 """
 
 from __future__ import annotations
 
-import json
-import re
 from dataclasses import dataclass
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from framework.telemetry.record import TICK_DTYPE
@@ -126,25 +125,28 @@ def json_schema(spec: ChannelSpec) -> dict[str, Any]:
             "properties": props, "required": list(props)}
 
 
-_NON_FINITE = re.compile(rb"-?Infinity|NaN")
+_ENCODER = msgspec.json.Encoder()
 
 
-def _standard_json(match: re.Match[bytes]) -> bytes:
-    token = match.group(0)
-    return b"null" if token == b"NaN" else b'"' + token + b'"'
+def _column(block: np.ndarray, name: str) -> list[Any]:
+    col = block[name]
+    if col.dtype.kind == "f" and np.isinf(col).any():
+        # msgspec writes every non-finite float as null; keep infinities distinct from NaN
+        obj = col.astype(object)
+        obj[np.isposinf(col)] = "Infinity"
+        obj[np.isneginf(col)] = "-Infinity"
+        values: list[Any] = obj.tolist()
+        return values
+    plain: list[Any] = col.tolist()
+    return plain
 
 
 def encode_block(block: np.ndarray, spec: ChannelSpec) -> list[bytes]:
-    """One JSON message per tick of ``block`` for channel ``spec``."""
-    columns = {name: block[name].tolist() for name in (SEQ_KEY, TIME_KEY, *spec.fields)}
-    keys = list(columns)
-    rows = zip(*(columns[k] for k in keys), strict=True)
-    out = []
-    for row in rows:
-        raw = json.dumps(dict(zip(keys, row, strict=True)), separators=(",", ":")).encode()
-        # Tick channels carry numbers only, so these tokens cannot be inside a string.
-        out.append(_NON_FINITE.sub(_standard_json, raw))
-    return out
+    """One JSON message per tick of ``block`` for channel ``spec`` (NaN -> null)."""
+    keys = [SEQ_KEY, TIME_KEY, *spec.fields]
+    columns = [_column(block, name) for name in keys]
+    encode = _ENCODER.encode
+    return [encode(dict(zip(keys, row, strict=True))) for row in zip(*columns, strict=True)]
 
 
 def channel_has_data(block: np.ndarray, spec: ChannelSpec) -> bool:

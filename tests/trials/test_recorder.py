@@ -118,11 +118,14 @@ def test_sigterm_finishes_a_complete_file(config_file: Path, tmp_path: Path,
 @pytest.mark.parametrize("seed", [11, 12, 13])
 def test_kill9_of_the_whole_group_keeps_all_but_the_last_second(
         config_file: Path, tmp_path: Path, telemetry_name: str, seed: int) -> None:
-    delay = float(np.random.default_rng(seed).uniform(0.3, 3.5))
-    producer, ready_ns = _start_producer(telemetry_name)
+    # A random moment of a recorded trial: after the recorder attached (before that there
+    # is no recorder to keep anything; `prosthesis run` starts ticking only then).
+    delay = float(np.random.default_rng(seed).uniform(1.1, 3.5))
+    producer, _ = _start_producer(telemetry_name)
     recorder = _spawn_recorder_in_group(config_file, tmp_path / "trials", producer.pid)
     assert recorder.stdout is not None
     trial_dir = Path(recorder.stdout.readline().strip().split("=", 1)[1])
+    assert recorder.stdout.readline().startswith("attached=")
     time.sleep(delay)
     kill_ns = time.time_ns()
     os.killpg(producer.pid, signal.SIGKILL)
@@ -130,10 +133,7 @@ def test_kill9_of_the_whole_group_keeps_all_but_the_last_second(
     recorder.wait()
     info = load_trial_info(trial_dir)  # still valid JSON after the kill
     assert info.stop_utc is None
-    record = trial_dir / RECORD_FILE
-    if kill_ns - 1_000_000_000 < ready_ns:
-        return  # killed within a second of the first tick: nothing is owed
-    data = read_record(record)
+    data = read_record(trial_dir / RECORD_FILE)
     assert not data.complete
     assert data.duplicates == {}
     assert data.ticks["seq"].tolist() == list(range(len(data.ticks)))
