@@ -28,9 +28,11 @@ from framework.insole import InsoleLayout
 from framework.signals import FloatArray
 from hal.sim.terrain import ContactLaw, GroundProfile, clip, interp
 
-# Rows of the per-cell geometry buffer ``_geo``: 1, normal coordinate, tangent
-# coordinate (and world x on a slope, for the roughness table).
-_ONE, _PN, _PT, _PX = 0, 1, 2, 3
+# Rows of the per-cell buffer ``_aff`` of everything affine in the cell's x:
+# 1, normal and tangent coordinates, Hunt-Crossley rate factor (1 + c d_dot),
+# k_b p_t, k_b p_t + c_b v_t (what the anchor's spring force is measured from)
+# and, on a slope, world x (for the roughness table).
+_ONE, _PN, _PT, _RATE, _KPT, _EDGE, _PX = 0, 1, 2, 3, 4, 5, 6
 
 
 class FootContact:
@@ -71,17 +73,15 @@ class FootContact:
         self._x_heel = float(self.x[int(np.argmin(self.x))])
         self._x_toe = float(self.x[int(np.argmax(self.x))])
         self._basis = np.vstack([np.ones(n), self.x])  # (1, x) per cell
-        rows = 4 if self.sloped else 3
-        self._geo_map = np.zeros((rows, 2))  # geometry = map @ basis
-        self._geo_map[_ONE, 0] = 1.0
-        self._geo_flat = self._geo_map.reshape(-1)  # a view: one slice write per step
-        self._geo = np.zeros((rows, n))
-        self._lin_map = np.zeros((3, 3))  # (rate, k_b pt, c_b vt) = map @ geo[:3]
-        self._lin_flat = self._lin_map.reshape(-1)
-        self._lin = np.zeros((3, n))
+        rows = _PX + 1 if self.sloped else _PX
+        self._aff_map = np.zeros((rows, 2))  # _aff = map @ basis
+        self._aff_flat = self._aff_map.reshape(-1)  # a view: one slice write per step
+        self._aff = np.zeros((rows, n))
         self._forces = np.zeros((2, n))  # (ft, pressure) per cell
         self._totals = np.zeros((2, 3))
-        self._depth, self._raw, self._limit, self._neg, self._tmp = (np.zeros(n) for _ in range(5))
+        self._limits = np.zeros((2, n))  # +-mu F_n per cell
+        self._mu_pm = np.array([[self._mu_area], [-self._mu_area]])
+        self._depth, self._raw, self._tmp = (np.zeros(n) for _ in range(3))
         self._slip = np.zeros(n, dtype=bool)
         self._zeros = np.zeros(n)
         self._unloaded_depth = np.full(n, -1.0)  # a placeholder "well above the ground"
@@ -116,33 +116,30 @@ class FootContact:
         sa, ca = self.sin_a, self.cos_a
         # Ankle position and velocity in the terrain frame (t along, n out of the surface).
         at, an = ca * ax + sa * az, ca * az - sa * ax
-        vat, van = ca * vax + sa * vaz, ca * vaz - sa * vax
-        geo = self._cell_geometry(ax, c, s, at, an)
-        pn, pt = geo[_PN], geo[_PT]
+        aff = self._affine_rows(ax, c, s, at, an, omega, ca * vax + sa * vaz, ca * vaz - sa * vax)
         # Penetration along the normal: roughness (world x) minus the normal coordinate.
-        rough = interp(geo[_PX] if self.sloped else pt, self.ground.x, self.ground.rough)
+        rough = interp(aff[_PX] if self.sloped else aff[_PT], self.ground.x, self.ground.rough)
         depth = self._depth
         if self.sloped:
             np.multiply(rough, ca, out=depth)
-            depth -= pn
+            depth -= aff[_PN]
         else:
-            np.subtract(rough, pn, out=depth)
+            np.subtract(rough, aff[_PN], out=depth)
         law = self.law
         elastic = law.elastic_pressure(depth, self.set_m)
         if self.plastic:
             law.update_set(depth, elastic, self.set_m)
             self._set_clear = False
-        lin = self._affine_terms(omega, at, an, vat, van)
         forces = self._forces
         p = forces[1]  # pressures (Pa) live in the force buffer: area is applied to the totals
         if self.damping:
             # Hunt-Crossley factor (1 + c d_dot) with d_dot = -v_n, never pulling.
-            np.maximum(lin[0], 0.0, out=lin[0])
-            np.multiply(elastic, lin[0], out=p)
+            rate = np.maximum(aff[_RATE], 0.0, out=aff[_RATE])
+            np.multiply(elastic, rate, out=p)
         else:
             np.copyto(p, elastic)
-        ft = self._bristles(lin[1], lin[2], p, forces[0])
-        self._totals_from(forces, geo, at, an, sa, ca)
+        ft = self._bristles(aff[_KPT], aff[_EDGE], p, forces[0])
+        self._totals_from(forces, aff, at, an, sa, ca)
         if self.plastic and not self.in_contact:
             self.set_m[:] = 0.0  # a new footprint on fresh ground
             self._set_clear = True
@@ -150,46 +147,41 @@ class FootContact:
         self.pressure_pa = p
         self.ft = ft
 
-    def _cell_geometry(self, ax: float, c: float, s: float, at: float, an: float) -> FloatArray:
-        """Rows (1, p_n, p_t[, p_x]) per cell, from one matrix product with (1, x)."""
-        sa, ca = self.sin_a, self.cos_a
-        h = self.h
-        # p_t = a_t + x cos(pitch + a) - h sin(pitch + a); p_n = a_n - x sin(pitch + a) - h cos(pitch + a)
+    def _affine_rows(self, ax: float, c: float, s: float, at: float, an: float, omega: float,
+                     vat: float, van: float) -> FloatArray:
+        """The ``_aff`` rows per cell from one (rows x 2) @ (2 x n) product.
+
+        p_t = a_t + x cos(pitch + a) - h sin(pitch + a), p_n = a_n - x sin(pitch + a)
+        - h cos(pitch + a); cell velocity in the terrain frame v_t = v_at + omega
+        (p_n - a_n), v_n = v_an - omega (p_t - a_t) (planar omega x r)."""
+        sa, ca, h = self.sin_a, self.cos_a, self.h
         cr, sr = c * ca - s * sa, s * ca + c * sa
-        if self.sloped:
-            self._geo_flat[2:] = (an - h * cr, -sr, at - h * sr, cr, ax - s * h, c)
-        else:
-            self._geo_flat[2:] = (an - h * cr, -sr, at - h * sr, cr)
-        return np.matmul(self._geo_map, self._basis, out=self._geo)
+        pn0, pn1 = an - h * cr, -sr
+        pt0, pt1 = at - h * sr, cr
+        hcw = self._hunt_crossley * omega
+        rate0 = 1.0 - self._hunt_crossley * (van + omega * at)
+        k_b, cbw = self.k_b, self.c_b * omega
+        edge0 = self.c_b * (vat - omega * an)
+        row = (1.0, 0.0, pn0, pn1, pt0, pt1, rate0 + hcw * pt0, hcw * pt1, k_b * pt0, k_b * pt1,
+               k_b * pt0 + edge0 + cbw * pn0, k_b * pt1 + cbw * pn1)
+        self._aff_flat[:] = (*row, ax - s * h, c) if self.sloped else row
+        return np.matmul(self._aff_map, self._basis, out=self._aff)
 
-    def _affine_terms(self, omega: float, at: float, an: float, vat: float,
-                      van: float) -> FloatArray:
-        """Rows (1 + c d_dot, k_b p_t, c_b v_t) per cell, from one matrix product.
-
-        Cell velocity in the terrain frame: v_t = v_at + omega (p_n - a_n),
-        v_n = v_an - omega (p_t - a_t) (planar omega x r)."""
-        hc, cb = self._hunt_crossley, self.c_b
-        self._lin_flat[:] = (1.0 - hc * (van + omega * at), 0.0, hc * omega,
-                             0.0, 0.0, self.k_b,
-                             cb * (vat - omega * an), cb * omega, 0.0)
-        return np.matmul(self._lin_map, self._geo[:3], out=self._lin)
-
-    def _bristles(self, kpt: FloatArray, cbvt: FloatArray, p: FloatArray,
+    def _bristles(self, kpt: FloatArray, edge: FloatArray, p: FloatArray,
                   ft: FloatArray) -> FloatArray:
         """Tangential cell forces (spring + damper, clipped at mu F_n). A slipping
         (or unloaded, F_n = 0) cell drags its anchor so its spring sits at the limit."""
-        raw = np.subtract(self.anchor_k, kpt, out=self._raw)
-        raw -= cbvt
-        limit = np.multiply(p, self._mu_area, out=self._limit)
-        clip(raw, np.negative(limit, out=self._neg), limit, out=ft)
+        raw = np.subtract(self.anchor_k, edge, out=self._raw)
+        limits = np.multiply(self._mu_pm, p, out=self._limits)
+        clip(raw, limits[1], limits[0], out=ft)
         slipping = np.not_equal(ft, raw, out=self._slip)
         np.copyto(self.anchor_k, np.add(kpt, ft, out=self._tmp), where=slipping)
         return ft
 
-    def _totals_from(self, forces: FloatArray, geo: FloatArray, at: float, an: float,
+    def _totals_from(self, forces: FloatArray, aff: FloatArray, at: float, an: float,
                      sa: float, ca: float) -> None:
         """Force totals (world axes) and the moment about the ankle (+y)."""
-        (f_t, ft_pn, _), (p_sum, _, p_pt) = np.dot(forces, geo[:3].T, out=self._totals).tolist()
+        (f_t, ft_pn, _), (p_sum, _, p_pt) = np.dot(forces, aff[:_RATE].T, out=self._totals).tolist()
         f_n, fn_pt = p_sum * self.area, p_pt * self.area
         # The planar cross product r x f is the same in any rotated frame.
         self.my = ft_pn - an * f_t - fn_pt + at * f_n

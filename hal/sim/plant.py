@@ -98,9 +98,7 @@ class Plant:
         self.socket_wrench = self.state[STATE_SOCKET:STATE_TORQUE]
         self.applied = self.state[STATE_TORQUE:STATE_SIZE]
         self.tau = np.zeros(self.model.nv)
-        self._dv = np.zeros(self.model.nv)
         self.command_nm = {name: 0.0 for name in JOINT_INDEX}
-        self.applied_nm = {name: 0.0 for name in JOINT_INDEX}
         self.mass_kg = float(sum(inertia.mass for inertia in self.model.inertias))
         self._init_chain()
         layout = insole_layout(device.foot.insole)
@@ -131,9 +129,12 @@ class Plant:
         cfg = self.config
         self._stop = (cfg.stop_stiffness_nm_rad, cfg.stop_damping_nm_s_rad)
         self._coulomb_scale = cfg.coulomb_velocity_scale_rad_s
-        self._joint_consts = tuple(
-            (name, j.index, j.torque_limit_nm, j.coulomb_nm, j.viscous_nm_s_rad, j.reflected_kgm2,
-             j.q_min, j.q_max) for name, j in self.joints.items())
+        knee, ankle = self.joints["knee"], self.joints["ankle"]
+        if (knee.index, ankle.index) != (KNEE_INDEX, ANKLE_INDEX) or ANKLE_INDEX != KNEE_INDEX + 1:
+            raise ValueError("the plant expects q = (x, z, pitch, knee, ankle)")
+        self._knee, self._ankle = (
+            (j.torque_limit_nm, j.coulomb_nm, j.viscous_nm_s_rad, j.q_min, j.q_max) for j in (knee, ankle))
+        self._reflected = (knee.reflected_kgm2, ankle.reflected_kgm2)
 
     # ------------------------------------------------------------------
     def set_state(self, q: FloatArray, qd: FloatArray) -> None:
@@ -181,32 +182,38 @@ class Plant:
                         zd - pitch_d * (rbx - rkx) - thigh_d * rkx, thigh_d - ankle_d)
         fx, fz, my = contact.fx, contact.fz, contact.my
         sx, sz, sm = self.socket_wrench.tolist()
-        knee_tau, ankle_tau = self._joint_torques(q, qd, dt)
+        knee_tau, ankle_tau = self._joint_torques(knee, ankle, qd[3], ankle_d, dt)
         tau = self.tau
         tau[:] = (sx + fx, sz + fz, sm + my + rbz * fx - rbx * fz,
                   knee_tau + my + rkz * fx - rkx * fz, ankle_tau - my)
-        qdd = pin.aba(self.model, self.data, self.q, self.qd, tau).tolist()
-        qd = [v + dt * a for v, a in zip(qd, qdd, strict=True)]
-        q = [p + dt * v for p, v in zip(q, qd, strict=True)]
-        self.state[STATE_Q:STATE_SOCKET] = q + qd + qdd
+        a = pin.aba(self.model, self.data, self.q, self.qd, tau).tolist()
+        v = [qd[0] + dt * a[0], qd[1] + dt * a[1], qd[2] + dt * a[2], qd[3] + dt * a[3], qd[4] + dt * a[4]]
+        self.state[STATE_Q:STATE_SOCKET] = (
+            x + dt * v[0], z + dt * v[1], pitch + dt * v[2], knee + dt * v[3], ankle + dt * v[4], *v, *a)
 
-    def _joint_torques(self, q: list[float], qd: list[float], dt: float) -> tuple[float, float]:
+    @property
+    def applied_nm(self) -> dict[str, float]:
+        """Motor torque applied in the last step (after the drive's limit), per joint."""
+        knee, ankle = self.applied.tolist()
+        return {"knee": knee, "ankle": ankle}
+
+    def _joint_torques(self, knee: float, ankle: float, knee_d: float, ankle_d: float,
+                       dt: float) -> tuple[float, float]:
         """Clipped motor torque plus friction and stops per joint; their
         derivative goes into the armature for the step (linearly implicit)."""
-        arm = self._arm
-        out = [0.0, 0.0]
-        for k, (name, i, limit, coulomb, viscous, reflected, q_min, q_max) in enumerate(self._joint_consts):
-            applied = min(max(self.command_nm[name], -limit), limit)
-            self.applied_nm[name] = applied
-            self.applied[k] = applied
-            torque, damping = self._passive(coulomb, viscous, q_min, q_max, q[i], qd[i], dt)
-            out[k] = applied + torque
-            arm[i] = reflected + dt * damping
-        return out[0], out[1]
+        k_applied, k_passive, k_damping = self._drive(self.command_nm["knee"], knee, knee_d, dt, self._knee)
+        a_applied, a_passive, a_damping = self._drive(self.command_nm["ankle"], ankle, ankle_d, dt,
+                                                      self._ankle)
+        self.applied[:] = (k_applied, a_applied)
+        k_arm, a_arm = self._reflected
+        self._arm[KNEE_INDEX:ANKLE_INDEX + 1] = (k_arm + dt * k_damping, a_arm + dt * a_damping)
+        return k_applied + k_passive, a_applied + a_passive
 
-    def _passive(self, coulomb: float, viscous: float, q_min: float, q_max: float, q: float,
-                 qd: float, dt: float) -> tuple[float, float]:
-        """(torque, d(-torque)/d(qd) incl. dt x stiffness) of friction and stops."""
+    def _drive(self, command: float, q: float, qd: float, dt: float,
+               joint: tuple[float, float, float, float, float]) -> tuple[float, float, float]:
+        """(applied motor torque, friction + stop torque, d(-torque)/d(qd) incl. dt x stiffness)."""
+        limit, coulomb, viscous, q_min, q_max = joint
+        applied = min(max(command, -limit), limit)
         torque = 0.0
         damping = 0.0
         if coulomb > 0.0 or viscous > 0.0:
@@ -222,7 +229,7 @@ class Plant:
             k, b = self._stop
             torque += min(0.0, k * (q_max - q) - b * qd)
             damping += b + k * dt
-        return torque, damping
+        return applied, torque, damping
 
     # ------------------------------------------------------------------
     def frame_pose(self, frame_id: int) -> tuple[float, float, float]:
