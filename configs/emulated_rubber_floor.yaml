@@ -23,6 +23,10 @@ controllers:
     fallback: {type: ankle_setpoint_pd}
 scheduler:
   rate_hz: 166
+  # SCHED_FIFO for the loop and (same priority) the emulator process: on a shared
+  # machine the world, the emulators and the loop otherwise wait behind other jobs
+  # (measured at load 7 on 2 cores: lateness p99 21-37 ms without, < 0.5 ms with).
+  rt: {priority: 50}
 sim:
   terrain: rubber_floor
   seed: 1

@@ -22,13 +22,15 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from framework.config.models import RunConfig
 from framework.registry import DEVICES, default_registry
-from framework.signals import SensorFrame
+from framework.signals import SampleMeta, SensorFrame
 from hal.drivers.base import DeviceContext
 from hal.faults import FaultPlan, FaultPlanConfig
 from hal.interfaces import Device, HardwareLayer, Imu, Insole, JointActuator, LoadCell
-from hal.transports.can_bus import CanBusConfig
+from hal.transports.can_bus import SLCAN_CHUNKED, CanBusConfig
 
 log = logging.getLogger(__name__)
 
@@ -65,21 +67,90 @@ class LoopClock:
             self._aligned = True
 
 
+class LatencyLog:
+    """Age of each new sample when the loop's snapshot first sees it (send ->
+    snapshot latency on the loop clock), per device, in a fixed ring."""
+
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        self.capacity = capacity
+        self._ages: dict[str, np.ndarray] = {}
+        self._counts: dict[str, int] = {}
+        self._last_seq: dict[str, int] = {}
+
+    def observe(self, name: str, meta: SampleMeta | None, now_s: float) -> None:
+        if meta is None or self._last_seq.get(name) == meta.seq:
+            return
+        self._last_seq[name] = meta.seq
+        ages = self._ages.get(name)
+        if ages is None:
+            ages = self._ages[name] = np.zeros(self.capacity)
+            self._counts[name] = 0
+        n = self._counts[name]
+        ages[n % self.capacity] = now_s - meta.t_sample_s
+        self._counts[name] = n + 1
+
+    def report(self) -> dict[str, dict[str, float]]:
+        """Per device: samples seen, p50 / p99 / max latency in ms."""
+        out: dict[str, dict[str, float]] = {}
+        for name, ages in self._ages.items():
+            n = min(self._counts[name], self.capacity)
+            if n == 0:
+                continue
+            values = ages[:n] * 1e3
+            p50, p99 = np.percentile(values, [50, 99])
+            out[name] = {"n": float(self._counts[name]), "p50_ms": round(float(p50), 2),
+                         "p99_ms": round(float(p99), 2), "max_ms": round(float(values.max()), 2)}
+        return out
+
+    def summary_text(self) -> str:
+        return "; ".join(f"{name} p50 {r['p50_ms']:.1f} p99 {r['p99_ms']:.1f} ms"
+                         for name, r in self.report().items())
+
+
 @dataclass
 class ClockedHardwareLayer(HardwareLayer):
-    """A HardwareLayer whose drivers stamp samples on :attr:`clock`."""
+    """A HardwareLayer whose drivers stamp samples on :attr:`clock`.
+
+    It also logs each device's latency (sample -> the loop's snapshot) and, as a
+    ``device_latency`` event every ``latency_every_s`` of loop time and on the
+    last tick of a run with a duration, reports p50 / p99 per device (the run
+    summary's ``devices`` entries come from ``health()``, which has no latency field).
+    """
 
     clock: LoopClock = field(default_factory=LoopClock)
     plan: FaultPlan | None = None
     period_s: float = 0.006
+    duration_s: float | None = None
+    latency_every_s: float = 5.0
+    latency: LatencyLog = field(default_factory=LatencyLog)
+    _now_s: float = field(default=0.0, init=False)
+    _next_latency_s: float = field(default=0.0, init=False)
 
     def start(self) -> None:
         super().start()
         self.clock.expect_start(self.period_s)
+        self._next_latency_s = self.latency_every_s
 
     def read(self, now_s: float) -> SensorFrame:
         self.clock.observe(now_s)
-        return super().read(now_s)
+        frame = super().read(now_s)
+        self._now_s = now_s
+        log_age = self.latency.observe
+        for name, joint in frame.joints.items():
+            log_age(name, joint.meta, now_s)
+        for name, sample in (("load_cell", frame.load_cell), ("insole", frame.insole),
+                             ("imu", frame.imu)):
+            log_age(name, sample.meta if sample is not None else None, now_s)
+        return frame
+
+    def world_events(self) -> list[tuple[str, str]]:
+        events = super().world_events()
+        t = self._now_s
+        last = self.duration_s is not None and t + self.period_s >= self.duration_s - 1e-9
+        if t >= self._next_latency_s or last:
+            self._next_latency_s = t + self.latency_every_s
+            events.append(("device_latency", self.latency.summary_text()[:192]))
+        return events
 
 
 def _context(config: RunConfig, clock: LoopClock, kind: str) -> DeviceContext:
@@ -91,7 +162,7 @@ _KIND_KEYS = {"joint": "joints", "load_cell": "load_cell", "insole": "insole", "
 
 
 def _assemble(devices: dict[str, Device], clock: LoopClock, period_s: float, world: Any = None,
-              plan: FaultPlan | None = None) -> ClockedHardwareLayer:
+              plan: FaultPlan | None = None, duration_s: float | None = None) -> ClockedHardwareLayer:
     joints: dict[str, JointActuator] = {}
     slots: dict[str, Device | None] = {"load_cell": None, "insole": None, "imu": None}
     extra: list[Device] = []
@@ -108,7 +179,7 @@ def _assemble(devices: dict[str, Device], clock: LoopClock, period_s: float, wor
     return ClockedHardwareLayer(joints=joints, load_cell=slots["load_cell"],  # type: ignore[arg-type]
                                 insole=slots["insole"], imu=slots["imu"],  # type: ignore[arg-type]
                                 world=world, extra_devices=extra, clock=clock, plan=plan,
-                                period_s=period_s)
+                                period_s=period_s, duration_s=duration_s)
 
 
 def build_hardware_hal(config: RunConfig) -> HardwareLayer:
@@ -122,7 +193,7 @@ def build_hardware_hal(config: RunConfig) -> HardwareLayer:
         cls = registry.load(DEVICES, spec.type)
         kind = _KIND_KEYS.get(getattr(cls, "kind", ""), "joints")
         devices[name] = cls.from_config(name, dict(spec.params), _context(config, clock, kind))
-    return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz)
+    return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz, duration_s=config.duration_s)
 
 
 # --- emulated ---------------------------------------------------------------------------
@@ -155,7 +226,7 @@ def build_emulated_hal(config: RunConfig) -> HardwareLayer:
     ctx = {kind: _context(config, clock, kind) for kind in ("joints", "load_cell", "imu", "insole")}
     insole = InsoleUdpDriver.from_config(
         "insole", _params(config, "insole", {}, {"host": "127.0.0.1", "port": 0}), ctx["insole"])
-    insole.start()  # bind now: the sender in the child needs the port
+    insole.bind()  # the sender in the child needs the port; the receiver starts with the HAL
     placeholder = CanBusConfig(interface="slcan", channel="pending")
     cell = SriLoadCellDriver.from_config(
         "load_cell", _params(config, "load_cell", {"layout": "m8123b2", "mode": "poll"},
@@ -188,10 +259,11 @@ def build_emulated_hal(config: RunConfig) -> HardwareLayer:
     devices["insole"] = insole
     log.info("emulated HAL: drives on %s, load cell on %s, IMU on %s, insole on udp:%d",
              emulators.ports["drives"], emulators.ports["load_cell"], emulators.ports["imu"], insole.port)
-    return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz, world=emulators)
+    return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz, world=emulators,
+                     duration_s=config.duration_s)
 
 
 def _slcan(port: str) -> dict[str, Any]:
-    # 0 s after open: a pty needs no adapter boot time (python-can waits 2 s by default)
-    return CanBusConfig(interface="slcan", channel=port, bitrate=1_000_000,
-                        options={"sleep_after_open": 0.0}).model_dump()
+    # Our chunked SLCAN bus, not python-can's slcan: that one reads a byte per call and
+    # drains the port after every frame, so the loop's write waited on the emulator process.
+    return CanBusConfig(interface=SLCAN_CHUNKED, channel=port, bitrate=1_000_000).model_dump()

@@ -49,13 +49,20 @@ class InsoleUdpDriver(DriverMixin, Insole):
         self.port = config.port
 
     # Device surface -----------------------------------------------------------------
+    def bind(self) -> int:
+        """Open the socket (the sender needs the port) without starting the receiver."""
+        if self._sock is None:
+            self._sock = open_udp_receiver(self.config.host, self.config.port)
+            self.port = bound_port(self._sock)
+        return self.port
+
     def start(self) -> None:
-        if self._sock is not None:
-            return
-        self._sock = open_udp_receiver(self.config.host, self.config.port)
-        self.port = bound_port(self._sock)
-        self._thread = ReceiverThread(f"insole-rx-{self.name}", self._step)
-        self._thread.start()
+        # The receiver thread starts here, not in bind(): threads started after the loop's
+        # real-time settings inherit its scheduling class.
+        self.bind()
+        if self._thread is None:
+            self._thread = ReceiverThread(f"insole-rx-{self.name}", self._step)
+            self._thread.start()
 
     def stop(self) -> None:
         if self._thread is not None:

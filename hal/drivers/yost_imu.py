@@ -3,7 +3,8 @@
 ``start()`` stops any stream, sets the response header bits (0x4F, so the
 stream can be resynchronised), the stream slots (tared quaternion, corrected
 gyro, corrected accel: 48 B per packet) and the timing, then starts
-streaming. A receiver thread feeds :class:`hal.codecs.yost.StreamParser`;
+streaming. A receiver thread blocks in ``select`` and feeds whole chunks to
+:class:`hal.codecs.yost.StreamParser`;
 device timestamps are mapped onto the loop clock with a minimum filter. A
 serial error (USB unplugged) closes, reopens and reconfigures the port.
 """
@@ -12,6 +13,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import select
 import time
 
 import numpy as np
@@ -28,6 +31,7 @@ from hal.transports.serial_port import open_serial
 
 log = logging.getLogger(__name__)
 _WRAP_US = 1 << 32
+_READ_WAIT_S = 0.05  # the receiver thread checks for stop this often
 
 
 class YostImuConfig(DriverConfig):
@@ -107,13 +111,32 @@ class YostImuDriver(DriverMixin, Imu):
             self._reopen()
             return
         try:
-            chunk = self._serial.read(max(1, self._serial.in_waiting))
+            chunk = self._read_chunk(self._serial)
         except (serial.SerialException, OSError) as exc:
             log.warning("imu %s: serial error %s; reopening", self.name, exc)
             self._close_quietly()
             return
         if chunk:
             self.handle_bytes(chunk, self._clock())
+
+    @staticmethod
+    def _read_chunk(port: serial.Serial) -> bytes:
+        """Block in the kernel until bytes arrive (or 50 ms), then take all of them:
+        a packet written at once arrives in one read, not byte by byte."""
+        try:
+            fd = port.fileno()
+        except (AttributeError, OSError, ValueError, serial.SerialException):
+            return bytes(port.read(max(1, port.in_waiting)))  # URL ports without an fd
+        readable, _, _ = select.select([fd], [], [], _READ_WAIT_S)
+        if not readable:
+            return b""
+        try:
+            chunk = os.read(fd, 4096)
+        except BlockingIOError:
+            return b""
+        if not chunk:
+            raise serial.SerialException("port closed (end of file)")
+        return chunk
 
     def _reopen(self) -> None:
         time.sleep(self.config.reopen_after_s)

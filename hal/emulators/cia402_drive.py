@@ -20,6 +20,7 @@ import logging
 import struct
 import threading
 import time
+from typing import Any
 
 import canopen
 
@@ -36,7 +37,10 @@ EMCY_OVER_CURRENT = 0x2310
 
 class Cia402DriveEmulator:
     def __init__(self, world: WorldSensors, joint: str, node_id: int, can: CanBusConfig,
-                 scale: TorqueScale, faults: FaultChannel | None = None) -> None:
+                 scale: TorqueScale, faults: FaultChannel | None = None,
+                 bus: SharedCanBus | None = None) -> None:
+        """``bus``: an existing bus to sit on (an SLCAN gateway's); by default the
+        emulator opens its own instance of ``can``."""
         self.world = world
         self.joint = joint
         self.node_id = node_id
@@ -48,6 +52,9 @@ class Cia402DriveEmulator:
         self._rpdo: tuple[int, int, int] = (0, 0, 0)
         self._lock = threading.RLock()
         self._bus: SharedCanBus | None = None
+        self._given_bus = bus
+        self._subscriptions: list[tuple[int, Any]] = []
+        self._listener: Any = None
         self.local: canopen.LocalNode | None = None
         self._stop = threading.Event()
         self._watchdog: threading.Thread | None = None
@@ -64,10 +71,12 @@ class Cia402DriveEmulator:
     def start(self) -> None:
         if self._bus is not None:
             return
-        # A private bus instance: python-can's virtual bus never echoes to the sender.
-        self._bus = SharedCanBus(self.can, open_bus(self.can))
+        # A private bus instance (python-can's virtual bus never echoes to the sender),
+        # or the gateway's bus when one is given.
+        self._bus = self._given_bus or SharedCanBus(self.can, open_bus(self.can))
         network = canopen.Network(self._bus.bus)
-        self._bus.add_listener(network.listeners[0])
+        self._listener = network.listeners[0]
+        self._bus.add_listener(self._listener)
         self.local = canopen.LocalNode(self.node_id, build_object_dictionary(
             self.node_id, round(self.scale.rated_torque_mnm)))
         network.add_node(self.local)
@@ -77,10 +86,12 @@ class Cia402DriveEmulator:
             cob: FaultyLink(self.faults, self._sender(cob), corrupt=lambda d: d[:-1])
             for cob in (cia402.TPDO1_BASE + self.node_id, cia402.TPDO2_BASE + self.node_id)
         }
-        self._bus.subscribe(cia402.SYNC_ID, self._on_sync)
-        self._bus.subscribe(cia402.RPDO1_BASE + self.node_id, self._on_rpdo)
-        for ctrl_id in range(1, 128):
-            self._bus.subscribe(cia402.HEARTBEAT_BASE + ctrl_id, self._on_controller_heartbeat)
+        self._subscriptions = [(cia402.SYNC_ID, self._on_sync),
+                               (cia402.RPDO1_BASE + self.node_id, self._on_rpdo)]
+        self._subscriptions += [(cia402.HEARTBEAT_BASE + ctrl_id, self._on_controller_heartbeat)
+                                for ctrl_id in range(1, 128)]
+        for can_id, handler in self._subscriptions:
+            self._bus.subscribe(can_id, handler)
         self._stop.clear()
         self._watchdog = threading.Thread(target=self._watch, name=f"cia402-{self.joint}", daemon=True)
         self._watchdog.start()
@@ -93,7 +104,12 @@ class Cia402DriveEmulator:
         if self.local is not None:
             self.local.nmt.stop_heartbeat()
         if self._bus is not None:
-            self._bus.close()
+            if self._given_bus is None:
+                self._bus.close()
+            else:  # the bus stays with its owner: just step off it
+                for can_id, handler in self._subscriptions:
+                    self._bus.unsubscribe(can_id, handler)
+                self._bus.remove_listener(self._listener)
             self._bus = None
 
     def _sender(self, cob_id: int):  # type: ignore[no-untyped-def]

@@ -13,8 +13,11 @@ over a pipe (:class:`EmulatorProcess` is the HAL's ``world``).
 
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing as mp
+import os
+import threading
 import time
 from multiprocessing.connection import Connection
 from typing import Any
@@ -27,6 +30,33 @@ class EmulatorProcessError(RuntimeError):
     """The emulator process failed to start or answer (says which step)."""
 
 
+def _apply_priority(config: Any) -> str:
+    """SCHED_FIFO for the emulated devices when the loop runs real-time, at the
+    loop's priority: real devices have their own processors, so here neither side
+    may wait behind the other or behind other jobs on the machine (measured: one
+    below the loop, the device clock ran late twice as often). Threads started
+    later inherit it. Returns what was done, for the log."""
+    priority = config.scheduler.rt.priority
+    if priority is None:
+        return "default scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        return f"SCHED_FIFO refused: {exc}"
+    return f"SCHED_FIFO {priority}"
+
+
+def _aligned(world: Any, prefix: str, margin: float) -> tuple[float, float | None]:
+    """(period, a world instant ``margin`` periods after one of the world's samples
+    becomes readable) for the ``imu`` / ``insole`` sample clock, when the world has one."""
+    period = getattr(world, f"{prefix}_period", None)
+    phase = getattr(world, f"{prefix}_phase", None)
+    if period is None or phase is None:
+        return 0.0, None
+    delay = float(getattr(world.sim.sensors, prefix).delay_s) if hasattr(world, "sim") else 0.0
+    return float(period), float(phase) + delay + margin * float(period)
+
+
 def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
     import sys
 
@@ -35,10 +65,11 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
     from framework.insole_sender import InsoleSender
     from hal.codecs.cia402 import TorqueScale
     from hal.emulators.cia402_drive import Cia402DriveEmulator
+    from hal.emulators.clock import DeviceClock
     from hal.emulators.insole import WorldInsoleSource
     from hal.emulators.slcan_gateway import SlcanGateway
     from hal.emulators.sri_loadcell import SriLoadCellEmulator
-    from hal.emulators.world import LockedWorld, RealTimeWorld
+    from hal.emulators.world import LockedWorld
     from hal.emulators.yost import YostEmulator
     from hal.faults import FaultPlan, FaultPlanConfig
     from hal.sim.world import SimWorld
@@ -46,57 +77,74 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
 
     sys.setswitchinterval(0.001)  # emulator threads answer the bus within ~1 ms, not 5
     config = RunConfig.model_validate_json(config_json)
+    log.info("emulator process: %s", _apply_priority(config))
     plan = FaultPlan(FaultPlanConfig.model_validate(config.hal.faults))
-    world = LockedWorld(SimWorld.from_config(config))
-    runner = RealTimeWorld(world)
-    drive_can = CanBusConfig(interface="virtual", channel="drives")
-    cell_can = CanBusConfig(interface="virtual", channel="load_cell")
+    sim_world = SimWorld.from_config(config)
+    world = LockedWorld(sim_world)
+    clock = DeviceClock(world)
+    drive_can = CanBusConfig(interface="slcan_gateway", channel="drives")
+    cell_can = CanBusConfig(interface="slcan_gateway", channel="load_cell")
     gateways = [SlcanGateway(drive_can), SlcanGateway(cell_can)]
     emulators: list[Any] = []
     for joint, node_id in layout["drives"].items():
         spec = getattr(config.device.joints, joint)
         scale = TorqueScale(spec.rated_torque_mnm, spec.gear_ratio, spec.efficiency,
                             spec.encoder_counts_per_rev)
-        emulators.append(Cia402DriveEmulator(world, joint, node_id, drive_can, scale, plan.channel(joint)))
+        emulators.append(Cia402DriveEmulator(world, joint, node_id, drive_can, scale, plan.channel(joint),
+                                             bus=gateways[0].bus))
     c = layout["load_cell"]
     emulators.append(SriLoadCellEmulator(world, cell_can, c["layout"], c["request_id"], c["data_id"],
                                          bytes(c["request"]), bytes(c["stream_start"]),
-                                         bytes(c["stream_stop"]), faults=plan.channel("load_cell")))
-    yost = YostEmulator(world, plan.channel("imu"))
+                                         bytes(c["stream_stop"]), faults=plan.channel("load_cell"),
+                                         bus=gateways[1].bus))
+    yost = YostEmulator(world, plan.channel("imu"), clock=clock,
+                        align_world_s=_aligned(sim_world, "imu", 0.25)[1])
     emulators.append(yost)
     geometry = config.device.foot.insole
-    emulators.append(InsoleSender(("127.0.0.1", layout["insole_port"]), WorldInsoleSource(world),
-                                  insole_layout(geometry), config.sim.sensors.insole.scan_rate_hz,
-                                  geometry.full_scale_kpa, faults=plan.channel("insole"),
-                                  poll_factor=4.0))
+    rate = config.sim.sensors.insole.scan_rate_hz
+    sender = InsoleSender(("127.0.0.1", layout["insole_port"]), WorldInsoleSource(world),
+                          insole_layout(geometry), rate, geometry.full_scale_kpa,
+                          faults=plan.channel("insole"))
+    clock.every("insole", 1.0 / rate, sender.step, _aligned(sim_world, "insole", 0.1)[1])
     conn.send({"drives": gateways[0].port, "load_cell": gateways[1].port, "imu": yost.port})
     if conn.recv() != "start":
         return
+    # Set-up garbage out of the collector's way: a full collection over the world's
+    # objects mid-run costs milliseconds on the device clock.
+    gc.collect()
+    gc.freeze()
     for gateway in gateways:
         gateway.start()
     for emulator in emulators:
         emulator.start()
     plan.restart_clock()
-    runner.start()
+    clock.start()
     conn.send("started")
-    inner = world.inner
     try:
         while not conn.poll(_REPORT_PERIOD_S):
-            events = plan.drain_events() + inner.drain_events()
-            conn.send(("report", events, inner.truth(), runner.max_lag_s))
+            events = plan.drain_events() + sim_world.drain_events()
+            conn.send(("report", events, sim_world.truth(), clock.world_lag_s))
     finally:
-        for part in [runner, *reversed(emulators), *gateways]:
+        for part in [clock, sender, *reversed(emulators), *gateways]:
             try:
                 part.stop()
             except Exception as exc:  # stopping must reach every part
                 log.warning("emulator process: stop failed: %s", exc)
-        stats = {e.joint: {"syncs": e.syncs, "max_heartbeat_gap_s": e.max_heartbeat_gap_s}
-                 for e in emulators if isinstance(e, Cia402DriveEmulator)}
+        stats: dict[str, Any] = {e.joint: {"syncs": e.syncs, "max_heartbeat_gap_s": e.max_heartbeat_gap_s}
+                                 for e in emulators if isinstance(e, Cia402DriveEmulator)}
+        stats["device_clock"] = clock.stats()
+        stats["imu"] = {"packets": yost.packets_sent, "repeats_skipped": yost.repeats_skipped}
+        stats["insole"] = {"sent": sender.sent}
         conn.send(("stopped", plan.injected(), stats))
 
 
 class EmulatorProcess:
-    """Parent side: spawn, hand out transport paths, relay events and truth."""
+    """Parent side: spawn, hand out transport paths, relay events and truth.
+
+    After :meth:`start` a reader thread blocks on the pipe and keeps the newest
+    truth and the pending events, so :meth:`truth` and :meth:`drain_events`
+    (called by the loop every tick) never unpickle or wait.
+    """
 
     def __init__(self, config: Any, layout: dict[str, Any], timeout_s: float = 30.0) -> None:
         ctx = mp.get_context("spawn")
@@ -107,11 +155,15 @@ class EmulatorProcess:
         self.timeout_s = timeout_s
         self.ports: dict[str, str] = self._expect(dict, "report its transports")
         self._events: list[tuple[str, str]] = []
+        self._events_lock = threading.Lock()
         self._truth: dict[str, Any] | None = None
         self.world_lag_s = 0.0
+        self.max_world_lag_s = 0.0
         self.injected: dict[str, dict[str, int]] = {}
-        self.emulator_stats: dict[str, dict[str, float]] = {}
+        self.emulator_stats: dict[str, Any] = {}
         self._started = False
+        self._reader: threading.Thread | None = None
+        self._stopped = threading.Event()
 
     def _expect(self, kind: type, what: str) -> Any:
         deadline = time.monotonic() + self.timeout_s
@@ -133,19 +185,30 @@ class EmulatorProcess:
         self._conn.send("start")
         self._expect(str, "start its emulators")
         self._started = True
+        self._reader = threading.Thread(target=self._read, name="emulator-pipe", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        """Blocks in the kernel on the pipe until the child reports or stops."""
+        try:
+            while True:
+                message = self._conn.recv()
+                if isinstance(message, tuple) and message[0] == "stopped":
+                    self.injected, self.emulator_stats = message[1], message[2]
+                    break
+                self._absorb(message)
+        except (OSError, EOFError):
+            pass
+        finally:
+            self._stopped.set()
 
     def stop(self) -> None:
         if not self.process.is_alive():
             return
         try:
             self._conn.send("stop")
-            deadline = time.monotonic() + 5.0
-            while time.monotonic() < deadline and self._conn.poll(0.5):
-                message = self._conn.recv()
-                if isinstance(message, tuple) and message[0] == "stopped":
-                    self.injected, self.emulator_stats = message[1], message[2]
-                    break
-                self._absorb(message)
+            if self._reader is not None:
+                self._stopped.wait(5.0)
         except (OSError, EOFError):
             pass
         self.process.join(3.0)
@@ -154,23 +217,20 @@ class EmulatorProcess:
 
     def _absorb(self, message: Any) -> None:
         if isinstance(message, tuple) and message[0] == "report":
-            self._events += message[1]
+            if message[1]:
+                with self._events_lock:
+                    self._events += message[1]
             self._truth = message[2]
             self.world_lag_s = message[3]
-
-    def _drain(self) -> None:
-        try:
-            while self._conn.poll(0):
-                self._absorb(self._conn.recv())
-        except (OSError, EOFError):
-            pass
+            self.max_world_lag_s = max(self.max_world_lag_s, message[3])
 
     def truth(self) -> dict[str, Any] | None:
         """The world's latest truth snapshot (<= 10 ms old: reported by the child)."""
-        self._drain()
         return self._truth
 
     def drain_events(self) -> list[tuple[str, str]]:
-        self._drain()
-        events, self._events = self._events, []
+        if not self._events:
+            return []
+        with self._events_lock:
+            events, self._events = self._events, []
         return events

@@ -1,12 +1,16 @@
 """An SLCAN adapter emulator: a pseudo-terminal speaking the SLCAN ASCII
-protocol on one side and a python-can bus (``virtual``, in the emulator
-process) on the other.
+protocol (:mod:`hal.codecs.slcan`), and on the emulator side the CAN bus the
+device emulators sit on.
 
-The driver process opens the pty's slave with python-can's ``slcan``
-interface, exactly as it would open a USB-CAN adapter; the emulators sit on
-the gateway's virtual channel. Standard data frames (``tIIIL<data>``) are
-forwarded both ways; adapter commands (``S8``, ``O``, ``C``...) are accepted
-and ignored.
+The driver process opens the pty's slave with an SLCAN bus
+(:class:`hal.transports.slcan.SlcanBus`), exactly as it would open a USB-CAN
+adapter. Here, :attr:`SlcanGateway.bus` is a :class:`SharedCanBus` without a
+reader thread: the gateway's own thread blocks in ``select`` on the pty,
+parses whole chunks and dispatches each frame straight to the emulators'
+subscriptions (no in-process virtual bus, queue or extra thread per frame);
+what the emulators send is written to the pty. Emulators on one gateway do not
+hear each other (none needs to). Adapter commands (``S8``, ``O``, ``C``...)
+are acknowledged with ``\\r`` and otherwise ignored.
 """
 
 from __future__ import annotations
@@ -15,45 +19,47 @@ import logging
 import os
 import select
 import threading
+import time
+from typing import Any
 
 import can
 
-from hal.transports.can_bus import CanBusConfig, SharedCanBus, open_bus
+from hal.codecs import CodecError
+from hal.codecs import slcan as codec
+from hal.transports.can_bus import CanBusConfig, SharedCanBus
 from hal.transports.serial_port import PtyPair, open_pty_pair
 
 log = logging.getLogger(__name__)
 
 
-def encode_slcan(can_id: int, data: bytes) -> bytes:
-    return b"t%03X%d%s\r" % (can_id, len(data), data.hex().upper().encode())
+class _PtyBus(can.BusABC):
+    """The emulators' python-can bus: ``send`` writes an SLCAN line to the pty;
+    frames are delivered by the gateway thread, so there is nothing to receive."""
 
+    def __init__(self, gateway: SlcanGateway, **kwargs: Any) -> None:
+        self._gateway = gateway
+        self.channel_info = f"slcan gateway {gateway.port}"
+        super().__init__(channel=gateway.port, **kwargs)
 
-def decode_slcan(line: bytes) -> tuple[int, bytes] | None:
-    """A ``t`` line (without the terminator) -> (id, data); None for anything else."""
-    if len(line) < 5 or line[:1] != b"t":
-        return None
-    try:
-        can_id, dlc = int(line[1:4], 16), int(line[4:5])
-        data = bytes.fromhex(line[5:5 + 2 * dlc].decode())
-    except ValueError:
-        return None
-    return (can_id, data) if len(data) == dlc <= 8 else None
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            line = codec.encode_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
+                                      msg.is_remote_frame, msg.dlc if msg.is_remote_frame else None)
+        except CodecError as exc:
+            raise can.CanOperationError(str(exc)) from exc
+        self._gateway.write(line)
 
-
-class _Forward(can.Listener):
-    def __init__(self, gateway: SlcanGateway) -> None:
-        self.gateway = gateway
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if not msg.is_error_frame and not msg.is_remote_frame and not msg.is_extended_id:
-            self.gateway.write(encode_slcan(msg.arbitration_id, bytes(msg.data)))
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        time.sleep(timeout or 0.0)  # never read: the gateway thread delivers
+        return None, False
 
 
 class SlcanGateway:
-    def __init__(self, can_config: CanBusConfig) -> None:
-        self.can_config = can_config
+    def __init__(self, can_config: CanBusConfig | None = None) -> None:
+        self.can_config = can_config or CanBusConfig(interface="slcan_gateway", channel="pty")
         self.pty: PtyPair = open_pty_pair()
-        self.bus: SharedCanBus | None = None
+        self.bus = SharedCanBus(self.can_config, _PtyBus(self), notify=False)
+        self.parser = codec.SlcanStreamParser()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._write_lock = threading.Lock()
@@ -65,10 +71,8 @@ class SlcanGateway:
         return self.pty.slave_path
 
     def start(self) -> None:
-        if self.bus is not None:
+        if self._thread is not None:
             return
-        self.bus = SharedCanBus(self.can_config, open_bus(self.can_config))
-        self.bus.add_listener(_Forward(self))
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="slcan-gateway", daemon=True)
         self._thread.start()
@@ -78,9 +82,7 @@ class SlcanGateway:
         if self._thread is not None:
             self._thread.join(1.0)
             self._thread = None
-        if self.bus is not None:
-            self.bus.close()
-            self.bus = None
+        self.bus.close()
         self.pty.close()
 
     def write(self, data: bytes) -> None:
@@ -94,19 +96,23 @@ class SlcanGateway:
                 log.debug("slcan gateway write: %s", exc)
 
     def _run(self) -> None:
-        buffer = b""
+        parser = self.parser
         while not self._stop.is_set():
             readable, _, _ = select.select([self.pty.master_fd], [], [], 0.05)
             if not readable:
                 continue
             try:
-                buffer += os.read(self.pty.master_fd, 4096)
+                chunk = os.read(self.pty.master_fd, 4096)
             except OSError:
                 self._stop.wait(0.01)
                 continue
-            *lines, buffer = buffer.split(b"\r")
-            for line in lines:
-                frame = decode_slcan(line)
-                if frame is not None and self.bus is not None:
-                    self.bus.send(*frame)
-                    self.frames_in += 1
+            stamp = time.time()
+            commands = parser.rejected
+            for frame in parser.feed(chunk):
+                if frame.extended or frame.remote:
+                    continue
+                self.frames_in += 1
+                self.bus.deliver(can.Message(timestamp=stamp, arbitration_id=frame.can_id,
+                                             data=frame.data, is_extended_id=False))
+            if parser.rejected > commands:
+                self.write(codec.TERMINATOR * (parser.rejected - commands))  # adapter command: ok

@@ -22,8 +22,10 @@ class SriLoadCellEmulator:
     def __init__(self, world: WorldSensors, can: CanBusConfig, layout: Literal["m8128", "m8123b2"],
                  request_id: int = 0x080, data_id: int = sri.M8123_BASE_ID,
                  request: bytes = b"\x02", stream_start: bytes = b"\x03", stream_stop: bytes = b"\x04",
-                 stream_rate_hz: float = 500.0, faults: FaultChannel | None = None) -> None:
+                 stream_rate_hz: float = 500.0, faults: FaultChannel | None = None,
+                 bus: SharedCanBus | None = None) -> None:
         self.world = world
+        self._given_bus = bus
         self.can = can
         self.layout = layout
         self.request_id = request_id
@@ -43,7 +45,7 @@ class SriLoadCellEmulator:
     def start(self) -> None:
         if self._bus is not None:
             return
-        self._bus = SharedCanBus(self.can, open_bus(self.can))
+        self._bus = self._given_bus or SharedCanBus(self.can, open_bus(self.can))
         ids = [self.data_id] if self.layout == "m8128" else [self.data_id + i for i in range(3)]
         corrupt = None if self.layout == "m8128" else (lambda d: d[:-1])
         self.links = self._links = {i: FaultyLink(self.faults, self._sender(i), corrupt=corrupt) for i in ids}
@@ -59,7 +61,10 @@ class SriLoadCellEmulator:
             self._thread.join(1.0)
             self._thread = None
         if self._bus is not None:
-            self._bus.close()
+            if self._given_bus is None:
+                self._bus.close()
+            else:
+                self._bus.unsubscribe(self.request_id, self._on_request)
             self._bus = None
 
     def _sender(self, can_id: int):  # type: ignore[no-untyped-def]

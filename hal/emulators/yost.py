@@ -3,7 +3,9 @@
 Parses command packets (bad checksums ignored, as the device does), keeps
 stream slots, timing and header bits, answers with a response header when the
 command came with 0xF9, and streams the world's IMU readings at the set
-interval. Faults: frame kinds on each stream packet (corruption flips a bit:
+interval on absolute deadlines of a :class:`DeviceClock` (the emulator
+process's shared one, or a private one). Commands are read by a thread that
+blocks in ``select``. Faults: frame kinds on each stream packet (corruption flips a bit:
 the driver must resynchronise), ``device_fault`` sets the header failure
 byte, ``disconnect`` goes silent, ``stale`` repeats the last packet.
 """
@@ -18,6 +20,7 @@ import threading
 import time
 
 from hal.codecs import yost
+from hal.emulators.clock import DeviceClock, PeriodicTask
 from hal.faults import FaultChannel, FaultKind, FaultPlan, FaultyLink
 from hal.interfaces import WorldSensors
 from hal.transports.serial_port import PtyPair, open_pty_pair
@@ -27,7 +30,11 @@ log = logging.getLogger(__name__)
 
 class YostEmulator:
     def __init__(self, world: WorldSensors, faults: FaultChannel | None = None,
-                 pty: PtyPair | None = None) -> None:
+                 pty: PtyPair | None = None, clock: DeviceClock | None = None,
+                 align_world_s: float | None = None) -> None:
+        """``clock``: the shared device clock (the stream task is added to it and the
+        caller starts it); without one the emulator runs a private clock.
+        ``align_world_s``: a world instant just after one of the world's IMU samples."""
         self.world = world
         self.pty = pty or open_pty_pair()
         self.faults = faults or FaultPlan().channel("imu")
@@ -43,7 +50,12 @@ class YostEmulator:
         self._last_packet: bytes | None = None
         self._last_number = -1
         self.packets_sent = 0
+        self.repeats_skipped = 0  # deadlines at which the world had no new sample
         self.commands: list[int] = []
+        self._own_clock = clock is None
+        self.clock = clock or DeviceClock()
+        self._task: PeriodicTask = self.clock.every("imu", self.interval_us * 1e-6, self._on_deadline,
+                                                    align_world_s)
 
     @property
     def port(self) -> str:
@@ -55,12 +67,17 @@ class YostEmulator:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="yost-emulator", daemon=True)
             self._thread.start()
+            if self._own_clock:
+                self.clock.start()
 
     def stop(self) -> None:
         self._stop.set()
+        if self._own_clock:
+            self.clock.stop()
         if self._thread is not None:
             self._thread.join(1.0)
             self._thread = None
+        self.streaming = False
         self.pty.close()
 
     def _write(self, data: bytes) -> None:
@@ -75,22 +92,15 @@ class YostEmulator:
         return int((time.monotonic() - self._t0) * 1e6) & 0xFFFFFFFF
 
     def _run(self) -> None:
-        next_t = time.monotonic()
+        """Command reader: blocks in the kernel until the driver writes."""
         while not self._stop.is_set():
-            timeout = max(0.0, next_t - time.monotonic()) if self.streaming else 0.02
-            readable, _, _ = select.select([self.pty.master_fd], [], [], timeout)
+            readable, _, _ = select.select([self.pty.master_fd], [], [], 0.05)
             if readable:
                 self._read_commands()
-            now = time.monotonic()
-            if self.streaming and now >= next_t:
-                self._stream_once()
-                # poll the world three times per interval and send each new sample once:
-                # the world's IMU clock, not this thread's timer, sets the rate
-                next_t += self.interval_us * 1e-6 / 3.0
-                if now - next_t > 0.05:
-                    next_t = now  # fell behind: do not burst
-            elif not self.streaming:
-                next_t = now
+
+    def _on_deadline(self) -> None:
+        if self.streaming and not self._stop.is_set():
+            self._stream_once()
 
     def _read_commands(self) -> None:
         try:
@@ -111,6 +121,7 @@ class YostEmulator:
         elif cmd == yost.CMD_SET_STREAM_TIMING:
             interval, _duration, _delay = struct.unpack(">III", packet.params)
             self.interval_us = max(interval, 500)
+            self.clock.retime(self._task, self.interval_us * 1e-6)
         elif cmd == yost.CMD_START_STREAMING:
             self.streaming = True
         elif cmd == yost.CMD_STOP_STREAMING:
@@ -128,6 +139,7 @@ class YostEmulator:
             return
         number, t_sample_s, quat, gyro, accel = self.world.imu_reading()
         if number == self._last_number:
+            self.repeats_skipped += 1  # the world has not sampled since: nothing new to send
             return
         self._last_number = number
         age_us = int(max(self.world.now_s() - t_sample_s, 0.0) * 1e6)

@@ -27,7 +27,8 @@ FrameCallback = Callable[[int, bytes, float], None]
 
 class CanBusConfig(StrictModel):
     """Which python-can interface and channel (``socketcan``/``can0`` on the
-    prosthesis computer, ``virtual``/any name in-process, ``slcan``/a tty path)."""
+    prosthesis computer, ``virtual``/any name in-process, ``slcan_chunked`` (ours)
+    or python-can's ``slcan``/a tty path)."""
 
     interface: str = Field("virtual", description="python-can interface name")
     channel: str = Field("prosthesis-can", min_length=1)
@@ -39,6 +40,8 @@ class CanBusConfig(StrictModel):
 
 
 _FORBIDDEN = {"udp_multicast"}  # sends to the machine's real network
+#: Our SLCAN bus (:mod:`hal.transports.slcan`): chunked reads, no drain on send.
+SLCAN_CHUNKED = "slcan_chunked"
 
 
 class _Dispatch(can.Listener):
@@ -54,18 +57,24 @@ class _Dispatch(can.Listener):
 
 
 class SharedCanBus:
-    """One open bus, its notifier and per-identifier subscribers."""
+    """One open bus, its notifier and per-identifier subscribers.
 
-    def __init__(self, config: CanBusConfig, bus: can.BusABC) -> None:
+    ``notify=False``: no reader thread; whoever owns the transport hands frames
+    in with :meth:`deliver` (the SLCAN adapter emulator dispatches in its own
+    reader thread, saving a queue and a thread switch per frame).
+    """
+
+    def __init__(self, config: CanBusConfig, bus: can.BusABC, notify: bool = True) -> None:
         self.config = config
         self.bus = bus
         self._subs: dict[int, list[FrameCallback]] = {}
+        self._listeners: list[can.Listener] = []
         self._lock = threading.Lock()
         self.users = 0
         self.errors = 0
         self.sent = 0
         self.send_errors = 0
-        self.notifier = can.Notifier(bus, [_Dispatch(self)], timeout=0.1)
+        self.notifier = can.Notifier(bus, [_Dispatch(self)], timeout=0.1) if notify else None
 
     def subscribe(self, can_id: int, callback: FrameCallback) -> None:
         with self._lock:
@@ -78,11 +87,17 @@ class SharedCanBus:
                 callbacks.remove(callback)
 
     def add_listener(self, listener: can.Listener) -> None:
-        self.notifier.add_listener(listener)
+        """A listener sees every frame (canopen's ``Network`` listener, for SDO / NMT)."""
+        with self._lock:
+            self._listeners.append(listener)
 
     def remove_listener(self, listener: can.Listener) -> None:
-        with contextlib.suppress(ValueError):
-            self.notifier.remove_listener(listener)
+        with self._lock, contextlib.suppress(ValueError):
+            self._listeners.remove(listener)
+
+    def deliver(self, msg: can.Message) -> None:
+        """Dispatch a frame received by the owner of the transport (``notify=False``)."""
+        self._dispatch(msg)
 
     def send(self, can_id: int, data: bytes) -> bool:
         """Send one standard frame; False (counted) when the bus refuses it."""
@@ -97,6 +112,13 @@ class SharedCanBus:
             return False
 
     def _dispatch(self, msg: can.Message) -> None:
+        for listener in tuple(self._listeners):
+            try:
+                listener.on_message_received(msg)
+            except Exception as exc:  # as for subscribers: count, log, carry on
+                self.errors += 1
+                if self.errors <= 5:
+                    log.warning("can %s: listener failed: %s", self.config.channel, exc)
         if msg.is_error_frame or msg.is_remote_frame:
             return
         callbacks = self._subs.get(msg.arbitration_id)
@@ -113,7 +135,8 @@ class SharedCanBus:
                                 msg.arbitration_id, exc)
 
     def close(self) -> None:
-        self.notifier.stop(timeout=0.5)
+        if self.notifier is not None:
+            self.notifier.stop(timeout=0.5)
         self.bus.shutdown()
 
 
@@ -129,7 +152,13 @@ def open_bus(config: CanBusConfig) -> can.BusABC:
     if config.interface != "virtual":
         kwargs.setdefault("bitrate", config.bitrate)
     try:
-        bus: can.BusABC = can.Bus(interface=config.interface, channel=config.channel, **kwargs)
+        bus: can.BusABC
+        if config.interface == SLCAN_CHUNKED:
+            from hal.transports.slcan import SlcanBus
+
+            bus = SlcanBus(config.channel, **kwargs)
+        else:
+            bus = can.Bus(interface=config.interface, channel=config.channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise TransportError(f"can: cannot open {config.interface}:{config.channel}: {exc}") from exc
     return bus

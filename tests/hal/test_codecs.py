@@ -9,7 +9,7 @@ import zlib
 import numpy as np
 import pytest
 
-from hal.codecs import CodecError, cia402, sri, yost
+from hal.codecs import CodecError, cia402, slcan, sri, yost
 from hal.codecs import insole_udp as insl
 from hal.codecs.cia402 import DriveState
 
@@ -202,3 +202,60 @@ def test_cia402_torque_scale_through_gear_and_efficiency() -> None:
     assert scale.nm_to_permille(-1e9) == -32768
     assert scale.nm_to_permille(math.nan) == 0
     assert scale.counts_to_rad(8000 * 120) == pytest.approx(2 * math.pi)
+
+
+# --- SLCAN (Lawicel ASCII) ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("args", "line"), [
+    ((0x080, b""), b"t0800\r"),  # SYNC
+    ((0x201, bytes.fromhex("0F00E8030A")), b"t20150F00E8030A\r"),  # RPDO1: cw 0x000F, 1000, mode 10
+    ((0x77F, bytes.fromhex("05")), b"t77F105\r"),  # heartbeat of node 127, operational
+    ((0x12345678, bytes.fromhex("DEADBEEF"), True), b"T123456784DEADBEEF\r"),
+    ((0x7FF, bytes(range(8))), b"t7FF80001020304050607\r"),
+])
+def test_slcan_encode_golden_vectors(args: tuple, line: bytes) -> None:
+    assert slcan.encode_frame(*args) == line
+    frame = slcan.decode_line(line[:-1])
+    assert frame is not None
+    assert (frame.can_id, frame.data, frame.extended) == (args[0], args[1], len(args) > 2)
+
+
+def test_slcan_remote_frames_and_commands() -> None:
+    assert slcan.encode_frame(0x123, remote=True, dlc=4) == b"r1234\r"
+    assert slcan.encode_frame(0x1ABCDEF0, extended=True, remote=True, dlc=0) == b"R1ABCDEF00\r"
+    frame = slcan.decode_line(b"r1234")
+    assert frame is not None and frame.remote and frame.dlc == 4 and frame.length == 4
+    assert slcan.command("S8") == b"S8\r"
+    assert slcan.BITRATE_CODES[1_000_000] == 8 and slcan.BITRATE_CODES[500_000] == 6
+
+
+@pytest.mark.parametrize("line", [b"t0801", b"t08012", b"t080900112233445566778899", b"t8000",
+                                  b"tXYZ0", b"T1234567", b"T2000000000", b"r1234AB", b"x1230",
+                                  b"t080G", b"t2011GG"])
+def test_slcan_malformed_lines_are_rejected(line: bytes) -> None:
+    assert slcan.decode_line(line) is None
+
+
+def test_slcan_encode_rejects_bad_frames() -> None:
+    with pytest.raises(CodecError, match="at most 8"):
+        slcan.encode_frame(0x100, bytes(9))
+    with pytest.raises(CodecError, match="11-bit"):
+        slcan.encode_frame(0x800, b"")
+    with pytest.raises(CodecError, match="29-bit"):
+        slcan.encode_frame(0x20000000, b"", extended=True)
+
+
+def test_slcan_stream_parser_chunks_acks_bells_and_garbage() -> None:
+    stream = (b"\r\r" + b"t0800\r" + b"z\r" + b"t20150F00E8030A\r" + b"\x07" + b"garbage\r"
+              + b"X" * 40 + b"\r" + b"t77F105\r")
+    whole = slcan.SlcanStreamParser()
+    frames = whole.feed(stream)
+    assert [(f.can_id, f.data) for f in frames] == [
+        (0x080, b""), (0x201, bytes.fromhex("0F00E8030A")), (0x77F, b"\x05")]
+    assert (whole.acks, whole.errors, whole.frames) == (3, 1, 3)
+    assert whole.rejected == 2  # "garbage" and the over-long line
+    # byte by byte gives the same frames: lines may be split anywhere
+    split = slcan.SlcanStreamParser()
+    one_by_one = [f for i in range(len(stream)) for f in split.feed(stream[i:i + 1])]
+    assert one_by_one == frames

@@ -11,12 +11,11 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hal.codecs import CodecError, cia402, sri, yost
+from hal.codecs import CodecError, cia402, slcan, sri, yost
 from hal.codecs import insole_udp as insl
 from hal.drivers.base import DeviceContext
 from hal.drivers.insole_udp import InsoleUdpDriver
 from hal.drivers.yost_imu import YostImuDriver
-from hal.emulators.slcan_gateway import decode_slcan
 
 FUZZ = settings(max_examples=300, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -99,7 +98,10 @@ def test_m8128_parser_and_cia402_decoders_random_bytes(data: bytes) -> None:
     asm = sri.M8123Assembler()
     for i, chunk in enumerate(sri.split_frames(data)):
         asm.feed(0x291 + i % 4, chunk)
-    decode_slcan(data)
+    for frame in slcan.SlcanStreamParser().feed(data):
+        # every frame it yields is a well-formed line that really was in the input
+        line = slcan.encode_frame(frame.can_id, frame.data, frame.extended, frame.remote, frame.dlc)
+        assert line[:-1].upper() in data.upper()
 
 
 @FUZZ

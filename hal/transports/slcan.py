@@ -1,0 +1,165 @@
+"""An SLCAN adapter as a python-can bus that reads in chunks and never drains.
+
+python-can's own ``slcan`` interface reads the port one byte per call and
+``tcdrain``s the port after every frame it sends; over a pseudo-terminal the
+drain waits for the other process to read, so the control loop's write blocked
+on the emulator process. :class:`SlcanBus` keeps the port non-blocking:
+``send`` is one ``os.write`` (a partial write is kept and completed by the next
+send or receive, so a line is never split between frames), and the receive
+path blocks in ``select`` and reads everything available at once, parsed by
+:class:`hal.codecs.slcan.SlcanStreamParser`.
+
+Use it with ``CanBusConfig(interface="slcan_chunked", channel="/dev/ttyACM0")``
+(:func:`hal.transports.can_bus.open_bus`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import select
+import termios
+import threading
+import time
+import tty
+from collections import deque
+from typing import Any
+
+import can
+
+from hal.codecs import CodecError
+from hal.codecs import slcan as codec
+
+log = logging.getLogger(__name__)
+#: Unsent bytes kept when the port is full; beyond this the frame is refused.
+MAX_PENDING = 4096
+_ERROR_BACKOFF_S = 0.01
+
+
+class SlcanBus(can.BusABC):
+    """SLCAN over a tty path (USB-CAN adapter or a pseudo-terminal)."""
+
+    def __init__(self, channel: Any, bitrate: int = 1_000_000, listen_only: bool = False,
+                 open_commands: bool = True, **kwargs: Any) -> None:
+        if not isinstance(channel, str) or not channel:
+            raise can.CanInitializationError("slcan_chunked: channel must be a tty path")
+        if bitrate not in codec.BITRATE_CODES:
+            raise can.CanInitializationError(
+                f"slcan_chunked: bitrate {bitrate} not one of {sorted(codec.BITRATE_CODES)}")
+        try:
+            self._fd = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as exc:
+            raise can.CanInitializationError(f"slcan_chunked: cannot open {channel}: {exc}") from exc
+        with contextlib.suppress(termios.error):
+            tty.setraw(self._fd)  # binary-safe: no echo, no CR translation
+        self.channel_info = f"slcan_chunked {channel}"
+        self._parser = codec.SlcanStreamParser()
+        self._rx: deque[can.Message] = deque()
+        self._pending = bytearray()
+        self._tx_lock = threading.Lock()
+        self._closed = False
+        self.tx_frames = 0
+        self.tx_refused = 0
+        super().__init__(channel=channel, **kwargs)
+        if open_commands:
+            # C first: an adapter left open rejects S<n>. The acks are read (and
+            # dropped) by the receive path; nothing here waits for them.
+            self._write(codec.command("C") + codec.command(f"S{codec.BITRATE_CODES[bitrate]}")
+                        + codec.command("L" if listen_only else "O"))
+
+    # --- transmit -------------------------------------------------------------------
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            line = codec.encode_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
+                                      msg.is_remote_frame, msg.dlc if msg.is_remote_frame else None)
+        except CodecError as exc:
+            raise can.CanOperationError(str(exc)) from exc
+        if not self._write(line):
+            self.tx_refused += 1
+            raise can.CanOperationError(f"{self.channel_info}: transmit buffer full")
+        self.tx_frames += 1
+
+    def _write(self, line: bytes) -> bool:
+        """Queue ``line`` behind any unsent bytes and write what the port takes now."""
+        with self._tx_lock:
+            if self._closed:
+                raise can.CanOperationError(f"{self.channel_info}: closed")
+            if len(self._pending) + len(line) > MAX_PENDING:
+                self._flush_locked()
+                if len(self._pending) + len(line) > MAX_PENDING:
+                    return False
+            self._pending += line
+            self._flush_locked()
+            return True
+
+    def _flush_locked(self) -> None:
+        if not self._pending:
+            return
+        try:
+            written = os.write(self._fd, self._pending)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: write failed: {exc}") from exc
+        del self._pending[:written]
+
+    # --- receive --------------------------------------------------------------------
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._rx:
+            return self._rx.popleft(), False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._closed:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                readable, _, _ = select.select([self._fd], [], [], remaining)
+            except (OSError, ValueError) as exc:  # closed under us
+                raise can.CanOperationError(f"{self.channel_info}: select failed: {exc}") from exc
+            if readable:
+                self._read_available()
+                if self._pending:
+                    with self._tx_lock:
+                        self._flush_locked()
+                if self._rx:
+                    return self._rx.popleft(), False
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+        return None, False
+
+    def _read_available(self) -> None:
+        try:
+            chunk = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            time.sleep(_ERROR_BACKOFF_S)  # a hung-up port stays readable: do not spin on it
+            raise can.CanOperationError(f"{self.channel_info}: read failed: {exc}") from exc
+        if not chunk:
+            time.sleep(_ERROR_BACKOFF_S)
+            raise can.CanOperationError(f"{self.channel_info}: port closed by the other side")
+        stamp = time.time()
+        for frame in self._parser.feed(chunk):
+            self._rx.append(can.Message(timestamp=stamp, arbitration_id=frame.can_id,
+                                        is_extended_id=frame.extended,
+                                        is_remote_frame=frame.remote, dlc=frame.length,
+                                        data=None if frame.remote else frame.data,
+                                        channel=self.channel_info))
+
+    # --- housekeeping ---------------------------------------------------------------
+    @property
+    def parser(self) -> codec.SlcanStreamParser:
+        return self._parser
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        with contextlib.suppress(can.CanError, OSError):
+            self._write(codec.command("C"))
+        with self._tx_lock:
+            self._closed = True
+            with contextlib.suppress(OSError):
+                os.close(self._fd)
+        super().shutdown()
