@@ -209,12 +209,12 @@ class IdClfQp(Controller):
             # lambda_x free in stance (held by the soft x contact row), measured Fz, My fixed
             self._lb[LAM] = (-INF if stance else 0.0, g1, g2)
             self._ub[LAM] = (INF if stance else 0.0, g1, g2)
-            self._set_weights(self._sw_sensed_stance if stance else self._sw_zero)
+            self._sw[:] = self._sw_f = self._sw_sensed_stance if stance else self._sw_zero
             return ""
         free = stance or self._pinned_swing
         self._lb[LAM] = -INF if free else 0.0
         self._ub[LAM] = INF if free else 0.0
-        self._set_weights(self._sw_contact if free else self._sw_zero)
+        self._sw[:] = self._sw_f = self._sw_contact if free else self._sw_zero
         if self._estimate:
             self.last_ff[:] = self._estimate_ff(state, model)
         else:
@@ -222,10 +222,6 @@ class IdClfQp(Controller):
         f0, f1, f2 = self.last_ff.tolist()
         self._ff = (f0, f1, f2)
         return ""
-
-    def _set_weights(self, sqrt_2w: tuple[float, float, float]) -> None:
-        self._sw[:] = sqrt_2w
-        self._sw_f = sqrt_2w
 
     def _estimate_ff(self, state: EstimatedState, model: DeviceModel) -> FloatArray:
         """Socket rows of the dynamics residual with the previous tick's torque and wrench."""
@@ -248,21 +244,21 @@ class IdClfQp(Controller):
         yd, dyd, ddyd = self._knee_curves[0 if stance else 1].evaluate(tau)
         inside = 0.0 < tau < 1.0
         jy = self._jy
-        jy[:] = self._ek
         drift = 0.0
-        if stance:
-            taud = 0.0
-            if inside:
-                span = self._span
-                grad = self._grad  # span * d tau / d q = J_f,x - J_h,x
-                np.subtract(model.J_f[0], model.J_h[0], grad)
-                taud = float(np.dot(grad, state.qd)) / span
-                drift = -model.Jdot_h_qd.item(0) / span
-                if self._phase_in_jacobian:
-                    grad *= dyd / span
-                    jy -= grad
+        if stance and inside:
+            span = self._span
+            grad = self._grad  # span * d tau / d q = J_f,x - J_h,x
+            np.subtract(model.J_f[0], model.J_h[0], grad)
+            taud = float(np.dot(grad, state.qd)) / span
+            drift = -model.Jdot_h_qd.item(0) / span
+            if self._phase_in_jacobian:  # J_y = e_knee - dy_d/dtau * dtau/dq
+                np.multiply(grad, -dyd / span, jy)
+                jy[KNEE_INDEX] += 1.0
+            else:
+                jy[:] = self._ek
         else:
-            taud = 1.0 / self._non_stance_s if inside else 0.0
+            taud = 0.0 if stance or not inside else 1.0 / self._non_stance_s
+            jy[:] = self._ek
         by = -ddyd * taud * taud
         if self._phase_in_jacobian:
             by -= dyd * drift
