@@ -89,6 +89,12 @@ def _smoothstep(x: FloatArray | float) -> FloatArray:
     return np.asarray(x * x * (3.0 - 2.0 * x))
 
 
+def _smoothstep_scalar(x: float) -> float:
+    """Scalar twin of :func:`_smoothstep` for the per-sub-step path (np.clip on a float costs ~5 us)."""
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
 class IdealLeg(NormativeLeg):
     """The shared :class:`framework.gaitfit.NormativeLeg` with this human's settings."""
 
@@ -230,11 +236,11 @@ class ScriptedHuman(Human):
         return self.stride
 
     def _x_offset(self, t: float) -> float:
-        w = float(_smoothstep((t - self.t_anchor) / self.config.anchor_blend_s))
+        w = _smoothstep_scalar(float((t - self.t_anchor) / self.config.anchor_blend_s))
         return self.x_offset_from + (self.x_offset_to - self.x_offset_from) * w
 
     def _z_offset(self, t: float) -> float:
-        w = float(_smoothstep((t - self.t_anchor) / self.config.anchor_blend_s))
+        w = _smoothstep_scalar(float((t - self.t_anchor) / self.config.anchor_blend_s))
         return self.z_offset_from + (self.z_offset_to - self.z_offset_from) * w
 
     def on_foot_strike(self, t: float, contact_x_m: float) -> None:
@@ -298,17 +304,17 @@ class ScriptedHuman(Human):
         if s < self.s_to:
             return 1.0
         if s < self.s_to + 2 * edge:
-            return 1.0 - float(_smoothstep((s - self.s_to) / (2 * edge)))
+            return 1.0 - _smoothstep_scalar(float((s - self.s_to) / (2 * edge)))
         if s < 1.0 - 2 * edge:
             return 0.0
-        return float(_smoothstep((s - 1.0 + 2 * edge) / (2 * edge)))
+        return _smoothstep_scalar(float((s - 1.0 + 2 * edge) / (2 * edge)))
 
     def double_support_weight(self, s: float) -> float:
         """1 while the other leg is also on the ground, 0 in single support (blended)."""
         edge = 0.03
         ds = self.double_support
-        rise = float(_smoothstep((s - (self.s_to - ds) + edge) / (2 * edge)))
-        fall = 1.0 - float(_smoothstep((s - ds + edge) / (2 * edge)))
+        rise = _smoothstep_scalar(float((s - (self.s_to - ds) + edge) / (2 * edge)))
+        fall = 1.0 - _smoothstep_scalar(float((s - ds + edge) / (2 * edge)))
         return max(rise, fall)
 
     def wrench(self, t: float, q: FloatArray, qd: FloatArray, ground_fz_n: float,
