@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import jsonschema
+import jsonschema  # type: ignore[import-untyped]  # via schemathesis (dev extra)
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
