@@ -19,7 +19,7 @@ from plugins.id_clf_qp import LAM, IdClfQp, IdClfQpForceEstimate, IdClfQpNoSenso
 from tests.control.states import stance_state, swing_state
 
 ROOT = Path(__file__).resolve().parents[2]
-GAIT = str(ROOT / "configs/gaits/normative.yaml")
+GAIT = str(ROOT / "tests/control/gait_unscaled.yaml")  # the gait these tests were calibrated on
 SUBJECT = SubjectSpec(name="s", height_m=1.7, mass_kg=62.0)
 
 

@@ -30,8 +30,9 @@ HEEL_STRIKE_S = 0.15
 
 @dataclass
 class Trial:
-    strides: int
-    scuffs: int
+    strides: int   # heel strikes at the human's own stance, one per human stride
+    scuffs: int    # touchdowns in the human's swing
+    bounces: int   # further touchdowns in the same human stance
     falls: list[str]
     human_strides: int
     pitch_error_rad: dict[int, float]   # 95th percentile |estimated - true| socket pitch per domain
@@ -63,7 +64,8 @@ def walk(terrain: str, strides: int, overrides: list[str] | None = None,
             last = domain
             human.append(float(truth["human_stance"]))
             if i % 50 == 0:
-                strikes = _heel_strikes(touchdowns, human, int(HEEL_STRIKE_S / loop.dt))
+                strikes = (_heel_strikes(touchdowns, human, int(HEEL_STRIKE_S / loop.dt))
+                           - _bounces(touchdowns, human))
             rows.append((domain, float(rec["q"][2]), float(truth["q"][2]), float(rec["qd"][2]),
                          float(truth["qd"][2]), float(rec["joint_pos_rad"][0]), float(rec["desired_rad"][0])))
             ground.append(float(truth["ground"][1]))
@@ -84,8 +86,9 @@ def walk(terrain: str, strides: int, overrides: list[str] | None = None,
     weight = config.subject.mass_kg * 9.81
     strikes = _heel_strikes(touchdowns, human + [0.0] * int(HEEL_STRIKE_S / loop.dt),
                             int(HEEL_STRIKE_S / loop.dt))
-    return Trial(strikes - 1, len(touchdowns) - strikes, falls, world.human.steps(), pitch, rate,
-                 float(np.percentile(ground, 99.5)) / weight, rmse)
+    bounces = _bounces(touchdowns, human)
+    return Trial(strikes - 1 - bounces, len(touchdowns) - strikes, bounces, falls, world.human.steps(),
+                 pitch, rate, float(np.percentile(ground, 99.5)) / weight, rmse)
 
 
 def _heel_strikes(touchdowns: list[int], human_stance: list[float], window: int) -> int:
@@ -95,6 +98,14 @@ def _heel_strikes(touchdowns: list[int], human_stance: list[float], window: int)
                if i + window < n and max(human_stance[i:i + window + 1]) >= 0.0)
 
 
+def _bounces(touchdowns: list[int], human_stance: list[float]) -> int:
+    """Touchdowns again within the same human stance (the foot came off at loading)."""
+    stance = np.asarray(human_stance) >= 0.0
+    stance_id = np.cumsum(np.diff(stance.astype(int), prepend=0) == 1)
+    ids = [int(stance_id[i]) for i in touchdowns if stance[i]]
+    return len(ids) - len(set(ids))
+
+
 def check_walk(trial: Trial) -> None:
     assert trial.falls == []
     assert trial.strides >= STRIDES, f"{trial.strides} strides"
@@ -102,6 +113,7 @@ def check_walk(trial: Trial) -> None:
     # stay rare (before the fixes of docs/decisions/walking.md: 2-3 touchdowns per stride).
     assert trial.strides <= trial.human_strides + 1
     assert trial.scuffs <= 0.4 * trial.strides, f"{trial.scuffs} scuffs"
+    assert trial.bounces <= 0.3 * trial.strides, f"{trial.bounces} bounces"
     stance, swing = int(Domain.STANCE), int(Domain.NON_STANCE)
     # The estimator's socket pitch and rate follow the truth in both domains (IMU in stance too).
     assert trial.pitch_error_rad[stance] < 0.02 and trial.pitch_error_rad[swing] < 0.02
