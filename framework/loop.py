@@ -35,13 +35,12 @@ from framework.signals import (
 from framework.telemetry import STAGES, MailboxServer, TelemetryWriter, empty_tick
 from framework.telemetry.mailbox import Command
 from framework.telemetry.record import INPUTS, MAX_DEVICES
+from framework.trial.scoring import MIN_DOMAIN_S, score_arrays
 from hal.interfaces import HardwareLayer
 
 log = logging.getLogger(__name__)
 
 JOINTS = ("knee", "ankle")
-#: Foot strikes before the run summary starts scoring tracking.
-WARMUP_STEPS = 2
 MAX_SUMMARY_EVENTS = 2000
 
 
@@ -98,26 +97,58 @@ def build_hal(config: RunConfig) -> HardwareLayer:
 
 @dataclass
 class WalkingStats:
+    """Prosthesis strides (foot strikes, with domain blips shorter than ``MIN_DOMAIN_S``
+    merged, as the trial scoring does) counted online, and the knee tracking history.
+
+    ``steps`` in the summary counts both legs, as cadence does (two steps per stride): the
+    prosthesis' own foot strikes and the other foot's, which precede each prosthesis lift-off.
+    """
+
+    capacity: int
     steps: int = 0
     falls: int = 0
-    squared: dict[int, float] = field(default_factory=lambda: {0: 0.0, 1: 0.0})
-    counts: dict[int, int] = field(default_factory=lambda: {0: 0, 1: 0})
-    last_domain: int | None = None
+    count: int = 0
+    _domain: int = -1
+    _since_s: float = 0.0
+    _confirmed: int = -1
+    t: np.ndarray = field(init=False)
+    domain: np.ndarray = field(init=False)
+    knee: np.ndarray = field(init=False)
+    desired: np.ndarray = field(init=False)
 
-    def update(self, domain: int, knee: float, desired: float) -> None:
-        if self.last_domain == int(Domain.NON_STANCE) and domain == int(Domain.STANCE):
-            self.steps += 1
-        self.last_domain = domain
-        if self.steps >= WARMUP_STEPS and math.isfinite(desired):
-            self.squared[domain] += (knee - desired) ** 2
-            self.counts[domain] += 1
+    def __post_init__(self) -> None:
+        self.t = np.zeros(self.capacity)
+        self.domain = np.zeros(self.capacity, dtype=np.uint8)
+        self.knee = np.zeros(self.capacity)
+        self.desired = np.zeros(self.capacity)
+
+    def update(self, t: float, domain: int, knee: float, desired: float) -> None:
+        if domain != self._domain:
+            self._domain, self._since_s = domain, t
+        if domain != self._confirmed and t - self._since_s >= MIN_DOMAIN_S - 1e-9:
+            if self._confirmed >= 0:
+                self.steps += 1  # stance start: this foot's strike; lift-off: the other foot struck
+            self._confirmed = domain
+        i = self.count % self.capacity
+        self.t[i], self.domain[i], self.knee[i], self.desired[i] = t, domain, knee, desired
+        self.count += 1
+
+    def _ordered(self, values: np.ndarray) -> np.ndarray:
+        if self.count <= self.capacity:
+            return values[: self.count]
+        split = self.count % self.capacity
+        return np.concatenate([values[split:], values[:split]])
 
     def summary(self) -> dict[str, Any]:
-        def rmse(d: int) -> float | None:
-            return math.sqrt(self.squared[d] / self.counts[d]) if self.counts[d] else None
+        score = score_arrays(self._ordered(self.t), self._ordered(self.domain), self._ordered(self.knee),
+                             self._ordered(self.desired), n_cycles=1 << 30)
 
-        return {"steps": self.steps, "falls": self.falls,
-                "knee_rmse_rad": {"stance": rmse(0), "swing": rmse(1)}}
+        def finite(value: float) -> float | None:
+            return value if math.isfinite(value) else None
+
+        return {"steps": self.steps, "strides": self.steps // 2, "falls": self.falls,
+                "knee_rmse_rad": {"stance": finite(score.stance_rmse_rad), "swing": finite(score.swing_rmse_rad)},
+                "cycles_scored": score.cycles_scored, "warmup_cycles": score.warmup_cycles}
 
 
 class ControlLoop:
@@ -146,7 +177,7 @@ class ControlLoop:
         self.world_us = np.zeros(self.stats.capacity)
         self.events: list[dict[str, Any]] = []
         self.events_dropped = 0
-        self.walking = WalkingStats()
+        self.walking = WalkingStats(self.stats.capacity)
         self.trial_active = False
         self.stop_reason = ""
         self.seq = 0
@@ -364,7 +395,7 @@ class ControlLoop:
         rec["estop"] = self.safety.estopped
         rec["trial_active"] = self.trial_active
         rec["stage_us"][-1] = self._last_publish_us
-        self.walking.update(int(state.domain), float(rec["joint_pos_rad"][0]), desired[0])
+        self.walking.update(t, int(state.domain), float(rec["joint_pos_rad"][0]), desired[0])
         rec["steps"] = self.walking.steps
         truth = self.hal.truth()
         if truth:

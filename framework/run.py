@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +24,7 @@ from framework.config.loader import load_config
 from framework.loop import ControlLoop
 
 log = logging.getLogger(__name__)
+RECORDER_START_TIMEOUT_S = 30.0
 
 
 class ChildProcess:
@@ -31,13 +34,34 @@ class ChildProcess:
         self.name = name
         self.argv = argv
         self.proc: subprocess.Popen[str] | None = None
-        self.first_line = ""
+        self.lines: queue.Queue[str] = queue.Queue()
 
-    def start(self, wait_first_line: bool) -> None:
-        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE if wait_first_line else None,
+    def start(self, capture_stdout: bool) -> None:
+        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE if capture_stdout else None,
                                      text=True, start_new_session=False)
-        if wait_first_line and self.proc.stdout is not None:
-            self.first_line = self.proc.stdout.readline().strip()
+        if capture_stdout:
+            # drain stdout in a thread so the child never blocks on a full pipe
+            threading.Thread(target=self._pump, name=f"{self.name}-stdout", daemon=True).start()
+
+    def _pump(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(line.strip())
+        self.lines.put("")  # EOF
+
+    def wait_line(self, prefix: str, timeout_s: float) -> str | None:
+        """The value of the child's next ``prefix=value`` line, or None on EOF or timeout."""
+        deadline = time.monotonic() + timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            try:
+                line = self.lines.get(timeout=remaining)
+            except queue.Empty:
+                return None
+            if line == "":
+                return None
+            if line.startswith(prefix + "="):
+                return line.split("=", 1)[1]
+        return None
 
     def stop(self, timeout_s: float) -> int | None:
         if self.proc is None:
@@ -81,17 +105,20 @@ def run(config_path: str, overrides: list[str], duration_s: float | None = None,
             directory = record_dir or config.recording.dir
             recorder = ChildProcess("recorder", child_argv("framework.trial.recorder", config_path, overrides,
                                                            ["--dir", directory]))
-            recorder.start(wait_first_line=True)
-            if recorder.first_line.startswith("trial_dir="):
-                trial_dir = recorder.first_line.split("=", 1)[1]
+            recorder.start(capture_stdout=True)
+            children.append(recorder)
+            trial_dir = recorder.wait_line("trial_dir", RECORDER_START_TIMEOUT_S)
+            if trial_dir is None:
+                log.error("the recorder did not create a trial directory: running unrecorded")
+            else:
                 if on_trial_dir is not None:
                     on_trial_dir(trial_dir)
-            else:
-                log.error("recorder did not start: %r", recorder.first_line)
-            children.append(recorder)
+                # the first tick waits until the recorder reads the ring: nothing goes unrecorded
+                if recorder.wait_line("attached", RECORDER_START_TIMEOUT_S) is None:
+                    log.error("the recorder did not attach to the telemetry ring")
         if config.dashboard.enabled:
             dashboard = ChildProcess("dashboard", child_argv("dashboard", config_path, overrides, []))
-            dashboard.start(wait_first_line=False)
+            dashboard.start(capture_stdout=False)
             children.append(dashboard)
 
         def on_signal(signum: int, frame: FrameType | None) -> None:

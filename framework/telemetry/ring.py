@@ -30,8 +30,6 @@ MAGIC = b"PCRING01"
 HEADER_BYTES = 64
 META_BYTES = 8192
 BUSY = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
-#: Segments created by this process (their tracker registration must stay).
-_CREATED_HERE: set[str] = set()
 
 
 class RingError(Exception):
@@ -108,7 +106,6 @@ class RingWriter(_RingBase):
         # of the resource tracker stops trackers shared with reader children from
         # double-booking it. A segment left by a kill -9 is reclaimed by the next run.
         _untrack(shm)
-        _CREATED_HERE.add(shm._name)  # type: ignore[attr-defined]
         super().__init__(shm, capacity, dtype)
         self._stamps[:] = BUSY
         self._header[1] = capacity
@@ -144,7 +141,6 @@ class RingWriter(_RingBase):
         del self._header, self._stamps, self._data, self._buf
         self._shm.close()
         name = self._shm._name  # type: ignore[attr-defined]
-        _CREATED_HERE.discard(name)
         with contextlib.suppress(FileNotFoundError):
             _posixshmem.shm_unlink(name)
 
@@ -159,8 +155,7 @@ class RingReader(_RingBase):
             raise RingError(f"no telemetry ring named '{name}' (is the control loop running?)") from exc
         # Python < 3.13 registers attached segments with the resource tracker,
         # which would unlink the producer's segment when this reader exits.
-        if shm._name not in _CREATED_HERE:  # type: ignore[attr-defined]
-            _untrack(shm)
+        _untrack(shm)  # the producer is untracked too, so this holds in its own process as well
         if bytes(shm.buf[0:8]) != MAGIC:  # type: ignore[index]
             shm.close()
             raise RingError(f"shared memory '{name}' is not a telemetry ring")
