@@ -12,7 +12,6 @@ import collections
 import contextlib
 import enum
 import logging
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,6 +20,7 @@ import numpy as np
 
 from framework.config.models import RunConfig
 from framework.telemetry import RingError, TelemetryReader, decode_event
+from framework.telemetry.ring import pid_alive
 
 log = logging.getLogger(__name__)
 
@@ -187,18 +187,6 @@ class CopPath:
         return np.array(self._points, dtype=np.float64).reshape(-1, 2)
 
 
-def _pid_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 class TelemetrySource:
     """Owned by one thread (the frame pump); others read :attr:`frame`."""
 
@@ -238,7 +226,7 @@ class TelemetrySource:
             reader = TelemetryReader(self.name)
         except RingError:
             return
-        if reader.ticks.producer_closed or not _pid_alive(reader.ticks.producer_pid):
+        if reader.ticks.producer_closed or not pid_alive(reader.ticks.producer_pid):
             reader.close()  # a segment left by a dead run
             return
         self._reset_buffers()
@@ -297,7 +285,7 @@ class TelemetrySource:
             self._events.append(decoded)
             new_events.append(decoded)
         closed = reader.ticks.producer_closed
-        dead = not _pid_alive(reader.ticks.producer_pid)
+        dead = not pid_alive(reader.ticks.producer_pid)
         if closed or dead or now - self._last_new > self._gone_after_s:
             self._detach()
             return LoopStatus.GONE

@@ -36,6 +36,19 @@ class RingError(Exception):
     pass
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether a process (e.g. a ring's producer) still exists."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
 def _untrack(shm: shared_memory.SharedMemory) -> None:
     """Python < 3.13 registers every attached segment with the resource tracker,
     which unlinks it when that process exits, destroying the producer's ring."""
@@ -174,6 +187,10 @@ class RingReader(_RingBase):
     @property
     def producer_pid(self) -> int:
         return int(self._header[5])
+
+    @property
+    def producer_alive(self) -> bool:
+        return not self.producer_closed and pid_alive(self.producer_pid)
 
     def latest(self) -> np.ndarray | None:
         """The newest complete record, or None."""

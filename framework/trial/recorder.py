@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import signal
 import sys
 import threading
@@ -31,6 +30,7 @@ from types import FrameType
 from framework.config.loader import load_config
 from framework.config.models import RunConfig
 from framework.telemetry import RingError, TelemetryReader, decode_event
+from framework.telemetry.ring import pid_alive
 from framework.trial.mcap_io import TrialWriter
 from framework.trial.model import (
     RECORD_FILE,
@@ -56,18 +56,6 @@ class RecorderSummary:
     ticks_lost: int
     events_lost: int
     stop_reason: str
-
-
-def _alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class Recorder:
@@ -100,7 +88,7 @@ class Recorder:
             except RingError:
                 reader = None
             if reader is not None:
-                if reader.ticks.producer_closed or _alive(reader.ticks.producer_pid):
+                if reader.ticks.producer_closed or pid_alive(reader.ticks.producer_pid):
                     return reader
                 reader.close()
             if self._stop.is_set():
@@ -154,7 +142,7 @@ class Recorder:
             now = time.monotonic()
             if now - last_alive_check > 0.5:
                 last_alive_check = now
-                if not _alive(reader.ticks.producer_pid):
+                if not pid_alive(reader.ticks.producer_pid):
                     return "producer died"
             if self._stop.is_set():
                 stop_since = now if stop_since is None else stop_since
