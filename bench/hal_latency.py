@@ -2,14 +2,23 @@
 read+write share of a tick, with the real drivers and emulators in one
 process (a light deterministic world, so the plant does not compete).
 
+Transports: CAN on python-can's ``virtual`` bus; SLCAN to an adapter emulator
+over a pty with python-can's own ``slcan`` interface (byte-per-call reads,
+drain on every send: the path the emulated mode used before) and with ours
+(``slcan_chunked``) over a pty and over TCP on 127.0.0.1; the SRI load cell
+over SLCAN/TCP; the Yost stream over a pty and over TCP; INSL over UDP.
+
 Baseline (same run): a thread handing a timestamp to a single-slot mailbox
 that the same 166 Hz loop snapshots - the floor any transport adds to.
+``--priority N`` runs the whole bench SCHED_FIFO (as the emulated trial does).
 Prints one JSON object.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -17,6 +26,8 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 
 from framework.config.device import InsoleGeometry
 from framework.insole import insole_layout
@@ -35,26 +46,120 @@ from hal.emulators.world import LockedWorld, RealTimeWorld
 from hal.emulators.yost import YostEmulator
 from hal.faults import FaultPlan
 from hal.interfaces import Device
-from hal.transports.can_bus import CanBusConfig
-
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+from hal.transports.can_bus import SLCAN_CHUNKED, CanBusConfig, SharedCanBus
 from tests.hal.world_double import WorldDouble
 
 RATE_HZ = 166.0
 DURATION_S = 6.0
 SCALE = TorqueScale(330.0, 120.0, 0.8, 8000)
+#: What the emulated HAL uses (hal/build.py): the read+write share is over these.
+EMULATED_SET = ("can_slcan_tcp", "load_cell_slcan_tcp", "imu_serial_tcp", "insole_udp")
 
 
 def _recorder(times: list[float]) -> Callable[[bytes], None]:
     return lambda _data: times.append(time.perf_counter())
 
 
-def _pcts(values: list[float]) -> dict[str, float]:
-    if not values:
+def _pcts(values: list[float] | np.ndarray, scale: float = 1e6) -> dict[str, float]:
+    if len(values) == 0:
         return {"n": 0}
-    arr = np.array(values) * 1e6
-    return {"n": len(values), "p50_us": round(float(np.percentile(arr, 50)), 1),
+    arr = np.asarray(values) * scale
+    return {"n": len(arr), "p50_us": round(float(np.percentile(arr, 50)), 1),
             "p99_us": round(float(np.percentile(arr, 99)), 1)}
+
+
+class Rig:
+    """Emulators and drivers, wired per transport."""
+
+    def __init__(self) -> None:
+        self.world = LockedWorld(WorldDouble())
+        self.runner = RealTimeWorld(self.world)
+        self.plan = FaultPlan()
+        self.ctx = DeviceContext(clock=time.perf_counter, stale_after_s=0.05)
+        self.sends: dict[str, list[float]] = {}
+        self.parts: list[Any] = []
+        self.devices: dict[str, Device] = {}
+
+    def gateway(self, link: str) -> SlcanGateway:
+        gateway = SlcanGateway(link=link)  # type: ignore[arg-type]
+        gateway.start()
+        self.parts.append(gateway)
+        return gateway
+
+    def drive(self, label: str, node: int, can: CanBusConfig, bus: SharedCanBus | None = None) -> None:
+        joint = "knee" if node % 2 else "ankle"
+        emulator = Cia402DriveEmulator(self.world, joint, node, can, SCALE, self.plan.channel(label),
+                                       bus=bus)
+        emulator.start()
+        self.sends[label] = []
+        emulator.links[0x280 + node].observer = _recorder(self.sends[label])
+        self.parts.append(emulator)
+        params = {"can": can.model_dump(), "node_id": node, "joint": joint, "rated_torque_mnm": 330.0,
+                  "gear_ratio": 120.0, "efficiency": 0.8, "counts_per_rev": 8000,
+                  "controller_node_id": 100 + node}
+        self.devices[label] = ElmoDrive.from_config(label, params, self.ctx)
+
+    def load_cell(self, label: str, can: CanBusConfig, bus: SharedCanBus | None = None) -> None:
+        emulator = SriLoadCellEmulator(self.world, can, "m8123b2", 0x0F0, 0x291,
+                                       faults=self.plan.channel(label), bus=bus)
+        emulator.start()
+        self.sends[label] = []
+        emulator.links[0x293].observer = _recorder(self.sends[label])
+        self.parts.append(emulator)
+        self.devices[label] = SriLoadCellDriver.from_config(
+            label, {"can": can.model_dump(), "request_id": 0x0F0}, self.ctx)
+
+    def imu(self, label: str, link: str) -> None:
+        emulator = YostEmulator(self.world, self.plan.channel(label), link)  # type: ignore[arg-type]
+        emulator.start()
+        self.sends[label] = []
+        emulator.link.observer = _recorder(self.sends[label])
+        self.parts.append(emulator)
+        self.devices[label] = YostImuDriver.from_config(label, {"port": emulator.port}, self.ctx)
+
+    def insole(self, label: str) -> None:
+        driver = InsoleUdpDriver.from_config(label, {"port": 0}, self.ctx)
+        driver.bind()
+        sender = InsoleSender(("127.0.0.1", driver.port), WorldInsoleSource(self.world),
+                              insole_layout(InsoleGeometry()), 200.0, faults=self.plan.channel(label),
+                              poll_factor=4.0)
+        self.sends[label] = []
+        assert sender.link is not None
+        sender.link.observer = _recorder(self.sends[label])
+        sender.start()
+        self.parts.append(sender)
+        self.devices[label] = driver
+
+    def build(self) -> None:
+        self.runner.start()
+        self.drive("can_virtual", 1, CanBusConfig(interface="virtual", channel="bench-drives"))
+        pty_old = self.gateway("pty")
+        self.drive("can_slcan_pty_pythoncan", 2, CanBusConfig(
+            interface="slcan", channel=pty_old.port, options={"sleep_after_open": 0.0}), pty_old.bus)
+        pty = self.gateway("pty")
+        self.drive("can_slcan_pty", 3, CanBusConfig(interface=SLCAN_CHUNKED, channel=pty.port), pty.bus)
+        tcp = self.gateway("tcp")
+        self.drive("can_slcan_tcp", 4, CanBusConfig(interface=SLCAN_CHUNKED, channel=tcp.port), tcp.bus)
+        cell = self.gateway("tcp")
+        self.load_cell("load_cell_slcan_tcp", CanBusConfig(interface=SLCAN_CHUNKED, channel=cell.port),
+                       cell.bus)
+        self.imu("imu_serial_pty", "pty")
+        self.imu("imu_serial_tcp", "tcp")
+        self.insole("insole_udp")
+        for device in self.devices.values():
+            device.start()
+        for device in self.devices.values():
+            if isinstance(device, ElmoDrive):
+                device.enable()
+
+    def stop(self) -> dict[str, str]:
+        health = {label: d.health(time.perf_counter()).health.name for label, d in self.devices.items()}
+        for device in self.devices.values():
+            device.stop()
+        for part in reversed(self.parts):
+            part.stop()
+        self.runner.stop()
+        return health
 
 
 def _seq(device: Device) -> int:
@@ -62,75 +167,11 @@ def _seq(device: Device) -> int:
     return int(frame.meta.seq) if frame is not None else 0
 
 
-def main() -> None:
-    world = LockedWorld(WorldDouble())
-    runner = RealTimeWorld(world)
-    plan = FaultPlan()
-    ctx = DeviceContext(clock=time.perf_counter, stale_after_s=0.05)
-    sends: dict[str, list[float]] = {}
-    parts: list[Any] = []
-    devices: dict[str, Device] = {}
-
-    def drive(label: str, can: CanBusConfig, emu_can: CanBusConfig, node: int) -> None:
-        emulator = Cia402DriveEmulator(world, "knee" if node == 1 else "ankle", node, emu_can, SCALE,
-                                       plan.channel(label))
-        emulator.start()
-        sends[label] = []
-        emulator.links[0x280 + node].observer = _recorder(sends[label])
-        parts.append(emulator)
-        params = {"can": can.model_dump(), "node_id": node, "joint": emulator.joint,
-                  "rated_torque_mnm": 330.0, "gear_ratio": 120.0, "efficiency": 0.8,
-                  "counts_per_rev": 8000, "controller_node_id": 100 + node}
-        devices[label] = ElmoDrive.from_config(label, params, ctx)
-
-    runner.start()
-    virtual = CanBusConfig(interface="virtual", channel="bench-drives")
-    drive("can_virtual", virtual, virtual, 1)
-    gateway = SlcanGateway(CanBusConfig(interface="virtual", channel="bench-slcan"))
-    gateway.start()
-    parts.append(gateway)
-    drive("can_slcan_pty", CanBusConfig(interface="slcan", channel=gateway.port,
-                                        options={"sleep_after_open": 0.0}),
-          CanBusConfig(interface="virtual", channel="bench-slcan"), 2)
-
-    cell_can = CanBusConfig(interface="virtual", channel="bench-cell")
-    cell_emu = SriLoadCellEmulator(world, cell_can, "m8123b2", 0x0F0, 0x291, faults=plan.channel("lc"))
-    cell_emu.start()
-    sends["load_cell_virtual"] = []
-    cell_emu.links[0x293].observer = _recorder(sends["load_cell_virtual"])
-    parts.append(cell_emu)
-    devices["load_cell_virtual"] = SriLoadCellDriver.from_config(
-        "load_cell_virtual", {"can": cell_can.model_dump(), "request_id": 0x0F0}, ctx)
-
-    yost = YostEmulator(world, plan.channel("imu"))
-    yost.start()
-    sends["imu_serial_pty"] = []
-    yost.link.observer = _recorder(sends["imu_serial_pty"])
-    parts.append(yost)
-    devices["imu_serial_pty"] = YostImuDriver.from_config("imu_serial_pty", {"port": yost.port}, ctx)
-
-    insole = InsoleUdpDriver.from_config("insole_udp", {"port": 0}, ctx)
-    insole.start()
-    sender = InsoleSender(("127.0.0.1", insole.port), WorldInsoleSource(world),
-                          insole_layout(InsoleGeometry()), 200.0, faults=plan.channel("insole"),
-                          poll_factor=4.0)
-    sends["insole_udp"] = []
-    assert sender.link is not None
-    sender.link.observer = _recorder(sends["insole_udp"])
-    sender.start()
-    parts.append(sender)
-    devices["insole_udp"] = insole
-
-    for device in devices.values():
-        device.start()
-    for device in devices.values():
-        if isinstance(device, ElmoDrive):
-            device.enable()
+def run(rig: Rig) -> dict[str, Any]:
+    devices, sends = rig.devices, rig.sends
     for label in sends:  # latency pairs count from here: drop set-up traffic
         sends[label].clear()
-    base = {label: len(sends[label]) for label in sends}
     seq0 = {label: _seq(d) for label, d in devices.items()}
-
     baseline_times: list[float] = []
     baseline_box: list[float | None] = [None]
     stop = threading.Event()
@@ -140,71 +181,85 @@ def main() -> None:
             baseline_box[0] = time.perf_counter()
 
     threading.Thread(target=baseline_thread, daemon=True).start()
-
     latency: dict[str, list[float]] = {label: [] for label in devices}
     last_seq = dict(seq0)
-    io_us: list[float] = []
+    n_ticks = int(DURATION_S * RATE_HZ)
+    read_us = {label: np.zeros(n_ticks) for label in devices}
+    write_us = {label: np.zeros(n_ticks) for label in devices}
     last_baseline: float | None = None
     period = 1.0 / RATE_HZ
     t0 = time.perf_counter()
-    for k in range(int(DURATION_S * RATE_HZ)):
+    for k in range(n_ticks):
         deadline = t0 + k * period
         while time.perf_counter() < deadline:
             time.sleep(0.0002)
-        a = time.perf_counter()
         snapshot: dict[str, Any] = {}
         for label, device in devices.items():
+            a = time.perf_counter()
             device.poll(a)
             snapshot[label] = getattr(device, "latest")()  # noqa: B009 - every kind has latest()
+            read_us[label][k] = (time.perf_counter() - a) * 1e6
         now = time.perf_counter()
         for label, frame in snapshot.items():
-            if frame is None:
+            if frame is None or frame.meta.seq == last_seq[label]:
                 continue
-            seq = frame.meta.seq
-            index = seq - seq0[label] - 1 + base[label]
-            if seq == last_seq[label]:
-                continue
-            if label == "imu_serial_pty":
+            if label.startswith("imu"):
                 # bytes in flight break the k-th send <-> seq k pairing on a stream; the
                 # device stamp mapped onto this clock is the send time up to the minimum transit
                 latency[label].append(now - frame.meta.t_sample_s)
-            elif 0 <= index < len(sends[label]):
-                latency[label].append(now - sends[label][index])
-            last_seq[label] = seq
-        b = time.perf_counter()
-        for device in devices.values():
+            else:
+                index = frame.meta.seq - seq0[label] - 1
+                if 0 <= index < len(sends[label]):
+                    latency[label].append(now - sends[label][index])
+            last_seq[label] = frame.meta.seq
+        for label, device in devices.items():
             if isinstance(device, ElmoDrive):
+                b = time.perf_counter()
                 device.command_torque(0.0, b)
-        c = time.perf_counter()
-        io_us.append(((b - a) + (c - b)) * 1e6)
+                write_us[label][k] = (time.perf_counter() - b) * 1e6
         stamp = baseline_box[0]
         if stamp is not None and stamp != last_baseline:
             baseline_times.append(time.perf_counter() - stamp)
             last_baseline = stamp
     stop.set()
-    health = {label: d.health(time.perf_counter()).health.name for label, d in devices.items()}
-    for device in devices.values():
-        device.stop()
-    for part in reversed(parts):
-        part.stop()
-    runner.stop()
-
-    io = np.array(io_us)
-    result = {
-        "bench": "hal_latency",
-        "rate_hz": RATE_HZ,
-        "duration_s": DURATION_S,
+    io = sum(read_us[label] + write_us[label] for label in EMULATED_SET)
+    return {
         "baseline_mailbox": _pcts(baseline_times),
         "transports": {label: _pcts(values) for label, values in latency.items()},
-        "read_write_us": {"p50": round(float(np.percentile(io, 50)), 1),
-                          "p99": round(float(np.percentile(io, 99)), 1)},
+        "write_us": {label: _pcts(write_us[label], 1.0) for label in devices
+                     if isinstance(devices[label], ElmoDrive)},
+        "read_write_us_emulated_set": {"devices": list(EMULATED_SET),
+                                       "p50": round(float(np.percentile(io, 50)), 1),
+                                       "p99": round(float(np.percentile(io, 99)), 1)},
         "read_write_share_of_tick": {"p50": round(float(np.percentile(io, 50)) * 1e-6 * RATE_HZ, 4),
                                      "p99": round(float(np.percentile(io, 99)) * 1e-6 * RATE_HZ, 4)},
-        "health_at_end": health,
-        "note": "CAN feedback is answered on the SYNC sent after the write and the load cell on the "
-                "request sent in poll, so both reach the next tick's snapshot: about one period",
     }
-    print(json.dumps(result))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority for the bench")
+    args = parser.parse_args()
+    scheduling = "default"
+    if args.priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.priority))
+            scheduling = f"SCHED_FIFO {args.priority}"
+        except OSError as exc:
+            scheduling = f"SCHED_FIFO refused: {exc}"
+    rig = Rig()
+    rig.build()
+    try:
+        result = run(rig)
+    finally:
+        health = rig.stop()
+    print(json.dumps({
+        "bench": "hal_latency", "rate_hz": RATE_HZ, "duration_s": DURATION_S, "scheduling": scheduling,
+        "load_average_1min": round(os.getloadavg()[0], 2), **result, "health_at_end": health,
+        "note": "CAN feedback is answered on the SYNC sent after the write and the load cell on the "
+                "request sent in poll, so both reach the next tick's snapshot: about one period. "
+                "can_slcan_pty_pythoncan is python-can's slcan interface (the old emulated path).",
+    }))
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 # Emulated trial on the rubber floor: the REAL drivers over REAL transports in
-# real time - Elmo drives over CANopen and the SRI load cell over CAN
-# (python-can virtual bus), the Yost IMU's binary protocol over a
-# pseudo-terminal, insole frames over UDP on 127.0.0.1 - talking to device
-# emulators driven by the simulated world (hal/build.py). Same controllers as
+# real time - Elmo drives over CANopen and the SRI load cell over CAN (SLCAN to
+# an adapter emulator), the Yost IMU's binary protocol over a serial link (both
+# over TCP on 127.0.0.1), insole frames over UDP on 127.0.0.1 - talking to
+# device emulators driven by the simulated world in a child process (hal/build.py). Same controllers as
 # configs/sim_rubber_floor.yaml. Per-device overrides: hal.devices.<name>.params
 # (knee, ankle, load_cell, imu, insole) are merged over the emulated defaults.
 device: ampro3

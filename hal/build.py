@@ -1,11 +1,12 @@
 """HAL assembly for ``hal.mode: emulated`` and ``hal.mode: hardware``.
 
-``emulated``: the real drivers over real transports (python-can ``virtual``
-bus for the drives and, on a second channel, the load cell; a pseudo-terminal
-for the IMU; UDP on 127.0.0.1 for the insole), talking to emulators driven by
-the simulated world, which a thread advances in real time. The HAL's
-``world`` is a :class:`hal.emulators.world.RealTimeWorld` without
-``advance``, so the loop's ``HardwareLayer.advance`` is a no-op.
+``emulated``: the real drivers over real transports, talking to emulators
+driven by the simulated world in a child process
+(:mod:`hal.emulators.process`): drives and load cell over SLCAN, the Yost
+stream over a serial link (both TCP on 127.0.0.1 by default, see
+``EMULATED_LINK``), the insole over UDP on 127.0.0.1. The HAL's ``world`` is
+the :class:`EmulatorProcess` (no ``advance``: the loop's
+``HardwareLayer.advance`` is a no-op, the world follows the wall clock).
 
 ``hardware``: each entry of ``hal.devices`` (name -> {type, params}) is loaded
 from the ``prosthesis.devices`` entry-point group and built with
@@ -33,6 +34,10 @@ from hal.interfaces import Device, HardwareLayer, Imu, Insole, JointActuator, Lo
 from hal.transports.can_bus import SLCAN_CHUNKED, CanBusConfig
 
 log = logging.getLogger(__name__)
+#: How the emulated SLCAN adapters and the Yost serial port reach the drivers:
+#: "tcp" (127.0.0.1) or "pty". A pty's data waits on a normal-priority kernel
+#: workqueue: on a loaded machine deliveries stalled 20-190 ms (drives seen as lost).
+EMULATED_LINK = "tcp"
 
 
 class HalBuildConfigError(ValueError):
@@ -237,7 +242,7 @@ def build_emulated_hal(config: RunConfig) -> HardwareLayer:
         spec = config.hal.devices.get(joint)
         if spec is not None and "node_id" in spec.params:
             drives[joint] = int(spec.params["node_id"])
-    layout = {"drives": drives, "insole_port": insole.port,
+    layout = {"drives": drives, "insole_port": insole.port, "link": EMULATED_LINK,
               "load_cell": {"layout": c.layout, "request_id": c.request_id, "data_id": c.data_id,
                             "request": c.request, "stream_start": c.stream_start,
                             "stream_stop": c.stream_stop}}

@@ -4,10 +4,12 @@ The simulated world costs about a third of a core in real time; together
 with the emulators it does not fit beside the control loop under one GIL
 (measured: the world fell 0.5 s behind and the loop was late by tens of ms).
 So ``hal.mode: emulated`` runs world + emulators in a child process and the
-real drivers reach them over transports that cross processes: SLCAN over a
-pseudo-terminal for each CAN bus (python-can ``slcan`` on the driver side,
-:class:`SlcanGateway` here), the Yost protocol over a pseudo-terminal, INSL
-over UDP on 127.0.0.1. World events, fault events and ground truth come back
+real drivers reach them over transports that cross processes: SLCAN for each
+CAN bus (:class:`hal.transports.slcan.SlcanBus` on the driver side,
+:class:`SlcanGateway` here) and the Yost byte stream, each over TCP on
+127.0.0.1 or a pseudo-terminal (``layout["link"]``; see
+:mod:`hal.transports.stream_link` for why TCP is the default), INSL over UDP
+on 127.0.0.1. Timed device work runs on one :class:`DeviceClock`. World events, fault events and ground truth come back
 over a pipe (:class:`EmulatorProcess` is the HAL's ``world``).
 """
 
@@ -84,7 +86,8 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
     clock = DeviceClock(world)
     drive_can = CanBusConfig(interface="slcan_gateway", channel="drives")
     cell_can = CanBusConfig(interface="slcan_gateway", channel="load_cell")
-    gateways = [SlcanGateway(drive_can), SlcanGateway(cell_can)]
+    link = layout.get("link", "pty")
+    gateways = [SlcanGateway(drive_can, link), SlcanGateway(cell_can, link)]
     emulators: list[Any] = []
     for joint, node_id in layout["drives"].items():
         spec = getattr(config.device.joints, joint)
@@ -97,7 +100,7 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
                                          bytes(c["request"]), bytes(c["stream_start"]),
                                          bytes(c["stream_stop"]), faults=plan.channel("load_cell"),
                                          bus=gateways[1].bus))
-    yost = YostEmulator(world, plan.channel("imu"), clock=clock,
+    yost = YostEmulator(world, plan.channel("imu"), link, clock=clock,
                         align_world_s=_aligned(sim_world, "imu", 0.25)[1])
     emulators.append(yost)
     geometry = config.device.foot.insole
@@ -133,6 +136,9 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
         stats: dict[str, Any] = {e.joint: {"syncs": e.syncs, "max_heartbeat_gap_s": e.max_heartbeat_gap_s}
                                  for e in emulators if isinstance(e, Cia402DriveEmulator)}
         stats["device_clock"] = clock.stats()
+        stats["gateways"] = {name: {"frames_in": g.frames_in, "frames_out": g.frames_out,
+                                    "max_read_gap_s": g.max_read_gap_s, "max_dispatch_s": g.max_dispatch_s}
+                             for name, g in zip(("drives", "load_cell"), gateways, strict=True)}
         stats["imu"] = {"packets": yost.packets_sent, "repeats_skipped": yost.repeats_skipped}
         stats["insole"] = {"sent": sender.sent}
         conn.send(("stopped", plan.injected(), stats))

@@ -2,9 +2,10 @@
 protocol (:mod:`hal.codecs.slcan`), and on the emulator side the CAN bus the
 device emulators sit on.
 
-The driver process opens the pty's slave with an SLCAN bus
+The driver process opens the pty's slave (or, with ``link="tcp"``, the
+``socket://`` address of a listener on 127.0.0.1) with an SLCAN bus
 (:class:`hal.transports.slcan.SlcanBus`), exactly as it would open a USB-CAN
-adapter. Here, :attr:`SlcanGateway.bus` is a :class:`SharedCanBus` without a
+adapter or one behind a network bridge. Here, :attr:`SlcanGateway.bus` is a :class:`SharedCanBus` without a
 reader thread: the gateway's own thread blocks in ``select`` on the pty,
 parses whole chunks and dispatches each frame straight to the emulators'
 subscriptions (no in-process virtual bus, queue or extra thread per frame);
@@ -16,8 +17,6 @@ are acknowledged with ``\\r`` and otherwise ignored.
 from __future__ import annotations
 
 import logging
-import os
-import select
 import threading
 import time
 from typing import Any
@@ -27,7 +26,7 @@ import can
 from hal.codecs import CodecError
 from hal.codecs import slcan as codec
 from hal.transports.can_bus import CanBusConfig, SharedCanBus
-from hal.transports.serial_port import PtyPair, open_pty_pair
+from hal.transports.stream_link import LinkKind, ServerLink
 
 log = logging.getLogger(__name__)
 
@@ -55,9 +54,9 @@ class _PtyBus(can.BusABC):
 
 
 class SlcanGateway:
-    def __init__(self, can_config: CanBusConfig | None = None) -> None:
+    def __init__(self, can_config: CanBusConfig | None = None, link: LinkKind = "pty") -> None:
         self.can_config = can_config or CanBusConfig(interface="slcan_gateway", channel="pty")
-        self.pty: PtyPair = open_pty_pair()
+        self.link = ServerLink(link)
         self.bus = SharedCanBus(self.can_config, _PtyBus(self), notify=False)
         self.parser = codec.SlcanStreamParser()
         self._stop = threading.Event()
@@ -65,10 +64,15 @@ class SlcanGateway:
         self._write_lock = threading.Lock()
         self.frames_in = 0
         self.frames_out = 0
+        #: longest stretch between reads while the driver was talking, and the
+        #: longest time spent dispatching one chunk (both wall seconds)
+        self.max_read_gap_s = 0.0
+        self.max_dispatch_s = 0.0
 
     @property
     def port(self) -> str:
-        return self.pty.slave_path
+        """What the driver opens: the pty's slave path or ``socket://127.0.0.1:<port>``."""
+        return self.link.address
 
     def start(self) -> None:
         if self._thread is not None:
@@ -83,30 +87,34 @@ class SlcanGateway:
             self._thread.join(1.0)
             self._thread = None
         self.bus.close()
-        self.pty.close()
+        self.link.close()
 
     def write(self, data: bytes) -> None:
-        view = memoryview(data)
         with self._write_lock:
             try:
-                while view:
-                    view = view[os.write(self.pty.master_fd, view):]
+                self.link.write(data)
                 self.frames_out += 1
             except OSError as exc:
                 log.debug("slcan gateway write: %s", exc)
 
     def _run(self) -> None:
         parser = self.parser
+        last_read = 0.0
         while not self._stop.is_set():
-            readable, _, _ = select.select([self.pty.master_fd], [], [], 0.05)
-            if not readable:
+            if not self.link.wait(0.05):
                 continue
             try:
-                chunk = os.read(self.pty.master_fd, 4096)
+                chunk = self.link.read()
             except OSError:
                 self._stop.wait(0.01)
                 continue
+            if not chunk:
+                continue
             stamp = time.time()
+            begin = time.monotonic()
+            if last_read:
+                self.max_read_gap_s = max(self.max_read_gap_s, begin - last_read)
+            last_read = begin
             commands = parser.rejected
             for frame in parser.feed(chunk):
                 if frame.extended or frame.remote:
@@ -116,3 +124,4 @@ class SlcanGateway:
                                              data=frame.data, is_extended_id=False))
             if parser.rejected > commands:
                 self.write(codec.TERMINATOR * (parser.rejected - commands))  # adapter command: ok
+            self.max_dispatch_s = max(self.max_dispatch_s, time.monotonic() - begin)

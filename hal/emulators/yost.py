@@ -1,4 +1,5 @@
-"""Yost 3-Space emulator on the master side of a pseudo-terminal.
+"""Yost 3-Space emulator on the master side of a pseudo-terminal (or behind a
+TCP listener on 127.0.0.1: :class:`hal.transports.stream_link.ServerLink`).
 
 Parses command packets (bad checksums ignored, as the device does), keeps
 stream slots, timing and header bits, answers with a response header when the
@@ -13,8 +14,6 @@ byte, ``disconnect`` goes silent, ``stale`` repeats the last packet.
 from __future__ import annotations
 
 import logging
-import os
-import select
 import struct
 import threading
 import time
@@ -23,20 +22,20 @@ from hal.codecs import yost
 from hal.emulators.clock import DeviceClock, PeriodicTask
 from hal.faults import FaultChannel, FaultKind, FaultPlan, FaultyLink
 from hal.interfaces import WorldSensors
-from hal.transports.serial_port import PtyPair, open_pty_pair
+from hal.transports.stream_link import LinkKind, ServerLink
 
 log = logging.getLogger(__name__)
 
 
 class YostEmulator:
     def __init__(self, world: WorldSensors, faults: FaultChannel | None = None,
-                 pty: PtyPair | None = None, clock: DeviceClock | None = None,
+                 link: LinkKind = "pty", clock: DeviceClock | None = None,
                  align_world_s: float | None = None) -> None:
         """``clock``: the shared device clock (the stream task is added to it and the
         caller starts it); without one the emulator runs a private clock.
         ``align_world_s``: a world instant just after one of the world's IMU samples."""
         self.world = world
-        self.pty = pty or open_pty_pair()
+        self.wire = ServerLink(link)
         self.faults = faults or FaultPlan().channel("imu")
         self.link = self._link = FaultyLink(self.faults, self._write)
         self.header_bits = 0
@@ -45,6 +44,7 @@ class YostEmulator:
         self.streaming = False
         self._rx = bytearray()
         self._stop = threading.Event()
+        self._write_lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic()
         self._last_packet: bytes | None = None
@@ -59,8 +59,8 @@ class YostEmulator:
 
     @property
     def port(self) -> str:
-        """Path the driver opens."""
-        return self.pty.slave_path
+        """What the driver opens: the pty's slave path or ``socket://127.0.0.1:<port>``."""
+        return self.wire.address
 
     def start(self) -> None:
         if self._thread is None:
@@ -78,13 +78,12 @@ class YostEmulator:
             self._thread.join(1.0)
             self._thread = None
         self.streaming = False
-        self.pty.close()
+        self.wire.close()
 
     def _write(self, data: bytes) -> None:
-        view = memoryview(data)
         try:
-            while view:  # a pty may accept part of a packet; never split one
-                view = view[os.write(self.pty.master_fd, view):]
+            with self._write_lock:  # stream packets and command answers never interleave
+                self.wire.write(data)
         except OSError as exc:  # port closed
             log.debug("yost emulator write: %s", exc)
 
@@ -94,8 +93,7 @@ class YostEmulator:
     def _run(self) -> None:
         """Command reader: blocks in the kernel until the driver writes."""
         while not self._stop.is_set():
-            readable, _, _ = select.select([self.pty.master_fd], [], [], 0.05)
-            if readable:
+            if self.wire.wait(0.05):
                 self._read_commands()
 
     def _on_deadline(self) -> None:
@@ -104,7 +102,7 @@ class YostEmulator:
 
     def _read_commands(self) -> None:
         try:
-            self._rx += os.read(self.pty.master_fd, 4096)
+            self._rx += self.wire.read()
         except OSError:
             self._stop.wait(0.01)
             return

@@ -10,7 +10,9 @@ path blocks in ``select`` and reads everything available at once, parsed by
 :class:`hal.codecs.slcan.SlcanStreamParser`.
 
 Use it with ``CanBusConfig(interface="slcan_chunked", channel="/dev/ttyACM0")``
-(:func:`hal.transports.can_bus.open_bus`).
+(:func:`hal.transports.can_bus.open_bus`); ``channel="socket://host:port"``
+speaks the same protocol over TCP (an SLCAN adapter behind a network bridge,
+and the emulated mode: see :mod:`hal.transports.stream_link`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import contextlib
 import logging
 import os
 import select
+import socket
 import termios
 import threading
 import time
@@ -30,6 +33,8 @@ import can
 
 from hal.codecs import CodecError
 from hal.codecs import slcan as codec
+from hal.transports import TransportError
+from hal.transports.stream_link import SOCKET_PREFIX, parse_socket_url
 
 log = logging.getLogger(__name__)
 #: Unsent bytes kept when the port is full; beyond this the frame is refused.
@@ -43,16 +48,12 @@ class SlcanBus(can.BusABC):
     def __init__(self, channel: Any, bitrate: int = 1_000_000, listen_only: bool = False,
                  open_commands: bool = True, **kwargs: Any) -> None:
         if not isinstance(channel, str) or not channel:
-            raise can.CanInitializationError("slcan_chunked: channel must be a tty path")
+            raise can.CanInitializationError("slcan_chunked: channel must be a tty path or socket:// URL")
         if bitrate not in codec.BITRATE_CODES:
             raise can.CanInitializationError(
                 f"slcan_chunked: bitrate {bitrate} not one of {sorted(codec.BITRATE_CODES)}")
-        try:
-            self._fd = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        except OSError as exc:
-            raise can.CanInitializationError(f"slcan_chunked: cannot open {channel}: {exc}") from exc
-        with contextlib.suppress(termios.error):
-            tty.setraw(self._fd)  # binary-safe: no echo, no CR translation
+        self._sock: socket.socket | None = None
+        self._fd = self._open(channel)
         self.channel_info = f"slcan_chunked {channel}"
         self._parser = codec.SlcanStreamParser()
         self._rx: deque[can.Message] = deque()
@@ -67,6 +68,21 @@ class SlcanBus(can.BusABC):
             # dropped) by the receive path; nothing here waits for them.
             self._write(codec.command("C") + codec.command(f"S{codec.BITRATE_CODES[bitrate]}")
                         + codec.command("L" if listen_only else "O"))
+
+    def _open(self, channel: str) -> int:
+        """A non-blocking fd: the tty (raw mode), or a TCP connection for socket://."""
+        try:
+            if channel.startswith(SOCKET_PREFIX):
+                self._sock = socket.create_connection(parse_socket_url(channel), timeout=2.0)
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._sock.setblocking(False)
+                return self._sock.fileno()
+            fd = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except (OSError, TransportError) as exc:
+            raise can.CanInitializationError(f"slcan_chunked: cannot open {channel}: {exc}") from exc
+        with contextlib.suppress(termios.error):
+            tty.setraw(fd)  # binary-safe: no echo, no CR translation
+        return fd
 
     # --- transmit -------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -161,5 +177,8 @@ class SlcanBus(can.BusABC):
         with self._tx_lock:
             self._closed = True
             with contextlib.suppress(OSError):
-                os.close(self._fd)
+                if self._sock is not None:
+                    self._sock.close()
+                else:
+                    os.close(self._fd)
         super().shutdown()

@@ -17,9 +17,9 @@ from hal.transports.slcan import SlcanBus
 from tests.hal.conftest import wait_until
 
 
-@pytest.fixture
-def gateway() -> Iterator[SlcanGateway]:
-    gw = SlcanGateway()
+@pytest.fixture(params=["pty", "tcp"])
+def gateway(request: pytest.FixtureRequest) -> Iterator[SlcanGateway]:
+    gw = SlcanGateway(link=request.param)
     gw.start()
     yield gw
     gw.stop()
@@ -51,6 +51,7 @@ def test_frames_cross_both_ways_in_order(gateway: SlcanGateway) -> None:
         assert bus.recv(0.02) is None
         assert bus.parser.rejected == 0 and bus.parser.frames == 200
         assert gateway.frames_in == 50 and gateway.parser.rejected == 3  # C, S8, O
+        assert gateway.port.startswith("socket://127.0.0.1:" if gateway.link.kind == "tcp" else "/dev/")
     finally:
         bus.shutdown()
 
@@ -116,3 +117,19 @@ def _nine_byte_message() -> can.Message:
     msg = can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False)
     msg.data = bytearray(9)  # python-can checks on construction only
     return msg
+
+
+def test_tcp_adapter_serves_a_new_client_after_the_first_leaves() -> None:
+    gateway = SlcanGateway(link="tcp")
+    gateway.start()
+    heard = _heard(gateway, range(0x300, 0x302))
+    try:
+        for round_ in range(2):  # the driver reopens the adapter, as after a USB replug
+            bus = SlcanBus(gateway.port)
+            bus.send(can.Message(arbitration_id=0x300 + round_, data=bytes([round_]), is_extended_id=False))
+            assert wait_until(lambda count=round_ + 1: len(heard) == count)  # type: ignore[misc]
+            bus.shutdown()
+        assert heard == [(0x300, b"\x00"), (0x301, b"\x01")]
+        assert wait_until(lambda: gateway.link.clients == 2)
+    finally:
+        gateway.stop()

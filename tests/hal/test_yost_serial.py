@@ -23,8 +23,8 @@ def plan() -> FaultPlan:
     return FaultPlan(FaultPlanConfig(seed=1, faults=[]))
 
 
-def pair(world: LockedWorld, plan: FaultPlan) -> tuple[YostEmulator, YostImuDriver]:
-    emulator = YostEmulator(world, plan.channel("imu"))
+def pair(world: LockedWorld, plan: FaultPlan, link: str = "pty") -> tuple[YostEmulator, YostImuDriver]:
+    emulator = YostEmulator(world, plan.channel("imu"), link)  # type: ignore[arg-type]
     emulator.start()
     driver = YostImuDriver.from_config("imu", {"port": emulator.port, "rate_hz": 750.0},
                                        DeviceContext(stale_after_s=0.02))
@@ -32,9 +32,11 @@ def pair(world: LockedWorld, plan: FaultPlan) -> tuple[YostEmulator, YostImuDriv
     return emulator, driver
 
 
-@pytest.fixture
-def streaming(world: LockedWorld, plan: FaultPlan) -> Iterator[tuple[YostEmulator, YostImuDriver]]:
-    emulator, driver = pair(world, plan)
+@pytest.fixture(params=["pty", "tcp"])
+def streaming(world: LockedWorld, plan: FaultPlan,
+              request: pytest.FixtureRequest) -> Iterator[tuple[YostEmulator, YostImuDriver]]:
+    # the pty's slave path, or socket://127.0.0.1:<port> through pyserial's URL handler
+    emulator, driver = pair(world, plan, request.param)
     yield emulator, driver
     driver.stop()
     emulator.stop()

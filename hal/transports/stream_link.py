@@ -1,0 +1,131 @@
+"""The device end of a byte stream: a pseudo-terminal master, or a TCP listener
+on 127.0.0.1 that serves one client at a time.
+
+A driver opens :attr:`ServerLink.address` exactly as it opens real hardware: a
+tty path (the pty's slave), or ``socket://127.0.0.1:<port>`` (pyserial's URL
+for a serial-over-network bridge; :class:`hal.transports.slcan.SlcanBus` takes
+it too). Why TCP exists here: Linux hands pty data to the reader through a
+kernel workqueue that runs at normal priority, so on a loaded machine a pty
+delivery can wait tens of milliseconds even between real-time threads
+(measured: pty round trip p99 2.6-4.8 ms, max 9-25 ms; TCP loopback p99
+0.55 ms, max 3.8 ms, same run, load 8 on 2 cores).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import socket
+from typing import Literal
+
+from hal.transports import TransportError
+from hal.transports.serial_port import PtyPair, open_pty_pair
+
+LinkKind = Literal["pty", "tcp"]
+SOCKET_PREFIX = "socket://"
+
+
+def parse_socket_url(url: str) -> tuple[str, int]:
+    """``socket://host:port`` -> (host, port); raises :class:`TransportError`."""
+    if not url.startswith(SOCKET_PREFIX):
+        raise TransportError(f"{url!r} is not a socket:// URL")
+    host, _, port = url[len(SOCKET_PREFIX):].rpartition(":")
+    if not host or not port.isdigit():
+        raise TransportError(f"{url!r}: expected socket://host:port")
+    return host, int(port)
+
+
+class ServerLink:
+    """Blocking-free byte I/O for an emulator thread: :meth:`wait` blocks in
+    ``select`` (accepting a TCP client when one connects), :meth:`read` returns
+    what is there, :meth:`write` never waits for the reader."""
+
+    def __init__(self, kind: LinkKind = "pty", host: str = "127.0.0.1") -> None:
+        self.kind = kind
+        self.pty: PtyPair | None = None
+        self._listener: socket.socket | None = None
+        self._client: socket.socket | None = None
+        if kind == "pty":
+            self.pty = open_pty_pair()
+        elif kind == "tcp":
+            self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._listener.bind((host, 0))
+            self._listener.listen(1)
+        else:
+            raise TransportError(f"stream link: unknown kind {kind!r} (pty or tcp)")
+        self.clients = 0
+
+    @property
+    def address(self) -> str:
+        if self.pty is not None:
+            return self.pty.slave_path
+        assert self._listener is not None
+        host, port = self._listener.getsockname()[:2]
+        return f"{SOCKET_PREFIX}{host}:{port}"
+
+    def _fd(self) -> int | None:
+        if self.pty is not None:
+            return self.pty.master_fd
+        if self._client is not None:
+            return self._client.fileno()
+        return self._listener.fileno() if self._listener is not None else None
+
+    def wait(self, timeout_s: float) -> bool:
+        """True when :meth:`read` has bytes (or the client hung up)."""
+        fd = self._fd()
+        if fd is None:
+            return False
+        readable, _, _ = select.select([fd], [], [], timeout_s)
+        if not readable:
+            return False
+        if self._client is None and self._listener is not None:
+            client, _ = self._listener.accept()
+            client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # frames go out now
+            self._client = client
+            self.clients += 1
+            return False
+        return True
+
+    def read(self) -> bytes:
+        """The bytes available now; b"" when a TCP client left (the link listens again)."""
+        fd = self._fd()
+        if fd is None:
+            return b""
+        try:
+            data = os.read(fd, 4096)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        if not data and self._client is not None:
+            self._drop_client()
+        return data
+
+    def write(self, data: bytes) -> None:
+        """Write all of ``data`` (nothing to do while no TCP client is connected)."""
+        fd = self.pty.master_fd if self.pty is not None else (
+            self._client.fileno() if self._client is not None else None)
+        if fd is None:
+            return
+        view = memoryview(data)
+        try:
+            while view:  # a frame or packet is never split between writers
+                view = view[os.write(fd, view):]
+        except OSError:
+            if self._client is not None:
+                self._drop_client()
+
+    def _drop_client(self) -> None:
+        if self._client is not None:
+            with contextlib.suppress(OSError):
+                self._client.close()
+        self._client = None
+
+    def close(self) -> None:
+        if self.pty is not None:
+            self.pty.close()
+        self._drop_client()
+        if self._listener is not None:
+            with contextlib.suppress(OSError):
+                self._listener.close()
+            self._listener = None
