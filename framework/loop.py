@@ -21,7 +21,14 @@ from framework.controller import ControlInputs
 from framework.manager import ControllerManager
 from framework.registry import Registry, default_registry
 from framework.safety import SafetyEvent, SafetyFlag, SafetyLayer
-from framework.scheduler import Scheduler, StopLoop, TimingStats, apply_realtime_settings
+from framework.scheduler import (
+    Scheduler,
+    StopLoop,
+    TimingStats,
+    apply_realtime_settings,
+    restore_realtime_state,
+    save_realtime_state,
+)
 from framework.signals import (
     SUBSYSTEM_COORDINATES,
     Domain,
@@ -444,6 +451,7 @@ class ControlLoop:
 
     def run(self, max_ticks: int | None = None) -> dict[str, Any]:
         """Start devices, run the scheduler, stop devices; returns the summary."""
+        saved = save_realtime_state()
         report = apply_realtime_settings(self.config.scheduler.rt) if self.scheduler.realtime else None
         self.hal.start()
         ticks = 0
@@ -457,6 +465,7 @@ class ControlLoop:
                 self.manager.deactivate()
             finally:
                 self.hal.stop()
+                restore_realtime_state(saved)  # an in-process caller gets its old scheduling back
         summary = self.summary(ticks)
         if report is not None:
             summary["realtime"] = {"applied": list(report.applied), "not_applied": list(report.not_applied)}
@@ -469,6 +478,20 @@ class ControlLoop:
         if self.mailbox is not None:
             self.mailbox.close()
             self.mailbox = None
+
+    def _device_summary(self) -> list[dict[str, Any]]:
+        # HAL layers that time sample -> snapshot latency (emulated, hardware) expose `latency`
+        latency_log = getattr(self.hal, "latency", None)
+        latency = latency_log.report() if latency_log is not None else {}
+        devices = []
+        for d in self._last_devices:
+            entry: dict[str, Any] = {"name": d.name, "health": Health(d.health).name.lower(), "rate_hz": d.rate_hz,
+                                     "age_ms": d.age_s * 1e3, "received": d.received, "lost": d.lost,
+                                     "errors": d.errors}
+            if d.name in latency:
+                entry["latency_ms"] = latency[d.name]
+            devices.append(entry)
+        return devices
 
     def summary(self, ticks: int) -> dict[str, Any]:
         valid = self.stats.valid()
@@ -491,11 +514,7 @@ class ControlLoop:
             "events_dropped": self.events_dropped,
             "stop_reason": self.stop_reason or "completed",
             "hal_mode": self.config.hal.mode,
-            "devices": [
-                {"name": d.name, "health": Health(d.health).name.lower(), "rate_hz": d.rate_hz,
-                 "age_ms": d.age_s * 1e3, "received": d.received, "lost": d.lost, "errors": d.errors}
-                for d in self._last_devices
-            ],
+            "devices": self._device_summary(),
         }
         if self.config.gait is not None:
             result["walking"] = self.walking.summary()

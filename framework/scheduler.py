@@ -8,6 +8,7 @@ simulated clock (deterministic, faster than real time).
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import os
@@ -102,6 +103,39 @@ def apply_realtime_settings(settings: RealtimeSettings) -> RealtimeReport:
     for line in refused:
         log.warning("real-time setting not applied: %s", line)
     return RealtimeReport(tuple(applied), tuple(refused))
+
+
+@dataclass(frozen=True, slots=True)
+class RealtimeState:
+    policy: int | None
+    param: int | None
+    affinity: frozenset[int] | None
+
+
+def save_realtime_state() -> RealtimeState:
+    """What :func:`apply_realtime_settings` may change, to undo it after a run."""
+    try:
+        policy: int | None = os.sched_getscheduler(0)
+        param: int | None = os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        policy = param = None
+    try:
+        affinity: frozenset[int] | None = frozenset(os.sched_getaffinity(0))
+    except (OSError, AttributeError):
+        affinity = None
+    return RealtimeState(policy, param, affinity)
+
+
+def restore_realtime_state(state: RealtimeState) -> None:
+    """Undo scheduling policy, affinity and gc.freeze (never raises). mlockall stays."""
+    if state.policy is not None and state.param is not None:
+        with contextlib.suppress(OSError, AttributeError):
+            if os.sched_getscheduler(0) != state.policy or os.sched_getparam(0).sched_priority != state.param:
+                os.sched_setscheduler(0, state.policy, os.sched_param(state.param))
+    if state.affinity is not None:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setaffinity(0, state.affinity)
+    gc.unfreeze()
 
 
 TickFn = Callable[[int, float, float], bool]
