@@ -2,7 +2,11 @@
 rate and overruns, idle and with a reader process draining the telemetry ring.
 
 The idle run is the same-run baseline for the run with a reader attached.
-Usage: python bench/loop_jitter.py [--seconds 30] [--rate 1000]
+Usage: python bench/loop_jitter.py [--seconds 30] [--rate 1000] [--priority 50] [--cpu 1]
+
+A control loop on a shared machine is run with its real-time settings (SCHED_FIFO priority,
+CPU affinity, gc.freeze), as on the prosthesis computer; `--priority 0` measures the plain
+time-sharing scheduler instead. The JSON says which settings were applied.
 """
 
 from __future__ import annotations
@@ -46,11 +50,14 @@ def reader_process(name: str, stop_after_s: float, out: mp.Queue) -> None:
     out.put({"read": got, "lost": lost})
 
 
-def one_run(seconds: float, rate: float, with_reader: bool) -> dict[str, object]:
+def one_run(seconds: float, rate: float, with_reader: bool, priority: int, cpu: int | None) -> dict[str, object]:
     name = f"jit{os.getpid()}{uuid.uuid4().hex[:6]}"
+    rt = [f"scheduler.rt.priority={priority}"] if priority > 0 else []
+    if cpu is not None:
+        rt.append(f"scheduler.rt.cpu_affinity=[{cpu}]")
     config = load_config(ROOT / "configs" / "bench_stand.yaml",
                          [f"scheduler.rate_hz={rate}", "scheduler.realtime=true", f"duration_s={seconds}",
-                          f"telemetry.name={name}"])
+                          f"telemetry.name={name}", *rt])
     loop = ControlLoop.from_config(config)
     reader_info: dict[str, object] = {}
     proc = None
@@ -73,7 +80,9 @@ def one_run(seconds: float, rate: float, with_reader: bool) -> dict[str, object]
         "rate_error_pct": 100.0 * (summary["rate_hz"] - rate) / rate,
         "overruns": summary["overruns"],
         "lateness_us": summary["lateness_us"],
+        "tick_us_p50": {k: v["p50"] for k, v in summary["stages_us"].items()},
         "tick_us_p99": {k: v["p99"] for k, v in summary["stages_us"].items()},
+        "realtime": summary.get("realtime"),
         **({"reader": reader_info} if reader_info else {}),
     }
 
@@ -82,13 +91,16 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--rate", type=float, default=1000.0)
+    parser.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority, 0 = none")
+    parser.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     args = parser.parse_args()
-    idle = one_run(args.seconds, args.rate, with_reader=False)
-    with_reader = one_run(args.seconds, args.rate, with_reader=True)
+    idle = one_run(args.seconds, args.rate, False, args.priority, args.cpu)
+    with_reader = one_run(args.seconds, args.rate, True, args.priority, args.cpu)
     p99_idle = idle["lateness_us"]["p99"]  # type: ignore[index]
     p99_reader = with_reader["lateness_us"]["p99"]  # type: ignore[index]
     print(json.dumps({
         "benchmark": "loop_jitter", "seconds": args.seconds, "rate_hz": args.rate,
+        "priority": args.priority, "cpu": args.cpu, "loadavg_1min": os.getloadavg()[0],
         "idle": idle, "with_reader": with_reader,
         "p99_ratio_reader_vs_idle": p99_reader / p99_idle if p99_idle else None,
         "targets": {"p99_lateness_us": 50.0, "rate_error_pct": 0.1},
