@@ -230,11 +230,13 @@ class Estimator:
         self._stance_imu = config.stance_pitch_source == "imu"
         self._heel_x, self._toe_x = device.foot.heel_x_m, device.foot.toe_x_m
         self._adapt_swing = config.adapt_swing_duration
+        self._scuff_s = 0.0
         if self.gait is not None:
             ph = self.gait.phase
             self._x_start, self._x_span = (ph.stance_socket_x_start_m,
                                            ph.stance_socket_x_end_m - ph.stance_socket_x_start_m)
             self._stance_s, self._non_stance_s = ph.stance_duration_s, ph.non_stance_duration_s
+            self._scuff_s = config.scuff_max_fraction * ph.stance_duration_s
         self.insole = InsoleProcessor(device, config.insole_sigma_cells, config.insole_window)
         self.guard = ContactGuard(config.contact_on_n, config.contact_off_n, config.min_domain_s)
         self.reset()
@@ -248,6 +250,7 @@ class Estimator:
         self._anchor = (0.0, 0.0)       # stance pivot point (x, z) in the world
         self._pivot_x = 0.0             # pivot in the foot frame: heel, sole point (0) or toe
         self._t_switch = -math.inf
+        self._t_lift_off = -math.inf    # start of the current non-stance (kept across scuffs)
         self._t_prev = -math.inf
         self._last_stance_s: float | None = None
         self._tau = 0.0
@@ -388,7 +391,13 @@ class Estimator:
 
     def _on_switch(self, t: float, was_stance: bool) -> None:
         if was_stance:
-            self._last_stance_s = t - self._t_switch if math.isfinite(self._t_switch) else None
+            held = t - self._t_switch if math.isfinite(self._t_switch) else None
+            if held is not None and held < self._scuff_s and math.isfinite(self._t_lift_off):
+                # a scuff or bounce, not a stance: the non-stance it interrupted goes on
+                self._t_switch = self._t_lift_off
+                return
+            self._last_stance_s = held
+            self._t_lift_off = t
         else:
             # foot strike: anchor the touching point (heel, sole or toe) where it is (ground z = 0)
             px = self._pivot(self._pitch) if self._stance_imu else 0.0

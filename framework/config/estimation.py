@@ -24,6 +24,10 @@ class EstimationConfig(StrictModel):
         "heel, sole or toe (kinematics: foot-flat inverse kinematics, as in the paper)")
     adapt_swing_duration: bool = Field(
         True, description="scale the expected non-stance duration by the last measured stance duration")
+    scuff_max_fraction: float = Field(
+        0.3, ge=0.0, le=0.9, description="a contact shorter than this fraction of the gait's stance "
+        "duration is a scuff or bounce: it neither restarts the non-stance clock nor sets the "
+        "measured stance duration (0: every contact counts)")
 
     @model_validator(mode="after")
     def _hysteresis(self) -> EstimationConfig:

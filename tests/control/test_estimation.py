@@ -167,3 +167,48 @@ def test_missing_sensors_give_invalid_state(device: DeviceSpec) -> None:
 def test_estimation_config_rejects_inverted_hysteresis() -> None:
     with pytest.raises(ValueError, match="contact_off_n"):
         EstimationConfig(contact_on_n=30.0, contact_off_n=50.0)
+
+
+def _walk_contacts(est: Estimator, device: DeviceSpec, pattern: list[tuple[bool, float]],
+                   dt: float = 0.005) -> list[tuple[float, Domain, float]]:
+    """Feed (in contact, seconds) segments; returns (t, domain, phase) per tick."""
+    out = []
+    t, seq = 0.0, 0
+    for contact, seconds in pattern:
+        cells = uniform_cells(device, 600.0) if contact else np.zeros(101)
+        for _ in range(round(seconds / dt)):
+            st = est.update(frame(t, seq, device, 0.3, 0.0, 0.0, 0.0, cells, pitch=-0.2))
+            out.append((t, st.domain, st.phase))
+            t += dt
+            seq += 1
+    return out
+
+
+def test_scuff_in_swing_does_not_restart_the_swing_clock(device: DeviceSpec) -> None:
+    """A 60 ms toe scuff in mid-swing: the swing phase resumes where it was (time since the real
+    lift-off), and the next swing is still scaled by the real stance, not by the scuff."""
+    est = Estimator(device, GAIT, 200.0, EstimationConfig())
+    nominal = est.gait.phase  # type: ignore[union-attr]
+    pattern = [(True, 0.8), (False, 0.2), (True, 0.06), (False, 0.1)]
+    ticks = _walk_contacts(est, device, pattern)
+    lift_off = next(t for t, d, _ in ticks if d == Domain.NON_STANCE)
+    t_last, d_last, phase_last = ticks[-1]
+    assert d_last == Domain.NON_STANCE
+    expected_s = nominal.non_stance_duration_s * (0.8 / nominal.stance_duration_s)
+    assert phase_last == pytest.approx((t_last - lift_off) / expected_s, abs=0.02)
+    # without the rule the scuff restarts the clock and sets the stance to 60 ms: phase 1 at once
+    plain = Estimator(device, GAIT, 200.0, EstimationConfig(scuff_max_fraction=0.0))
+    old = _walk_contacts(plain, device, pattern)
+    assert old[-1][2] == pytest.approx(1.0)
+    assert phase_last < 0.9
+
+
+def test_real_stance_still_sets_the_swing_duration(device: DeviceSpec) -> None:
+    est = Estimator(device, GAIT, 200.0, EstimationConfig())
+    nominal = est.gait.phase  # type: ignore[union-attr]
+    ticks = _walk_contacts(est, device, [(True, 0.5), (False, 0.6), (True, 0.9), (False, 0.1)])
+    second_lift = next(t for t, d, _ in ticks if t > 1.2 and d == Domain.NON_STANCE)
+    t_last, _, phase_last = ticks[-1]
+    # the 0.9 s stance (well above the scuff limit) scales the next swing
+    expected_s = nominal.non_stance_duration_s * (0.9 / nominal.stance_duration_s)
+    assert phase_last == pytest.approx((t_last - second_lift) / expected_s, abs=0.02)
