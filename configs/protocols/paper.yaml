@@ -27,7 +27,7 @@ shared_gains:
   epsilon: 0.1
   q_diag: [1.0, 1.0]
   rho: 1.0
-  sigma: 1.0e-7
+  sigma: 1.0e-9         # the controller default (docs/decisions/control.md)
   w_output: 1.0
   w_contact: 100.0
 controllers:
