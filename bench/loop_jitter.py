@@ -20,11 +20,21 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from framework.config import load_config  # noqa: E402
+from framework.config.models import RealtimeSettings  # noqa: E402
 from framework.loop import ControlLoop  # noqa: E402
+from framework.scheduler import (  # noqa: E402
+    Scheduler,
+    TimingStats,
+    apply_realtime_settings,
+    restore_realtime_state,
+    save_realtime_state,
+)
 from framework.telemetry import RingError, TelemetryReader  # noqa: E402
 
 
@@ -48,6 +58,29 @@ def reader_process(name: str, stop_after_s: float, out: mp.Queue) -> None:
         next_seq = result.next_seq
         time.sleep(0.02)  # a recorder-like reader: batches every 20 ms
     out.put({"read": got, "lost": lost})
+
+
+def bare_run(seconds: float, rate: float, priority: int, cpu: int | None) -> dict[str, object]:
+    """Same-run machine floor: the same scheduler and real-time settings with a no-op tick,
+    and the largest gaps a pure spin loop sees (the VM being descheduled shows up here)."""
+    settings = RealtimeSettings(priority=priority or None, cpu_affinity=[cpu] if cpu is not None else None)
+    saved = save_realtime_state()
+    apply_realtime_settings(settings)
+    try:
+        scheduler = Scheduler(rate, realtime=True)
+        lateness: list[float] = []
+        scheduler.run(lambda i, t, late: lateness.append(late) is None, int(seconds * rate))
+        gaps = []
+        start = last = time.perf_counter()
+        while last - start < 2.0:
+            now = time.perf_counter()
+            gaps.append(now - last)
+            last = now
+    finally:
+        restore_realtime_state(saved)
+    gap_us = np.array(gaps) * 1e6
+    return {"lateness_us": TimingStats.percentiles(np.array(lateness)), "overruns": scheduler.stats.overruns,
+            "spin_gaps_over_50us_per_s": float((gap_us > 50).sum() / 2.0), "spin_gap_max_us": float(gap_us.max())}
 
 
 def one_run(seconds: float, rate: float, with_reader: bool, priority: int, cpu: int | None) -> dict[str, object]:
@@ -94,6 +127,7 @@ def main() -> None:
     parser.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority, 0 = none")
     parser.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     args = parser.parse_args()
+    floor = bare_run(min(args.seconds, 10.0), args.rate, args.priority, args.cpu)
     idle = one_run(args.seconds, args.rate, False, args.priority, args.cpu)
     with_reader = one_run(args.seconds, args.rate, True, args.priority, args.cpu)
     p99_idle = idle["lateness_us"]["p99"]  # type: ignore[index]
@@ -101,7 +135,9 @@ def main() -> None:
     print(json.dumps({
         "benchmark": "loop_jitter", "seconds": args.seconds, "rate_hz": args.rate,
         "priority": args.priority, "cpu": args.cpu, "loadavg_1min": os.getloadavg()[0],
-        "idle": idle, "with_reader": with_reader,
+        "machine_floor": floor, "idle": idle, "with_reader": with_reader,
+        "p99_ratio_idle_vs_floor": idle["lateness_us"]["p99"] / floor["lateness_us"]["p99"]  # type: ignore[index]
+        if floor["lateness_us"]["p99"] else None,  # type: ignore[index]
         "p99_ratio_reader_vs_idle": p99_reader / p99_idle if p99_idle else None,
         "targets": {"p99_lateness_us": 50.0, "rate_error_pct": 0.1},
     }))
