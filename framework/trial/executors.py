@@ -6,7 +6,6 @@ gives the same outcomes.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import logging
 import os
@@ -14,7 +13,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from multiprocessing import get_context, resource_tracker
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -118,18 +117,8 @@ def job_config_data(protocol: Protocol, job: TrialJob, telemetry_name: str) -> d
     return data
 
 
-def _untrack_same_process_reader(reader: TelemetryReader) -> None:
-    # The ring writer untracks its own segment, and a reader in the writer's process
-    # skips untracking, so attaching here leaves a resource-tracker registration that
-    # warns at exit. Drop it (the writer still unlinks the segment on close).
-    for ring in (reader.ticks, reader.events):
-        with contextlib.suppress(Exception):
-            resource_tracker.unregister("/" + ring.name.lstrip("/"), "shared_memory")
-
-
 def _read_all(name: str) -> tuple[np.ndarray, list[dict[str, Any]]]:
     reader = TelemetryReader(name)
-    _untrack_same_process_reader(reader)
     try:
         chunks, next_seq = [], 0
         while True:
