@@ -23,9 +23,9 @@ from typing import Any
 
 import can
 
-from hal.codecs import CodecError
 from hal.codecs import slcan as codec
 from hal.transports.can_bus import CanBusConfig, SharedCanBus
+from hal.transports.slcan import encode_message
 from hal.transports.stream_link import LinkKind, ServerLink
 
 log = logging.getLogger(__name__)
@@ -41,12 +41,7 @@ class _PtyBus(can.BusABC):
         super().__init__(channel=gateway.port, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        try:
-            line = codec.encode_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
-                                      msg.is_remote_frame, msg.dlc if msg.is_remote_frame else None)
-        except CodecError as exc:
-            raise can.CanOperationError(str(exc)) from exc
-        self._gateway.write(line)
+        self._gateway.write(encode_message(msg))
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         time.sleep(timeout or 0.0)  # never read: the gateway thread delivers

@@ -42,6 +42,15 @@ MAX_PENDING = 4096
 _ERROR_BACKOFF_S = 0.01
 
 
+def encode_message(msg: can.Message) -> bytes:
+    """One SLCAN line for a python-can message (both ends of the link use it)."""
+    try:
+        return codec.encode_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
+                                  msg.is_remote_frame, msg.dlc if msg.is_remote_frame else None)
+    except CodecError as exc:
+        raise can.CanOperationError(str(exc)) from exc
+
+
 class SlcanBus(can.BusABC):
     """SLCAN over a tty path (USB-CAN adapter or a pseudo-terminal)."""
 
@@ -86,11 +95,7 @@ class SlcanBus(can.BusABC):
 
     # --- transmit -------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        try:
-            line = codec.encode_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
-                                      msg.is_remote_frame, msg.dlc if msg.is_remote_frame else None)
-        except CodecError as exc:
-            raise can.CanOperationError(str(exc)) from exc
+        line = encode_message(msg)
         if not self._write(line):
             self.tx_refused += 1
             raise can.CanOperationError(f"{self.channel_info}: transmit buffer full")
