@@ -45,7 +45,10 @@ def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop 
     from framework.run import run as run_trial
 
     overrides = list(set_ or [])
-    _load(config, overrides)  # validate fully before anything starts
+    loaded = _load(config, overrides)  # validate fully before anything starts
+    if loaded.dashboard.enabled:
+        typer.echo(f"dashboard: http://{loaded.dashboard.host}:{loaded.dashboard.port}/ "
+                   f"({'Ctrl-C stops the trial' if duration is None and loaded.duration_s is None else 'until the run ends'})")
     from framework.loop import HalBuildError
     from framework.manager import ControllerLoadError
     from framework.registry import PluginError
