@@ -92,7 +92,12 @@ def test_streaming_mode_and_fault_classes(world: LockedWorld) -> None:
         driver.stop()
         emulator.stop()
     assert seen == {"device_fault", "stale", "recovered"}
-    assert driver.stats.received > 200  # 500 Hz stream
+    # The driver takes the stream the emulator actually sent (its thread's rate depends on the
+    # machine's load). Not received by design: the 2 % loss, the 2 % corruption, and the 0.1 s
+    # device-fault and 0.1 s stale windows (NaN values, repeated packet numbers): 0.2 s of the
+    # 0.9 s run. Half of what was sent must arrive.
+    assert emulator.samples_sent > 100
+    assert driver.stats.received >= 0.5 * emulator.samples_sent
     assert driver.health(time.monotonic()).errors >= 1  # checksums caught the flipped bits
     assert driver.stats.lost >= 1  # packet-number gaps
 
