@@ -7,6 +7,7 @@ telemetry ring from their own processes and talk back through the mailbox.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -308,8 +309,6 @@ class ControlLoop:
             self.trial_active = False
             self._event(t, "trial_stop", str(args.get("note", ""))[:192], who)
         elif command.cmd == "trial_meta":
-            import json
-
             self._event(t, "trial_meta", json.dumps(args, separators=(",", ":"))[:192], who)
         elif command.cmd == "stop":
             self._stop_requested = True
