@@ -5,10 +5,7 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
-import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -20,9 +17,12 @@ from framework.trial.mcap_io import read_record
 from framework.trial.model import RECORD_FILE, load_trial_info
 from framework.trial.report import FIGURES
 from framework.trial.scoring import score_ticks
+from tests.trials.kill9 import (
+    PROSTHESIS,
+    assert_all_ticks_up_to_one_second_before,
+    kill9_recorded_run,
+)
 from tests.trials.synthetic import REPO
-
-PROSTHESIS = [sys.executable, "-m", "framework.cli"]
 
 
 def sim_config(path: Path, name: str, extra: str = "") -> Path:
@@ -91,23 +91,7 @@ def test_kill9_of_a_simulated_trial(tmp_path: Path) -> None:
     delay = float(np.random.default_rng(7).uniform(2.0, 5.0))
     config = sim_config(tmp_path / "sim.yaml", f"sk{os.getpid()}_{uuid.uuid4().hex[:6]}",
                         "scheduler: {realtime: true}\n")
-    proc = subprocess.Popen([*PROSTHESIS, "run", str(config), "--duration", "60", "--record",
-                             str(tmp_path / "trials")], stdout=subprocess.PIPE, text=True, cwd=REPO,
-                            process_group=0)
-    try:
-        deadline = time.monotonic() + 60
-        while not list((tmp_path / "trials").glob("*/record.mcap")):
-            assert time.monotonic() < deadline, "recorder never opened its record"
-            time.sleep(0.05)
-        time.sleep(delay)
-        kill_ns = time.time_ns()
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    (trial_dir,) = list((tmp_path / "trials").iterdir())
-    data = read_record(trial_dir / RECORD_FILE)
-    assert not data.complete and data.duplicates == {}
-    assert data.ticks["seq"].tolist() == list(range(len(data.ticks)))
-    assert int(data.ticks["wall_ns"][-1]) >= kill_ns - 1_000_000_000
+    data, kill_ns = kill9_recorded_run(config, tmp_path / "trials", delay_s=delay, open_timeout_s=60)
+    assert_all_ticks_up_to_one_second_before(data, kill_ns)
     assert set(data.schemas) >= {"/joint_states", "/controller", "/insole", "/sim_truth", "/events"}
     assert np.isfinite(data.ticks["true_q"]).all()
