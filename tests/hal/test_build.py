@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from framework.config.loader import load_config
+from framework.scheduler import apply_realtime_settings, restore_realtime_state, save_realtime_state
 from framework.signals import Health, JointCommand
 from hal.build import (
     ClockedHardwareLayer,
@@ -38,6 +39,10 @@ def test_emulated_hal_streams_every_device_through_the_child_process() -> None:
     config = load_config(ROOT / "configs/emulated_rubber_floor.yaml", [])
     hal = build_emulated_hal(config)
     assert hal.world is not None and not hasattr(hal.world, "advance")  # loop advance is a no-op
+    # as ControlLoop.run does: the emulator process runs at the config's SCHED_FIFO priority, so
+    # a time-shared "loop" here could be starved into missing the drives' heartbeat deadline
+    saved = save_realtime_state()
+    apply_realtime_settings(config.scheduler.rt)
     hal.start()
     try:
         period = 1.0 / config.scheduler.rate_hz
@@ -59,3 +64,4 @@ def test_emulated_hal_streams_every_device_through_the_child_process() -> None:
         assert hal.truth() is not None
     finally:
         hal.stop()
+        restore_realtime_state(saved)

@@ -61,6 +61,8 @@ def test_shared_bus_notifier_dispatches_by_id(gateway: SlcanGateway) -> None:
     seen: list[tuple[int, bytes]] = []
     try:
         shared.subscribe(0x181, lambda can_id, data, _t: seen.append((can_id, data)))
+        # over TCP the gateway drops what it sends before it has accepted the bus's connection
+        assert wait_until(lambda: gateway.link.kind != "tcp" or gateway.link.clients > 0)
         for i in range(30):
             gateway.bus.send(0x181 if i % 3 else 0x182, bytes([i]))
         assert wait_until(lambda: len(seen) == 20)
