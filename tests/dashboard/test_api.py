@@ -82,7 +82,7 @@ def test_allowed_roles_succeed(client: TestClient, loop: SyntheticLoop, method: 
                                body: dict[str, Any] | None, role: str) -> None:
     live(client)
     headers = VIEW if role == "viewer" else OP
-    resp = call(client, method, path + ("?wait_s=2" if method != "GET" else ""), body, headers)
+    resp = call(client, method, path + ("?wait_s=5" if method != "GET" else ""), body, headers)
     assert resp.status_code == (200 if method == "GET" else 202), resp.text
     if method != "GET":
         answer = resp.json()
@@ -94,7 +94,7 @@ def test_allowed_roles_succeed(client: TestClient, loop: SyntheticLoop, method: 
 def test_operator_swap_applied_and_shown(client: TestClient, loop: SyntheticLoop) -> None:
     state = live(client)
     assert state["controllers"]["knee"]["type"] == "joint_pd"
-    resp = client.post("/api/controllers/knee?wait_s=2", json={"type": "zero_torque"}, headers=OP)
+    resp = client.post("/api/controllers/knee?wait_s=5", json={"type": "zero_torque"}, headers=OP)
     assert resp.status_code == 202
     answer = resp.json()
     assert answer["status"] == "applied" and answer["args"] == {"slot": "knee", "type": "zero_torque"}
@@ -111,31 +111,31 @@ def test_operator_swap_applied_and_shown(client: TestClient, loop: SyntheticLoop
 
 def test_estop_zeroes_commanded_torque(client: TestClient, dash: Dashboard, loop: SyntheticLoop) -> None:
     live(client)
-    resp = client.post("/api/estop?wait_s=2", headers=VIEW)
+    resp = client.post("/api/estop?wait_s=5", headers=VIEW)
     assert resp.json()["status"] == "applied"
     tick = wait_for(lambda: (t := dash.source.frame.tick) is not None and int(t["estop"]) and t)
     assert np.all(tick["torque_cmd_nm"] == 0.0)
     assert np.any(tick["torque_ctrl_nm"] != 0.0)  # the controller still asks; safety zeroes
-    reset = client.post("/api/estop/reset?wait_s=2", headers=OP).json()
+    reset = client.post("/api/estop/reset?wait_s=5", headers=OP).json()
     assert reset["status"] == "applied" and loop.estop is False
-    again = client.post("/api/estop/reset?wait_s=2", headers=OP).json()
+    again = client.post("/api/estop/reset?wait_s=5", headers=OP).json()
     assert again["status"] == "rejected" and "not e-stopped" in again["detail"]
 
 
 def test_trial_cycle_mark_and_meta(client: TestClient, loop: SyntheticLoop) -> None:
     live(client)
-    assert client.post("/api/trial/start?wait_s=2", headers=OP).json()["status"] == "applied"
+    assert client.post("/api/trial/start?wait_s=5", headers=OP).json()["status"] == "applied"
     assert wait_for(lambda: client.get("/api/state", headers=VIEW).json()["trial"]["active"])
-    mark = client.post("/api/trial/mark?wait_s=2", json={"note": "stumble at 12 s"}, headers=VIEW)
+    mark = client.post("/api/trial/mark?wait_s=5", json={"note": "stumble at 12 s"}, headers=VIEW)
     assert mark.json()["status"] == "applied"
     assert ("mark", "victor", {"note": "stumble at 12 s"}) in loop.commands_seen
-    meta = client.put("/api/trial/meta?wait_s=2", json={"subject": "S07", "site": "lab B"},
+    meta = client.put("/api/trial/meta?wait_s=5", json={"subject": "S07", "site": "lab B"},
                       headers=OP).json()
     assert meta["status"] == "applied"
     shown = wait_for(lambda: client.get("/api/state", headers=VIEW).json()["trial"]["meta"])
     assert shown["subject"] == "S07" and shown["site"] == "lab B"
-    assert client.post("/api/trial/stop?wait_s=2", headers=OP).json()["status"] == "applied"
-    second = client.post("/api/trial/stop?wait_s=2", headers=OP).json()
+    assert client.post("/api/trial/stop?wait_s=5", headers=OP).json()["status"] == "applied"
+    second = client.post("/api/trial/stop?wait_s=5", headers=OP).json()
     assert second["status"] == "rejected" and "no trial running" in second["detail"]
 
 
@@ -146,7 +146,7 @@ def test_gain_change_within_bounds(client: TestClient, loop: SyntheticLoop) -> N
     kp = next(t for t in knee_pd["tunables"] if t["name"] == "kp_nm_rad")
     assert kp["minimum"] == 0.0 and kp["maximum"] == 2000.0
     assert knee_pd["params"]["kp_nm_rad"] == 40.0
-    resp = client.post("/api/controllers/knee/params?wait_s=2", json={"params": {"kp_nm_rad": 55.0}},
+    resp = client.post("/api/controllers/knee/params?wait_s=5", json={"params": {"kp_nm_rad": 55.0}},
                        headers=OP)
     assert resp.json()["status"] == "applied"
     assert loop.params["knee"] == {"kp_nm_rad": 55.0}

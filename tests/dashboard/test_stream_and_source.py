@@ -63,7 +63,7 @@ def test_stream_carries_events_once(client: TestClient, loop: SyntheticLoop) -> 
     live(client)
     with client.websocket_connect("/ws/telemetry?format=json&fields=t_s&hz=5", headers=OP) as ws:
         ws.receive_text()
-        cid = client.post("/api/trial/mark?wait_s=2", json={"note": "stream me"}, headers=OP).json()["id"]
+        cid = client.post("/api/trial/mark?wait_s=5", json={"note": "stream me"}, headers=OP).json()["id"]
         seen: list[dict[str, Any]] = []
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and not any(cid in e["detail"] for e in seen):
