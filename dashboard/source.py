@@ -226,7 +226,7 @@ class TelemetrySource:
             reader = TelemetryReader(self.name)
         except RingError:
             return
-        if reader.ticks.producer_closed or not pid_alive(reader.ticks.producer_pid):
+        if not reader.ticks.producer_alive:
             reader.close()  # a segment left by a dead run
             return
         self._reset_buffers()

@@ -31,7 +31,6 @@ from framework.scheduler import (
     save_realtime_state,
 )
 from framework.signals import (
-    SUBSYSTEM_COORDINATES,
     Domain,
     EstimatedState,
     Health,
@@ -518,7 +517,3 @@ class ControlLoop:
         if self.config.gait is not None:
             result["walking"] = self.walking.summary()
         return result
-
-
-def joint_index(name: str) -> int:
-    return SUBSYSTEM_COORDINATES.index(name)
