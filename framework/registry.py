@@ -1,6 +1,9 @@
 """Plugin registry over ``importlib.metadata`` entry points.
 
-Groups: ``prosthesis.controllers`` and ``prosthesis.devices``. Built-ins are
+One mechanism for everything pluggable. Groups: ``prosthesis.controllers``,
+``prosthesis.devices``, ``prosthesis.hal_modes`` (``hal.mode``),
+``prosthesis.sim_humans`` (``sim.human.type``) and ``prosthesis.qp_backends``
+(the ID-CLF-QP's ``qp.backend``). Built-ins are
 registered in this project's own ``pyproject.toml``, so a third-party package
 registers the same way. Imports are lazy: a plugin module is imported only when
 its name is loaded. Tests (and embedding applications) may ``inject`` a class.
@@ -15,7 +18,10 @@ from typing import Any
 
 CONTROLLERS = "prosthesis.controllers"
 DEVICES = "prosthesis.devices"
-GROUPS = (CONTROLLERS, DEVICES)
+HAL_MODES = "prosthesis.hal_modes"
+SIM_HUMANS = "prosthesis.sim_humans"
+QP_BACKENDS = "prosthesis.qp_backends"
+GROUPS = (CONTROLLERS, DEVICES, HAL_MODES, SIM_HUMANS, QP_BACKENDS)
 
 
 class PluginError(Exception):
