@@ -42,9 +42,9 @@ from framework.config.models import RealtimeSettings  # noqa: E402
 from framework.config.subject import SubjectSpec  # noqa: E402
 from framework.controller import ControlInputs, ControllerContext  # noqa: E402
 from framework.estimation import Estimator  # noqa: E402
-from framework.gaitfit import normative_angle  # noqa: E402
 from framework.insole import insole_layout  # noqa: E402
 from framework.model import PLANAR_ROWS, DeviceModel  # noqa: E402
+from framework.normative import normative_angle  # noqa: E402
 from framework.scheduler import apply_realtime_settings  # noqa: E402
 from framework.signals import (  # noqa: E402
     ImuSample,

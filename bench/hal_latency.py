@@ -31,7 +31,6 @@ sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]
 
 from framework.config.device import InsoleGeometry
 from framework.insole import insole_layout
-from framework.insole_sender import InsoleSender
 from hal.codecs.cia402 import TorqueScale
 from hal.drivers.base import DeviceContext
 from hal.drivers.elmo import ElmoDrive
@@ -45,6 +44,7 @@ from hal.emulators.sri_loadcell import SriLoadCellEmulator
 from hal.emulators.world import LockedWorld, RealTimeWorld
 from hal.emulators.yost import YostEmulator
 from hal.faults import FaultPlan
+from hal.insole_sender import InsoleSender
 from hal.interfaces import Device
 from hal.transports.can_bus import SLCAN_CHUNKED, CanBusConfig, SharedCanBus
 from tests.hal.world_double import WorldDouble

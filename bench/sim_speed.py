@@ -37,7 +37,7 @@ TARGET_REAL_TIME_FACTOR = 5.0
 def plant_steps(samples: int) -> dict[str, np.ndarray]:
     """Per-step times (us) of the plant, the human's wrench and a bare ABA."""
     from framework.config.loader import load_config
-    from hal.sim.normative import angle_rad
+    from framework.normative import normative_angle as angle_rad
     from hal.sim.walker import ScriptedHuman
     from hal.sim.world import SimWorld
 
@@ -84,6 +84,7 @@ def stage_shares(loop: Any) -> dict[str, float]:
 def trial(duration_s: float) -> dict[str, Any]:
     from framework.config.loader import load_config
     from framework.loop import ControlLoop
+    from framework.trial.scoring import falls_in
 
     config = load_config(CONFIG, [f"duration_s={duration_s}"])
     loop = ControlLoop.from_config(config, telemetry=False)
@@ -99,7 +100,7 @@ def trial(duration_s: float) -> dict[str, Any]:
             "real_time_factor": simulated / wall, "cpu_real_time_factor": simulated / cpu,
             "tick_us_mean": wall / ticks * 1e6, "world_us_p50": summary["world_us"]["p50"],
             "stop_reason": summary.get("stop_reason", ""),
-            "steps": walking.get("steps", 0), "falls": walking.get("falls", 0), "share": shares}
+            "steps": walking.get("steps", 0), "falls": falls_in(summary), "share": shares}
 
 
 def main() -> None:

@@ -205,7 +205,7 @@ class CommandService:
                     continue
                 for cid in open_ids:
                     pending = self._pending[cid]
-                    if pending.status == "sent" and cid in event["detail"]:
+                    if pending.status == "sent" and event.get("ref") == cid:
                         self._answer(pending, kind, event)
                         answered.append(pending)
             for cid in open_ids:

@@ -101,6 +101,11 @@ class LiveView:
                                             thickness=0.012, visible=False)
         self._cop = scene.add_icosphere("/grf/cop", radius=0.012, color=(210, 30, 30),
                                         visible=False)
+        # The truth overlay (a simulator's plant, or motion capture): thin, translucent
+        # and labelled, never in place of the estimate the controller sees.
+        self._truth = scene.add_line_segments("/truth/links", self._segments(pose),
+                                              colors=(46, 160, 67), thickness=0.008, visible=False)
+        self._truth_label = scene.add_label("/truth/label", "truth", visible=False)
 
     def _build_gui(self) -> None:
         gui = self.server.gui
@@ -152,17 +157,28 @@ class LiveView:
         chain = [pose.socket, pose.knee, pose.ankle, pose.heel, pose.toe, pose.ankle]
         return np.array([[_xz(a), _xz(b)] for a, b in itertools.pairwise(chain)])
 
-    def _publish_pose(self, tick: np.ndarray) -> None:
-        q = np.array(tick["q"], dtype=np.float64)
-        if not np.all(np.isfinite(q)):
-            q = np.array(tick["true_q"], dtype=np.float64)
-        if not np.all(np.isfinite(q)):
-            q = standing_q(self.device)
+    def _view_q(self, q: np.ndarray, origin_x: float) -> np.ndarray:
         q = q.copy()
-        q[0] = 0.0  # follow the leg: the ground scrolls, the view does not
+        q[0] -= origin_x  # follow the leg: the ground scrolls, the view does not
         if q[1] <= 0.0:  # a clamped bench stand reports no height: hang the leg above the floor
             q[1] = float(standing_q(self.device)[1]) + 0.1
-        pose = leg_pose(self.device, q)
+        return q
+
+    def _publish_pose(self, tick: np.ndarray) -> None:
+        estimate = np.array(tick["q"], dtype=np.float64)
+        # Only the estimate (what the controller sees) draws the leg; without one the
+        # leg stands still rather than showing another source's state.
+        q = estimate if np.all(np.isfinite(estimate)) else standing_q(self.device)
+        origin_x = float(q[0])
+        truth_q = np.array(tick["true_q"], dtype=np.float64)
+        has_truth = bool(np.all(np.isfinite(truth_q)))
+        if has_truth:
+            truth_pose = leg_pose(self.device, self._view_q(truth_q, origin_x))
+            self._set("truth_links", self._truth, "points", self._segments(truth_pose).astype(np.float32))
+            self._set("truth_label_pos", self._truth_label, "position", _xz(truth_pose.socket))
+        self._set("truth_visible", self._truth, "visible", has_truth)
+        self._set("truth_label_visible", self._truth_label, "visible", has_truth)
+        pose = leg_pose(self.device, self._view_q(q, origin_x))
         self._set("links", self._links, "points", self._segments(pose).astype(np.float32))
         self._set("knee", self._knee, "position", _xz(pose.knee))
         self._set("ankle", self._ankle, "position", _xz(pose.ankle))

@@ -20,6 +20,7 @@ import numpy as np
 
 from framework.config.models import RunConfig
 from framework.telemetry import RingError, TelemetryReader, decode_event
+from framework.telemetry.metadata import RunMetadata
 from framework.telemetry.ring import pid_alive
 
 log = logging.getLogger(__name__)
@@ -216,6 +217,7 @@ class TelemetrySource:
         self._last_new = time.monotonic()
         self._lost = 0
         self._metadata: dict[str, Any] = {}
+        self._run = RunMetadata()
 
     # -- attaching ---------------------------------------------------------
     def _try_attach(self, now: float) -> None:
@@ -233,7 +235,8 @@ class TelemetrySource:
         self._reader = reader
         self._ever_attached = True
         self._metadata = reader.metadata
-        rate = float(self._metadata.get("rate_hz") or self.config.scheduler.rate_hz)
+        self._run = RunMetadata.from_dict(self._metadata)
+        rate = float(self._run.rate_hz or self.config.scheduler.rate_hz)
         backlog = int(min(reader.ticks.capacity, self._plot_window_s * rate))
         self._next_tick = max(0, reader.ticks.write_seq - backlog)
         self._next_event = max(0, reader.events.write_seq - (self._events.maxlen or 200))
@@ -276,7 +279,7 @@ class TelemetrySource:
             self._latest = ticks[-1].copy()
             self._history.add(ticks)
             self._rates.add(ticks)
-            rate = float(self._metadata.get("rate_hz") or self.config.scheduler.rate_hz)
+            rate = float(self._run.rate_hz or self.config.scheduler.rate_hz)
             self._cop.add(ticks, every=max(1, round(rate / self._plot_hz)))
         events = reader.events.read(self._next_event, max_records=512)
         self._next_event = events.next_seq
@@ -306,9 +309,9 @@ class TelemetrySource:
         tick = self._latest
         if tick is None:
             return ()
-        names = list(self._metadata.get("devices") or [])
+        names = self._run.devices
         rates = self._rates.input_rates()
-        inputs = list(self._metadata.get("device_inputs") or [])
+        inputs = self._run.device_inputs
         out = []
         for i, health in enumerate(tick["device_health"]):
             if int(health) == 255:

@@ -14,7 +14,7 @@ import typer
 
 from framework.config import ConfigError, load_config
 from framework.config.loader import run_config_schema
-from framework.registry import CONTROLLERS, DEVICES, GROUPS, default_registry
+from framework.registry import GROUPS, default_registry
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Model-based control of powered prostheses: run, validate, inspect.")
@@ -49,9 +49,9 @@ def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop 
     if loaded.dashboard.enabled:
         typer.echo(f"dashboard: http://{loaded.dashboard.host}:{loaded.dashboard.port}/ "
                    f"({'Ctrl-C stops the trial' if duration is None and loaded.duration_s is None else 'until the run ends'})")
-    from framework.loop import HalBuildError
     from framework.manager import ControllerLoadError
     from framework.registry import PluginError
+    from hal.errors import HalError
 
     try:
         summary = run_trial(str(config), overrides, duration_s=duration, record_dir=record,
@@ -59,7 +59,7 @@ def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop 
     except ConfigError as exc:
         _fail_config(exc)
         return
-    except (HalBuildError, ControllerLoadError, PluginError) as exc:
+    except (HalError, ControllerLoadError, PluginError) as exc:
         typer.echo(f"cannot start the run: {exc}", err=True)
         raise typer.Exit(2) from exc
     if as_json:
@@ -71,7 +71,7 @@ def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop 
                    f"overruns {summary['overruns']}; stop: {summary['stop_reason']}")
         if "walking" in summary:
             w = summary["walking"]
-            typer.echo(f"walking: {w['steps']} steps, {w['falls']} falls, knee RMSE {w['knee_rmse_rad']}")
+            typer.echo(f"walking: {w['steps']} steps, knee RMSE {w['knee_rmse_rad']}")
 
 
 @app.command()
@@ -92,7 +92,7 @@ def plugins(as_json: JsonOption = False) -> None:
     if as_json:
         typer.echo(json.dumps(listing))
         return
-    for group in (CONTROLLERS, DEVICES):
+    for group in GROUPS:
         typer.echo(f"{group}:")
         for item in listing[group]:
             typer.echo(f"  {item['name']:<28} {item['target']}  [{item['distribution']}]")
@@ -156,7 +156,7 @@ def insole_sender(host: Annotated[str, typer.Option(help="controller address")] 
                   duration: Annotated[float | None, typer.Option(help="stop after S seconds")] = None,
                   replay: Annotated[str | None, typer.Option(help="recording for source 'replay'")] = None) -> None:
     """The program on the insole computer: scans to UDP frames."""
-    from framework.insole_sender import InsoleSenderError, insole_sender_main
+    from hal.insole_sender import InsoleSenderError, insole_sender_main
 
     try:
         sent = insole_sender_main(host, port, source=source, rate_hz=rate, duration_s=duration,

@@ -17,10 +17,11 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, TypeVar
 
 from framework.config.base import StrictModel
 from framework.config.device import DeviceSpec
+from framework.config.estimation import EstimationConfig
 from framework.config.subject import SubjectSpec
 from framework.signals import ControllerOutput, EstimatedState, SensorFrame
 
@@ -30,6 +31,9 @@ INPUT_KINDS: frozenset[str] = frozenset({"joints", "load_cell", "insole", "imu"}
 
 class EmptyConfig(StrictModel):
     pass
+
+
+ConfigT = TypeVar("ConfigT", bound=StrictModel)
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,7 +46,8 @@ class ControllerContext:
     subject: SubjectSpec
     gait_file: str | None = None
     base_dir: str = ""
-    extras: dict[str, Any] = field(default_factory=dict)
+    #: the run's estimator settings (window lengths the controller should match)
+    estimation: EstimationConfig = field(default_factory=EstimationConfig)
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,40 +62,43 @@ class ControlInputs:
     known_torques_nm: dict[str, float]
 
 
-class Controller(ABC):
-    """Base class of every controller plugin."""
+class Controller(ABC, Generic[ConfigT]):
+    """Base class of every controller plugin, generic over its parameters' model:
+    ``class MyPD(Controller[MyPDConfig])`` with ``Config = MyPDConfig`` gives a
+    ``self.config`` typed as ``MyPDConfig`` (checked at construction)."""
 
     #: pydantic model of this controller's parameters (``extra="forbid"``).
     Config: ClassVar[type[StrictModel]] = EmptyConfig
     #: sensor inputs the controller relies on; stale or faulted ones trigger the fallback.
     needs: ClassVar[frozenset[str]] = frozenset({"joints"})
 
-    def __init__(self, config: StrictModel, slot: str) -> None:
+    def __init__(self, config: ConfigT, slot: str) -> None:
         if not isinstance(config, self.Config):
             raise TypeError(f"{type(self).__name__} expects {self.Config.__name__}, got {type(config).__name__}")
         unknown = self.needs - INPUT_KINDS
         if unknown:
             raise ValueError(f"{type(self).__name__}.needs has unknown inputs {sorted(unknown)}")
-        self.config = config
+        self.config: ConfigT = config
         self.slot = slot
 
     @classmethod
-    def from_params(cls, params: dict[str, Any], slot: str) -> Controller:
-        return cls(cls.Config.model_validate(params), slot)
+    def from_params(cls, params: dict[str, Any], slot: str) -> Controller[Any]:
+        config: Any = cls.Config.model_validate(params)  # an instance of the subclass's ConfigT
+        return cls(config, slot)
 
     def commanded_joints(self) -> tuple[str, ...]:
         """Joints this controller commands exclusively; by default its slot's joint."""
         return (self.slot,)
 
-    def configure(self, context: ControllerContext) -> None:  # noqa: B027 - optional hook
+    def configure(self, context: ControllerContext) -> None:
         """Build models and preallocate; runs off the loop."""
 
-    def activate(self, state: EstimatedState) -> None:  # noqa: B027 - optional hook
+    def activate(self, state: EstimatedState) -> None:
         """Start from the measured state (bumpless); runs between ticks."""
 
     @abstractmethod
     def update(self, inputs: ControlInputs) -> ControllerOutput:
         """Decide this tick's torques."""
 
-    def deactivate(self) -> None:  # noqa: B027 - optional hook
+    def deactivate(self) -> None:
         """Release what activate took; runs between ticks."""

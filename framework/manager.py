@@ -27,7 +27,7 @@ class ControllerLoadError(Exception):
     pass
 
 
-def build_controller(registry: Registry, spec: PluginSpec, slot: str, context: ControllerContext) -> Controller:
+def build_controller(registry: Registry, spec: PluginSpec, slot: str, context: ControllerContext) -> Controller[Any]:
     cls = registry.load(CONTROLLERS, spec.type)
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise ControllerLoadError(f"plugin '{spec.type}' is not a Controller subclass")
@@ -38,7 +38,7 @@ def build_controller(registry: Registry, spec: PluginSpec, slot: str, context: C
 
 @dataclass
 class Ramp:
-    previous: Controller
+    previous: Controller[Any]
     start_t: float
     duration_s: float
 
@@ -46,17 +46,17 @@ class Ramp:
 @dataclass
 class SlotRuntime:
     name: str
-    candidates: dict[str, Controller]
+    candidates: dict[str, Controller[Any]]
     names: list[str]
     active_name: str
-    fallback: Controller | None
+    fallback: Controller[Any] | None
     fallback_active: bool = False
     fallback_reason: str = ""
     ramp: Ramp | None = None
-    pending: tuple[str, Controller, str] | None = None  # (name, instance, who)
+    pending: tuple[str, Controller[Any], str] | None = None  # (name, instance, who)
 
     @property
-    def active(self) -> Controller:
+    def active(self) -> Controller[Any]:
         return self.candidates[self.active_name]
 
 
@@ -84,12 +84,12 @@ class ControllerManager:
         self._context = {
             slot: ControllerContext(slot=slot, rate_hz=config.scheduler.rate_hz, device=config.device,
                                     subject=config.subject, gait_file=config.gait, base_dir=config.base_dir,
-                                    extras={"estimation": config.estimation})
+                                    estimation=config.estimation)
             for slot in config.controllers.slots
         }
         for slot_name, slot in config.controllers.slots.items():
             context = self._context[slot_name]
-            candidates: dict[str, Controller] = {}
+            candidates: dict[str, Controller[Any]] = {}
             names: list[str] = []
             for spec in slot.candidates():
                 if spec.type in candidates:

@@ -31,7 +31,7 @@ class ModeOpener(Protocol):
     def __call__(self, config: RunConfig, services: ServiceSet) -> HardwareLayer: ...
 
 
-def open(config: RunConfig, services: ServiceSet | None = None,  # noqa: A001 - hal.open reads as intended
+def open(config: RunConfig, services: ServiceSet | None = None,
          registry: Registry | None = None) -> HardwareLayer:
     """The device set of ``config.hal.mode``; imports only that mode's modules."""
     from framework.registry import HAL_MODES, PluginError, default_registry

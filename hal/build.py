@@ -27,8 +27,10 @@ import numpy as np
 
 from framework.config.models import RunConfig
 from framework.registry import DEVICES, default_registry
+from framework.services import ServiceEvent, ServiceSet, StopRequest, TruthSample
 from framework.signals import SampleMeta, SensorFrame
 from hal.drivers.base import DeviceContext
+from hal.errors import HalConfigError
 from hal.faults import FaultPlan, FaultPlanConfig
 from hal.interfaces import Device, HardwareLayer, Imu, Insole, JointActuator, LoadCell
 from hal.transports.can_bus import SLCAN_CHUNKED, CanBusConfig
@@ -40,7 +42,7 @@ log = logging.getLogger(__name__)
 EMULATED_LINK = "tcp"
 
 
-class HalBuildConfigError(ValueError):
+class HalBuildConfigError(HalConfigError):
     """``hal`` section cannot be built (names the device and the reason)."""
 
 
@@ -148,14 +150,56 @@ class ClockedHardwareLayer(HardwareLayer):
             log_age(name, sample.meta if sample is not None else None, now_s)
         return frame
 
-    def world_events(self) -> list[tuple[str, str]]:
-        events = super().world_events()
+    def drain_events(self) -> list[ServiceEvent]:
         t = self._now_s
         last = self.duration_s is not None and t + self.period_s >= self.duration_s - 1e-9
         if t >= self._next_latency_s or last:
             self._next_latency_s = t + self.latency_every_s
-            events.append(("device_latency", self.latency.summary_text()[:192]))
+            return [ServiceEvent("device_latency", self.latency.summary_text()[:192])]
+        return []
+
+    def latency_report(self) -> dict[str, dict[str, float]]:
+        return self.latency.report()
+
+
+class EmulatorService:
+    """The emulator process as a real-time service of the loop (stepping is a no-op:
+    its world follows the wall clock)."""
+
+    name = "emulators"
+
+    def __init__(self, process: Any) -> None:
+        self.process = process
+        self._stops: list[StopRequest] = []
+
+    def start(self) -> None:
+        self.process.start()
+
+    def stop(self) -> None:
+        self.process.stop()
+
+    def step(self, t_next_s: float) -> None:
+        pass
+
+    def truth(self) -> TruthSample | None:
+        truth = self.process.truth()
+        if truth is None:
+            return None
+        return TruthSample(float(truth["t_s"]), truth["q"], truth["qd"], truth["ground"],
+                           truth["socket_wrench"], float(truth["cop_x_m"]))
+
+    def drain_events(self) -> list[ServiceEvent]:
+        events = []
+        for kind, detail in self.process.drain_events():
+            if kind == "fall":
+                self._stops.append(StopRequest("fall", detail, self.name))
+            elif kind not in ("foot_strike", "lift_off"):
+                events.append(ServiceEvent(kind, detail))
         return events
+
+    def drain_stop_requests(self) -> list[StopRequest]:
+        stops, self._stops = self._stops, []
+        return stops
 
 
 def _context(config: RunConfig, clock: LoopClock, kind: str) -> DeviceContext:
@@ -166,7 +210,7 @@ def _context(config: RunConfig, clock: LoopClock, kind: str) -> DeviceContext:
 _KIND_KEYS = {"joint": "joints", "load_cell": "load_cell", "insole": "insole", "imu": "imu"}
 
 
-def _assemble(devices: dict[str, Device], clock: LoopClock, period_s: float, world: Any = None,
+def _assemble(devices: dict[str, Device], clock: LoopClock, period_s: float,
               plan: FaultPlan | None = None, duration_s: float | None = None) -> ClockedHardwareLayer:
     joints: dict[str, JointActuator] = {}
     slots: dict[str, Device | None] = {"load_cell": None, "insole": None, "imu": None}
@@ -183,8 +227,20 @@ def _assemble(devices: dict[str, Device], clock: LoopClock, period_s: float, wor
             extra.append(device)
     return ClockedHardwareLayer(joints=joints, load_cell=slots["load_cell"],  # type: ignore[arg-type]
                                 insole=slots["insole"], imu=slots["imu"],  # type: ignore[arg-type]
-                                world=world, extra_devices=extra, clock=clock, plan=plan,
+                                extra_devices=extra, clock=clock, plan=plan,
                                 period_s=period_s, duration_s=duration_s)
+
+
+def open_hardware(config: RunConfig, services: ServiceSet) -> HardwareLayer:
+    """Mode opener for ``hal.mode: hardware``."""
+    return build_hardware_hal(config)
+
+
+def open_emulated(config: RunConfig, services: ServiceSet) -> HardwareLayer:
+    """Mode opener for ``hal.mode: emulated``."""
+    hal, emulators = build_emulated_hal(config)
+    services.add(EmulatorService(emulators))
+    return hal
 
 
 def build_hardware_hal(config: RunConfig) -> HardwareLayer:
@@ -213,7 +269,7 @@ def _params(config: RunConfig, name: str, defaults: dict[str, Any],
     return merged
 
 
-def build_emulated_hal(config: RunConfig) -> HardwareLayer:
+def build_emulated_hal(config: RunConfig) -> tuple[HardwareLayer, Any]:
     """Real drivers here; world and emulators in a child process (see
     :mod:`hal.emulators.process`): drives and load cell over SLCAN ptys, IMU
     over a pty, insole over UDP on 127.0.0.1."""
@@ -264,8 +320,8 @@ def build_emulated_hal(config: RunConfig) -> HardwareLayer:
     devices["insole"] = insole
     log.info("emulated HAL: drives on %s, load cell on %s, IMU on %s, insole on udp:%d",
              emulators.ports["drives"], emulators.ports["load_cell"], emulators.ports["imu"], insole.port)
-    return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz, world=emulators,
-                     duration_s=config.duration_s)
+    return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz,
+                     duration_s=config.duration_s), emulators
 
 
 def _slcan(port: str) -> dict[str, Any]:

@@ -11,8 +11,9 @@ from __future__ import annotations
 import contextlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Protocol
 
+from framework.services import ServiceEvent
 from framework.signals import (
     DeviceHealth,
     FloatArray,
@@ -94,18 +95,15 @@ class Imu(Device):
 
 @dataclass
 class HardwareLayer:
-    """The set of devices of one run, behind one read/write surface.
-
-    ``world`` is the simulated plant in ``sim`` / ``emulated`` mode (None on
-    hardware): the loop calls :meth:`advance` after writing, so that in lockstep
-    the plant moves exactly one control period per tick.
-    """
+    """The set of devices of one run, behind one read/write surface. Devices only:
+    whatever runs beside them (the simulated world, an emulator process) is a
+    :class:`framework.services.Service` that the mode opener adds to the run's
+    services, and the loop steps it."""
 
     joints: dict[str, JointActuator]
     load_cell: LoadCell | None = None
     insole: Insole | None = None
     imu: Imu | None = None
-    world: Any = None
     extra_devices: list[Device] = field(default_factory=list)
 
     def devices(self) -> list[Device]:
@@ -114,8 +112,6 @@ class HardwareLayer:
         return found + self.extra_devices
 
     def start(self) -> None:
-        if self.world is not None and hasattr(self.world, "start"):
-            self.world.start()
         for device in self.devices():
             device.start()
         for joint in self.joints.values():
@@ -126,9 +122,8 @@ class HardwareLayer:
             with contextlib.suppress(Exception):  # stopping must reach every device
                 joint.disable()
         for device in self.devices():
-            device.stop()
-        if self.world is not None and hasattr(self.world, "stop"):
-            self.world.stop()
+            with contextlib.suppress(Exception):
+                device.stop()
 
     def read(self, now_s: float) -> SensorFrame:
         for device in self.devices():
@@ -151,24 +146,13 @@ class HardwareLayer:
         for name, joint in self.joints.items():
             joint.command_torque(command.torque_nm.get(name, 0.0) if command.enabled else 0.0, command.t_s)
 
-    def advance(self, t_next_s: float) -> None:
-        """Move the simulated world to ``t_next_s`` (no-op on hardware)."""
-        if self.world is not None and hasattr(self.world, "advance"):
-            self.world.advance(t_next_s)
-
-    def truth(self) -> dict[str, Any] | None:
-        """Ground truth of the simulated world for the record (None on hardware)."""
-        if self.world is not None and hasattr(self.world, "truth"):
-            result: dict[str, Any] = self.world.truth()
-            return result
-        return None
-
-    def world_events(self) -> list[tuple[str, str]]:
-        """Events of the world since the last call (e.g. ``("fall", "knee collapse")``)."""
-        if self.world is not None and hasattr(self.world, "drain_events"):
-            events: list[tuple[str, str]] = self.world.drain_events()
-            return events
+    def drain_events(self) -> list[ServiceEvent]:
+        """Events of the device layer since the last call (e.g. latency reports)."""
         return []
+
+    def latency_report(self) -> dict[str, dict[str, float]]:
+        """Per device, sample -> snapshot latency where the layer measures it (ms)."""
+        return {}
 
 
 def ok_health(name: str, rate_hz: float, age_s: float, received: int, lost: int = 0,

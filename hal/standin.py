@@ -11,10 +11,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from framework.config.device import DeviceSpec, JointSpec
+from framework.services import ServiceEvent, ServiceSet, StopRequest
 from framework.signals import DeviceHealth, Health, JointState, SampleMeta
 from hal.interfaces import HardwareLayer, JointActuator
+
+if TYPE_CHECKING:
+    from framework.config.models import RunConfig
 
 GRAVITY = 9.81
 
@@ -99,10 +104,44 @@ class StandJoint(JointActuator):
         return DeviceHealth(self.name, Health.OK, 0.0, now_s - self.stand.t, self.seq, 0, 0)
 
 
-def build_standin_hal(device: DeviceSpec) -> HardwareLayer:
+class BenchStandService:
+    """The stand as a lockstep service: stepped once per tick, no truth of its own
+    (its joints are measured exactly)."""
+
+    name = "bench_stand"
+
+    def __init__(self, stand: BenchStand) -> None:
+        self.stand = stand
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def step(self, t_next_s: float) -> None:
+        self.stand.advance(t_next_s)
+
+    def truth(self) -> None:
+        return None
+
+    def drain_events(self) -> list[ServiceEvent]:
+        return []
+
+    def drain_stop_requests(self) -> list[StopRequest]:
+        return []
+
+
+def build_standin_hal(device: DeviceSpec, services: ServiceSet) -> HardwareLayer:
     stand = BenchStand(device)
+    services.add(BenchStandService(stand))
     joints: dict[str, JointActuator] = {
         "knee": StandJoint("knee", stand, device.joints.knee.torque_limit_nm),
         "ankle": StandJoint("ankle", stand, device.joints.ankle.torque_limit_nm),
     }
-    return HardwareLayer(joints=joints, world=stand)
+    return HardwareLayer(joints=joints)
+
+
+def open_standin(config: RunConfig, services: ServiceSet) -> HardwareLayer:
+    """Mode opener for ``hal.mode: standin``."""
+    return build_standin_hal(config.device, services)

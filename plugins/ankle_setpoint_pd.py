@@ -41,14 +41,12 @@ class AnkleSetpointPDConfig(StrictModel):
     offset_swing_rad: float = bounded(0.0, ge=-0.3, le=0.3)
 
 
-class AnkleSetpointPD(Controller):
+class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
     Config: ClassVar[type[StrictModel]] = AnkleSetpointPDConfig
     needs: ClassVar[frozenset[str]] = frozenset({"joints"})
 
-    def __init__(self, config: StrictModel, slot: str) -> None:
+    def __init__(self, config: AnkleSetpointPDConfig, slot: str) -> None:
         super().__init__(config, slot)
-        assert isinstance(config, AnkleSetpointPDConfig)
-        self.params: AnkleSetpointPDConfig = config
         self.gait: Gait | None = None
         self.gains_stance = (0.0, 0.0)
         self.gains_swing = (0.0, 0.0)
@@ -59,13 +57,13 @@ class AnkleSetpointPD(Controller):
     def configure(self, context: ControllerContext) -> None:
         self.gait = gait_from_context(context, "ankle_setpoint_pd")
         j = ankle_inertia(context.device)
-        p = self.params
+        p = self.config
         self.gains_stance = _gains(j, p.bandwidth_stance_rad_s, p.kp_stance_nm_rad, p.kd_stance_nm_s_rad)
         self.gains_swing = _gains(j, p.bandwidth_swing_rad_s, p.kp_swing_nm_rad, p.kd_swing_nm_s_rad)
 
     def setpoint(self, domain: Domain, tau: float) -> float:
         assert self.gait is not None
-        p = self.params
+        p = self.config
         offset = p.offset_stance_rad if domain == Domain.STANCE else p.offset_swing_rad
         return self.gait.curve(domain, "ankle").value(tau) + offset
 

@@ -22,7 +22,7 @@ class ZeroTorqueConfig(JointSelection):
     pass
 
 
-class ZeroTorque(Controller):
+class ZeroTorque(Controller[ZeroTorqueConfig]):
     """Commands zero torque: the drive is transparent (backdriven)."""
 
     Config: ClassVar[type[StrictModel]] = ZeroTorqueConfig
@@ -44,16 +44,14 @@ class JointPDConfig(JointSelection):
     frequency_hz: float = Field(0.5, gt=0.0, le=10.0)
 
 
-class JointPD(Controller):
+class JointPD(Controller[JointPDConfig]):
     """tau = kp (q* - q) - kd qd on one joint."""
 
     Config: ClassVar[type[StrictModel]] = JointPDConfig
     needs: ClassVar[frozenset[str]] = frozenset({"joints"})
 
-    def __init__(self, config: StrictModel, slot: str) -> None:
+    def __init__(self, config: JointPDConfig, slot: str) -> None:
         super().__init__(config, slot)
-        assert isinstance(config, JointPDConfig)
-        self.params: JointPDConfig = config
         self.joint = config.joint or slot
         if self.joint not in ("knee", "ankle"):
             raise ValueError(f"joint_pd: unknown joint '{self.joint}'")
@@ -64,11 +62,11 @@ class JointPD(Controller):
         return (self.joint,)
 
     def activate(self, state: EstimatedState) -> None:
-        if self.params.setpoint_rad is None:
+        if self.config.setpoint_rad is None:
             self.target = float(state.q[self.index])
 
     def update(self, inputs: ControlInputs) -> ControllerOutput:
-        p = self.params
+        p = self.config
         q = float(inputs.state.q[self.index])
         qd = float(inputs.state.qd[self.index])
         omega = 2.0 * math.pi * p.frequency_hz

@@ -68,17 +68,15 @@ class IdClfQpConfig(StrictModel):
     force_window: int | None = Field(None, ge=1, le=500, description="estimate window; default estimation config")
 
 
-class IdClfQp(Controller):
+class IdClfQp(Controller[IdClfQpConfig]):
     """Force-sensing ID-CLF-QP on the knee."""
 
     Config: ClassVar[type[StrictModel]] = IdClfQpConfig
     needs: ClassVar[frozenset[str]] = frozenset({"joints", "load_cell", "insole", "imu"})
     force_source: ClassVar[ForceSource] = "sensed"
 
-    def __init__(self, config: StrictModel, slot: str) -> None:
+    def __init__(self, config: IdClfQpConfig, slot: str) -> None:
         super().__init__(config, slot)
-        assert isinstance(config, IdClfQpConfig)
-        self.params: IdClfQpConfig = config
         self.clf = ResClf.build(np.diag(config.q_diag), config.epsilon, config.gamma)
         kp, kd = self.clf.pd_gains()
         self.kp = float(kp[0, 0]) if config.kp is None else config.kp
@@ -166,13 +164,12 @@ class IdClfQp(Controller):
         if context.gait_file is None:
             raise ValueError(f"{type(self).__name__} needs a gait file (run config 'gait:')")
         self.gait = load_gait(resolve_gait_path(context.gait_file, context.base_dir or Path.cwd()))
-        self.model = DeviceModel(context.device, include_armature=self.params.include_armature)
-        self.u_max = context.device.joints.knee.torque_limit_nm * self.params.torque_limit_scale
+        self.model = DeviceModel(context.device, include_armature=self.config.include_armature)
+        self.u_max = context.device.joints.knee.torque_limit_nm * self.config.torque_limit_scale
         self._dt = 1.0 / context.rate_hz
-        window = self.params.force_window
+        window = self.config.force_window
         if window is None:
-            est = context.extras.get("estimation")
-            window = int(getattr(est, "force_estimator_window", 30))
+            window = context.estimation.force_estimator_window
         self.force_estimator = SocketForceEstimator(window)
         ph = self.gait.phase
         self._span = ph.stance_socket_x_end_m - ph.stance_socket_x_start_m

@@ -51,6 +51,10 @@ class DaqpNative:
 
     name = "daqp_native"
 
+    @classmethod
+    def create(cls, name: str, n: int, n_eq: int, n_in: int, warm_start: bool) -> DaqpNative:
+        return cls(n, n_eq, n_in, warm_start)
+
     def __init__(self, n: int, n_eq: int, n_in: int, warm_start: bool) -> None:
         import daqp
 
@@ -110,6 +114,12 @@ class DaqpNative:
 class QpSolversBackend:
     """Any solver qpsolvers knows (quadprog, proxqp, osqp, ...)."""
 
+    @classmethod
+    def create(cls, name: str, n: int, n_eq: int, n_in: int, warm_start: bool) -> QpSolversBackend:
+        backend = cls(name, warm_start)
+        backend.buffers = QpBuffers.zeros(n, n_eq, n_in)
+        return backend
+
     def __init__(self, solver: str, warm_start: bool) -> None:
         import qpsolvers
 
@@ -159,8 +169,13 @@ class QpSolversBackend:
 
 def make_backend(name: str, n: int, n_eq: int, n_in: int,
                  warm_start: bool) -> DaqpNative | QpSolversBackend:
-    if name == "daqp_native":
-        return DaqpNative(n, n_eq, n_in, warm_start)
-    backend = QpSolversBackend(name, warm_start)
-    backend.buffers = QpBuffers.zeros(n, n_eq, n_in)
+    """The backend registered as ``name`` in the ``prosthesis.qp_backends`` entry points
+    (a class with ``create(name, n, n_eq, n_in, warm_start)``), sized for the problem."""
+    from framework.registry import QP_BACKENDS, PluginError, default_registry
+
+    try:
+        cls = default_registry().load(QP_BACKENDS, name)
+    except PluginError as exc:
+        raise ValueError(f"QP backend: {exc}") from exc
+    backend: DaqpNative | QpSolversBackend = cls.create(name, n, n_eq, n_in, warm_start)
     return backend

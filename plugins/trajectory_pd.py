@@ -56,16 +56,14 @@ class TrajectoryPDConfig(StrictModel):
     use_desired_velocity: bool = True
 
 
-class TrajectoryPD(Controller):
+class TrajectoryPD(Controller[TrajectoryPDConfig]):
     """PD on the desired trajectory of ``joint`` from the gait file."""
 
     Config: ClassVar[type[StrictModel]] = TrajectoryPDConfig
     needs: ClassVar[frozenset[str]] = frozenset({"joints"})
 
-    def __init__(self, config: StrictModel, slot: str) -> None:
+    def __init__(self, config: TrajectoryPDConfig, slot: str) -> None:
         super().__init__(config, slot)
-        assert isinstance(config, TrajectoryPDConfig)
-        self.params: TrajectoryPDConfig = config
         self.joint = config.joint or slot
         if self.joint not in ("knee", "ankle"):
             raise ValueError(f"pd: unknown joint '{self.joint}' (knee or ankle)")
@@ -83,7 +81,7 @@ class TrajectoryPD(Controller):
         self.phase_rate.reset()
 
     def gains(self, domain: Domain) -> tuple[float, float]:
-        p = self.params
+        p = self.config
         if domain == Domain.STANCE:
             return p.kp_stance_nm_rad, p.kd_stance_nm_s_rad
         return p.kp_swing_nm_rad, p.kd_swing_nm_s_rad
@@ -96,7 +94,7 @@ class TrajectoryPD(Controller):
             return ControllerOutput({self.joint: math.nan}, ok=False, reason=f"state invalid: {st.reason}")
         yd, dyd, _ = self.gait.desired(st.domain, self.joint, st.phase)
         rate = self.phase_rate.update(st.domain, st.phase, inputs.t_s)
-        yd_dot = dyd * rate if self.params.use_desired_velocity else 0.0
+        yd_dot = dyd * rate if self.config.use_desired_velocity else 0.0
         kp, kd = self.gains(st.domain)
         q, qd = float(st.q[self.index]), float(st.qd[self.index])
         tau = kp * (yd - q) + kd * (yd_dot - qd)

@@ -28,7 +28,8 @@ class TelemetryWriter:
         self.events = RingWriter(event_ring_name(name), EVENT_DTYPE, 4096, {})
         self._event = np.zeros((), dtype=EVENT_DTYPE)
 
-    def event(self, t_s: float, tick_seq: int, kind: str, source: str, detail: str, wall_ns: int) -> int:
+    def event(self, t_s: float, tick_seq: int, kind: str, source: str, detail: str, wall_ns: int,
+              ref: str = "") -> int:
         rec = self._event
         rec["seq"] = self.events.write_seq
         rec["t_s"] = t_s
@@ -37,6 +38,7 @@ class TelemetryWriter:
         rec["kind"] = kind.encode()[:32]
         rec["source"] = source.encode()[:32]
         rec["detail"] = detail.encode()[:192]
+        rec["ref"] = ref.encode()[:40]
         return self.events.publish(rec)
 
     def close(self) -> None:
@@ -68,6 +70,7 @@ def decode_event(rec: np.ndarray) -> dict[str, Any]:
         "kind": bytes(rec["kind"]).decode(errors="replace"),
         "source": bytes(rec["source"]).decode(errors="replace"),
         "detail": bytes(rec["detail"]).decode(errors="replace"),
+        "ref": bytes(rec["ref"]).decode(errors="replace") if "ref" in (rec.dtype.names or ()) else "",
     }
 
 

@@ -5,28 +5,31 @@ JSON, so messages are atomic and many senders need no lock. The loop drains
 at most a few datagrams per tick with non-blocking ``recv``; a sender never
 waits for the loop (a full socket buffer is reported to the sender).
 
-Commands (``cmd`` field): ``estop``, ``reset``, ``swap`` (slot, type),
-``set_params`` (slot, params), ``mark`` (note), ``trial_start``,
-``trial_stop``, ``trial_meta`` (fields). Every command carries ``who`` and an
+Commands are the typed union of :mod:`framework.telemetry.commands`,
+validated here before the loop sees them. Every command carries ``who`` and an
 ``id``; the loop answers through the event ring (``command_applied`` /
-``command_rejected`` with the id in the detail).
+``command_rejected`` with the id in the event's ``ref`` field).
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import socket
 import tempfile
 import uuid
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-COMMANDS = frozenset({"estop", "reset", "swap", "set_params", "mark", "trial_start",
-                      "trial_stop", "trial_meta", "stop"})
-MAX_DATAGRAM = 8192
+from framework.telemetry.commands import (
+    MAX_DATAGRAM,
+    WHO_MAX,
+    Command,
+    CommandError,
+    build_command,
+    decode_command,
+    encode_command,
+)
 
 
 class MailboxError(Exception):
@@ -44,27 +47,12 @@ def mailbox_path(name: str) -> Path:
     return runtime_dir() / f"{name}.mbox"
 
 
-@dataclass(frozen=True, slots=True)
-class Command:
-    cmd: str
-    who: str = "unknown"
-    id: str = ""
-    args: dict[str, Any] = field(default_factory=dict)
-
-
 def parse_command(raw: bytes) -> Command:
+    """The typed command in ``raw``; :class:`MailboxError` names what is wrong."""
     try:
-        data = json.loads(raw.decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MailboxError(f"command is not JSON: {exc}") from exc
-    if not isinstance(data, dict):
-        raise MailboxError("command must be a JSON object")
-    cmd = data.pop("cmd", None)
-    if cmd not in COMMANDS:
-        raise MailboxError(f"unknown command {cmd!r} (known: {', '.join(sorted(COMMANDS))})")
-    who = str(data.pop("who", "unknown"))[:32]
-    cid = str(data.pop("id", ""))[:40]
-    return Command(cmd=cmd, who=who, id=cid, args=data)
+        return decode_command(raw)
+    except CommandError as exc:
+        raise MailboxError(str(exc)) from None
 
 
 class MailboxServer:
@@ -83,7 +71,7 @@ class MailboxServer:
         commands: list[Command] = []
         for _ in range(max_commands):
             try:
-                raw = self._sock.recv(MAX_DATAGRAM)
+                raw = self._sock.recv(MAX_DATAGRAM + 1)
             except (BlockingIOError, InterruptedError):
                 break
             try:
@@ -107,13 +95,14 @@ class MailboxClient:
         self._sock.setblocking(False)
 
     def send(self, cmd: str, who: str = "unknown", **args: Any) -> str:
-        """Send a command; returns its id. Raises MailboxError if the loop is not there."""
-        if cmd not in COMMANDS:
-            raise MailboxError(f"unknown command {cmd!r}")
+        """Send a command; returns its id. Raises MailboxError if the command is
+        invalid (as the loop would judge it) or the loop is not there."""
         cid = args.pop("id", None) or uuid.uuid4().hex[:12]
-        raw = json.dumps({"cmd": cmd, "who": who, "id": cid, **args}).encode()
-        if len(raw) > MAX_DATAGRAM:
-            raise MailboxError(f"command too large ({len(raw)} bytes)")
+        try:
+            command = build_command(cmd, who=who[:WHO_MAX], id=cid, **args)
+        except CommandError as exc:
+            raise MailboxError(str(exc)) from None
+        raw = encode_command(command)
         try:
             self._sock.sendto(raw, str(self.path))
         except (FileNotFoundError, ConnectionRefusedError) as exc:

@@ -93,18 +93,28 @@ EVENT_DTYPE = np.dtype([
     ("tick_seq", "<u8"),
     ("wall_ns", "<i8"),
     ("kind", "S32"),
-    ("source", "S32"),    # who: 'safety', 'loop', 'operator:<name>', 'sim'
+    ("source", "S32"),    # who: 'safety', 'loop', 'operator:<name>', a service name
     ("detail", "S192"),
+    ("ref", "S40"),       # the command id an answer refers to ('' otherwise)
 ])
 
 
 def empty_tick() -> np.ndarray:
-    """A zeroed tick record with NaN where 'not applicable' must be explicit."""
+    """A blank tick record: NaN for every measured or estimated float (absent means
+    NaN, never zero or last tick's value), 255 for unused device slots, -1 for
+    absent sensor sequence numbers."""
     rec = np.zeros((), dtype=TICK_DTYPE)
-    for name in ("clf_v", "clf_vdot", "clf_bound", "delta", "true_q", "true_qd", "true_ground",
-                 "true_socket_wrench", "true_cop_x_m", "desired_rad", "desired_vel_rad_s",
-                 "est_ground", "socket_wrench"):
-        rec[name] = np.nan
+    for name in TICK_DTYPE.names or ():
+        kind = TICK_DTYPE[name].base.kind
+        if kind == "f" and name not in _ZERO_FLOATS:
+            rec[name] = np.nan
     rec["device_health"] = 255
+    rec["sensor_health"] = 1  # framework.signals.Health.STALE: no sample
     rec["sensor_seq"] = -1
+    rec["qp_status"] = 0
     return rec
+
+
+#: Floats whose blank value is a count or a time of this tick, not a measurement.
+_ZERO_FLOATS = frozenset({"t_s", "solve_us", "stage_us", "lateness_us", "torque_ctrl_nm",
+                          "torque_cmd_nm"})

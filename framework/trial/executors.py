@@ -28,6 +28,7 @@ from framework.trial.protocol import Protocol, TrialJob
 from framework.trial.scoring import (
     STANCE,
     SWING,
+    falls_in,
     resample_spans,
     score_ticks,
     scored_cycles,
@@ -195,13 +196,12 @@ def run_job(protocol: Protocol, job: TrialJob, out_dir: str) -> TrialOutcome:
                "torque": ticks["torque_cmd_nm"][:, 0]}
     profiles = {d: {k: resample_spans(ticks["phase"], v, s, mask=ticks["domain"] == d)
                     for k, v in signals.items()} for d, s in spans.items()}
-    walking = summary.get("walking", {})
     trial_dir = _save_record(out / "trials", config, ticks, events, summary.get("stop_reason", "")) \
         if protocol.record else ""
     return TrialOutcome(
         key=job.key, job=job, stance_rmse_rad=score.stance_rmse_rad,
         swing_rmse_rad=score.swing_rmse_rad, cycles_scored=score.cycles_scored,
-        steps=score.steps * length.steps_per_cycle, falls=int(walking.get("falls", 0)),
+        steps=score.steps * length.steps_per_cycle, falls=falls_in(summary),
         stop_reason=str(summary.get("stop_reason", "")), sim_s=float(summary.get("duration_s", 0.0)),
         wall_s=time.perf_counter() - start, profiles=profiles, trial_dir=trial_dir)
 

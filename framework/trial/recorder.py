@@ -30,6 +30,7 @@ from types import FrameType
 from framework.config.loader import load_config
 from framework.config.models import RunConfig
 from framework.telemetry import RingError, TelemetryReader, decode_event
+from framework.telemetry.metadata import RunMetadata
 from framework.telemetry.ring import pid_alive
 from framework.trial.mcap_io import TrialWriter
 from framework.trial.model import (
@@ -103,7 +104,8 @@ class Recorder:
         if on_attached is not None:
             on_attached(reader.name)
         writer = TrialWriter(self.trial_dir / RECORD_FILE, self.config.recording.flush_interval_s)
-        self.info.ring = reader.metadata
+        # normalised through the one typed contract, so every record names the same fields
+        self.info.ring = RunMetadata.from_dict(reader.metadata).to_dict()
         writer.add_metadata("trial", {"trial_id": self.info.trial_id, "subject": self.info.subject,
                                       "device": self.info.device, "terrain": self.info.terrain,
                                       "config_hash": self.info.config_hash})

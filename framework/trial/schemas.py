@@ -83,6 +83,7 @@ EVENT_SCHEMA: dict[str, Any] = {
         "seq": {"type": "integer"}, "t": {"type": "number"}, "tick_seq": {"type": "integer"},
         "wall_ns": {"type": "integer"}, "kind": {"type": "string"},
         "source": {"type": "string"}, "detail": {"type": "string"},
+        "ref": {"type": "string", "description": "id of the command an answer refers to"},
     },
     "required": ["seq", "t", "tick_seq", "kind", "source", "detail"],
 }

@@ -95,10 +95,47 @@ def step_cycles(domain: np.ndarray, min_run: int = 1) -> list[StepCycle]:
     return cycles
 
 
+class StepCounter:
+    """Steps counted online, one domain sample at a time: the one implementation
+    behind the loop's live ``steps``, its summary and :func:`count_steps`.
+
+    A domain counts once it has lasted ``min_run`` samples (shorter runs are
+    contact blips merged into the domain before them, as :func:`debounce_domain`
+    does; the first sample's domain is the initial state). ``strikes`` counts confirmed non-stance -> stance changes (this foot's
+    strikes); ``steps`` counts both legs, as cadence does: each confirmed change
+    is a foot strike (this foot's at stance start, the other foot's, which
+    precedes lift-off, at swing start).
+    """
+
+    __slots__ = ("_confirmed", "_current", "_run", "min_run", "steps", "strikes")
+
+    def __init__(self, min_run: int = 1) -> None:
+        self.min_run = max(1, int(min_run))
+        self.steps = 0
+        self.strikes = 0
+        self._confirmed = -1
+        self._current = -1
+        self._run = 0
+
+    def update(self, domain: int) -> None:
+        if domain != self._current:
+            self._current, self._run = domain, 0
+        self._run += 1
+        if self._confirmed < 0:  # the first domain is the initial state, however short
+            self._confirmed = domain
+        elif domain != self._confirmed and self._run >= self.min_run:
+            self.steps += 1
+            if domain == STANCE and self._confirmed == SWING:
+                self.strikes += 1
+            self._confirmed = domain
+
+
 def count_steps(domain: np.ndarray, min_run: int = 1) -> int:
     """Foot strikes (non-stance -> stance transitions) after debouncing."""
-    d = debounce_domain(np.asarray(domain), min_run)
-    return int(np.count_nonzero((d[1:] == STANCE) & (d[:-1] == SWING)))
+    counter = StepCounter(min_run)
+    for value in np.asarray(domain).astype(np.int64).tolist():
+        counter.update(value)
+    return counter.strikes
 
 
 def _rmse(errors: np.ndarray) -> float:
@@ -198,3 +235,8 @@ def cycle_profiles(ticks: np.ndarray, values: np.ndarray, cycles: list[StepCycle
     domain = ticks["domain"]
     return {STANCE: domain_profile(ticks["phase"], values, stance, n_grid, domain == STANCE),
             SWING: domain_profile(ticks["phase"], values, swing, n_grid, domain == SWING)}
+
+
+def falls_in(summary: dict[str, Any]) -> int:
+    """Falls of a run: the stop requests of kind ``fall`` in its summary."""
+    return sum(1 for r in summary.get("stop_requests", ()) if r.get("kind") == "fall")

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from framework.insole_sender import Scan
+from hal.insole_sender import Scan
 from hal.interfaces import WorldSensors
 
 

@@ -64,7 +64,6 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
 
     from framework.config.models import RunConfig
     from framework.insole import insole_layout
-    from framework.insole_sender import InsoleSender
     from hal.codecs.cia402 import TorqueScale
     from hal.emulators.cia402_drive import Cia402DriveEmulator
     from hal.emulators.clock import DeviceClock
@@ -74,6 +73,7 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
     from hal.emulators.world import LockedWorld
     from hal.emulators.yost import YostEmulator
     from hal.faults import FaultPlan, FaultPlanConfig
+    from hal.insole_sender import InsoleSender
     from hal.sim.world import SimWorld
     from hal.transports.can_bus import CanBusConfig
 

@@ -1,26 +1,74 @@
 """The simulated world (``hal.mode: sim``): plant, terrain, human, sensor
-models and the simulated devices. :func:`build_sim_hal` is what the loop calls."""
+models and the simulated devices.
+
+:func:`open_sim` is the mode opener (entry point ``sim`` in
+``prosthesis.hal_modes``): it builds one :class:`~hal.sim.world.SimWorld`, the
+devices that read it, and adds the world to the run's services as a lockstep
+:class:`SimWorldService` - the loop steps it one control period per tick and
+never learns that a simulator runs.
+"""
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from framework.services import ServiceEvent, StopRequest, TruthSample
 from hal.interfaces import HardwareLayer, JointActuator
 
 if TYPE_CHECKING:
     from framework.config.models import RunConfig
-
-__all__ = ["build_sim_hal"]
-
-
-def build_sim_hal(config: RunConfig) -> HardwareLayer:
-    """Devices behind the standard interfaces, in lockstep with a fresh
-    :class:`hal.sim.world.SimWorld` (``HardwareLayer.world``)."""
-    from framework.insole import insole_layout
-    from hal.sim.devices import SimImu, SimInsole, SimJoint, SimLoadCell
+    from framework.services import ServiceSet
     from hal.sim.world import SimWorld
 
-    world = SimWorld.from_config(config)
+__all__ = ["SimWorldService", "build_sim_devices", "open_sim"]
+
+#: World events that are the world's own bookkeeping, not record events.
+_QUIET = frozenset({"foot_strike", "lift_off"})
+
+
+class SimWorldService:
+    """A :class:`SimWorld` as a lockstep service of the loop."""
+
+    name = "sim"
+
+    def __init__(self, world: SimWorld) -> None:
+        self.world = world
+        self._events: list[ServiceEvent] = []
+        self._stops: list[StopRequest] = []
+
+    def start(self) -> None:
+        self.world.start()
+
+    def stop(self) -> None:
+        self.world.stop()
+
+    def step(self, t_next_s: float) -> None:
+        self.world.advance(t_next_s)
+        for kind, detail in self.world.drain_events():
+            if kind == "fall":
+                self._stops.append(StopRequest("fall", detail, self.name))
+            elif kind not in _QUIET:
+                self._events.append(ServiceEvent(kind, detail))
+
+    def truth(self) -> TruthSample:
+        truth = self.world.truth()
+        return TruthSample(float(truth["t_s"]), truth["q"], truth["qd"], truth["ground"],
+                           truth["socket_wrench"], float(truth["cop_x_m"]))
+
+    def drain_events(self) -> list[ServiceEvent]:
+        events, self._events = self._events, []
+        return events
+
+    def drain_stop_requests(self) -> list[StopRequest]:
+        stops, self._stops = self._stops, []
+        return stops
+
+
+def build_sim_devices(config: RunConfig, world: SimWorld) -> HardwareLayer:
+    """The simulated devices behind the standard interfaces, reading ``world``."""
+    from framework.insole import insole_layout
+    from hal.sim.devices import SimImu, SimInsole, SimJoint, SimLoadCell
+
     stale = config.hal.stale_after_s
     rate = config.scheduler.rate_hz
     sensors = config.sim.sensors
@@ -35,5 +83,18 @@ def build_sim_hal(config: RunConfig) -> HardwareLayer:
         load_cell=SimLoadCell(world, rate, stale.get("load_cell", 0.02)),
         insole=insole,
         imu=SimImu(world, sensors.imu.rate_hz, sensors.imu.delay_s, stale.get("imu", 0.02)),
-        world=world,
     )
+
+
+def open_sim(config: RunConfig, services: ServiceSet) -> HardwareLayer:
+    """Mode opener for ``hal.mode: sim``."""
+    from hal.errors import HalConfigError
+    from hal.sim.human import HumanConfigError
+    from hal.sim.world import SimWorld
+
+    try:
+        world = SimWorld.from_config(config)
+    except HumanConfigError as exc:
+        raise HalConfigError(str(exc)) from exc
+    services.add(SimWorldService(world))
+    return build_sim_devices(config, world)

@@ -3,7 +3,8 @@ wrench F_f to the prosthesis (world frame: fx, fz [N], my [N m] about +y, the
 wrench of the human on the prosthesis at the socket origin).
 
 Humans are registered by name (``sim.human: {type, params}``) with
-:func:`register_human`; each has its own pydantic ``Config``. Built-ins:
+entry points in the ``prosthesis.sim_humans`` group (one plugin mechanism for
+everything pluggable); each has its own pydantic ``Config``. Built-ins:
 ``scripted`` (walks, :mod:`hal.sim.walker`), ``standing`` (quiet single-leg
 stance under a set share of body weight) and ``pinned`` (socket held at a
 fixed pose, foot in the air: bench tests, energy checks).
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -100,41 +100,29 @@ def spring_damper(k: FloatArray, zeta: float, mass: FloatArray) -> FloatArray:
     return np.asarray(2.0 * zeta * np.sqrt(k * mass))
 
 
-_HUMANS: dict[str, type[Human]] = {}
-
-
-def register_human(name: str) -> Callable[[type[Human]], type[Human]]:
-    """Class decorator: make a human model available as ``sim.human.type: name``."""
-    def wrap(cls: type[Human]) -> type[Human]:
-        if name in _HUMANS and _HUMANS[name] is not cls:
-            raise HumanConfigError(f"human model '{name}' is registered twice "
-                                   f"({_HUMANS[name].__module__} and {cls.__module__})")
-        _HUMANS[name] = cls
-        return cls
-    return wrap
-
-
 def human_names() -> list[str]:
-    _load_builtins()
-    return sorted(_HUMANS)
+    """Names of the simulated humans registered in ``prosthesis.sim_humans``."""
+    from framework.registry import SIM_HUMANS, default_registry
+
+    return default_registry().names(SIM_HUMANS)
 
 
 def build_human(type_name: str, params: dict[str, Any], ctx: HumanContext) -> Human:
-    """Instantiate a registered human; raises :class:`HumanConfigError` naming the problem."""
-    _load_builtins()
-    cls = _HUMANS.get(type_name)
-    if cls is None:
-        raise HumanConfigError(f"sim.human.type: no human model named '{type_name}' "
-                               f"(known: {', '.join(sorted(_HUMANS))})")
+    """Instantiate the human registered as ``type_name`` in the ``prosthesis.sim_humans``
+    entry points; raises :class:`HumanConfigError` naming the problem."""
+    from framework.registry import SIM_HUMANS, PluginError, default_registry
+
+    try:
+        cls = default_registry().load(SIM_HUMANS, type_name)
+    except PluginError as exc:
+        raise HumanConfigError(f"sim.human.type: {exc}") from exc
+    if not (isinstance(cls, type) and issubclass(cls, Human)):
+        raise HumanConfigError(f"sim.human.type: '{type_name}' ({cls!r}) is not a Human subclass")
     try:
         config = cls.Config.model_validate(params)
     except ValidationError as exc:
         raise HumanConfigError(f"sim.human.params for '{type_name}': {exc}") from exc
     return cls(config, ctx)
-
-
-def _load_builtins() -> None:
-    import hal.sim.walker  # noqa: F401 - registers 'scripted'
 
 
 # ----------------------------------------------------------------------
@@ -147,7 +135,6 @@ class PinnedConfig(StrictModel):
     knee_rate_rad_s: float = 0.0
 
 
-@register_human("pinned")
 class PinnedHuman(Human):
     """Socket held at the initial pose by the interface springs (no weight)."""
 
@@ -188,7 +175,6 @@ class StandingConfig(StrictModel):
     ankle_rad: float = 0.0
 
 
-@register_human("standing")
 class StandingHuman(Human):
     """Quiet stance: a vertical load (force, so the ground alone sets the
     height), socket x and pitch held by the interface springs."""

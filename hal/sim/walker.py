@@ -33,16 +33,15 @@ from pydantic import Field
 
 from framework.config.base import StrictModel
 from framework.gaitfit import TOE_PIVOT_FRACTION, NormativeLeg
+from framework.normative import vertical_grf_shape
 from framework.signals import FloatArray
 from hal.sim.human import (
     GRAVITY,
     Human,
     HumanContext,
     InterfaceParams,
-    register_human,
     spring_damper,
 )
-from hal.sim.normative import vertical_grf_shape
 
 GRID = 1001
 
@@ -104,7 +103,6 @@ class IdealLeg(NormativeLeg):
         super().__init__(ctx.device, upper, config.ball_fraction)
 
 
-@register_human("scripted")
 class ScriptedHuman(Human):
     Config = ScriptedConfig
 

@@ -18,6 +18,7 @@ import numpy as np
 from framework.config.device import InsoleGeometry
 from framework.insole import insole_layout
 from framework.telemetry import MailboxServer, TelemetryWriter, empty_tick
+from framework.telemetry.commands import command_args, command_name
 
 JOINTS = ("knee", "ankle")
 STRIDE_S = 1.0
@@ -107,11 +108,12 @@ class SyntheticLoop:
 
     def _commands(self, t: float) -> None:
         for cmd in self.mailbox.poll():
-            self.commands_seen.append((cmd.cmd, cmd.who, dict(cmd.args)))
-            error = self._apply(cmd.cmd, cmd.args)
+            name, args = command_name(cmd), command_args(cmd)
+            self.commands_seen.append((name, cmd.who, dict(args)))
+            error = self._apply(name, args)
             kind = "command_rejected" if error else "command_applied"
-            self.event(t, kind, f"{cmd.id} {cmd.cmd}{': ' + error if error else ''}",
-                       f"operator:{cmd.who}"[:32])
+            self.event(t, kind, f"{cmd.id} {name}{': ' + error if error else ''}",
+                       f"operator:{cmd.who}"[:32], ref=cmd.id)
 
     def _apply(self, cmd: str, args: dict[str, Any]) -> str | None:
         if cmd == "estop":
@@ -139,8 +141,8 @@ class SyntheticLoop:
             self.event(self.seq / self.rate_hz, "trial_meta", json.dumps(args)[:192], "operator")
         return None
 
-    def event(self, t: float, kind: str, detail: str, source: str) -> None:
-        self.writer.event(t, self.seq, kind, source, detail, time.time_ns())
+    def event(self, t: float, kind: str, detail: str, source: str, ref: str = "") -> None:
+        self.writer.event(t, self.seq, kind, source, detail, time.time_ns(), ref)
 
     # -- running -----------------------------------------------------------
     def run_ticks(self, n: int) -> None:

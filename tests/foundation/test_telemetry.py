@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from framework.telemetry import TICK_DTYPE, RingError, RingReader, RingWriter, empty_tick
+from framework.telemetry.commands import command_args, command_name
 from framework.telemetry.mailbox import MailboxClient, MailboxError, MailboxServer, parse_command
 
 
@@ -106,7 +107,8 @@ def test_mailbox_rejects_garbage_and_never_blocks(telemetry_name: str) -> None:
         client._sock.sendto(b"\xff\xfe not json", str(server.path))
         client._sock.sendto(b'{"cmd": "self_destruct"}', str(server.path))
         commands = server.poll()
-        assert [(c.cmd, c.who, c.args["note"]) for c in commands] == [("mark", "clinician", "pain 2/10")]
+        assert [(command_name(c), c.who, command_args(c)["note"]) for c in commands] == [
+            ("mark", "clinician", "pain 2/10")]
         reasons = [why for _, why in server.rejected]
         assert any("not JSON" in r for r in reasons) and any("self_destruct" in r for r in reasons)
     finally:

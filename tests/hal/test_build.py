@@ -37,12 +37,12 @@ def test_hardware_mode_builds_from_the_registry() -> None:
 @pytest.mark.slow
 def test_emulated_hal_streams_every_device_through_the_child_process() -> None:
     config = load_config(ROOT / "configs/emulated_rubber_floor.yaml", [])
-    hal = build_emulated_hal(config)
-    assert hal.world is not None and not hasattr(hal.world, "advance")  # loop advance is a no-op
+    hal, emulators = build_emulated_hal(config)
     # as ControlLoop.run does: the emulator process runs at the config's SCHED_FIFO priority, so
     # a time-shared "loop" here could be starved into missing the drives' heartbeat deadline
     saved = save_realtime_state()
     apply_realtime_settings(config.scheduler.rt)
+    emulators.start()
     hal.start()
     try:
         period = 1.0 / config.scheduler.rate_hz
@@ -61,7 +61,8 @@ def test_emulated_hal_streams_every_device_through_the_child_process() -> None:
             assert h.health is not Health.FAULT, (name, h.reason)
         assert set(frame.joints) == {"knee", "ankle"}
         assert frame.insole is not None and frame.insole.cells_kpa.shape == (101,)
-        assert hal.truth() is not None
+        assert emulators.truth() is not None
     finally:
         hal.stop()
+        emulators.stop()
         restore_realtime_state(saved)

@@ -105,7 +105,7 @@ def test_insole_loss_is_counted_within_tolerance_of_the_plan(
         trial: tuple[dict[str, Any], list[TickNote], ControlLoop]) -> None:
     summary, _notes, loop = trial
     insole = next(d for d in summary["devices"] if d["name"] == "insole")
-    world = loop.hal.world
+    world = loop.services.get("emulators").process  # type: ignore[union-attr]
     injected = world.injected["insole"]["loss"]
     sent = world.emulator_stats["insole"]["sent"]  # frames that left the sender
     planned = injected / (sent + injected)

@@ -9,14 +9,6 @@ import pytest
 
 from framework.config.device import InsoleGeometry
 from framework.insole import insole_layout
-from framework.insole_sender import (
-    InsoleSender,
-    InsoleSenderError,
-    ReplaySource,
-    SyntheticGaitSource,
-    insole_sender_main,
-    summarize,
-)
 from framework.signals import Health
 from hal.codecs import insole_udp as insl
 from hal.drivers.base import DeviceContext
@@ -24,6 +16,14 @@ from hal.drivers.insole_udp import InsoleUdpDriver
 from hal.emulators.insole import WorldInsoleSource
 from hal.emulators.world import LockedWorld
 from hal.faults import FaultKind, FaultPlan, FaultPlanConfig, FaultSpec
+from hal.insole_sender import (
+    InsoleSender,
+    InsoleSenderError,
+    ReplaySource,
+    SyntheticGaitSource,
+    insole_sender_main,
+    summarize,
+)
 from tests.hal.conftest import wait_until
 
 LAYOUT = insole_layout(InsoleGeometry())

@@ -278,11 +278,13 @@ def test_anchors_after_flight_are_laid_at_the_last_airborne_pose(device: DeviceS
 
 def test_devices_hand_out_cached_frames_between_samples() -> None:
     from framework.config.loader import load_config
-    from hal.sim import build_sim_hal
+    from framework.services import ServiceSet
+    from hal.sim import open_sim
     from tests.sim.conftest import CONFIGS
 
     config = load_config(CONFIGS / "sim_rubber_floor.yaml", check_plugins=False)
-    hal = build_sim_hal(config)
+    services = ServiceSet()
+    hal = open_sim(config, services)
     hal.start()
     insoles, imus, seqs = [], [], []
     t = 0.0
@@ -293,7 +295,7 @@ def test_devices_hand_out_cached_frames_between_samples() -> None:
         imus.append(frame.imu)
         seqs.append(frame.insole.meta.seq)
         t += 0.001
-        hal.advance(t)
+        services.step(t)
     hal.stop()
     distinct = len({id(f) for f in insoles})
     assert distinct == len(set(seqs)) == pytest.approx(20, abs=1)

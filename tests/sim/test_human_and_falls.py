@@ -7,8 +7,9 @@ import pytest
 
 from framework.config.device import DeviceSpec
 from framework.config.subject import SubjectSpec
+from framework.normative import normative_angle as angle_rad
+from framework.normative import vertical_grf_shape
 from hal.sim.human import HumanConfigError, human_names
-from hal.sim.normative import angle_rad, vertical_grf_shape
 from hal.sim.walker import ScriptedHuman
 from hal.sim.world import SimWorld
 from tests.sim.conftest import make_world

@@ -10,7 +10,8 @@ import pytest
 from framework.config.device import DeviceSpec
 from framework.config.models import RunConfig
 from framework.config.subject import SubjectSpec
-from hal.sim import build_sim_hal
+from framework.services import ServiceSet
+from hal.sim import open_sim
 from hal.sim.human import StandingHuman
 from hal.sim.world import SimWorld
 from tests.sim.conftest import CONFIGS, hold_joints, make_world
@@ -125,16 +126,21 @@ def test_sim_hal_devices_report_on_the_world_clock() -> None:
     from framework.config.loader import load_config
 
     config: RunConfig = load_config(CONFIGS / "sim_rubber_floor.yaml", check_plugins=False)
-    hal = build_sim_hal(config)
+    services = ServiceSet()
+    hal = open_sim(config, services)
+    assert services.names == ["sim"]
+    services.start()
     hal.start()
     frame = hal.read(0.0)
     assert set(frame.joints) == {"knee", "ankle"}
     assert frame.insole is not None and frame.imu is not None and frame.load_cell is not None
     assert frame.insole.meta.t_sample_s <= -0.005 + 1e-9
     assert frame.insole.fz_n > 100.0  # the trial starts in stance
-    hal.advance(1.0 / 166.0)
+    services.step(1.0 / 166.0)
     frame2 = hal.read(1.0 / 166.0)
     assert frame2.joints["knee"].meta.t_sample_s == pytest.approx(1.0 / 166.0)
-    truth = hal.truth()
-    assert truth is not None and len(truth["q"]) == 5 and len(truth["socket_wrench"]) == 3
+    source, truth = services.truth() or ("", None)
+    assert source == "sim" and truth is not None
+    assert truth.q.shape == (5,) and truth.socket_wrench.shape == (3,) and np.all(np.isfinite(truth.q))
     hal.stop()
+    services.stop()

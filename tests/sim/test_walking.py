@@ -45,7 +45,8 @@ def walk(terrain: str, strides: int, overrides: list[str] | None = None,
          max_s: float = 40.0) -> Trial:
     config = load_config(CONFIGS / f"sim_{terrain}.yaml", overrides or [])
     loop = ControlLoop.from_config(config, telemetry=False)
-    world = loop.hal.world
+    world = loop.services.get("sim").world  # type: ignore[union-attr]
+    loop.services.start()
     loop.hal.start()
     rows: list[tuple[float, ...]] = []
     ground: list[float] = []
@@ -74,6 +75,7 @@ def walk(terrain: str, strides: int, overrides: list[str] | None = None,
                 break
     finally:
         loop.hal.stop()
+        loop.services.stop()
     data = np.array(rows)
     settled = slice(int(3.0 / loop.dt), None)  # after the first two strides
     d, est_p, true_p, est_r, true_r, knee, desired = data[settled].T
