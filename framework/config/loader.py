@@ -213,6 +213,10 @@ def validate_plugins(config: RunConfig, registry: Any, lines: LineMap | None = N
             check("prosthesis.controllers", (*base, "alternatives", str(index)), alt.type, alt.params)
     for device_name, spec in config.hal.devices.items():
         check("prosthesis.devices", ("hal", "devices", device_name), spec.type, spec.params)
+    try:
+        registry.load("prosthesis.hal_modes", config.hal.mode)
+    except Exception as exc:
+        issues.append(ConfigIssue(file, "hal.mode", str(exc), _nearest_line(lines, ("hal", "mode"))))
     if issues:
         raise ConfigError(issues)
 

@@ -85,7 +85,9 @@ class SchedulerConfig(StrictModel):
 
 
 class HalConfig(StrictModel):
-    mode: Literal["sim", "emulated", "hardware", "standin"] = "sim"
+    mode: str = Field("sim", pattern=r"^[a-z][a-z0-9_]{0,63}$",
+                      description="a prosthesis.hal_modes entry point: sim, emulated, hardware, "
+                                  "standin, or a lab's own")
     devices: dict[str, PluginSpec] = Field(default_factory=dict)
     stale_after_s: dict[str, float] = Field(
         default_factory=lambda: {"joints": 0.02, "load_cell": 0.02, "insole": 0.015, "imu": 0.02},

@@ -69,7 +69,7 @@ TICK_CHANNELS: tuple[ChannelSpec, ...] = (
                 "Device health, loop timing per stage, safety flags, e-stop",
                 ("wall_ns", "device_health", "device_age_ms", "device_lost", "stage_us",
                  "lateness_us", "overruns", "safety_flags", "estop", "trial_active")),
-    ChannelSpec("/sim_truth", "prosthesis.SimTruth", "Simulated truth (only in simulation)",
+    ChannelSpec("/sim_truth", "prosthesis.SimTruth", "Truth from the run's truth source (RunMetadata.truth_source: the simulator, or motion capture); absent without one",
                 ("true_q", "true_qd", "true_ground", "true_socket_wrench", "true_cop_x_m"),
                 optional=True),
 )
