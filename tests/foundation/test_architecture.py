@@ -4,6 +4,7 @@ typed commands and metadata, one step counter."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import subprocess
 import sys
@@ -201,10 +202,8 @@ def test_commands_are_a_validated_tagged_union() -> None:
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=300))
 def test_no_datagram_raises_anything_but_a_command_error(raw: bytes) -> None:
-    try:
+    with contextlib.suppress(cmds.CommandError):  # anything else fails the test
         cmds.decode_command(raw)
-    except cmds.CommandError:
-        pass
 
 
 def test_answers_carry_the_command_id_and_metadata_is_typed(telemetry_name: str) -> None:
