@@ -239,11 +239,9 @@ def resolve_gait_path(value: str, base_dir: str | Path = "") -> Path:
     """A gait reference (path, or bare name like ``normative``) to a file path."""
     from framework.config.loader import find_data_file
 
-    roots = [Path(base_dir)] if base_dir else []
-    roots += [Path.cwd(), Path(__file__).resolve().parents[1] / "configs"]
-    for root in roots:
-        found = find_data_file("gaits", value, root)
-        if found is not None:
-            return found
+    # the config's own directory, then the project's configs/ (inside find_data_file)
+    found = find_data_file("gaits", value, Path(base_dir) if base_dir else Path(__file__).resolve().parents[1])
+    if found is not None:
+        return found
     raise ConfigError.single(value, "gait", f"no gait file named '{value}' (looked for {value} "
                              f"and gaits/{Path(value).stem}.yaml)")

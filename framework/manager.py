@@ -52,6 +52,7 @@ class SlotRuntime:
     fallback: Controller[Any] | None
     fallback_active: bool = False
     fallback_reason: str = ""
+    fallback_failed: bool = False  # the fallback failed too (events on the edge only)
     ramp: Ramp | None = None
     pending: tuple[str, Controller[Any], str] | None = None  # (name, instance, who)
 
@@ -256,15 +257,19 @@ class ControllerManager:
             try:
                 output = slot.fallback.update(inputs)
                 if output.ok and _finite(output, joints):
+                    slot.fallback_failed = False
                     return output, True, failed
             except Exception as exc:
                 reason = f"fallback failed too: {type(exc).__name__}: {exc}"
-        self._events.append(SafetyEvent(inputs.t_s, "fallback_failed", f"{slot.name}: {reason}; zero torque"))
+        if not slot.fallback_failed:
+            self._events.append(SafetyEvent(inputs.t_s, "fallback_failed", f"{slot.name}: {reason}; zero torque"))
+        slot.fallback_failed = True
         return ControllerOutput(dict.fromkeys(joints, 0.0), ok=False, reason=reason), True, True
 
     def _leave_fallback(self, slot: SlotRuntime, t: float) -> None:
         if slot.fallback_active:
             slot.fallback_active = False
+            slot.fallback_failed = False
             slot.fallback_reason = ""
             if slot.fallback is not None:
                 slot.fallback.deactivate()

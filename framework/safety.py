@@ -82,6 +82,14 @@ class SafetyLayer:
         self.torque_limit = {j: specs[j].torque_limit_nm * config.torque_limit_scale for j in joint_names}
         self.position_min = {j: specs[j].position_min_rad + config.joint_limit_margin_rad for j in joint_names}
         self.position_max = {j: specs[j].position_max_rad - config.joint_limit_margin_rad for j in joint_names}
+        # slew limit: configured, or peak torque over the rise time (binds: 96 N m / 50 ms)
+        self.rate_limit = {j: config.torque_rate_limit_nm_s or self.torque_limit[j] / config.torque_rise_time_s
+                           for j in joint_names}
+        # after an e-stop reset, a fallback switch or drives coming back, torque moves at
+        # most at peak / restart_ramp_s until the ramp time has passed
+        self.gentle_rate = {j: self.torque_limit[j] / config.restart_ramp_s if config.restart_ramp_s > 0
+                            else math.inf for j in joint_names}
+        self.gentle_until_s = -math.inf
         self.previous = dict.fromkeys(joint_names, 0.0)
         self.estopped = False
         self.estop_reason = ""
@@ -102,6 +110,9 @@ class SafetyLayer:
         for joint in self.joint_names:
             state = frame.joints.get(joint)
             verdict, why = _classify(state.meta if state else None, now, self.stale_after.get("joints", 0.02))
+            if verdict == "ok" and state is not None and not (
+                    math.isfinite(state.position_rad) and math.isfinite(state.velocity_rad_s)):
+                verdict, why = "faulted", "non-finite position or velocity"
             if verdict != "ok":
                 (stale if verdict == "stale" else faulted).add("joints")
                 reasons["joints"] = f"{joint}: {why}"
@@ -129,6 +140,7 @@ class SafetyLayer:
             return False
         self.estopped = False
         self.estop_reason = ""
+        self.gentle_until_s = t + self.config.restart_ramp_s
         self._pending.append(SafetyEvent(t, "estop_reset", "e-stop cleared by explicit reset", source))
         return True
 
@@ -144,6 +156,11 @@ class SafetyLayer:
         enabled = True
         out: dict[str, float] = {}
         drives_lost = "joints" in inputs.unusable
+        changed = (flags ^ self._last_flags) & SafetyFlag.FALLBACK
+        recovered = self._last_flags & SafetyFlag.DRIVES_LOST and not drives_lost
+        if changed or recovered:
+            self.gentle_until_s = t + self.config.restart_ramp_s
+        gentle = t < self.gentle_until_s
         for joint in self.joint_names:
             tau = requested.get(joint, 0.0)
             state = frame.joints.get(joint)
@@ -162,12 +179,16 @@ class SafetyLayer:
             if abs(tau) > limit:
                 tau = math.copysign(limit, tau)
                 flags |= SafetyFlag.TORQUE_SATURATED
-            step = self.config.torque_rate_limit_nm_s * self.dt
+            rate = min(self.rate_limit[joint], self.gentle_rate[joint]) if gentle else self.rate_limit[joint]
+            step = rate * self.dt
             previous = self.previous[joint]
             if not self.estopped and abs(tau - previous) > step:
                 tau = previous + math.copysign(step, tau - previous)
                 flags |= SafetyFlag.RATE_LIMITED
             if drives_lost:
+                tau = 0.0
+            if not math.isfinite(tau):  # checked last: nothing above may pass a NaN to a drive
+                flags |= SafetyFlag.NON_FINITE
                 tau = 0.0
             out[joint] = tau
             self.previous[joint] = tau

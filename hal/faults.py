@@ -55,7 +55,7 @@ class FaultSpec(StrictModel):
     device: str = Field(min_length=1, description="emulated device name, or '*' for all")
     kind: FaultKind
     start_s: float | None = Field(None, ge=0.0)
-    duration_s: float = Field(math.inf, gt=0.0)
+    duration_s: float = Field(math.inf, gt=0.0, allow_inf_nan=True, description="inf: until the run ends")
     probability: float = Field(1.0, ge=0.0, le=1.0)
     delay_s: float = Field(0.01, ge=0.0, le=1.0, description="for kind 'delay'")
 

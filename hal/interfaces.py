@@ -105,6 +105,7 @@ class HardwareLayer:
     insole: Insole | None = None
     imu: Imu | None = None
     extra_devices: list[Device] = field(default_factory=list)
+    _drives_enabled: bool = field(default=True, init=False, repr=False)
 
     def devices(self) -> list[Device]:
         found: list[Device] = list(self.joints.values())
@@ -116,6 +117,7 @@ class HardwareLayer:
             device.start()
         for joint in self.joints.values():
             joint.enable()
+        self._drives_enabled = True
 
     def stop(self) -> None:
         for joint in self.joints.values():
@@ -143,6 +145,13 @@ class HardwareLayer:
         )
 
     def write(self, command: JointCommand) -> None:
+        """Torques to the drives. ``enabled=False`` (drives lost, from the safety layer)
+        disables the power stages on its falling edge and re-enables them when it returns."""
+        if command.enabled != self._drives_enabled:
+            for joint in self.joints.values():
+                with contextlib.suppress(Exception):  # every drive must get the transition
+                    joint.enable() if command.enabled else joint.disable()
+            self._drives_enabled = command.enabled
         for name, joint in self.joints.items():
             joint.command_torque(command.torque_nm.get(name, 0.0) if command.enabled else 0.0, command.t_s)
 

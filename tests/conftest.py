@@ -27,5 +27,6 @@ def telemetry_name() -> str:
 def _runtime_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
     # Unix socket paths must stay short: use a short private dir per session.
     base = Path("/tmp") / f"pc-{os.getpid()}"
-    base.mkdir(exist_ok=True)
+    base.mkdir(exist_ok=True, mode=0o700)
+    base.chmod(0o700)  # the loop refuses a runtime directory others may enter
     monkeypatch.setenv("PROSTHESIS_RUNTIME_DIR", str(base))

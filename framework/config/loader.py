@@ -4,6 +4,7 @@ references, line numbers in errors, and the second (plugin) validation phase."""
 from __future__ import annotations
 
 import copy
+import hashlib
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -88,22 +89,31 @@ def validate_model(model: type[ModelT], data: Any, file: str, lines: LineMap | N
         raise ConfigError(issues_from_validation(exc, file, lines or {}, prefix)) from exc
 
 
-def find_data_file(kind: str, value: str, base_dir: Path) -> Path | None:
-    """Resolve ``value`` (a path, or a bare name like ``ampro3``) for data ``kind``.
+#: The project's own data files (devices, subjects, gaits, terrains, protocols).
+PROJECT_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
-    Searched: the value as a path relative to ``base_dir``, then
-    ``<ancestor>/<kind>/<value>.yaml`` and ``<ancestor>/configs/<kind>/<value>.yaml``
-    for ``base_dir`` and each of its ancestors.
-    """
-    direct = (base_dir / value).expanduser()
-    if direct.is_file():
-        return direct.resolve()
+
+def data_file_candidates(kind: str, value: str, base_dir: Path) -> list[Path]:
+    """Where ``value`` may be, in order: the value as a path (absolute, or relative
+    to the config's directory), ``<config dir>/<kind>/<name>.yaml``, then the
+    project's ``configs/<kind>/<name>.yaml``. No other directory is searched: a file
+    planted in a parent directory is never picked up."""
     name = value if value.endswith((".yaml", ".yml")) else f"{value}.yaml"
-    for root in (base_dir, *base_dir.parents):
-        for candidate in (root / kind / name, root / "configs" / kind / name):
-            if candidate.is_file():
-                return candidate.resolve()
+    return [(base_dir / value).expanduser(), base_dir / kind / name, PROJECT_CONFIGS / kind / name]
+
+
+def find_data_file(kind: str, value: str, base_dir: Path) -> Path | None:
+    """Resolve ``value`` (a path, or a bare name like ``ampro3``) for data ``kind``
+    (see :func:`data_file_candidates` for where it looks)."""
+    for candidate in data_file_candidates(kind, value, base_dir):
+        if candidate.is_file():
+            return candidate.resolve()
     return None
+
+
+def data_file_ref(path: Path) -> dict[str, str]:
+    """The resolved path and sha256 of a data file, for ``trial.json``."""
+    return {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
 
 
 def load_data_file(kind: str, value: str, model: type[ModelT], base_dir: Path,
@@ -111,9 +121,10 @@ def load_data_file(kind: str, value: str, model: type[ModelT], base_dir: Path,
     """Load and validate a referenced data file (device, subject, terrain...)."""
     found = find_data_file(kind, value, base_dir)
     if found is None:
+        looked = ", ".join(str(c) for c in data_file_candidates(kind, value, base_dir))
         raise ConfigError.single(file or str(base_dir), path,
                                  f"no {kind[:-1] if kind.endswith('s') else kind} file named '{value}' "
-                                 f"(looked for {value} and {kind}/{Path(value).stem}.yaml)", line)
+                                 f"(looked at {looked})", line)
     data, lines = read_yaml(found)
     return validate_model(model, data, str(found), lines)
 
@@ -161,10 +172,14 @@ def load_config(path: str | Path, overrides: list[str] | None = None,
     data, lines = read_yaml(file)
     data = apply_overrides(data, overrides or [])
     base_dir = file.resolve().parent
+    data_files: dict[str, dict[str, str]] = {}
     for key, (kind, model) in _REFERENCES.items():
         value = data.get(key)
         if isinstance(value, str):
             data[key] = load_data_file(kind, value, model, base_dir, str(file), key, lines.get((key,)))
+            found_ref = find_data_file(kind, value, base_dir)
+            if found_ref is not None:
+                data_files[key] = data_file_ref(found_ref)
         elif isinstance(value, dict):
             data[key] = validate_model(model, value, str(file), lines, (key,))
     if isinstance(data.get("gait"), str):
@@ -173,6 +188,13 @@ def load_config(path: str | Path, overrides: list[str] | None = None,
             raise ConfigError.single(str(file), "gait", f"no gait file named '{data['gait']}'",
                                      lines.get(("gait",)))
         data["gait"] = str(found)
+        data_files["gait"] = data_file_ref(found)
+    terrain = (data.get("sim") or {}).get("terrain") if isinstance(data.get("sim"), dict) else None
+    if isinstance(terrain, str):
+        found_terrain = find_data_file("terrains", terrain, base_dir)
+        if found_terrain is not None:
+            data_files["terrain"] = data_file_ref(found_terrain)
+    data["data_files"] = data_files
     data["source_file"] = str(file)
     data["base_dir"] = str(base_dir)
     config = validate_model(RunConfig, data, str(file), lines)

@@ -84,24 +84,55 @@ class SchedulerConfig(StrictModel):
     rt: RealtimeSettings = Field(default_factory=RealtimeSettings)
 
 
+class StaleAfter(StrictModel):
+    """Age (s) beyond which a sample of each input counts as stale."""
+
+    joints: float = Field(0.02, gt=0.0, le=1.0)
+    load_cell: float = Field(0.02, gt=0.0, le=1.0)
+    insole: float = Field(0.015, gt=0.0, le=1.0)
+    imu: float = Field(0.02, gt=0.0, le=1.0)
+
+    def get(self, name: str, default: float = 0.02) -> float:
+        """By input name (``joints``, ``load_cell``, ``insole``, ``imu``)."""
+        value = getattr(self, name, None)
+        return float(value) if isinstance(value, float) else default
+
+    def __getitem__(self, name: str) -> float:
+        if name not in type(self).model_fields:
+            raise KeyError(name)
+        return float(getattr(self, name))
+
+    def items(self) -> list[tuple[str, float]]:
+        return [(name, float(getattr(self, name))) for name in type(self).model_fields]
+
+
 class HalConfig(StrictModel):
     mode: str = Field("sim", pattern=r"^[a-z][a-z0-9_]{0,63}$",
                       description="a prosthesis.hal_modes entry point: sim, emulated, hardware, "
                                   "standin, or a lab's own")
     devices: dict[str, PluginSpec] = Field(default_factory=dict)
-    stale_after_s: dict[str, float] = Field(
-        default_factory=lambda: {"joints": 0.02, "load_cell": 0.02, "insole": 0.015, "imu": 0.02},
-        description="age beyond which a device's sample counts as stale")
+    stale_after_s: StaleAfter = Field(default_factory=StaleAfter,
+                                      description="age beyond which a device's sample counts as stale")
     faults: dict[str, object] = Field(
         default_factory=dict, description="emulated mode: fault plan {seed, faults: [...]} (hal.faults.FaultPlanConfig)")
 
 
 class SafetyConfig(StrictModel):
-    torque_rate_limit_nm_s: float = Field(20000.0, gt=0.0)
+    torque_rate_limit_nm_s: float | None = Field(
+        None, gt=0.0, le=1e5,
+        description="torque slew limit per joint; default: the joint's peak torque over torque_rise_time_s")
+    torque_rise_time_s: float = Field(
+        0.05, gt=0.0, le=1.0,
+        description="zero to peak torque at the default slew limit (50 ms: the order of a fast "
+                    "reflex, so a jump the wearer did not expect can still be met) [verify]")
+    restart_ramp_s: float = Field(
+        0.5, ge=0.0, le=5.0,
+        description="after an e-stop reset, a fallback switch or drives coming back, the torque "
+                    "limit ramps from zero to full over this time")
     estop_mode: Literal["zero_torque", "damping"] = "damping"
-    estop_damping_nm_s_rad: float = Field(3.0, ge=0.0)
-    joint_limit_margin_rad: float = Field(0.03, ge=0.0)
-    joint_limit_stiffness_nm_rad: float = Field(300.0, ge=0.0)
+    estop_damping_nm_s_rad: float = Field(3.0, ge=0.0, le=50.0)
+    joint_limit_margin_rad: float = Field(0.03, ge=0.0, le=0.5)
+    joint_limit_stiffness_nm_rad: float = Field(300.0, ge=0.0, le=1e4)
     torque_limit_scale: float = Field(1.0, gt=0.0, le=1.0, description="fraction of the device peak torque")
 
 
@@ -126,7 +157,22 @@ class RunConfig(StrictModel):
     trial: TrialMeta = Field(default_factory=TrialMeta)
     duration_s: float | None = Field(None, gt=0.0, description="stop after this long (loop clock)")
     source_file: str = Field("", description="set by the loader")
+    data_files: dict[str, dict[str, str]] = Field(
+        default_factory=dict, description="set by the loader: resolved path and sha256 of each referenced data file")
     base_dir: str = Field("", description="set by the loader: directory for relative references")
+
+    @model_validator(mode="after")
+    def _limits_stay_meaningful(self) -> RunConfig:
+        margin = self.safety.joint_limit_margin_rad
+        for name in ("knee", "ankle"):
+            joint = getattr(self.device.joints, name)
+            room = (joint.position_max_rad - margin) - (joint.position_min_rad + margin)
+            if room < 0.1:
+                raise ValueError(
+                    f"safety.joint_limit_margin_rad={margin} leaves the {name} only {room:.3f} rad between "
+                    f"its soft limits ({joint.position_min_rad} .. {joint.position_max_rad} rad in the "
+                    f"device file): at least 0.1 rad must remain")
+        return self
 
     @property
     def paced_realtime(self) -> bool:

@@ -2,21 +2,78 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
+import secrets
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from framework.telemetry.mailbox import Command, MailboxClient, MailboxError, MailboxServer
+from framework.telemetry.mailbox import (
+    Command,
+    MailboxClient,
+    MailboxError,
+    MailboxServer,
+    runtime_dir,
+)
 from framework.telemetry.record import EVENT_DTYPE, STAGES, TICK_DTYPE, empty_tick
 from framework.telemetry.ring import ReadResult, RingError, RingReader, RingWriter
 
 
 def tick_ring_name(name: str) -> str:
-    return f"{name}.ticks"
+    """Segment name of the tick ring of telemetry ``name``: the uid and a random part,
+    so another user can neither pre-create it nor guess it (readers find it through
+    the index file in the private runtime directory)."""
+    return _segment_names(name)["ticks"]
 
 
 def event_ring_name(name: str) -> str:
-    return f"{name}.events"
+    return _segment_names(name)["events"]
+
+
+def index_path(name: str) -> Path:
+    return runtime_dir() / f"{name}.ring"
+
+
+def _segment_names(name: str) -> dict[str, str]:
+    path = index_path(name)
+    try:
+        st = path.stat()
+        if st.st_uid != os.getuid():
+            raise RingError(f"{path} is owned by uid {st.st_uid}, not this user: refusing to use it")
+        data = json.loads(path.read_text())
+        return {"ticks": str(data["ticks"]), "events": str(data["events"]), "pid": str(data.get("pid", 0))}
+    except FileNotFoundError:
+        raise RingError(f"no telemetry ring named '{name}' (is the control loop running?)") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise RingError(f"{path} is not a telemetry index: {exc}") from None
+
+
+def _claim_index(name: str) -> dict[str, str]:
+    """New random segment names for ``name``; reclaims the segments of a producer that
+    died (kill -9) and refuses a name a live producer holds."""
+    from framework.telemetry.ring import pid_alive, unlink_segment
+
+    path = index_path(name)
+    old: dict[str, str] | None = None
+    with contextlib.suppress(RingError):  # no index (or a corrupt one): nothing to reclaim
+        old = _segment_names(name)
+    if old is not None:
+        pid = int(old.get("pid", 0) or 0)
+        if pid and pid != os.getpid() and pid_alive(pid):
+            raise RingError(f"telemetry name '{name}' is in use by the loop of pid {pid}")
+        for key in ("ticks", "events"):
+            unlink_segment(old[key])
+    tag = f"pc{os.getuid()}_{secrets.token_hex(6)}"
+    names = {"ticks": f"{tag}.{name}.ticks", "events": f"{tag}.{name}.events"}
+    tmp = path.with_suffix(".ring.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as handle:
+        json.dump({**names, "pid": os.getpid()}, handle)
+    os.replace(tmp, path)
+    return names
 
 
 class TelemetryWriter:
@@ -24,8 +81,9 @@ class TelemetryWriter:
 
     def __init__(self, name: str, capacity: int, metadata: dict[str, Any]) -> None:
         self.name = name
-        self.ticks = RingWriter(tick_ring_name(name), TICK_DTYPE, capacity, metadata)
-        self.events = RingWriter(event_ring_name(name), EVENT_DTYPE, 4096, {})
+        names = _claim_index(name)
+        self.ticks = RingWriter(names["ticks"], TICK_DTYPE, capacity, metadata)
+        self.events = RingWriter(names["events"], EVENT_DTYPE, 4096, {})
         self._event = np.zeros((), dtype=EVENT_DTYPE)
 
     def event(self, t_s: float, tick_seq: int, kind: str, source: str, detail: str, wall_ns: int,
@@ -44,6 +102,9 @@ class TelemetryWriter:
     def close(self) -> None:
         self.ticks.close()
         self.events.close()
+        with contextlib.suppress(FileNotFoundError, RingError):
+            if int(_segment_names(self.name).get("pid", 0) or 0) == os.getpid():
+                index_path(self.name).unlink()
 
 
 class TelemetryReader:
@@ -51,8 +112,13 @@ class TelemetryReader:
 
     def __init__(self, name: str) -> None:
         self.name = name
-        self.ticks = RingReader(tick_ring_name(name), TICK_DTYPE)
-        self.events = RingReader(event_ring_name(name), EVENT_DTYPE)
+        names = _segment_names(name)
+        self.ticks = RingReader(names["ticks"], TICK_DTYPE)
+        try:
+            self.events = RingReader(names["events"], EVENT_DTYPE)
+        except RingError:
+            self.ticks.close()
+            raise
 
     @property
     def metadata(self) -> dict[str, Any]:

@@ -16,7 +16,10 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+import stat
+import struct
 import tempfile
+import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -26,6 +29,7 @@ from framework.telemetry.commands import (
     WHO_MAX,
     Command,
     CommandError,
+    Estop,
     build_command,
     decode_command,
     encode_command,
@@ -37,14 +41,38 @@ class MailboxError(Exception):
 
 
 def runtime_dir() -> Path:
+    """The private directory of the loop's sockets and ring index: created 0700,
+    and refused unless this user owns it and nobody else may enter it (another user
+    who pre-created it could otherwise receive the e-stops)."""
     base = os.environ.get("PROSTHESIS_RUNTIME_DIR") or os.environ.get("XDG_RUNTIME_DIR")
     path = Path(base) if base else Path(tempfile.gettempdir()) / f"prosthesis-{os.getuid()}"
     path.mkdir(parents=True, exist_ok=True, mode=0o700)
+    st = path.lstat()
+    if not stat.S_ISDIR(st.st_mode):
+        raise MailboxError(f"runtime directory {path} is not a directory (a link?): refusing it")
+    if st.st_uid != os.getuid():
+        raise MailboxError(f"runtime directory {path} is owned by uid {st.st_uid}, not {os.getuid()}: "
+                           f"refusing it (set PROSTHESIS_RUNTIME_DIR to a directory of your own)")
+    if st.st_mode & 0o077:
+        raise MailboxError(f"runtime directory {path} has mode {stat.S_IMODE(st.st_mode):o}: "
+                           f"others may enter it; refusing it (chmod 700 {path})")
     return path
 
 
 def mailbox_path(name: str) -> Path:
     return runtime_dir() / f"{name}.mbox"
+
+
+def estop_path(name: str) -> Path:
+    """The e-stop's own socket: no other command is accepted there, and the loop reads
+    it first every tick, so a full command queue can never hold an e-stop back."""
+    return runtime_dir() / f"{name}.estop"
+
+
+_UCRED = struct.Struct("3i")  # pid, uid, gid (SCM_CREDENTIALS)
+#: At most this many datagrams per socket and tick: the whole kernel queue (10 by
+#: default) many times over, yet bounded so a flood cannot stretch a tick.
+DRAIN_MAX = 64
 
 
 def parse_command(raw: bytes) -> Command:
@@ -55,61 +83,110 @@ def parse_command(raw: bytes) -> Command:
         raise MailboxError(str(exc)) from None
 
 
+def _bind_private(path: Path) -> socket.socket:
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    old = os.umask(0o177)  # the socket file is 0600 from the moment it exists
+    try:
+        sock.bind(str(path))
+    finally:
+        os.umask(old)
+    os.chmod(path, 0o600)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
+    sock.setblocking(False)
+    return sock
+
+
 class MailboxServer:
-    """The loop's end. ``poll`` never blocks."""
+    """The loop's end: the command socket and the e-stop socket. ``poll`` never blocks.
+
+    Both sockets are 0600 in the private runtime directory, and each datagram's
+    sender credentials (SCM_CREDENTIALS) are checked: only this user (or root) is
+    heard.
+    """
 
     def __init__(self, name: str) -> None:
         self.path = mailbox_path(name)
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self._sock.bind(str(self.path))
-        self._sock.setblocking(False)
+        self.estop_path = estop_path(name)
+        self._sock = _bind_private(self.path)
+        self._estop = _bind_private(self.estop_path)
         self.rejected: list[tuple[bytes, str]] = []
+        self._allowed = {0, os.getuid()}
 
-    def poll(self, max_commands: int = 8) -> list[Command]:
+    def _drain(self, sock: socket.socket, limit: int, only_estop: bool) -> list[Command]:
         commands: list[Command] = []
-        for _ in range(max_commands):
+        for _ in range(limit):
             try:
-                raw = self._sock.recv(MAX_DATAGRAM + 1)
+                raw, ancillary, _flags, _addr = sock.recvmsg(MAX_DATAGRAM + 1, socket.CMSG_SPACE(_UCRED.size))
             except (BlockingIOError, InterruptedError):
                 break
+            uid = None
+            for level, kind, data in ancillary:
+                if level == socket.SOL_SOCKET and kind == socket.SCM_CREDENTIALS and len(data) >= _UCRED.size:
+                    uid = _UCRED.unpack(data[:_UCRED.size])[1]
+            if uid not in self._allowed:
+                self.rejected.append((raw[:64], f"sender uid {uid} is not this user: ignored"))
+                continue
             try:
-                commands.append(parse_command(raw))
+                command = parse_command(raw)
             except MailboxError as exc:
                 self.rejected.append((raw[:64], str(exc)))
+                continue
+            if only_estop and not isinstance(command, Estop):
+                self.rejected.append((raw[:64], "only estop is accepted on the e-stop socket"))
+                continue
+            commands.append(command)
         return commands
 
+    def poll(self, max_commands: int = DRAIN_MAX) -> list[Command]:
+        """E-stops first (their own socket), then the command queue, both drained."""
+        return self._drain(self._estop, DRAIN_MAX, True) + self._drain(self._sock, max_commands, False)
+
     def close(self) -> None:
-        self._sock.close()
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+        for sock, path in ((self._sock, self.path), (self._estop, self.estop_path)):
+            sock.close()
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
 
 
 class MailboxClient:
     """A sender in any process (dashboard, CLI, tests)."""
 
-    def __init__(self, name: str) -> None:
+    #: how long a send retries a full queue before it reports it (a tick is 1-6 ms)
+    RETRY_S = 0.05
+
+    def __init__(self, name: str, retry_s: float | None = None) -> None:
         self.path = mailbox_path(name)
+        self.estop_path = estop_path(name)
+        self.retry_s = self.RETRY_S if retry_s is None else retry_s
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
 
     def send(self, cmd: str, who: str = "unknown", **args: Any) -> str:
         """Send a command; returns its id. Raises MailboxError if the command is
-        invalid (as the loop would judge it) or the loop is not there."""
+        invalid (as the loop would judge it) or the loop is not there, or the queue
+        stayed full for ``retry_s``. An e-stop goes to its own socket."""
         cid = args.pop("id", None) or uuid.uuid4().hex[:12]
         try:
             command = build_command(cmd, who=who[:WHO_MAX], id=cid, **args)
         except CommandError as exc:
             raise MailboxError(str(exc)) from None
         raw = encode_command(command)
-        try:
-            self._sock.sendto(raw, str(self.path))
-        except (FileNotFoundError, ConnectionRefusedError) as exc:
-            raise MailboxError(f"no control loop listening at {self.path}") from exc
-        except BlockingIOError as exc:
-            raise MailboxError("control loop mailbox is full") from exc
-        return cid
+        target = self.estop_path if isinstance(command, Estop) else self.path
+        deadline = time.monotonic() + self.retry_s
+        while True:
+            try:
+                self._sock.sendto(raw, str(target))
+                return cid
+            except (FileNotFoundError, ConnectionRefusedError) as exc:
+                raise MailboxError(f"no control loop listening at {target}") from exc
+            except PermissionError as exc:
+                raise MailboxError(f"not allowed to reach the control loop at {target}: {exc}") from exc
+            except BlockingIOError as exc:
+                if time.monotonic() >= deadline:
+                    raise MailboxError(f"control loop mailbox stayed full for {self.retry_s * 1e3:.0f} ms") from exc
+                time.sleep(0.0005)  # the loop drains every tick; wait for a slot
 
     def close(self) -> None:
         self._sock.close()

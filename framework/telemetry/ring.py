@@ -158,10 +158,28 @@ class RingWriter(_RingBase):
             _posixshmem.shm_unlink(name)
 
 
+def unlink_segment(name: str) -> None:
+    """Remove a segment a dead producer left (no error if it is gone)."""
+    with contextlib.suppress(FileNotFoundError):
+        _posixshmem.shm_unlink("/" + name)
+
+
+def segment_owner(name: str) -> int | None:
+    """uid owning the POSIX shared-memory segment ``name`` (Linux: /dev/shm), if visible."""
+    try:
+        return os.stat(f"/dev/shm/{name}").st_uid
+    except OSError:
+        return None
+
+
 class RingReader(_RingBase):
-    """A reader in any process. Knows exactly which records it lost."""
+    """A reader in any process. Knows exactly which records it lost. Refuses a
+    segment another user owns (it could feed a dashboard false data)."""
 
     def __init__(self, name: str, dtype: np.dtype) -> None:
+        owner = segment_owner(name)
+        if owner is not None and owner != os.getuid():
+            raise RingError(f"telemetry ring '{name}' is owned by uid {owner}, not this user: refusing it")
         try:
             shm = shared_memory.SharedMemory(name=name, create=False)
         except FileNotFoundError as exc:

@@ -26,7 +26,7 @@ TRIAL_FILE = "trial.json"
 RECORD_FILE = "record.mcap"
 REPORT_DIR = "report"
 #: Config keys that depend on where the file was loaded from, not on what it says.
-_LOCATION_KEYS = ("source_file", "base_dir")
+_LOCATION_KEYS = ("source_file", "base_dir", "data_files")
 
 
 class TrialError(Exception):

@@ -44,7 +44,7 @@ def inputs(state: EstimatedState, ankle: float = 5.0) -> ControlInputs:
 
 def feedlin_torque(ctrl: IdClfQp, state: EstimatedState, u_ankle: float) -> float:
     """Paper eq. (feedlin) by explicit inversion of the constrained dynamics."""
-    m = DeviceModel(ctrl.model.device, include_armature=ctrl.params.include_armature)  # type: ignore[union-attr]
+    m = DeviceModel(ctrl.model.device, include_armature=ctrl.config.include_armature)  # type: ignore[union-attr]
     m.compute(state.q, state.qd)
     sensed = ctrl.force_source == "sensed"
     rows = [0] if sensed else [0, 1, 2]

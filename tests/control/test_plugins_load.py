@@ -91,5 +91,5 @@ def test_bad_params_are_named(tmp_path: Path) -> None:
 
 
 def test_unknown_backend_is_a_clear_error() -> None:
-    with pytest.raises(ValueError, match="not installed"):
+    with pytest.raises(ValueError, match=r"no_such_solver.*known: .*daqp_native.*quadprog"):
         IdClfQp.from_params({"backend": "no_such_solver"}, "knee")

@@ -36,7 +36,7 @@ def test_the_loop_imports_no_simulator_and_the_hardware_layer_holds_devices_only
             "print(sorted(m for m in sys.modules if m.startswith('hal.sim')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == "[]"
-    fields = set(HardwareLayer.__dataclass_fields__)
+    fields = {f for f in HardwareLayer.__dataclass_fields__ if not f.startswith("_")}
     assert fields == {"joints", "load_cell", "insole", "imu", "extra_devices"}
     for gone in ("world", "truth", "advance", "world_events"):
         assert not hasattr(HardwareLayer, gone)

@@ -73,7 +73,7 @@ def test_failing_controller_replaced_by_fallback_in_same_tick(mode: str, telemet
     loop = make_loop(["controllers.knee.type=exploding", f"controllers.knee.params={{explode_at_tick: 5, mode: {mode}}}",
                       "controllers.knee.alternatives=[]",
                       "controllers.knee.fallback={type: joint_pd, params: {kp_nm_rad: 0.0, kd_nm_s_rad: 3.0}}",
-                      "safety.torque_rate_limit_nm_s=1e9"], telemetry_name)
+                      "safety.torque_rate_limit_nm_s=1e5", "safety.restart_ramp_s=0"], telemetry_name)
     torques = []
     for i in range(8):
         loop.tick(i, i * loop.dt, 0.0)
@@ -97,7 +97,7 @@ def test_two_controllers_claiming_one_joint_rejected_at_load(telemetry_name: str
 
 
 def test_swap_applies_between_ticks_with_ramp(telemetry_name: str) -> None:
-    loop = make_loop(["controllers.swap_ramp_s=0.01", "safety.torque_rate_limit_nm_s=1e9"], telemetry_name)
+    loop = make_loop(["controllers.swap_ramp_s=0.01", "safety.torque_rate_limit_nm_s=1e5", "safety.restart_ramp_s=0"], telemetry_name)
     for i in range(50):
         loop.tick(i, i * loop.dt, 0.0)
     before = float(loop.rec["torque_cmd_nm"][0])
@@ -126,7 +126,7 @@ def _send_estop(name: str, runtime_dir: str) -> None:
 def test_estop_from_other_process_zeroes_torque_next_tick_and_latches(telemetry_name: str) -> None:
     import os
 
-    loop = make_loop(["safety.estop_mode=zero_torque", "safety.torque_rate_limit_nm_s=1e9"],
+    loop = make_loop(["safety.estop_mode=zero_torque", "safety.torque_rate_limit_nm_s=1e5", "safety.restart_ramp_s=0"],
                      telemetry_name, telemetry=True)
     try:
         for i in range(20):

@@ -46,7 +46,7 @@ def test_saturation_and_rate_limit() -> None:
 
 
 def test_joint_limit_guard_pushes_back() -> None:
-    safety = layer(torque_rate_limit_nm_s=1e9, joint_limit_stiffness_nm_rad=300.0, joint_limit_margin_rad=0.03)
+    safety = layer(torque_rate_limit_nm_s=1e5, restart_ramp_s=0.0, joint_limit_stiffness_nm_rad=300.0, joint_limit_margin_rad=0.03)
     beyond = DEVICE.joints.knee.position_max_rad  # 0.03 rad past the soft limit
     f = frame(knee_q=beyond)
     out, _, flags = safety.apply(1.0, {"knee": 20.0, "ankle": 0.0}, f, safety.check_inputs(f))
@@ -78,7 +78,7 @@ def test_stale_and_faulted_inputs_classified() -> None:
 
 
 def test_drives_lost_means_zero_torque_and_disabled() -> None:
-    safety = layer(torque_rate_limit_nm_s=1e9)
+    safety = layer(torque_rate_limit_nm_s=1e5, restart_ramp_s=0.0)
     f = frame(joint_age=0.5)
     out, enabled, flags = safety.apply(1.0, {"knee": 30.0, "ankle": 5.0}, f, safety.check_inputs(f))
     assert out == {"knee": 0.0, "ankle": 0.0} and enabled is False and flags & SafetyFlag.DRIVES_LOST

@@ -29,7 +29,7 @@ def test_normative_key_points() -> None:
 
 
 def test_unknown_human_named_in_error(device: DeviceSpec, subject: SubjectSpec) -> None:
-    with pytest.raises(HumanConfigError, match=r"no human model named 'zombie'.*scripted"):
+    with pytest.raises(HumanConfigError, match=r"no plugin named 'zombie' in prosthesis.sim_humans.*scripted"):
         make_world(device, subject, human={"type": "zombie"})
     with pytest.raises(HumanConfigError, match="stance_fraction"):
         make_world(device, subject, human={"type": "scripted", "params": {"stance_fraction": 2.0}})
