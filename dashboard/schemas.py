@@ -114,4 +114,6 @@ class StateBody(BaseModel):
     devices: list[dict[str, Any]]
     trial: dict[str, Any]
     events: list[dict[str, Any]]
+    alerts: list[dict[str, str]] = Field(default_factory=list,
+                                         description="standing alerts (e.g. recorder lost), kind and detail")
     frame: int

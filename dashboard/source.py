@@ -79,6 +79,12 @@ class Frame:
     new_events: tuple[dict[str, Any], ...]
     metadata: dict[str, Any] = field(default_factory=dict)
     lost_ticks: int = 0
+    #: standing alerts for the operator (kind -> detail), e.g. the recorder was lost
+    alerts: dict[str, str] = field(default_factory=dict)
+
+
+#: Events that stay on screen as a banner until the run ends.
+ALERT_KINDS = frozenset({"recorder_lost", "recorder_unavailable"})
 
 
 class History:
@@ -216,6 +222,7 @@ class TelemetrySource:
         self._next_event = 0
         self._last_new = time.monotonic()
         self._lost = 0
+        self._alerts: dict[str, str] = {}
         self._metadata: dict[str, Any] = {}
         self._run = RunMetadata()
 
@@ -287,6 +294,8 @@ class TelemetrySource:
             decoded = decode_event(rec)
             self._events.append(decoded)
             new_events.append(decoded)
+            if decoded["kind"] in ALERT_KINDS:
+                self._alerts[decoded["kind"]] = decoded["detail"]
         closed = reader.ticks.producer_closed
         dead = not pid_alive(reader.ticks.producer_pid)
         if closed or dead or now - self._last_new > self._gone_after_s:
@@ -303,6 +312,7 @@ class TelemetrySource:
             loop=self._rates.loop(overruns), devices=self._devices(),
             cop_path=self._cop.array(), events=tuple(self._events),
             new_events=tuple(new_events), metadata=dict(self._metadata), lost_ticks=self._lost,
+            alerts=dict(self._alerts),
         )
 
     def _devices(self) -> tuple[DeviceState, ...]:

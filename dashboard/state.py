@@ -103,5 +103,6 @@ def state_dict(frame: Frame, config: RunConfig, trial_meta: dict[str, Any]) -> d
         "trial": {"active": bool(tick["trial_active"]) if tick is not None else False,
                   "meta": trial_meta},
         "events": list(frame.events[-30:]),
+        "alerts": [{"kind": k, "detail": v} for k, v in frame.alerts.items()],
         "frame": frame.number,
     }

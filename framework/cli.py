@@ -20,6 +20,23 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Model-based control of powered prostheses: run, validate, inspect.")
 gait_app = typer.Typer(no_args_is_help=True, help="Gait library tools.")
 app.add_typer(gait_app, name="gait")
+trial_app = typer.Typer(help="One trial record: repair.", no_args_is_help=True)
+app.add_typer(trial_app, name="trial")
+
+
+@trial_app.command("repair")
+def trial_repair(trial: Annotated[Path, typer.Argument(help="trial directory")]) -> None:
+    """Make a crash-cut record.mcap whole (indexed, with footer); the cut original is kept."""
+    from framework.trial.mcap_io import RecordError
+    from framework.trial.model import TrialError
+    from framework.trial.repair import repair_trial
+
+    try:
+        result = repair_trial(trial)
+    except (RecordError, TrialError) as exc:
+        typer.echo(f"cannot repair {trial}: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    typer.echo(result.detail if result.repaired else f"{trial}: {result.detail}, nothing to do")
 
 SetOption = Annotated[list[str] | None, typer.Option("--set", help="override: dotted.path=value (repeatable)")]
 JsonOption = Annotated[bool, typer.Option("--json", help="machine-readable output")]
@@ -51,6 +68,8 @@ def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop 
                    f"({'Ctrl-C stops the trial' if duration is None and loaded.duration_s is None else 'until the run ends'})")
     from framework.manager import ControllerLoadError
     from framework.registry import PluginError
+    from framework.run import RecordingSetupError
+    from framework.telemetry import MailboxError, RingError
     from hal.errors import HalError
 
     try:
@@ -59,7 +78,7 @@ def run(config: Path, duration: Annotated[float | None, typer.Option(help="stop 
     except ConfigError as exc:
         _fail_config(exc)
         return
-    except (HalError, ControllerLoadError, PluginError) as exc:
+    except (HalError, ControllerLoadError, PluginError, RecordingSetupError, MailboxError, RingError) as exc:
         typer.echo(f"cannot start the run: {exc}", err=True)
         raise typer.Exit(2) from exc
     if as_json:

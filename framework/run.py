@@ -13,6 +13,7 @@ import queue
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from typing import Any
 
 from framework.config.loader import load_config
 from framework.loop import ControlLoop
+from framework.services import ServiceEvent, StopRequest
 
 log = logging.getLogger(__name__)
 RECORDER_START_TIMEOUT_S = 30.0
@@ -83,6 +85,75 @@ class ChildProcess:
             return self.stop(2.0)
 
 
+class RecordingSetupError(Exception):
+    """Recording was asked for and cannot work (names the directory or the recorder's failure)."""
+
+
+class RecorderSupervisor:
+    """A loop service that watches the recorder process (one ``waitpid(WNOHANG)`` per
+    tick, ~2 us): its loss is an event, a dashboard banner and a summary field, and with
+    ``recording.required`` it e-stops or stops the run as ``on_recorder_loss`` says."""
+
+    name = "recorder"
+
+    def __init__(self, child: ChildProcess, required: bool, policy: str,
+                 estop: Callable[[float, str], None]) -> None:
+        self.child = child
+        self.required = required
+        self.policy = policy
+        self._estop = estop
+        self.lost_at_s: float | None = None
+        self.exit_code: int | None = None
+        self._events: list[ServiceEvent] = []
+        self._stops: list[StopRequest] = []
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def step(self, t_next_s: float) -> None:
+        proc = self.child.proc
+        if self.lost_at_s is not None or proc is None:
+            return
+        code = proc.poll()
+        if code is None:
+            return
+        self.lost_at_s, self.exit_code = t_next_s, code
+        action = self.policy if self.required else "continue"
+        detail = (f"recorder exited (code {code}) at t={t_next_s:.2f} s: the trial is no longer "
+                  f"recorded" + {"continue": "", "estop": "; e-stop", "stop": "; run stopped"}[action])
+        self._events.append(ServiceEvent("recorder_lost", detail[:192]))
+        if action == "estop":
+            self._estop(t_next_s, "recorder lost")
+        elif action == "stop":
+            self._stops.append(StopRequest("recorder_lost", detail, self.name))
+
+    def truth(self) -> None:
+        return None
+
+    def drain_events(self) -> list[ServiceEvent]:
+        events, self._events = self._events, []
+        return events
+
+    def drain_stop_requests(self) -> list[StopRequest]:
+        stops, self._stops = self._stops, []
+        return stops
+
+
+def check_record_dir(directory: str) -> Path:
+    """The record directory, created and proved writable, or :class:`RecordingSetupError`."""
+    path = Path(directory).expanduser()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-check-"):
+            pass
+    except OSError as exc:
+        raise RecordingSetupError(f"recording: cannot write to {path}: {exc.strerror or exc}") from exc
+    return path
+
+
 def child_argv(module: str, config_path: str, overrides: list[str], extra: list[str]) -> list[str]:
     argv = [sys.executable, "-m", module, config_path, *extra]
     for item in overrides:
@@ -97,25 +168,47 @@ def run(config_path: str, overrides: list[str], duration_s: float | None = None,
     if duration_s is not None:
         overrides = [*overrides, f"duration_s={duration_s}"]
     config = load_config(config_path, overrides)
+    recording = record_dir is not None or config.recording.enabled
+    directory = record_dir or config.recording.dir
+    if recording:
+        root = check_record_dir(directory)  # before anything starts
+        from framework.trial.repair import repair_crashed_trials
+
+        repaired = repair_crashed_trials(root)  # what earlier crashed runs left, made whole
     loop = ControlLoop.from_config(config)
     children: list[ChildProcess] = []
     trial_dir = None
+    supervisor: RecorderSupervisor | None = None
+    recorder_state = "off"
     try:
-        if record_dir is not None or config.recording.enabled:
-            directory = record_dir or config.recording.dir
+        if recording:
             recorder = ChildProcess("recorder", child_argv("framework.trial.recorder", config_path, overrides,
                                                            ["--dir", directory]))
             recorder.start(capture_stdout=True)
             children.append(recorder)
             trial_dir = recorder.wait_line("trial_dir", RECORDER_START_TIMEOUT_S)
-            if trial_dir is None:
-                log.error("the recorder did not create a trial directory: running unrecorded")
-            else:
+            attached = False
+            if trial_dir is not None:
                 if on_trial_dir is not None:
                     on_trial_dir(trial_dir)
                 # the first tick waits until the recorder reads the ring: nothing goes unrecorded
-                if recorder.wait_line("attached", RECORDER_START_TIMEOUT_S) is None:
-                    log.error("the recorder did not attach to the telemetry ring")
+                attached = recorder.wait_line("attached", RECORDER_START_TIMEOUT_S) is not None
+            if not attached:
+                why = ("the recorder did not create a trial directory" if trial_dir is None
+                       else "the recorder did not attach to the telemetry ring")
+                if config.recording.required:
+                    raise RecordingSetupError(f"recording.required: {why}; nothing was started")
+                log.error("%s: running unrecorded", why)
+                loop._event(0.0, "recorder_unavailable", f"{why}: the trial is not recorded", "recorder")
+                recorder_state = "unavailable"
+            else:
+                recorder_state = "ok"
+                for result in repaired:
+                    loop._event(0.0, "record_repaired", f"{result.trial_dir.name}: {result.ticks} ticks", "recorder")
+                supervisor = RecorderSupervisor(recorder, config.recording.required,
+                                                config.recording.on_recorder_loss,
+                                                lambda t, why: loop.safety.estop(t, why, "recorder"))
+                loop.services.add(supervisor)
         if config.dashboard.enabled:
             dashboard = ChildProcess("dashboard", child_argv("dashboard", config_path, overrides, []))
             dashboard.start(capture_stdout=False)
@@ -137,7 +230,11 @@ def run(config_path: str, overrides: list[str], duration_s: float | None = None,
                 child.wait(timeout_s=30.0)
             else:
                 child.stop(timeout_s=5.0)
-    if trial_dir is not None:
+    if supervisor is not None and supervisor.lost_at_s is not None:
+        recorder_state = "lost"
+    summary["recording"] = {"recorder": recorder_state, "trial_dir": trial_dir if recorder_state != "unavailable" else None,
+                            "lost_at_s": supervisor.lost_at_s if supervisor is not None else None}
+    if trial_dir is not None and recorder_state != "unavailable":
         summary["trial_dir"] = trial_dir
     summary["config_file"] = str(Path(config_path))
     summary["pid"] = os.getpid()

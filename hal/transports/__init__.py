@@ -6,5 +6,8 @@ never blocks on I/O.
 """
 
 
-class TransportError(OSError):
+from hal.errors import HalError
+
+
+class TransportError(HalError, OSError):
     """A transport cannot be opened or has failed (names the interface and channel)."""
