@@ -7,6 +7,7 @@ telemetry ring from their own processes and talk back through the mailbox.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -166,6 +167,8 @@ class ControlLoop:
         self._last_publish_us = 0.0
         self._slot_names = {slot: names for slot, names in manager.controller_names().items()}
         self._last_devices: tuple[Any, ...] = ()
+        self._failing: set[str] = set()
+        self._failure_run = 0
         self._handlers: dict[type[cmds.CommandBase], Callable[[float, Any, str], str | None]] = {
             cmds.Estop: self._on_estop, cmds.Reset: self._on_reset, cmds.Swap: self._on_swap,
             cmds.SetParams: self._on_set_params, cmds.Mark: self._on_mark,
@@ -203,56 +206,122 @@ class ControlLoop:
     # ------------------------------------------------------------------
     def tick(self, index: int, t: float, lateness_us: float) -> bool:
         """One control period: commands, read, estimate, control, safety, write;
-        then the services step to the next tick and the record is published."""
+        then the services step to the next tick and the record is published.
+
+        Every stage is guarded: an exception becomes a ``stage_failed`` event (on its
+        first tick), the affected input counts as faulted (a failed read: no joints,
+        so zero torque and drives disabled; a failed estimate: every input but the
+        joints, so the fallbacks run), and the loop goes on. After
+        ``scheduler.max_consecutive_stage_failures`` failing ticks in a row the run
+        ends in a controlled stop (drives disabled, summary written).
+        """
         clock = time.perf_counter
         stats_index = self.stats.record(lateness_us)
         self.t = t
+        failed: list[str] = []
         t0 = clock()
-        self._handle_commands(t)
-        frame = self.hal.read(t)
+        try:
+            self._handle_commands(t)
+        except Exception as exc:
+            failed.append(self._stage_failed(t, "commands", exc))
+        try:
+            frame = self.hal.read(t)
+        except Exception as exc:
+            failed.append(self._stage_failed(t, "read", exc))
+            frame = SensorFrame(t, {}, None, None, None, self._last_devices)
         self._last_devices = frame.devices
         t1 = clock()
-        state = self.estimator.update(frame)
+        try:
+            state = self.estimator.update(frame)
+            unusable_extra: frozenset[str] = frozenset()
+        except Exception as exc:
+            failed.append(self._stage_failed(t, "estimate", exc))
+            state = JointOnlyEstimator().update(frame)
+            unusable_extra = frozenset({"load_cell", "insole", "imu"})
         t2 = clock()
         inputs_status = self.safety.check_inputs(frame)
-        if not self._activated:
-            self.manager.activate(state)
-            self._activated = True
-        self.manager.apply_pending(t, state)
-        decision = self.manager.update(ControlInputs(t, self.dt, state, frame, {}), inputs_status.unusable)
+        try:
+            if not self._activated:
+                self.manager.activate(state)
+                self._activated = True
+            self.manager.apply_pending(t, state)
+            decision = self.manager.update(ControlInputs(t, self.dt, state, frame, {}),
+                                           inputs_status.unusable | unusable_extra)
+        except Exception as exc:  # the manager guards each controller; this is the manager itself
+            failed.append(self._stage_failed(t, "control", exc))
+            decision = TickDecision(dict.fromkeys(self.joint_names, 0.0), {}, set(), set(self.manager.order))
         t3 = clock()
         extra = SafetyFlag.NONE
         if decision.fallback_slots:
             extra |= SafetyFlag.FALLBACK
         if decision.failed_slots:
             extra |= SafetyFlag.CONTROLLER_FAILED
-        torques, enabled, flags = self.safety.apply(t, decision.torques, frame, inputs_status, extra)
+        try:
+            torques, enabled, flags = self.safety.apply(t, decision.torques, frame, inputs_status, extra)
+        except Exception as exc:
+            failed.append(self._stage_failed(t, "safety", exc))
+            torques, enabled, flags = dict.fromkeys(self.joint_names, 0.0), False, extra | SafetyFlag.DRIVES_LOST
         t4 = clock()
-        self.hal.write(JointCommand(t, torques, enabled))
+        try:
+            self.hal.write(JointCommand(t, torques, enabled))
+        except Exception as exc:
+            failed.append(self._stage_failed(t, "write", exc))
         t5 = clock()
-        self.services.step(t + self.dt)  # lockstep services move one period; timed apart from the stages
+        keep = True
+        try:
+            self.services.step(t + self.dt)  # lockstep services move one period; timed apart from the stages
+            keep = self._collect_notices(t)
+        except Exception as exc:
+            failed.append(self._stage_failed(t, "services", exc))
         t_world = clock()
-        keep = self._collect_notices(t)
         stages = ((t1 - t0) * 1e6, (t2 - t1) * 1e6, (t3 - t2) * 1e6, (t4 - t3) * 1e6, (t5 - t4) * 1e6,
                   self._last_publish_us)
-        self.walking.update(t, int(state.domain), self._knee(frame), self._knee_desired(decision))
-        truth = self.services.truth()
-        pack_tick(self.rec, self.blank, TickSnapshot(
-            self.seq, t, time.time_ns(), frame, state, decision.outputs, decision.torques, torques,
-            self._slot_states(), int(flags), self.safety.estopped, self.trial_active, lateness_us,
-            self.stats.overruns, self.walking.steps, stages, truth[1] if truth is not None else None))
-        if self.telemetry is not None:
-            self.telemetry.ticks.publish(self.rec)
-        self._publish_events(t)
+        try:
+            self.walking.update(t, int(state.domain), self._knee(frame), self._knee_desired(decision))
+            truth = self.services.truth()
+            pack_tick(self.rec, self.blank, TickSnapshot(
+                self.seq, t, time.time_ns(), frame, state, decision.outputs, decision.torques, torques,
+                self._slot_states(), int(flags), self.safety.estopped, self.trial_active, lateness_us,
+                self.stats.overruns, self.walking.steps, stages, truth[1] if truth is not None else None))
+            if self.telemetry is not None:
+                self.telemetry.ticks.publish(self.rec)
+            self._publish_events(t)
+        except Exception as exc:
+            failed.append(self._stage_failed(t, "publish", exc))
         t6 = clock()
         self._last_publish_us = (t6 - t_world) * 1e6
         self.stats.stages_us[stats_index] = (*stages[:5], self._last_publish_us)
         self.world_us[stats_index % self.world_us.shape[0]] = (t_world - t5) * 1e6
         self.seq += 1
+        if not self._track_failures(t, failed):
+            return False
         if self.config.duration_s is not None and t + self.dt >= self.config.duration_s - 1e-9:
             self.stop_reason = self.stop_reason or "duration reached"
             return False
         return keep and not self._stop_requested
+
+    def _stage_failed(self, t: float, stage: str, exc: Exception) -> str:
+        if stage not in self._failing:
+            log.error("tick stage %s failed: %s: %s", stage, type(exc).__name__, exc)
+            with contextlib.suppress(Exception):  # the event path itself may be what broke
+                self._event(t, "stage_failed", f"{stage}: {type(exc).__name__}: {exc}"[:192], "loop")
+        self._failing.add(stage)
+        return stage
+
+    def _track_failures(self, t: float, failed: list[str]) -> bool:
+        """Recovered stages get an event; too many failing ticks in a row end the run."""
+        for stage in sorted(self._failing - set(failed)):
+            self._failing.discard(stage)
+            with contextlib.suppress(Exception):
+                self._event(t, "stage_recovered", stage, "loop")
+        self._failure_run = self._failure_run + 1 if failed else 0
+        if self._failure_run >= self.config.scheduler.max_consecutive_stage_failures:
+            self.stop_reason = (f"stage failures: {', '.join(sorted(set(failed)))} failed "
+                                f"{self._failure_run} ticks in a row")
+            with contextlib.suppress(Exception):
+                self._event(t, "controlled_stop", self.stop_reason[:192], "loop")
+            return False
+        return True
 
     @staticmethod
     def _knee(frame: SensorFrame) -> float:

@@ -80,6 +80,9 @@ class SchedulerConfig(StrictModel):
         None, description="pace by the wall clock; default: true unless hal.mode is sim without dashboard")
     overrun_policy: Literal["count", "skip", "stop"] = "count"
     max_consecutive_overruns: int = Field(50, ge=1, description="with policy 'stop'")
+    max_consecutive_stage_failures: int = Field(
+        25, ge=1, le=10000,
+        description="ticks in a row with a failing stage (read, estimate, ...) before a controlled stop")
     spin_us: float = Field(150.0, ge=0.0, le=5000.0, description="busy-wait tail before each deadline")
     rt: RealtimeSettings = Field(default_factory=RealtimeSettings)
 
