@@ -96,7 +96,7 @@ def _cut_record(trial_dir: Path, n: int) -> int:
 def test_trial_repair_makes_a_cut_record_whole(tmp_path: Path) -> None:
     trial_dir = tmp_path / "t1"
     kept = _cut_record(trial_dir, 400)
-    with (trial_dir / RECORD_FILE).open("rb") as f, pytest.raises(Exception):  # noqa: B017, PT011
+    with (trial_dir / RECORD_FILE).open("rb") as f, pytest.raises(Exception):  # noqa: B017
         list(make_reader(f).iter_messages())
     result = subprocess.run([*PROSTHESIS, "trial", "repair", str(trial_dir)], capture_output=True, text=True,
                             cwd=REPO, timeout=60)
