@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import socket
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -12,12 +11,14 @@ import pytest
 import yaml
 from fastapi.testclient import TestClient
 
+import dashboard.commands
 from dashboard.api import create_app
 from dashboard.auth import hash_password, sha256_hex
 from dashboard.server import Dashboard
 from framework.config.loader import load_config
 from framework.config.models import RunConfig
 from tests.dashboard.synthetic import SyntheticLoop
+from tests.waiting import DEFAULT_TIMEOUT_S, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 OPERATOR_TOKEN = "op-token-olivia-7f3a"
@@ -50,7 +51,9 @@ def write_config(path: Path, telemetry_name: str, port: int = 8080, **dashboard:
         "telemetry": {"name": telemetry_name},
         "dashboard": {
             "enabled": True, "port": port, "publish_hz": 25.0, "attach_retry_s": 0.05,
-            "loop_gone_after_s": 0.5,
+            # "gone" in these tests comes from the producer closing its ring; a timeout this
+            # long only keeps a starved synthetic-loop thread from reading as a dead loop
+            "loop_gone_after_s": DEFAULT_TIMEOUT_S,
             "users": [
                 {"name": "olivia", "role": "operator", "token_sha256": sha256_hex(OPERATOR_TOKEN)},
                 {"name": "victor", "role": "viewer", "token_sha256": sha256_hex(VIEWER_TOKEN),
@@ -61,6 +64,13 @@ def write_config(path: Path, telemetry_name: str, port: int = 8080, **dashboard:
     }
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+@pytest.fixture(autouse=True)
+def _patient_answers(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The dashboard calls a command "unanswered" 5 s after sending it; on a loaded test
+    # machine give the loop the tests' own deadline instead (the value is read per call).
+    monkeypatch.setattr(dashboard.commands, "ANSWER_TIMEOUT_S", DEFAULT_TIMEOUT_S)
 
 
 @pytest.fixture
@@ -93,15 +103,25 @@ def client(dash: Dashboard) -> Iterator[TestClient]:
         yield test_client
 
 
-def wait_for(predicate: Callable[[], Any], timeout_s: float = 5.0, period_s: float = 0.02) -> Any:
+def wait_for(predicate: Callable[[], Any], timeout_s: float = DEFAULT_TIMEOUT_S,
+             period_s: float = 0.02) -> Any:
     """Poll until ``predicate()`` is truthy; returns its value or raises TimeoutError."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(period_s)
-    raise TimeoutError(f"condition not met within {timeout_s} s")
+    return wait_until(predicate, timeout_s, period_s)
+
+
+def answered(client: TestClient, resp: Any) -> dict[str, Any]:
+    """The loop's answer to a command request. The request waits up to the API's 5 s
+    (``wait_s``); on a loaded machine the answer may come later, so poll its status."""
+    body: dict[str, Any] = resp.json()
+    if body.get("status") != "sent":
+        return body
+    cid = body["id"]
+
+    def settled() -> dict[str, Any] | None:
+        now: dict[str, Any] = client.get(f"/api/commands/{cid}", headers=OP).json()
+        return now if now["status"] != "sent" else None
+    result: dict[str, Any] = wait_for(settled)
+    return result
 
 
 def live(client: TestClient) -> dict[str, Any]:

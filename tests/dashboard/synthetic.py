@@ -2,7 +2,10 @@
 rings and a real ``MailboxServer``, gait-like signals, and command answers in
 the event ring the way ``framework/loop.py`` gives them (``<id> <cmd>[: why]``).
 
-Deterministic: every value is a function of the tick index.
+Deterministic: every value is a function of the tick index. ``wall_ns`` (the
+stamp the dashboard derives rates from) is the real clock by default; a test that
+asserts on rates passes ``wall_ns=lambda seq: ...`` and steps the loop with
+``run_ticks``, so the rates are exact whatever the machine's load.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import json
 import math
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -26,9 +30,11 @@ STANCE_FRACTION = 0.6
 
 class SyntheticLoop:
     def __init__(self, name: str, rate_hz: float = 500.0,
-                 controllers: dict[str, list[str]] | None = None, capacity: int = 8192) -> None:
+                 controllers: dict[str, list[str]] | None = None, capacity: int = 8192,
+                 wall_ns: Callable[[int], int] | None = None) -> None:
         self.name = name
         self.rate_hz = rate_hz
+        self._wall_ns = wall_ns
         self.controllers = controllers or {"knee": ["joint_pd", "zero_torque", "joint_pd"],
                                            "ankle": ["joint_pd", "zero_torque"]}
         self.active = {slot: 0 for slot in self.controllers}
@@ -52,7 +58,7 @@ class SyntheticLoop:
         t = self.seq / self.rate_hz
         self._commands(t)
         self._fill(t)
-        self.rec["wall_ns"] = time.time_ns()
+        self.rec["wall_ns"] = self.wall_now()
         self.writer.ticks.publish(self.rec)
         self.seq += 1
 
@@ -139,8 +145,12 @@ class SyntheticLoop:
             self.event(self.seq / self.rate_hz, "trial_meta", json.dumps(args)[:192], "operator")
         return None
 
+    def wall_now(self) -> int:
+        """The wall clock of the current tick: injected, or ``time.time_ns()``."""
+        return self._wall_ns(self.seq) if self._wall_ns is not None else time.time_ns()
+
     def event(self, t: float, kind: str, detail: str, source: str) -> None:
-        self.writer.event(t, self.seq, kind, source, detail, time.time_ns())
+        self.writer.event(t, self.seq, kind, source, detail, self.wall_now())
 
     # -- running -----------------------------------------------------------
     def run_ticks(self, n: int) -> None:

@@ -13,7 +13,15 @@ from fastapi.testclient import TestClient
 from dashboard.api import create_app
 from dashboard.server import Dashboard
 from framework.config.loader import load_config
-from tests.dashboard.conftest import OP, VIEW, VIEWER_PASSWORD, live, wait_for, write_config
+from tests.dashboard.conftest import (
+    OP,
+    VIEW,
+    VIEWER_PASSWORD,
+    answered,
+    live,
+    wait_for,
+    write_config,
+)
 from tests.dashboard.synthetic import SyntheticLoop
 
 # (method, path, json body, least role)
@@ -85,7 +93,7 @@ def test_allowed_roles_succeed(client: TestClient, loop: SyntheticLoop, method: 
     resp = call(client, method, path + ("?wait_s=5" if method != "GET" else ""), body, headers)
     assert resp.status_code == (200 if method == "GET" else 202), resp.text
     if method != "GET":
-        answer = resp.json()
+        answer = answered(client, resp)
         assert answer["status"] in ("applied", "rejected")
         assert len(loop.commands_seen) == 1
         assert loop.commands_seen[0][1] == ("victor" if role == "viewer" else "olivia")
@@ -96,7 +104,7 @@ def test_operator_swap_applied_and_shown(client: TestClient, loop: SyntheticLoop
     assert state["controllers"]["knee"]["type"] == "joint_pd"
     resp = client.post("/api/controllers/knee?wait_s=5", json={"type": "zero_torque"}, headers=OP)
     assert resp.status_code == 202
-    answer = resp.json()
+    answer = answered(client, resp)
     assert answer["status"] == "applied" and answer["args"] == {"slot": "knee", "type": "zero_torque"}
     assert loop.active["knee"] == 1
     shown = wait_for(lambda: client.get("/api/state", headers=VIEW).json()["controllers"]["knee"]
@@ -112,30 +120,30 @@ def test_operator_swap_applied_and_shown(client: TestClient, loop: SyntheticLoop
 def test_estop_zeroes_commanded_torque(client: TestClient, dash: Dashboard, loop: SyntheticLoop) -> None:
     live(client)
     resp = client.post("/api/estop?wait_s=5", headers=VIEW)
-    assert resp.json()["status"] == "applied"
+    assert answered(client, resp)["status"] == "applied"
     tick = wait_for(lambda: (t := dash.source.frame.tick) is not None and int(t["estop"]) and t)
     assert np.all(tick["torque_cmd_nm"] == 0.0)
     assert np.any(tick["torque_ctrl_nm"] != 0.0)  # the controller still asks; safety zeroes
-    reset = client.post("/api/estop/reset?wait_s=5", headers=OP).json()
+    reset = answered(client, client.post("/api/estop/reset?wait_s=5", headers=OP))
     assert reset["status"] == "applied" and loop.estop is False
-    again = client.post("/api/estop/reset?wait_s=5", headers=OP).json()
+    again = answered(client, client.post("/api/estop/reset?wait_s=5", headers=OP))
     assert again["status"] == "rejected" and "not e-stopped" in again["detail"]
 
 
 def test_trial_cycle_mark_and_meta(client: TestClient, loop: SyntheticLoop) -> None:
     live(client)
-    assert client.post("/api/trial/start?wait_s=5", headers=OP).json()["status"] == "applied"
+    assert answered(client, client.post("/api/trial/start?wait_s=5", headers=OP))["status"] == "applied"
     assert wait_for(lambda: client.get("/api/state", headers=VIEW).json()["trial"]["active"])
     mark = client.post("/api/trial/mark?wait_s=5", json={"note": "stumble at 12 s"}, headers=VIEW)
-    assert mark.json()["status"] == "applied"
+    assert answered(client, mark)["status"] == "applied"
     assert ("mark", "victor", {"note": "stumble at 12 s"}) in loop.commands_seen
-    meta = client.put("/api/trial/meta?wait_s=5", json={"subject": "S07", "site": "lab B"},
-                      headers=OP).json()
+    meta = answered(client, client.put("/api/trial/meta?wait_s=5", json={"subject": "S07", "site": "lab B"},
+                                       headers=OP))
     assert meta["status"] == "applied"
     shown = wait_for(lambda: client.get("/api/state", headers=VIEW).json()["trial"]["meta"])
     assert shown["subject"] == "S07" and shown["site"] == "lab B"
-    assert client.post("/api/trial/stop?wait_s=5", headers=OP).json()["status"] == "applied"
-    second = client.post("/api/trial/stop?wait_s=5", headers=OP).json()
+    assert answered(client, client.post("/api/trial/stop?wait_s=5", headers=OP))["status"] == "applied"
+    second = answered(client, client.post("/api/trial/stop?wait_s=5", headers=OP))
     assert second["status"] == "rejected" and "no trial running" in second["detail"]
 
 
@@ -148,7 +156,7 @@ def test_gain_change_within_bounds(client: TestClient, loop: SyntheticLoop) -> N
     assert knee_pd["params"]["kp_nm_rad"] == 40.0
     resp = client.post("/api/controllers/knee/params?wait_s=5", json={"params": {"kp_nm_rad": 55.0}},
                        headers=OP)
-    assert resp.json()["status"] == "applied"
+    assert answered(client, resp)["status"] == "applied"
     assert loop.params["knee"] == {"kp_nm_rad": 55.0}
     after = {s["slot"]: s for s in client.get("/api/controllers", headers=VIEW).json()}
     knee_pd = next(c for c in after["knee"]["candidates"] if c["type"] == "joint_pd")

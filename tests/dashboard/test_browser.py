@@ -18,7 +18,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -31,6 +30,7 @@ from playwright.sync_api import Browser, Page, sync_playwright
 from framework.telemetry import TelemetryReader, decode_event
 from tests.dashboard.conftest import OPERATOR_TOKEN, free_port, wait_for, write_config
 from tests.dashboard.synthetic import SyntheticLoop
+from tests.waiting import DEFAULT_TIMEOUT_S
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -41,6 +41,9 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 ENV_TOKENS = {"PROSTHESIS_OPERATOR_TOKEN": "env-op-token-3c1d", "PROSTHESIS_VIEWER_TOKEN": "env-view-token-55e0"}
+#: Deadlines for the page (ms): generous bounds on a hang, not speed checks (software WebGL
+#: on a loaded 2-core box is slow).
+PAGE_TIMEOUT_MS = int(DEFAULT_TIMEOUT_S * 1000)
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +57,7 @@ def browser() -> Iterator[Browser]:
         chromium.close()
 
 
-def _wait_http(url: str, token: str, timeout_s: float = 30.0) -> dict[str, Any]:
+def _wait_http(url: str, token: str, timeout_s: float = 2 * DEFAULT_TIMEOUT_S) -> dict[str, Any]:
     def ready() -> dict[str, Any] | None:
         try:
             body: dict[str, Any] = httpx.get(url, headers={"Authorization": f"Bearer {token}"},
@@ -91,24 +94,33 @@ def _login(browser: Browser, base: str, token: str) -> Page:
     page.wait_for_url(f"{base}/")
     page.goto(f"{base}/?dpr=0.5")  # software WebGL on 2 cores: render fewer pixels
     page.wait_for_function("document.getElementById('loop-status').textContent === 'loop live'",
-                           timeout=15000)
+                           timeout=PAGE_TIMEOUT_MS)
     return page
 
 
 def _plot_pixels(page: Page) -> list[str]:
     frame = page.frame_locator("#view")
-    frame.locator(".uplot canvas").first.wait_for(timeout=30000)
+    frame.locator(".uplot canvas").first.wait_for(timeout=PAGE_TIMEOUT_MS)
     return [frame.locator(".uplot canvas").nth(i).evaluate("c => c.toDataURL()") for i in range(2)]
 
 
-def _insole_fills(page: Page, samples: int) -> list[str]:
+def _plots_change(page: Page) -> None:
+    """Wait until both plots show something other than what they show now."""
+    before = _plot_pixels(page)
+    wait_for(lambda: all(a != b for a, b in zip(before, _plot_pixels(page), strict=True)), period_s=0.25)
+
+
+def _insole_fills(page: Page, distinct: int) -> list[str]:
+    """Sample the insole map's cell colours until ``distinct`` different maps were seen."""
     svg = page.frame_locator("#view").locator("svg#insole")
-    svg.wait_for(timeout=30000)
-    fills = []
-    for _ in range(samples):
+    svg.wait_for(timeout=PAGE_TIMEOUT_MS)
+    fills: list[str] = []
+
+    def enough() -> bool:
         fills.append(svg.evaluate(
             "s => [...s.querySelectorAll('rect.cell')].map(r => r.getAttribute('fill')).join()"))
-        time.sleep(0.25)
+        return len(set(fills)) >= distinct
+    wait_for(enough, period_s=0.25)
     return fills
 
 
@@ -126,15 +138,30 @@ def _ticks(name: str, first: int, count: int) -> np.ndarray:
         def got() -> list[np.ndarray] | None:
             res = reader.ticks.read(first, max_records=count)
             return [res.records] if res.records.size == count else None
-        records: list[np.ndarray] = wait_for(got, 5.0)
+        records: list[np.ndarray] = wait_for(got)
         return records[0]
     finally:
         reader.close()
 
 
+def _answered_mark(base: str, token: str, note: str) -> dict[str, Any]:
+    """Post a trial mark and wait for the loop's answer to it."""
+    auth = {"Authorization": f"Bearer {token}"}
+    sent = httpx.post(f"{base}/api/trial/mark?wait_s=5", json={"note": note}, headers=auth,
+                      timeout=10.0).json()
+
+    def settled() -> dict[str, Any] | None:
+        body: dict[str, Any] = httpx.get(f"{base}/api/commands/{sent['id']}", headers=auth,
+                                         timeout=5.0).json()
+        return body if body["status"] != "sent" else None
+    answer: dict[str, Any] = wait_for(settled)
+    assert answer["status"] == "applied", answer
+    return answer
+
+
 def _message(page: Page, needle: str) -> str:
     page.wait_for_function(f"document.getElementById('msg').textContent.includes({needle!r})",
-                           timeout=10000)
+                           timeout=PAGE_TIMEOUT_MS)
     return str(page.locator("#msg").text_content())
 
 
@@ -152,11 +179,8 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         _wait_http(f"{base}/api/state", op_token)
         page = _login(browser, base, op_token)
         # the viser view comes through the same port, and its plots move
-        before = _plot_pixels(page)
-        time.sleep(1.5)
-        after = _plot_pixels(page)
-        assert before[0] != after[0] and before[1] != after[1]
-        fills = _insole_fills(page, 5)  # the simulated insole is physics: it changes with gait
+        _plots_change(page)
+        fills = _insole_fills(page, 2)  # the simulated insole is physics: it changes with gait
         assert len(set(fills)) >= 2 and all(f.count("#") == 101 for f in fills)
         page.screenshot(path=str(ARTIFACTS / "real_trial_live.png"))
         if os.environ.get("PROSTHESIS_UPDATE_DOC_IMAGES"):  # refresh the README's screenshot on request only
@@ -172,7 +196,8 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         pre, post = ticks[ticks["seq"] < applied["tick_seq"]], ticks[ticks["seq"] > applied["tick_seq"]]
         assert np.abs(pre["torque_cmd_nm"]).max() > 0.5  # the controllers were working
         assert np.all(post["torque_cmd_nm"] == 0.0) and np.all(post["estop"] == 1)
-        page.wait_for_function("document.getElementById('estop-status').textContent.includes('LATCHED')")
+        page.wait_for_function("document.getElementById('estop-status').textContent.includes('LATCHED')",
+                               timeout=PAGE_TIMEOUT_MS)
         page.screenshot(path=str(ARTIFACTS / "real_trial_estop.png"))
         page.click("#reset")
         _message(page, "reset: applied")
@@ -186,7 +211,7 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         page.click("#swap-knee")
         _message(page, "swap knee: applied")
         page.wait_for_function(f"document.getElementById('slot-knee-active').textContent === {target!r}",
-                               timeout=10000)
+                               timeout=PAGE_TIMEOUT_MS)
         swaps = [e for e in _ring_events(telemetry_name) if e["kind"] == "swap"]
         assert len(swaps) == 1 and swaps[0]["detail"] == f"knee: {before_type} -> {target}"
         assert swaps[0]["source"] == "operator:operator"
@@ -199,7 +224,9 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         text = _message(viewer, "refused (403)")
         assert "needs operator" in text
         viewer.screenshot(path=str(ARTIFACTS / "real_trial_viewer_refused.png"))
-        time.sleep(0.3)
+        # a barrier, not a sleep: the loop answers mailbox commands in order, so once a
+        # later mark is answered, a swap sent before it would be in the ring too
+        _answered_mark(base, view_token, "after the refused swap")
         assert len([e for e in _ring_events(telemetry_name) if e["kind"] == "swap"]) == 1
         assert viewer.locator("#slot-knee-active").text_content() == target
         viewer.context.close()
@@ -216,9 +243,9 @@ def test_insole_map_changes_in_the_browser(browser: Browser, tmp_path: Path,
         _wait_http(f"{base}/api/state", OPERATOR_TOKEN)
         page = _login(browser, base, OPERATOR_TOKEN)
         frame = page.frame_locator("#view")
-        fills = _insole_fills(page, 6)
-        assert len(set(fills)) >= 3  # the load moves heel to toe across 1.5 s
+        fills = _insole_fills(page, 3)
+        assert len(set(fills)) >= 3  # the load moves heel to toe
         assert all(f.count("#") == 101 for f in fills)
-        wait_for(lambda: frame.locator("svg#insole #cop").count() == 1, 5.0)
+        wait_for(lambda: frame.locator("svg#insole #cop").count() == 1)
         page.screenshot(path=str(ARTIFACTS / "synthetic_insole.png"))
         page.context.close()

@@ -25,6 +25,7 @@ from framework.config.models import RunConfig
 from framework.insole import insole_layout
 from tests.dashboard.conftest import OP, VIEW, live, wait_for, write_config
 from tests.dashboard.synthetic import SyntheticLoop
+from tests.waiting import DEFAULT_TIMEOUT_S
 
 
 def test_msgpack_stream_sends_changed_fields_as_binary_arrays(client: TestClient,
@@ -65,7 +66,7 @@ def test_stream_carries_events_once(client: TestClient, loop: SyntheticLoop) -> 
         ws.receive_text()
         cid = client.post("/api/trial/mark?wait_s=5", json={"note": "stream me"}, headers=OP).json()["id"]
         seen: list[dict[str, Any]] = []
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + DEFAULT_TIMEOUT_S
         while time.monotonic() < deadline and not any(cid in e["detail"] for e in seen):
             seen += json.loads(ws.receive_text())["events"]
     assert sum(cid in e["detail"] for e in seen) == 1
@@ -112,22 +113,35 @@ def test_source_waits_attaches_and_sees_loop_gone(config: RunConfig, telemetry_n
 
 
 def test_source_health_and_cop_path(config: RunConfig, telemetry_name: str) -> None:
-    with SyntheticLoop(telemetry_name, rate_hz=500) as loop:
-        source = TelemetrySource(config)
+    # Stepped, with synthetic wall stamps 2 ms apart (500 Hz): the rates the dashboard
+    # derives from ``wall_ns`` are exact, whatever the machine's load. (Speed of the real
+    # pipeline: bench/dashboard_load.py.)
+    period_ns = 2_000_000
+    loop = SyntheticLoop(telemetry_name, rate_hz=500, wall_ns=lambda seq: 10**18 + seq * period_ns)
+    source = TelemetrySource(config)
+    try:
+        loop.run_ticks(50)
         wait_for(lambda: source.poll().status == LoopStatus.LIVE)
-        time.sleep(1.2)
-        frame = source.poll()
+        for _ in range(11):  # 1.2 s of loop time in 50-tick polls: the 1 s window slides
+            loop.run_ticks(50)
+            frame = source.poll()
+            assert frame.status == LoopStatus.LIVE
+    finally:
         source.close()
-    assert 350 < frame.loop.rate_hz < 650   # the synthetic loop paces at 500 Hz
-    assert 5.0 <= frame.loop.lateness_p99_us <= 11.0  # synthetic lateness is 5 + seq % 7
+        loop.stop()
+    assert loop.seq == 600 and int(frame.tick["seq"]) == 599  # type: ignore[index]
+    # The window keeps the polls whose last tick is within 1 s of the newest: ticks 50..599.
+    assert frame.loop.rate_hz == pytest.approx(500.0, rel=1e-9)
+    expected_p99 = float(np.percentile(5.0 + np.arange(50, 600) % 7, 99))  # lateness is 5 + seq % 7
+    assert frame.loop.lateness_p99_us == pytest.approx(expected_p99) and expected_p99 == 11.0
     names = [d.name for d in frame.devices]
     assert names == ["knee", "ankle", "insole"]
     insole = frame.devices[2]
-    assert insole.age_ms == 3.0 and 60 < insole.rate_hz < 130  # every 5th tick
-    path = frame.cop_path  # the current or last stance (one stride is 1 s)
-    assert path.shape[0] > 5
+    # insole seq = tick // 5: 19 -> 119 between the ticks 99 and 599, 1.000 s apart
+    assert insole.age_ms == 3.0 and insole.rate_hz == pytest.approx(100.0, rel=1e-9)
+    path = frame.cop_path  # the current stance: the second stride's, from tick 500 (1 s)
+    assert 5 < path.shape[0] <= 10  # one point per 10 ticks (500 Hz plotted at 50 Hz)
     assert np.all(np.diff(path[:, 0]) >= -1e-9)  # the synthetic load rolls heel to toe
-    assert loop.seq > 500
 
 
 def test_pressure_colors_and_svg() -> None:

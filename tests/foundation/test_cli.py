@@ -7,6 +7,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from tests.conftest import CONFIGS
 
 
@@ -23,8 +25,11 @@ def test_run_json_summary_at_1khz_realtime(telemetry_name: str) -> None:
     assert summary["ticks"] == 2000
     assert summary["target_rate_hz"] == 1000
     assert summary["realtime_paced"] is True
-    assert abs(summary["rate_hz"] - 1000) < 20  # paced by the wall clock (a loaded CI box may lag slightly)
     assert summary["duration_s"] == 2.0
+    # Paced, not free-running: 2000 ticks at 1 kHz take at least their 2 s of wall time (a
+    # loaded machine only adds to that). How close to 1 kHz it runs is bench/loop_jitter.py's.
+    assert summary["wall_s"] >= 2.0 - 1e-6
+    assert summary["rate_hz"] == pytest.approx(summary["ticks"] / summary["wall_s"])
     for key in ("p50", "p99", "max"):
         assert summary["lateness_us"][key] >= 0
     assert set(summary["stages_us"]) == {"read", "estimate", "control", "safety", "write", "publish"}

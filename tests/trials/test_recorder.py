@@ -8,19 +8,20 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from framework.config import load_config
-from framework.telemetry import TelemetryWriter
+from framework.telemetry import TelemetryReader, TelemetryWriter
 from framework.trial.mcap_io import read_record
 from framework.trial.model import RECORD_FILE, config_hash, load_trial_info
 from tests.trials.conftest import RecorderProcess
+from tests.trials.kill9 import assert_survives_kill, wait_for_ticks_on_disk
 from tests.trials.synthetic import REPO, RING_METADATA, synthetic_ticks
 from tests.trials.test_schemas import assert_ticks_equal
+from tests.waiting import wait_until
 
 
 def test_records_every_tick_and_event_then_finishes(config_file: Path, tmp_path: Path,
@@ -36,7 +37,9 @@ def test_records_every_tick_and_event_then_finishes(config_file: Path, tmp_path:
             for i in range(start, start + 250):
                 writer.ticks.publish(ticks[i])
             writer.event(float(ticks["t_s"][start]), start, "mark", "operator:tester", f"m{start}", 1)
-            time.sleep(0.02)
+            if start == 0:  # it records while the trial runs: the first mark reaches trial.json
+                wait_until(lambda: [e["detail"] for e in load_trial_info(rec.trial_dir).events] == ["m0"],
+                           what="the first mark in trial.json")
     finally:
         writer.close()
     out = rec.finish()
@@ -65,8 +68,7 @@ def test_lost_records_are_reported_exactly(config_file: Path, tmp_path: Path, te
             writer.ticks.publish(ticks[i])
         rec = RecorderProcess(config_file, tmp_path / "trials")
         recorders.append(rec)
-        rec.wait_attached()
-        time.sleep(0.2)
+        rec.wait_attached()  # attached: it drains the ring even after the producer closes
     finally:
         writer.close()
     rec.finish()
@@ -77,13 +79,13 @@ def test_lost_records_are_reported_exactly(config_file: Path, tmp_path: Path, te
     assert data.ticks["seq"].tolist() == list(range(436, 500))
 
 
-def _start_producer(name: str, seconds: float = 60.0) -> tuple[subprocess.Popen[str], int]:
+def _start_producer(name: str, seconds: float = 60.0) -> subprocess.Popen[str]:
     proc = subprocess.Popen([sys.executable, "-m", "tests.trials.synthetic", name, "--rate", "500",
                              "--seconds", str(seconds)], stdout=subprocess.PIPE, text=True,
                             cwd=REPO, process_group=0)  # its own group, for killpg
     assert proc.stdout is not None
     assert proc.stdout.readline().strip() == "ready"
-    return proc, time.time_ns()
+    return proc
 
 
 def _spawn_recorder_in_group(config: Path, directory: Path, pgid: int) -> subprocess.Popen[str]:
@@ -95,47 +97,47 @@ def _spawn_recorder_in_group(config: Path, directory: Path, pgid: int) -> subpro
 @pytest.mark.slow
 def test_sigterm_finishes_a_complete_file(config_file: Path, tmp_path: Path,
                                           telemetry_name: str) -> None:
-    producer, _ = _start_producer(telemetry_name)
+    producer = _start_producer(telemetry_name)
+    ring = TelemetryReader(telemetry_name)
     try:
         recorder = _spawn_recorder_in_group(config_file, tmp_path / "trials", producer.pid)
         assert recorder.stdout is not None
         trial_dir = Path(recorder.stdout.readline().strip().split("=", 1)[1])
         assert recorder.stdout.readline().startswith("attached=")
-        time.sleep(1.5)
+        wait_for_ticks_on_disk(tmp_path / "trials", 500, timeout_s=60)  # recording, mid-trial
+        published = ring.ticks.write_seq  # the producer keeps publishing through the stop
         recorder.send_signal(signal.SIGTERM)
-        assert recorder.wait(timeout=20) == 0
+        assert recorder.wait(timeout=60) == 0
     finally:
+        ring.close()
         os.killpg(producer.pid, signal.SIGKILL)
         producer.wait()
     data = read_record(trial_dir / RECORD_FILE)
     assert data.complete
     assert data.ticks["seq"].tolist() == list(range(len(data.ticks)))
-    assert len(data.ticks) > 500  # 1.5 s at 500 Hz, plus the drain grace
+    assert len(data.ticks) >= published  # it drains what was published before the signal
     assert load_trial_info(trial_dir).stop_reason == "stopped by signal"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [11, 12, 13])
-def test_kill9_of_the_whole_group_keeps_all_but_the_last_second(
+def test_kill9_of_the_whole_group_keeps_what_was_on_disk(
         config_file: Path, tmp_path: Path, telemetry_name: str, seed: int) -> None:
-    # A random moment of a recorded trial: after the recorder attached (before that there
-    # is no recorder to keep anything; `prosthesis run` starts ticking only then).
-    delay = float(np.random.default_rng(seed).uniform(1.1, 3.5))
-    producer, _ = _start_producer(telemetry_name)
-    recorder = _spawn_recorder_in_group(config_file, tmp_path / "trials", producer.pid)
-    assert recorder.stdout is not None
-    trial_dir = Path(recorder.stdout.readline().strip().split("=", 1)[1])
-    assert recorder.stdout.readline().startswith("attached=")
-    time.sleep(delay)
-    kill_ns = time.time_ns()
-    os.killpg(producer.pid, signal.SIGKILL)
-    producer.wait()
-    recorder.wait()
+    # A random moment of a recorded trial, as a tick count (1.1-3.5 s at 500 Hz): after the
+    # recorder attached (before that there is no recorder to keep anything; `prosthesis run`
+    # starts ticking only then). The wall time a kill can cost: bench/trial_recorder.py.
+    kill_after = int(np.random.default_rng(seed).integers(550, 1750))
+    producer = _start_producer(telemetry_name)
+    try:
+        recorder = _spawn_recorder_in_group(config_file, tmp_path / "trials", producer.pid)
+        assert recorder.stdout is not None
+        trial_dir = Path(recorder.stdout.readline().strip().split("=", 1)[1])
+        assert recorder.stdout.readline().startswith("attached=")
+        before = wait_for_ticks_on_disk(tmp_path / "trials", kill_after, timeout_s=60)
+    finally:
+        os.killpg(producer.pid, signal.SIGKILL)
+        producer.wait()
+    recorder.wait(timeout=60)
     info = load_trial_info(trial_dir)  # still valid JSON after the kill
     assert info.stop_utc is None
-    data = read_record(trial_dir / RECORD_FILE)
-    assert not data.complete
-    assert data.duplicates == {}
-    assert data.ticks["seq"].tolist() == list(range(len(data.ticks)))
-    assert len(data.ticks) > 0
-    assert int(data.ticks["wall_ns"][-1]) >= kill_ns - 1_000_000_000
+    assert_survives_kill(read_record(trial_dir / RECORD_FILE), before)

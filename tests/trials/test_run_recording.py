@@ -10,11 +10,7 @@ import pytest
 
 from framework.trial.mcap_io import read_record
 from framework.trial.model import RECORD_FILE, load_trial_info
-from tests.trials.kill9 import (
-    PROSTHESIS,
-    assert_all_ticks_up_to_one_second_before,
-    kill9_recorded_run,
-)
+from tests.trials.kill9 import PROSTHESIS, assert_survives_kill, kill9_recorded_run
 from tests.trials.synthetic import REPO
 
 
@@ -22,7 +18,7 @@ from tests.trials.synthetic import REPO
 def test_normal_stop_holds_every_tick(config_file: Path, tmp_path: Path) -> None:
     result = subprocess.run([*PROSTHESIS, "run", str(config_file), "--duration", "2", "--record",
                              str(tmp_path / "trials"), "--json"], capture_output=True, text=True,
-                            cwd=REPO, timeout=60, check=True)
+                            cwd=REPO, timeout=120, check=True)
     lines = result.stdout.strip().splitlines()
     trial_dir = Path(lines[0].split("=", 1)[1])
     summary = json.loads(lines[-1])
@@ -37,5 +33,6 @@ def test_normal_stop_holds_every_tick(config_file: Path, tmp_path: Path) -> None
 
 @pytest.mark.slow
 def test_kill9_of_a_running_loop_and_recorder(config_file: Path, tmp_path: Path) -> None:
-    data, kill_ns = kill9_recorded_run(config_file, tmp_path / "trials", delay_s=2.7, open_timeout_s=30)
-    assert_all_ticks_up_to_one_second_before(data, kill_ns)
+    # killed 2.7 s of loop time (500 Hz) into the recorded trial
+    data, before = kill9_recorded_run(config_file, tmp_path / "trials", kill_after_ticks=1350)
+    assert_survives_kill(data, before)

@@ -17,11 +17,7 @@ from framework.trial.mcap_io import read_record
 from framework.trial.model import RECORD_FILE, load_trial_info
 from framework.trial.report import FIGURES
 from framework.trial.scoring import score_ticks
-from tests.trials.kill9 import (
-    PROSTHESIS,
-    assert_all_ticks_up_to_one_second_before,
-    kill9_recorded_run,
-)
+from tests.trials.kill9 import PROSTHESIS, assert_survives_kill, kill9_recorded_run
 from tests.trials.synthetic import REPO
 
 
@@ -88,10 +84,11 @@ def test_replay_through_another_controller_runs(walked_trial: Path) -> None:
 
 @pytest.mark.slow
 def test_kill9_of_a_simulated_trial(tmp_path: Path) -> None:
-    delay = float(np.random.default_rng(7).uniform(2.0, 5.0))
+    # a random moment 2-5 s of loop time (166 Hz) into the trial, as a tick count
+    kill_after = int(np.random.default_rng(7).integers(2 * 166, 5 * 166))
     config = sim_config(tmp_path / "sim.yaml", f"sk{os.getpid()}_{uuid.uuid4().hex[:6]}",
                         "scheduler: {realtime: true}\n")
-    data, kill_ns = kill9_recorded_run(config, tmp_path / "trials", delay_s=delay, open_timeout_s=60)
-    assert_all_ticks_up_to_one_second_before(data, kill_ns)
+    data, before = kill9_recorded_run(config, tmp_path / "trials", kill_after_ticks=kill_after)
+    assert_survives_kill(data, before)
     assert set(data.schemas) >= {"/joint_states", "/controller", "/insole", "/sim_truth", "/events"}
     assert np.isfinite(data.ticks["true_q"]).all()
