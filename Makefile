@@ -1,11 +1,12 @@
 # make demo: simulated subject trial with the dashboard (embedded default: simulated HAL)
-# make test: the whole suite (lint, types, tests)
+# make test: the whole suite (lint, types, tests; tests/test_benches.py runs every bench --quick)
+# make bench: every bench/*.py in full (minutes; one JSON object each); make bench-quick: the smoke runs
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test check lint typecheck pytest install clean browser-deps
+.PHONY: demo test check lint typecheck pytest install clean browser-deps bench bench-quick
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +40,14 @@ pytest: $(STAMP) browser-deps
 check: lint typecheck
 
 test: check pytest
+
+BENCHES := $(sort $(wildcard bench/*.py))
+
+bench: $(STAMP)
+	@for b in $(BENCHES); do echo "== $$b" >&2; nice -n 10 $(BIN)/python $$b || exit 1; done
+
+bench-quick: $(STAMP)
+	$(BIN)/pytest -q -p no:cacheprovider tests/test_benches.py
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache

@@ -216,7 +216,10 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=166.0)
     parser.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority (1-99)")
     parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
+    parser.add_argument("--quick", action="store_true", help="a few seconds: 3 strides")
     args = parser.parse_args()
+    if args.quick:
+        args.strides = min(args.strides, 3)
     load_start = os.getloadavg()[0]
     device = load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
     subject = load_data_file("subjects", "subject1", SubjectSpec, ROOT / "configs")
@@ -239,6 +242,7 @@ def main() -> None:
     full_p, floor_p = pct(r["full"]), pct(r["floor"])
     backends = compare_backends(r["generic"])
     print(json.dumps({
+        "bench": "controller_tick", "quick": args.quick,
         "controller_update_us": full_p,
         "floor_us": floor_p,
         "ratio_p99": round(full_p["p99"] / floor_p["p99"], 2),

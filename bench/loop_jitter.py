@@ -2,7 +2,8 @@
 rate and overruns, idle and with a reader process draining the telemetry ring.
 
 The idle run is the same-run baseline for the run with a reader attached.
-Usage: python bench/loop_jitter.py [--seconds 30] [--rate 1000] [--priority 50] [--cpu 1]
+Usage: python bench/loop_jitter.py [--seconds 30] [--rate 1000] [--priority 50] [--cpu 1] [--quick]
+(``--quick``: 1 s runs, plain time-sharing unless ``--priority`` is given: a smoke run.)
 
 A control loop on a shared machine is run with its real-time settings (SCHED_FIFO priority,
 CPU affinity, gc.freeze), as on the prosthesis computer; `--priority 0` measures the plain
@@ -49,6 +50,7 @@ def reader_process(name: str, stop_after_s: float, out: mp.Queue) -> None:
                 out.put({"error": "ring never appeared"})
                 return
             time.sleep(0.01)
+    out.put("attached")
     next_seq, got, lost = 0, 0, 0
     end = time.monotonic() + stop_after_s
     while time.monotonic() < end and not reader.ticks.producer_closed:
@@ -71,8 +73,9 @@ def bare_run(seconds: float, rate: float, priority: int, cpu: int | None) -> dic
         lateness: list[float] = []
         scheduler.run(lambda i, t, late: lateness.append(late) is None, int(seconds * rate))
         gaps = []
+        spin_s = min(2.0, seconds)
         start = last = time.perf_counter()
-        while last - start < 2.0:
+        while last - start < spin_s:
             now = time.perf_counter()
             gaps.append(now - last)
             last = now
@@ -80,7 +83,7 @@ def bare_run(seconds: float, rate: float, priority: int, cpu: int | None) -> dic
         restore_realtime_state(saved)
     gap_us = np.array(gaps) * 1e6
     return {"lateness_us": TimingStats.percentiles(np.array(lateness)), "overruns": scheduler.stats.overruns,
-            "spin_gaps_over_50us_per_s": float((gap_us > 50).sum() / 2.0), "spin_gap_max_us": float(gap_us.max())}
+            "spin_gaps_over_50us_per_s": float((gap_us > 50).sum() / spin_s), "spin_gap_max_us": float(gap_us.max())}
 
 
 def one_run(seconds: float, rate: float, with_reader: bool, priority: int, cpu: int | None) -> dict[str, object]:
@@ -98,7 +101,8 @@ def one_run(seconds: float, rate: float, with_reader: bool, priority: int, cpu: 
     if with_reader:
         proc = mp.get_context("spawn").Process(target=reader_process, args=(name, seconds + 5, queue))
         proc.start()
-        time.sleep(1.0)  # let the reader attach and settle before timing
+        if queue.get(timeout=60) != "attached":  # time only with the reader reading
+            raise RuntimeError("reader process did not attach")
     try:
         summary = loop.run()
     finally:
@@ -111,6 +115,7 @@ def one_run(seconds: float, rate: float, with_reader: bool, priority: int, cpu: 
         "target_rate_hz": summary["target_rate_hz"],
         "rate_hz": summary["rate_hz"],
         "rate_error_pct": 100.0 * (summary["rate_hz"] - rate) / rate,
+        "rate_error_hz": summary["rate_hz"] - rate,
         "overruns": summary["overruns"],
         "lateness_us": summary["lateness_us"],
         "tick_us_p50": {k: v["p50"] for k, v in summary["stages_us"].items()},
@@ -124,16 +129,22 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--rate", type=float, default=1000.0)
-    parser.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority, 0 = none")
+    parser.add_argument("--priority", type=int, default=None,
+                        help="SCHED_FIFO priority, 0 = none (default 50; 0 with --quick)")
     parser.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    parser.add_argument("--quick", action="store_true", help="1 s runs: a smoke run, not a measurement")
     args = parser.parse_args()
+    if args.priority is None:
+        args.priority = 0 if args.quick else 50
+    if args.quick:
+        args.seconds = min(args.seconds, 1.0)
     floor = bare_run(min(args.seconds, 10.0), args.rate, args.priority, args.cpu)
     idle = one_run(args.seconds, args.rate, False, args.priority, args.cpu)
     with_reader = one_run(args.seconds, args.rate, True, args.priority, args.cpu)
     p99_idle = idle["lateness_us"]["p99"]  # type: ignore[index]
     p99_reader = with_reader["lateness_us"]["p99"]  # type: ignore[index]
     print(json.dumps({
-        "benchmark": "loop_jitter", "seconds": args.seconds, "rate_hz": args.rate,
+        "benchmark": "loop_jitter", "quick": args.quick, "seconds": args.seconds, "rate_hz": args.rate,
         "priority": args.priority, "cpu": args.cpu, "loadavg_1min": os.getloadavg()[0],
         "machine_floor": floor, "idle": idle, "with_reader": with_reader,
         "p99_ratio_idle_vs_floor": idle["lateness_us"]["p99"] / floor["lateness_us"]["p99"]  # type: ignore[index]

@@ -106,7 +106,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--duration", type=float, default=20.0, help="simulated trial seconds")
     parser.add_argument("--samples", type=int, default=8000, help="plant steps timed")
+    parser.add_argument("--quick", action="store_true", help="a few seconds: 2 s trial, 1000 steps")
     args = parser.parse_args()
+    if args.quick:
+        args.duration, args.samples = min(args.duration, 2.0), min(args.samples, 1000)
     times = plant_steps(args.samples)
     result = trial(args.duration)
 
@@ -117,6 +120,7 @@ def main() -> None:
     step, aba = pct(times["step"]), pct(times["aba"])
     rtf = result["real_time_factor"]
     print(json.dumps({
+        "bench": "sim_speed", "quick": args.quick,
         "real_time_factor": round(rtf, 3),
         "cpu_real_time_factor": round(result["cpu_real_time_factor"], 3),
         "target_real_time_factor": TARGET_REAL_TIME_FACTOR,
