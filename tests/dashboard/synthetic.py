@@ -22,6 +22,7 @@ import numpy as np
 from framework.config.device import InsoleGeometry
 from framework.insole import insole_layout
 from framework.telemetry import MailboxServer, TelemetryWriter, empty_tick
+from framework.telemetry.commands import command_args, command_name
 
 JOINTS = ("knee", "ankle")
 STRIDE_S = 1.0
@@ -113,11 +114,12 @@ class SyntheticLoop:
 
     def _commands(self, t: float) -> None:
         for cmd in self.mailbox.poll():
-            self.commands_seen.append((cmd.cmd, cmd.who, dict(cmd.args)))
-            error = self._apply(cmd.cmd, cmd.args)
+            name, args = command_name(cmd), command_args(cmd)
+            self.commands_seen.append((name, cmd.who, dict(args)))
+            error = self._apply(name, args)
             kind = "command_rejected" if error else "command_applied"
-            self.event(t, kind, f"{cmd.id} {cmd.cmd}{': ' + error if error else ''}",
-                       f"operator:{cmd.who}"[:32])
+            self.event(t, kind, f"{cmd.id} {name}{': ' + error if error else ''}",
+                       f"operator:{cmd.who}"[:32], ref=cmd.id)
 
     def _apply(self, cmd: str, args: dict[str, Any]) -> str | None:
         if cmd == "estop":
@@ -149,8 +151,8 @@ class SyntheticLoop:
         """The wall clock of the current tick: injected, or ``time.time_ns()``."""
         return self._wall_ns(self.seq) if self._wall_ns is not None else time.time_ns()
 
-    def event(self, t: float, kind: str, detail: str, source: str) -> None:
-        self.writer.event(t, self.seq, kind, source, detail, self.wall_now())
+    def event(self, t: float, kind: str, detail: str, source: str, ref: str = "") -> None:
+        self.writer.event(t, self.seq, kind, source, detail, self.wall_now(), ref)
 
     # -- running -----------------------------------------------------------
     def run_ticks(self, n: int) -> None:
