@@ -1,25 +1,33 @@
 """What every driver shares: config base, build context, stream statistics,
-clock mapping and health."""
+clock mapping, and :class:`StreamingDevice`, the base that does a streaming
+driver's generic work (in the manner of python-can's ``BusABC``: the driver
+writes open, receive-and-decode and close; the base owns the rest)."""
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, Protocol, TypeVar
 
 from pydantic import Field, ValidationError
 
 from framework.config.base import StrictModel
 from framework.config.device import DeviceSpec
-from framework.signals import DeviceHealth, Health
+from framework.signals import DeviceHealth, Health, SampleMeta
+from hal.errors import DeviceOpenError, HalConfigError, HalError
+from hal.interfaces import Device
+from hal.transports.mailbox import Mailbox
+from hal.transports.receiver import ReceiverThread
 
 Clock = Callable[[], float]
+log = logging.getLogger(__name__)
 
 
-class DriverConfigError(ValueError):
+class DriverConfigError(HalConfigError):
     """A driver's ``params`` do not validate (names the device and the fields)."""
 
 
@@ -148,3 +156,127 @@ class ClockMapper:
     @property
     def offset_s(self) -> float:
         return self._min.value
+
+
+class _HasMeta(Protocol):
+    @property
+    def meta(self) -> SampleMeta: ...
+
+
+SampleT = TypeVar("SampleT", bound=_HasMeta)
+
+
+class StreamingDevice(DriverMixin, Device, Generic[SampleT]):
+    """A device whose samples arrive on their own, from a receiver thread or a
+    bus notifier, into a single-slot mailbox the loop peeks.
+
+    The base owns: the config and clock, :class:`StreamStats`, staleness,
+    :meth:`latest`, :meth:`health` (hooks :meth:`_fault_reason`,
+    :meth:`_lost`, :meth:`_extra_errors`), and an idempotent :meth:`start` /
+    :meth:`stop` that runs a :class:`ReceiverThread` over :meth:`_receive`
+    when the driver has one. A driver writes:
+
+    - :meth:`_open`: open the transport, configure the device (raise
+      :class:`~hal.errors.HalError` subclasses; anything else becomes a
+      :class:`~hal.errors.DeviceOpenError` naming the device);
+    - :meth:`_receive`: one blocking-with-timeout receive-and-decode step that
+      calls :meth:`_publish` (only when ``RECEIVER_THREAD``; callback-driven
+      drivers publish from their callbacks);
+    - :meth:`_close`: undo :meth:`_open`; must not raise.
+    """
+
+    #: False for drivers fed by callbacks (a shared CAN bus's notifier).
+    RECEIVER_THREAD: ClassVar[bool] = True
+
+    def __init__(self, name: str, config: DriverConfig, context: DeviceContext) -> None:
+        super().__init__(name)
+        self.config = config
+        self._clock = context.clock
+        self.stale_after_s = config.stale_after_s or context.stale_after_s
+        self.stats = StreamStats(context.clock)
+        self._mailbox: Mailbox[SampleT] = Mailbox()
+        self._receiver: ReceiverThread | None = None
+        self._opened = False
+
+    # --- what a driver writes -------------------------------------------------------
+    def _open(self) -> None:
+        """Open the transport and configure the device."""
+        raise NotImplementedError
+
+    def _receive(self) -> None:
+        """One receive step (<= ~0.1 s), run by the receiver thread."""
+        raise NotImplementedError
+
+    def _close(self) -> None:
+        """Close the transport (after the receiver thread has stopped)."""
+
+    # --- health hooks ---------------------------------------------------------------
+    def _fault_reason(self) -> str:
+        """Why the device is in fault now ("" when it is not); default: the newest
+        sample's own fault reason."""
+        sample = self._mailbox.peek()
+        if sample is not None and sample.meta.health is Health.FAULT:
+            return sample.meta.reason
+        return ""
+
+    def _lost(self) -> int | None:
+        """Samples lost by the device's own accounting, or None to keep ``stats.lost``."""
+        return None
+
+    def _extra_errors(self) -> int:
+        """Errors counted outside ``stats`` (e.g. a parser's resyncs)."""
+        return 0
+
+    # --- the generic part -----------------------------------------------------------
+    @property
+    def is_open(self) -> bool:
+        return self._opened
+
+    def start(self) -> None:
+        if self._opened:
+            return
+        try:
+            self._open()
+        except HalError:
+            self._close_quietly()
+            raise
+        except Exception as exc:  # a driver bug or a library error: name the device
+            self._close_quietly()
+            raise DeviceOpenError(f"device '{self.name}' ({type(self).__name__}): cannot open: "
+                                  f"{type(exc).__name__}: {exc}") from exc
+        self._opened = True
+        if self.RECEIVER_THREAD:
+            # Started here, not in __init__: threads started after the loop's real-time
+            # settings inherit its scheduling class.
+            self._receiver = ReceiverThread(f"{self.kind}-rx-{self.name}", self._receive)
+            self._receiver.start()
+
+    def stop(self) -> None:
+        if self._receiver is not None:
+            self._receiver.stop()
+            self._receiver = None
+        if self._opened:
+            self._opened = False
+            self._close_quietly()
+
+    def _close_quietly(self) -> None:
+        try:
+            self._close()
+        except Exception as exc:  # stop never raises
+            log.warning("device %s: close failed: %s", self.name, exc)
+
+    def _publish(self, sample: SampleT, t_rx_s: float, t_sample_s: float) -> None:
+        """Count the sample and make it the newest (receiver / notifier thread)."""
+        self.stats.on_sample(t_rx_s, t_sample_s)
+        self._mailbox.put(sample)
+
+    def latest(self) -> SampleT | None:
+        return self._mailbox.peek()
+
+    def health(self, now_s: float) -> DeviceHealth:
+        lost = self._lost()
+        if lost is not None:
+            self.stats.lost = lost
+        return self.stats.health(self.name, now_s, self.stale_after_s, self._fault_reason(),
+                                 extra_errors=self._extra_errors())
+

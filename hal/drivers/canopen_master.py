@@ -21,6 +21,7 @@ import canopen
 
 from hal.codecs import cia402
 from hal.transports.can_bus import SharedCanBus
+from hal.transports.receiver import ReceiverThread
 
 Clock = Callable[[], float]
 
@@ -45,13 +46,13 @@ class CanopenMaster:
         self.heartbeat_enabled = True
         self._lock = threading.Lock()
         self._loop_started = False
-        self._bridge_stop = threading.Event()
-        self._bridge = threading.Thread(target=self._bridge_heartbeat, name="canopen-hb-bridge",
-                                        daemon=True)
+        self._bridge = ReceiverThread("canopen-hb-bridge", self._bridge_heartbeat)
         self._bridge.start()
 
     def _bridge_heartbeat(self) -> None:
-        while not self._loop_started and not self._bridge_stop.wait(self.heartbeat_s):
+        if self._loop_started:
+            self._bridge.request_stop()  # the loop sends the heartbeat from now on
+        elif not self._bridge.wait(self.heartbeat_s):
             self.heartbeat()
 
     def register(self, node_id: int) -> None:
@@ -97,7 +98,7 @@ class CanopenMaster:
                           bytes([cia402.HB_OPERATIONAL]))
 
     def close(self) -> None:
-        self._bridge_stop.set()
+        self._bridge.stop()
         self.bus.remove_listener(self._listener)
 
 

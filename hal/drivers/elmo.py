@@ -23,12 +23,13 @@ import time
 import canopen
 from pydantic import Field
 
-from framework.signals import DeviceHealth, Health, JointState, SampleMeta
+from framework.signals import Health, JointState, SampleMeta
 from hal.codecs import cia402
 from hal.codecs.cia402 import DriveState, TorqueScale
 from hal.codecs.cia402_od import build_object_dictionary
-from hal.drivers.base import DeviceContext, DriverConfig, DriverMixin, StreamStats
+from hal.drivers.base import DeviceContext, DriverConfig, StreamingDevice
 from hal.drivers.canopen_master import CanopenMaster, master_for, release_master
+from hal.errors import DeviceOpenError
 from hal.interfaces import JointActuator
 from hal.transports.can_bus import (
     CanBusConfig,
@@ -41,7 +42,7 @@ from hal.transports.can_bus import (
 log = logging.getLogger(__name__)
 
 
-class DriveError(RuntimeError):
+class DriveError(DeviceOpenError):
     """A drive cannot be configured or enabled (names the joint and node)."""
 
 
@@ -63,21 +64,18 @@ class ElmoConfig(DriverConfig):
     counts_per_rev: int | None = Field(None, gt=0)
 
 
-class ElmoDrive(DriverMixin, JointActuator):
+class ElmoDrive(StreamingDevice[JointState], JointActuator):
     Config = ElmoConfig
+    RECEIVER_THREAD = False  # TPDOs arrive on the shared bus's notifier thread
+    config: ElmoConfig
 
     def __init__(self, name: str, config: ElmoConfig, context: DeviceContext) -> None:
-        super().__init__(name)
-        self.config = config
-        self._clock = context.clock
-        self.stale_after_s = config.stale_after_s or context.stale_after_s
-        self.stats = StreamStats(context.clock)
+        super().__init__(name, config, context)
         self.scale = self._scale(config, context)
         self.node_id = config.node_id
         self._bus: SharedCanBus | None = None
         self.master: CanopenMaster | None = None
         self.node: canopen.RemoteNode | None = None
-        self._mailbox: JointState | None = None
         self.drive_state = DriveState.NOT_READY
         self._want_enabled = False
         self._last_cw = 0
@@ -110,9 +108,7 @@ class ElmoDrive(DriverMixin, JointActuator):
                            float(values["efficiency"]), int(values["counts_per_rev"]))  # type: ignore[arg-type]
 
     # lifecycle --------------------------------------------------------------------
-    def start(self) -> None:
-        if self._bus is not None:
-            return
+    def _open(self) -> None:
         cfg = self.config
         self._bus = acquire_bus(cfg.can)
         self.master = master_for(self._bus, cfg.controller_node_id, cfg.controller_heartbeat_ms,
@@ -124,7 +120,6 @@ class ElmoDrive(DriverMixin, JointActuator):
         try:
             self._configure()
         except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
-            self.stop()
             raise DriveError(f"drive '{self.name}' (node {self.node_id} on {cfg.can.channel}): "
                              f"configuration failed: {exc}") from exc
         self.master.register(self.node_id)
@@ -169,7 +164,7 @@ class ElmoDrive(DriverMixin, JointActuator):
         for number in (1, 2):
             self.master.network.unsubscribe(node.tpdo[number].cob_id)
 
-    def stop(self) -> None:
+    def _close(self) -> None:
         if self._bus is None:
             return
         for can_id, handler in self._subscriptions():
@@ -292,8 +287,7 @@ class ElmoDrive(DriverMixin, JointActuator):
         state = JointState(self.config.joint, scale.counts_to_rad(first[1]),
                            velocity * scale.rad_per_count, scale.permille_to_nm(torque),
                            SampleMeta(master.last_sync_s, now, seq, *self._sample_health()))
-        self.stats.on_sample(now, master.last_sync_s)
-        self._mailbox = state
+        self._publish(state, now, master.last_sync_s)
 
     def _sample_health(self) -> tuple[Health, str]:
         reason = self._fault_reason()
@@ -316,9 +310,6 @@ class ElmoDrive(DriverMixin, JointActuator):
         self._last_heartbeat_s = time.monotonic()
 
     # state ------------------------------------------------------------------------
-    def latest(self) -> JointState | None:
-        return self._mailbox
-
     def _fault_reason(self) -> str:
         now = time.monotonic()
         hb_limit = 3.0 * self.config.drive_heartbeat_ms * 1e-3
@@ -333,9 +324,9 @@ class ElmoDrive(DriverMixin, JointActuator):
             return f"EMCY 0x{self.emcy.code:04X}"
         return ""
 
-    def health(self, now_s: float) -> DeviceHealth:
-        if self.master is not None:
-            # every SYNC since start should have produced one sample (one may be in flight)
-            expected = self.master.sync_count - self._sync_base
-            self.stats.lost = max(0, expected - self.stats.received - 1)
-        return self.stats.health(self.name, now_s, self.stale_after_s, self._fault_reason())
+    def _lost(self) -> int | None:
+        if self.master is None:
+            return None
+        # every SYNC since start should have produced one sample (one may be in flight)
+        expected = self.master.sync_count - self._sync_base
+        return max(0, expected - self.stats.received - 1)

@@ -14,12 +14,11 @@ import time
 import numpy as np
 from pydantic import Field
 
-from framework.signals import DeviceHealth, Health, InsoleFrame, SampleMeta
+from framework.signals import Health, InsoleFrame, SampleMeta
 from hal.codecs import CodecError
 from hal.codecs import insole_udp as codec
-from hal.drivers.base import DeviceContext, DriverConfig, DriverMixin, StreamStats, WindowMin
+from hal.drivers.base import DeviceContext, DriverConfig, StreamingDevice, WindowMin
 from hal.interfaces import Insole
-from hal.transports.receiver import ReceiverThread
 from hal.transports.udp import MAX_DATAGRAM, bound_port, open_udp_receiver
 
 #: A sequence this far below the last one means the sender restarted.
@@ -32,20 +31,15 @@ class InsoleUdpConfig(DriverConfig):
     delay_window: int = Field(400, ge=1, description="samples in the one-way delay minimum filter")
 
 
-class InsoleUdpDriver(DriverMixin, Insole):
+class InsoleUdpDriver(StreamingDevice[InsoleFrame], Insole):
     Config = InsoleUdpConfig
+    config: InsoleUdpConfig
 
     def __init__(self, name: str, config: InsoleUdpConfig, context: DeviceContext) -> None:
-        super().__init__(name)
-        self.config = config
-        self._clock = context.clock
-        self.stale_after_s = config.stale_after_s or context.stale_after_s
-        self.stats = StreamStats(context.clock)
-        self._mailbox: InsoleFrame | None = None
+        super().__init__(name, config, context)
         self._last_seq: int | None = None
         self._delay = WindowMin(config.delay_window)
         self._sock: socket.socket | None = None
-        self._thread: ReceiverThread | None = None
         self.port = config.port
 
     # Device surface -----------------------------------------------------------------
@@ -56,29 +50,17 @@ class InsoleUdpDriver(DriverMixin, Insole):
             self.port = bound_port(self._sock)
         return self.port
 
-    def start(self) -> None:
-        # The receiver thread starts here, not in bind(): threads started after the loop's
-        # real-time settings inherit its scheduling class.
-        self.bind()
-        if self._thread is None:
-            self._thread = ReceiverThread(f"insole-rx-{self.name}", self._step)
-            self._thread.start()
+    def _open(self) -> None:
+        self.bind()  # the receiver thread starts in start(), after this
 
-    def stop(self) -> None:
-        if self._thread is not None:
-            self._thread.stop()
-            self._thread = None
+    def _close(self) -> None:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
 
-    def latest(self) -> InsoleFrame | None:
-        return self._mailbox
-
-    def health(self, now_s: float) -> DeviceHealth:
-        frame = self._mailbox
-        fault = frame.meta.reason if frame is not None and frame.meta.health is Health.FAULT else ""
-        return self.stats.health(self.name, now_s, self.stale_after_s, fault)
+    def stop(self) -> None:
+        super().stop()
+        self._close()  # a socket bound without start() is closed too
 
     @property
     def one_way_delay_s(self) -> float:
@@ -86,7 +68,7 @@ class InsoleUdpDriver(DriverMixin, Insole):
         return self._delay.value
 
     # Receive path ---------------------------------------------------------------------
-    def _step(self) -> None:
+    def _receive(self) -> None:
         assert self._sock is not None
         try:
             datagram = self._sock.recv(MAX_DATAGRAM)
@@ -114,8 +96,7 @@ class InsoleUdpDriver(DriverMixin, Insole):
         if frame is None:
             self.stats.errors += 1
             return None
-        self.stats.on_sample(t_rx_s, frame.meta.t_sample_s)
-        self._mailbox = frame
+        self._publish(frame, t_rx_s, frame.meta.t_sample_s)
         return frame
 
     def _accept_seq(self, seq: int) -> bool:

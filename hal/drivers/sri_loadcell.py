@@ -16,9 +16,9 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, field_validator
 
-from framework.signals import DeviceHealth, Health, SampleMeta, Wrench
+from framework.signals import Health, SampleMeta, Wrench
 from hal.codecs import sri
-from hal.drivers.base import DeviceContext, DriverConfig, DriverMixin, StreamStats
+from hal.drivers.base import DeviceContext, DriverConfig, StreamingDevice
 from hal.interfaces import LoadCell
 from hal.transports.can_bus import CanBusConfig, SharedCanBus, acquire_bus, release_bus
 
@@ -48,19 +48,16 @@ class SriLoadCellConfig(DriverConfig):
         return value
 
 
-class SriLoadCellDriver(DriverMixin, LoadCell):
+class SriLoadCellDriver(StreamingDevice[Wrench], LoadCell):
     Config = SriLoadCellConfig
+    RECEIVER_THREAD = False  # frames arrive on the shared bus's notifier thread
+    config: SriLoadCellConfig
 
     def __init__(self, name: str, config: SriLoadCellConfig, context: DeviceContext) -> None:
-        super().__init__(name)
-        self.config = config
-        self._clock = context.clock
-        self.stale_after_s = config.stale_after_s or context.stale_after_s
-        self.stats = StreamStats(context.clock)
+        super().__init__(name, config, context)
         self.matrix = np.array(config.calibration, dtype=np.float64)
         self.offset = np.zeros(6)
         self._raw: np.ndarray | None = None
-        self._mailbox: Wrench | None = None
         self._bus: SharedCanBus | None = None
         self._m8128 = sri.M8128Parser()
         self._m8123 = sri.M8123Assembler(config.data_id)
@@ -74,16 +71,14 @@ class SriLoadCellDriver(DriverMixin, LoadCell):
             return [self.config.data_id]
         return [self.config.data_id + i for i in range(3)]
 
-    def start(self) -> None:
-        if self._bus is not None:
-            return
+    def _open(self) -> None:
         self._bus = acquire_bus(self.config.can)
         for can_id in self._ids():
             self._bus.subscribe(can_id, self._on_frame)
         if self.config.mode == "stream":
             self._bus.send(self.config.request_id, bytes(self.config.stream_start))
 
-    def stop(self) -> None:
+    def _close(self) -> None:
         if self._bus is None:
             return
         if self.config.mode == "stream":
@@ -102,25 +97,27 @@ class SriLoadCellDriver(DriverMixin, LoadCell):
         if self._raw is not None:
             self.offset = self.matrix @ self._raw
 
-    def latest(self) -> Wrench | None:
-        return self._mailbox
+    def _fault_reason(self) -> str:
+        return self._fault
 
-    def health(self, now_s: float) -> DeviceHealth:
+    def _lost(self) -> int | None:
         if self.config.mode == "poll" and self.requests > 0:
-            self.stats.lost = max(0, self.requests - self.stats.received - self.stats.errors - 1)
-        errors = self._m8128.errors + self._m8123.errors
-        return self.stats.health(self.name, now_s, self.stale_after_s, self._fault, extra_errors=errors)
+            return max(0, self.requests - self.stats.received - self.stats.errors - 1)
+        return None
+
+    def _extra_errors(self) -> int:
+        return self._m8128.errors + self._m8123.errors
 
     def _on_frame(self, can_id: int, data: bytes, timestamp: float) -> None:
         if self.config.layout == "m8128":
             for packet in self._m8128.feed(data):
-                self._publish(packet)
+                self._accept(packet)
         else:
             sample = self._m8123.feed(can_id, data)
             if sample is not None:
-                self._publish(sample)
+                self._accept(sample)
 
-    def _publish(self, sample: sri.RawSample) -> None:
+    def _accept(self, sample: sri.RawSample) -> None:
         now = self._clock()
         raw = np.array(sample.values, dtype=np.float64)
         if not np.all(np.isfinite(raw)):
@@ -146,8 +143,7 @@ class SriLoadCellDriver(DriverMixin, LoadCell):
         self._raw = raw
         w = self.matrix @ raw - self.offset
         meta = SampleMeta(now, now, sample.packet_no, Health.OK, "")
-        self._mailbox = Wrench(float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]),
-                               float(w[5]), meta)
-        self.stats.on_sample(now, now)
+        self._publish(Wrench(float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]),
+                             float(w[5]), meta), now, now)
         if self.config.zero_on_start and self.stats.received == 1:
             self.zero()

@@ -21,12 +21,11 @@ import numpy as np
 import serial
 from pydantic import Field
 
-from framework.signals import DeviceHealth, Health, ImuSample, SampleMeta
+from framework.signals import Health, ImuSample, SampleMeta
 from hal.codecs import yost
-from hal.drivers.base import ClockMapper, DeviceContext, DriverConfig, DriverMixin, StreamStats
+from hal.drivers.base import ClockMapper, DeviceContext, DriverConfig, StreamingDevice
 from hal.interfaces import Imu
 from hal.transports import TransportError
-from hal.transports.receiver import ReceiverThread
 from hal.transports.serial_port import open_serial
 
 log = logging.getLogger(__name__)
@@ -45,31 +44,19 @@ class YostImuConfig(DriverConfig):
     reopen_after_s: float = Field(0.5, gt=0.0)
 
 
-class YostImuDriver(DriverMixin, Imu):
+class YostImuDriver(StreamingDevice[ImuSample], Imu):
     Config = YostImuConfig
+    config: YostImuConfig
 
     def __init__(self, name: str, config: YostImuConfig, context: DeviceContext) -> None:
-        super().__init__(name)
-        self.config = config
-        self._clock = context.clock
-        self.stale_after_s = config.stale_after_s or context.stale_after_s
-        self.stats = StreamStats(context.clock)
+        super().__init__(name, config, context)
         self.parser = yost.StreamParser(config.slots, config.header_bits)
         self._mapper = ClockMapper(window=int(config.rate_hz * 2))
-        self._mailbox: ImuSample | None = None
         self._serial: serial.Serial | None = None
-        self._thread: ReceiverThread | None = None
         self._seq = 0
         self._last_stamp_us: int | None = None
         self._unwrapped_us = 0
         self.reopens = 0
-
-    def start(self) -> None:
-        if self._thread is not None:
-            return
-        self._open()
-        self._thread = ReceiverThread(f"imu-rx-{self.name}", self._step)
-        self._thread.start()
 
     def _open(self) -> None:
         self._serial = open_serial(self.config.port, self.config.baudrate)
@@ -85,10 +72,7 @@ class YostImuDriver(DriverMixin, Imu):
             self._serial.write(packet)
         self._serial.flush()
 
-    def stop(self) -> None:
-        if self._thread is not None:
-            self._thread.stop()
-            self._thread = None
+    def _close(self) -> None:
         if self._serial is not None:
             try:
                 self._serial.write(yost.stop_streaming())
@@ -97,16 +81,10 @@ class YostImuDriver(DriverMixin, Imu):
                 pass
             self._serial = None
 
-    def latest(self) -> ImuSample | None:
-        return self._mailbox
+    def _extra_errors(self) -> int:
+        return self.parser.resyncs
 
-    def health(self, now_s: float) -> DeviceHealth:
-        sample = self._mailbox
-        fault = sample.meta.reason if sample is not None and sample.meta.health is Health.FAULT else ""
-        return self.stats.health(self.name, now_s, self.stale_after_s, fault,
-                                 extra_errors=self.parser.resyncs)
-
-    def _step(self) -> None:
+    def _receive(self) -> None:
         if self._serial is None:
             self._reopen()
             return
@@ -179,8 +157,7 @@ class YostImuDriver(DriverMixin, Imu):
         reason = "" if raw.success else "IMU header reports failure"
         sample = ImuSample(np.array(raw.quat_wxyz), np.array(raw.gyro_rad_s),
                            np.array(raw.accel_m_s2), SampleMeta(t_sample, t_rx_s, self._seq, health, reason))
-        self.stats.on_sample(t_rx_s, t_sample)
-        self._mailbox = sample
+        self._publish(sample, t_rx_s, t_sample)
         return sample
 
     def _unwrap(self, stamp_us: int) -> int | None:

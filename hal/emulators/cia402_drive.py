@@ -30,6 +30,7 @@ from hal.codecs.cia402_od import RPDO1_MAP, TPDO1_MAP, TPDO2_MAP, build_object_d
 from hal.faults import FaultChannel, FaultKind, FaultPlan, FaultyLink
 from hal.interfaces import WorldSensors
 from hal.transports.can_bus import CanBusConfig, SharedCanBus, open_bus
+from hal.transports.receiver import ReceiverThread
 
 log = logging.getLogger(__name__)
 EMCY_OVER_CURRENT = 0x2310
@@ -56,8 +57,7 @@ class Cia402DriveEmulator:
         self._subscriptions: list[tuple[int, Any]] = []
         self._listener: Any = None
         self.local: canopen.LocalNode | None = None
-        self._stop = threading.Event()
-        self._watchdog: threading.Thread | None = None
+        self._watchdog = ReceiverThread(f"cia402-{joint}", self._watch)
         self._last_ctrl_hb = -1.0
         self._hb_lost = False
         self._faults_on: frozenset[FaultKind] = frozenset()
@@ -92,15 +92,10 @@ class Cia402DriveEmulator:
                                 for ctrl_id in range(1, 128)]
         for can_id, handler in self._subscriptions:
             self._bus.subscribe(can_id, handler)
-        self._stop.clear()
-        self._watchdog = threading.Thread(target=self._watch, name=f"cia402-{self.joint}", daemon=True)
         self._watchdog.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._watchdog is not None:
-            self._watchdog.join(1.0)
-            self._watchdog = None
+        self._watchdog.stop()
         if self.local is not None:
             self.local.nmt.stop_heartbeat()
         if self._bus is not None:
@@ -225,18 +220,20 @@ class Cia402DriveEmulator:
                 self.local.nmt.start_heartbeat(self._od_u32(0x1017, 0))
 
     def _watch(self) -> None:
-        while not self._stop.wait(0.005):
-            self._update_faults()
-            consumer = self._od_u32(0x1016, 1) if self.local is not None else 0
-            timeout_s = (consumer & 0xFFFF) * 1e-3
-            if timeout_s <= 0.0 or self._last_ctrl_hb < 0.0:
-                continue  # monitoring starts with the first heartbeat received
-            lost = time.monotonic() - self._last_ctrl_hb > timeout_s
-            if lost and not self._hb_lost:
-                self._on_heartbeat_lost()
-            elif self._hb_lost and not lost:
-                self._emcy(0x0000, register=0)  # error reset: the heartbeat is back
-            self._hb_lost = lost
+        """Watchdog step (every 5 ms): fault windows and the heartbeat consumer."""
+        if self._watchdog.wait(0.005):
+            return
+        self._update_faults()
+        consumer = self._od_u32(0x1016, 1) if self.local is not None else 0
+        timeout_s = (consumer & 0xFFFF) * 1e-3
+        if timeout_s <= 0.0 or self._last_ctrl_hb < 0.0:
+            return  # monitoring starts with the first heartbeat received
+        lost = time.monotonic() - self._last_ctrl_hb > timeout_s
+        if lost and not self._hb_lost:
+            self._on_heartbeat_lost()
+        elif self._hb_lost and not lost:
+            self._emcy(0x0000, register=0)  # error reset: the heartbeat is back
+        self._hb_lost = lost
 
     def _on_heartbeat_lost(self) -> None:
         option = self._od_i16(0x6007, 1)

@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+from hal.transports.receiver import ReceiverThread
 
 log = logging.getLogger(__name__)
 #: Tasks due this close to the earliest run in the same wake-up.
@@ -58,8 +59,8 @@ class DeviceClock:
         self._clock = clock
         self.max_behind = max_behind
         self.tasks: list[PeriodicTask] = []
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._runner = ReceiverThread("device-clock", self._step)
+        self._started = False
         self._wall0 = 0.0
         self._world0 = 0.0
         self.world_lag_s = 0.0
@@ -77,7 +78,7 @@ class DeviceClock:
         if period_s <= 0.0:
             raise ValueError(f"device clock task '{name}': period must be positive, got {period_s}")
         task = PeriodicTask(name, period_s, fn, align_world_s)
-        if self._thread is not None:
+        if self._started:
             task.next_s = self._first_deadline(task, self._clock())
         self.tasks.append(task)
         return task
@@ -87,7 +88,7 @@ class DeviceClock:
         if period_s <= 0.0 or period_s == task.period_s:
             return
         task.period_s = period_s
-        if self._thread is not None:
+        if self._started:
             task.next_s = self._first_deadline(task, self._clock())
 
     # --- time bases ---------------------------------------------------------------
@@ -104,21 +105,18 @@ class DeviceClock:
 
     # --- lifecycle ----------------------------------------------------------------
     def start(self) -> None:
-        if self._thread is not None:
+        if self._started:
             return
         self._wall0 = self._clock()
         self._world0 = float(self.world.now_s()) if self.world is not None else 0.0
         for task in self.tasks:
             task.next_s = self._first_deadline(task, self._wall0)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="device-clock", daemon=True)
-        self._thread.start()
+        self._started = True
+        self._runner.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-            self._thread = None
+        self._runner.stop(2.0)
+        self._started = False
 
     def stats(self) -> dict[str, Any]:
         return {"wakeups": self.wakeups, "max_world_lag_s": self.max_world_lag_s,
@@ -127,23 +125,24 @@ class DeviceClock:
                           for t in self.tasks}, "late_log": list(self.late_log)}
 
     # --- the thread ---------------------------------------------------------------
-    def _run(self) -> None:
+    def _step(self) -> None:
+        """One wake-up: sleep in the kernel until the earliest deadline, run what is due."""
         clock = self._clock
-        while not self._stop.is_set():
-            earliest = min(t.next_s for t in self.tasks) if self.tasks else clock() + 0.05
-            delay = earliest - clock()
-            if delay > 0.0 and self._stop.wait(delay):
-                break
-            self.wakeups += 1
-            self._advance_world(earliest)
-            now = clock()
-            for task in self.tasks:
-                if task.next_s <= earliest + BATCH_S:
-                    self._run_task(task, now)
-            world_task = self._world_task
-            if world_task is not None:
-                # the world has just moved: its own task is only for idle stretches
-                world_task.next_s = max(world_task.next_s, earliest + world_task.period_s)
+        earliest = min(t.next_s for t in self.tasks) if self.tasks else clock() + 0.05
+        delay = earliest - clock()
+        # the wait is capped so a stop is seen within 0.1 s; an early return just re-waits
+        if delay > 0.0 and (self._runner.wait(min(delay, 0.1)) or clock() < earliest):
+            return
+        self.wakeups += 1
+        self._advance_world(earliest)
+        now = clock()
+        for task in self.tasks:
+            if task.next_s <= earliest + BATCH_S:
+                self._run_task(task, now)
+        world_task = self._world_task
+        if world_task is not None:
+            # the world has just moved: its own task is only for idle stretches
+            world_task.next_s = max(world_task.next_s, earliest + world_task.period_s)
 
     def _advance_world(self, deadline_s: float) -> None:
         if self.world is None:

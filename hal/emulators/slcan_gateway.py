@@ -25,6 +25,7 @@ import can
 
 from hal.codecs import slcan as codec
 from hal.transports.can_bus import CanBusConfig, SharedCanBus
+from hal.transports.receiver import ReceiverThread
 from hal.transports.slcan import encode_message
 from hal.transports.stream_link import LinkKind, ServerLink
 
@@ -54,8 +55,8 @@ class SlcanGateway:
         self.link = ServerLink(link)
         self.bus = SharedCanBus(self.can_config, _PtyBus(self), notify=False)
         self.parser = codec.SlcanStreamParser()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._reader = ReceiverThread("slcan-gateway", self._read_step)
+        self._last_read = 0.0
         self._write_lock = threading.Lock()
         self.frames_in = 0
         self.frames_out = 0
@@ -70,17 +71,10 @@ class SlcanGateway:
         return self.link.address
 
     def start(self) -> None:
-        if self._thread is not None:
-            return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="slcan-gateway", daemon=True)
-        self._thread.start()
+        self._reader.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(1.0)
-            self._thread = None
+        self._reader.stop()
         self.bus.close()
         self.link.close()
 
@@ -92,31 +86,29 @@ class SlcanGateway:
             except OSError as exc:
                 log.debug("slcan gateway write: %s", exc)
 
-    def _run(self) -> None:
+    def _read_step(self) -> None:
+        if not self.link.wait(0.05):
+            return
+        try:
+            chunk = self.link.read()
+        except OSError:
+            self._reader.wait(0.01)
+            return
+        if not chunk:
+            return
         parser = self.parser
-        last_read = 0.0
-        while not self._stop.is_set():
-            if not self.link.wait(0.05):
+        stamp = time.time()
+        begin = time.monotonic()
+        if self._last_read:
+            self.max_read_gap_s = max(self.max_read_gap_s, begin - self._last_read)
+        self._last_read = begin
+        commands = parser.rejected
+        for frame in parser.feed(chunk):
+            if frame.extended or frame.remote:
                 continue
-            try:
-                chunk = self.link.read()
-            except OSError:
-                self._stop.wait(0.01)
-                continue
-            if not chunk:
-                continue
-            stamp = time.time()
-            begin = time.monotonic()
-            if last_read:
-                self.max_read_gap_s = max(self.max_read_gap_s, begin - last_read)
-            last_read = begin
-            commands = parser.rejected
-            for frame in parser.feed(chunk):
-                if frame.extended or frame.remote:
-                    continue
-                self.frames_in += 1
-                self.bus.deliver(can.Message(timestamp=stamp, arbitration_id=frame.can_id,
-                                             data=frame.data, is_extended_id=False))
-            if parser.rejected > commands:
-                self.write(codec.TERMINATOR * (parser.rejected - commands))  # adapter command: ok
-            self.max_dispatch_s = max(self.max_dispatch_s, time.monotonic() - begin)
+            self.frames_in += 1
+            self.bus.deliver(can.Message(timestamp=stamp, arbitration_id=frame.can_id,
+                                         data=frame.data, is_extended_id=False))
+        if parser.rejected > commands:
+            self.write(codec.TERMINATOR * (parser.rejected - commands))  # adapter command: ok
+        self.max_dispatch_s = max(self.max_dispatch_s, time.monotonic() - begin)

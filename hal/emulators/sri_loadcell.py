@@ -16,6 +16,7 @@ from hal.codecs import sri
 from hal.faults import FaultChannel, FaultKind, FaultPlan, FaultyLink
 from hal.interfaces import WorldSensors
 from hal.transports.can_bus import CanBusConfig, SharedCanBus, open_bus
+from hal.transports.receiver import ReceiverThread
 
 
 class SriLoadCellEmulator:
@@ -38,8 +39,7 @@ class SriLoadCellEmulator:
         self._packet_no = 0
         self._last: tuple[float, ...] | None = None
         self._streaming = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._streamer = ReceiverThread("sri-emulator", self._stream_step)
         self.samples_sent = 0
 
     def start(self) -> None:
@@ -50,16 +50,13 @@ class SriLoadCellEmulator:
         corrupt = None if self.layout == "m8128" else (lambda d: d[:-1])
         self.links = self._links = {i: FaultyLink(self.faults, self._sender(i), corrupt=corrupt) for i in ids}
         self._bus.subscribe(self.request_id, self._on_request)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._stream_loop, name="sri-emulator", daemon=True)
-        self._thread.start()
+        self._streamer.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        self._streaming.set()
-        if self._thread is not None:
-            self._thread.join(1.0)
-            self._thread = None
+        self._streamer.request_stop()
+        self._streaming.set()  # wake the streamer
+        self._streamer.stop()
+        self._streaming.clear()
         if self._bus is not None:
             if self._given_bus is None:
                 self._bus.close()
@@ -82,13 +79,11 @@ class SriLoadCellEmulator:
         elif command == "stop":
             self._streaming.clear()
 
-    def _stream_loop(self) -> None:
-        period = 1.0 / self.stream_rate_hz
-        while not self._stop.is_set():
-            self._streaming.wait(0.1)
-            if self._streaming.is_set() and not self._stop.is_set():
-                self.send_sample()
-                self._stop.wait(period)
+    def _stream_step(self) -> None:
+        self._streaming.wait(0.1)
+        if self._streaming.is_set() and not self._streamer.stopping:
+            self.send_sample()
+            self._streamer.wait(1.0 / self.stream_rate_hz)
 
     def send_sample(self) -> None:
         for link in self._links.values():

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 from framework.signals import FloatArray
+from hal.transports.receiver import ReceiverThread
 
 log = logging.getLogger(__name__)
 
@@ -73,8 +74,9 @@ class RealTimeWorld:
         self.world = world
         self.step_s = step_s
         self._clock = clock
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._runner = ReceiverThread("world-realtime", self._step)
+        self._t_wall0 = 0.0
+        self._t_world0 = 0.0
         self.on_start: list[Callable[[], None]] = []
         self.on_stop: list[Callable[[], None]] = []
         self.event_sources: list[Callable[[], list[tuple[str, str]]]] = []
@@ -83,11 +85,11 @@ class RealTimeWorld:
         self.yield_s = 5e-5
 
     def start(self) -> None:
-        if self._thread is not None:
+        if self._runner.running:
             return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="world-realtime", daemon=True)
-        self._thread.start()
+        self._t_wall0 = self._clock()
+        self._t_world0 = self.world.now_s()
+        self._runner.start()
         for hook in self.on_start:
             hook()
 
@@ -97,29 +99,23 @@ class RealTimeWorld:
                 hook()
             except Exception as exc:  # stopping must reach every emulator
                 log.warning("emulator stop failed: %s", exc)
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-            self._thread = None
+        self._runner.stop(2.0)
 
-    def _run(self) -> None:
-        t_wall0 = self._clock()
-        t_world0 = self.world.now_s()
-        while not self._stop.is_set():
-            target = t_world0 + (self._clock() - t_wall0)
-            now = self.world.now_s()
-            lag = target - now
-            if lag > 0.05:
-                self.lag_events += 1
-                self.max_lag_s = max(self.max_lag_s, lag)
-            if lag >= self.step_s:
-                # whole steps only: tiny advances would spin and hold the GIL
-                self.world.advance(now + self.step_s)
-                # Python locks are not fair: yield so emulators waiting on the
-                # lock get it between steps even while the world catches up.
-                time.sleep(self.yield_s)
-            else:
-                self._stop.wait(self.step_s - lag)
+    def _step(self) -> None:
+        target = self._t_world0 + (self._clock() - self._t_wall0)
+        now = self.world.now_s()
+        lag = target - now
+        if lag > 0.05:
+            self.lag_events += 1
+            self.max_lag_s = max(self.max_lag_s, lag)
+        if lag >= self.step_s:
+            # whole steps only: tiny advances would spin and hold the GIL
+            self.world.advance(now + self.step_s)
+            # Python locks are not fair: yield so emulators waiting on the
+            # lock get it between steps even while the world catches up.
+            time.sleep(self.yield_s)
+        else:
+            self._runner.wait(self.step_s - lag)
 
     def truth(self) -> dict[str, Any] | None:
         # Lock-free: the world swaps in a new snapshot reference per advance, so the

@@ -22,6 +22,7 @@ from hal.codecs import yost
 from hal.emulators.clock import DeviceClock, PeriodicTask
 from hal.faults import FaultChannel, FaultKind, FaultPlan, FaultyLink
 from hal.interfaces import WorldSensors
+from hal.transports.receiver import ReceiverThread
 from hal.transports.stream_link import LinkKind, ServerLink
 
 log = logging.getLogger(__name__)
@@ -43,9 +44,8 @@ class YostEmulator:
         self.interval_us = 10_000
         self.streaming = False
         self._rx = bytearray()
-        self._stop = threading.Event()
         self._write_lock = threading.Lock()
-        self._thread: threading.Thread | None = None
+        self._reader = ReceiverThread("yost-emulator", self._read_step)
         self._t0 = time.monotonic()
         self._last_packet: bytes | None = None
         self._last_number = -1
@@ -63,20 +63,16 @@ class YostEmulator:
         return self.wire.address
 
     def start(self) -> None:
-        if self._thread is None:
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="yost-emulator", daemon=True)
-            self._thread.start()
+        if not self._reader.running:
+            self._reader.start()
             if self._own_clock:
                 self.clock.start()
 
     def stop(self) -> None:
-        self._stop.set()
+        self._reader.request_stop()
         if self._own_clock:
             self.clock.stop()
-        if self._thread is not None:
-            self._thread.join(1.0)
-            self._thread = None
+        self._reader.stop()
         self.streaming = False
         self.wire.close()
 
@@ -90,21 +86,20 @@ class YostEmulator:
     def _timestamp_us(self) -> int:
         return int((time.monotonic() - self._t0) * 1e6) & 0xFFFFFFFF
 
-    def _run(self) -> None:
+    def _read_step(self) -> None:
         """Command reader: blocks in the kernel until the driver writes."""
-        while not self._stop.is_set():
-            if self.wire.wait(0.05):
-                self._read_commands()
+        if self.wire.wait(0.05):
+            self._read_commands()
 
     def _on_deadline(self) -> None:
-        if self.streaming and not self._stop.is_set():
+        if self.streaming and not self._reader.stopping:
             self._stream_once()
 
     def _read_commands(self) -> None:
         try:
             self._rx += self.wire.read()
         except OSError:
-            self._stop.wait(0.01)
+            self._reader.wait(0.01)
             return
         for packet in yost.parse_commands(self._rx):
             self._execute(packet)

@@ -5,6 +5,10 @@ receiver threads hand decoded samples to single-slot mailboxes so the loop
 never blocks on I/O.
 """
 
+from hal.errors import HalError
 
-class TransportError(OSError):
-    """A transport cannot be opened or has failed (names the interface and channel)."""
+
+class TransportError(HalError, OSError):
+    """A transport cannot be opened or has failed (names the interface and channel).
+
+    Also an ``OSError``: callers that handle I/O failures generically still catch it."""
