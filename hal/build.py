@@ -1,16 +1,18 @@
-"""HAL assembly for ``hal.mode: emulated`` and ``hal.mode: hardware``.
+"""HAL modes ``emulated`` and ``hardware``: the openers registered in the
+``prosthesis.hal_modes`` entry-point group (``hal.open`` resolves them).
 
-``emulated``: the real drivers over real transports, talking to emulators
-driven by the simulated world in a child process
-(:mod:`hal.emulators.process`): drives and load cell over SLCAN, the Yost
-stream over a serial link (both TCP on 127.0.0.1 by default, see
-``EMULATED_LINK``), the insole over UDP on 127.0.0.1. The HAL's ``world`` is
-the :class:`EmulatorProcess` (no ``advance``: the loop's
-``HardwareLayer.advance`` is a no-op, the world follows the wall clock).
+``hardware`` (:func:`open_hardware`): each entry of ``hal.devices`` (name ->
+{type, params}) is loaded from the ``prosthesis.devices`` registry and built
+with ``cls.from_config(name, params, context)``.
 
-``hardware``: each entry of ``hal.devices`` (name -> {type, params}) is loaded
-from the ``prosthesis.devices`` entry-point group and built with
-``cls.from_config(name, params, context)``.
+``emulated`` (:func:`open_emulated`): hardware mode with generated device
+specs. The same registered drivers over real transports talk to emulators that
+the simulated world drives in a child process (:mod:`hal.emulators.process`):
+drives and load cell over SLCAN, the Yost stream over a serial link (both TCP
+on 127.0.0.1 by default, see ``EMULATED_LINK``), the insole over UDP on
+127.0.0.1. The child is the run's ``emulators`` service (added to the
+:class:`~framework.services.ServiceSet`); its layout is the typed
+:class:`~hal.emulators.layout.EmulatorLayout`.
 
 Both stamp samples on the loop's clock (:class:`LoopClock`), which
 :class:`ClockedHardwareLayer` aligns with the scheduler's ``t`` on every read.
@@ -18,6 +20,7 @@ Both stamp samples on the loop's clock (:class:`LoopClock`), which
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -25,10 +28,13 @@ from typing import Any
 
 import numpy as np
 
+from framework.config.base import PluginSpec
 from framework.config.models import RunConfig
-from framework.registry import DEVICES, default_registry
+from framework.registry import DEVICES, PluginError, Registry, default_registry
+from framework.services import ServiceEvent, ServiceSet, TruthSample
 from framework.signals import SampleMeta, SensorFrame
 from hal.drivers.base import DeviceContext
+from hal.errors import HalConfigError
 from hal.faults import FaultPlan, FaultPlanConfig
 from hal.interfaces import Device, HardwareLayer, Imu, Insole, JointActuator, LoadCell
 from hal.transports.can_bus import SLCAN_CHUNKED, CanBusConfig
@@ -40,7 +46,7 @@ log = logging.getLogger(__name__)
 EMULATED_LINK = "tcp"
 
 
-class HalBuildConfigError(ValueError):
+class HalBuildConfigError(HalConfigError):
     """``hal`` section cannot be built (names the device and the reason)."""
 
 
@@ -116,10 +122,11 @@ class LatencyLog:
 class ClockedHardwareLayer(HardwareLayer):
     """A HardwareLayer whose drivers stamp samples on :attr:`clock`.
 
-    It also logs each device's latency (sample -> the loop's snapshot) and, as a
-    ``device_latency`` event every ``latency_every_s`` of loop time and on the
-    last tick of a run with a duration, reports p50 / p99 per device (the run
-    summary's ``devices`` entries come from ``health()``, which has no latency field).
+    It also logs each device's latency (sample -> the loop's snapshot):
+    :meth:`latency_report`, and a ``device_latency`` event from
+    :meth:`drain_events` every ``latency_every_s`` of loop time and on the last
+    tick of a run with a duration (the run summary's ``devices`` entries come
+    from ``health()``, which has no latency field).
     """
 
     clock: LoopClock = field(default_factory=LoopClock)
@@ -148,14 +155,18 @@ class ClockedHardwareLayer(HardwareLayer):
             log_age(name, sample.meta if sample is not None else None, now_s)
         return frame
 
-    def world_events(self) -> list[tuple[str, str]]:
-        events = super().world_events()
+    def drain_events(self) -> list[ServiceEvent]:
+        """Device-layer events since the last call: the periodic latency report."""
         t = self._now_s
         last = self.duration_s is not None and t + self.period_s >= self.duration_s - 1e-9
         if t >= self._next_latency_s or last:
             self._next_latency_s = t + self.latency_every_s
-            events.append(("device_latency", self.latency.summary_text()[:192]))
-        return events
+            return [ServiceEvent("device_latency", self.latency.summary_text()[:192])]
+        return []
+
+    def latency_report(self) -> dict[str, dict[str, float]]:
+        """Per device: samples seen, p50 / p99 / max sample-to-snapshot latency in ms."""
+        return self.latency.report()
 
 
 def _context(config: RunConfig, clock: LoopClock, kind: str) -> DeviceContext:
@@ -166,8 +177,23 @@ def _context(config: RunConfig, clock: LoopClock, kind: str) -> DeviceContext:
 _KIND_KEYS = {"joint": "joints", "load_cell": "load_cell", "insole": "insole", "imu": "imu"}
 
 
-def _assemble(devices: dict[str, Device], clock: LoopClock, period_s: float, world: Any = None,
-              plan: FaultPlan | None = None, duration_s: float | None = None) -> ClockedHardwareLayer:
+def _device_class(registry: Registry, name: str, spec: PluginSpec) -> Any:
+    try:
+        return registry.load(DEVICES, spec.type)
+    except PluginError as exc:
+        raise HalConfigError(f"hal.devices.{name}: {exc}") from exc
+
+
+def _build_device(registry: Registry, config: RunConfig, clock: LoopClock, name: str,
+                  spec: PluginSpec) -> Device:
+    cls = _device_class(registry, name, spec)
+    kind = _KIND_KEYS.get(getattr(cls, "kind", ""), "joints")
+    device: Device = cls.from_config(name, dict(spec.params), _context(config, clock, kind))
+    return device
+
+
+def _assemble(devices: dict[str, Device], clock: LoopClock, period_s: float,
+              duration_s: float | None = None) -> ClockedHardwareLayer:
     joints: dict[str, JointActuator] = {}
     slots: dict[str, Device | None] = {"load_cell": None, "insole": None, "imu": None}
     extra: list[Device] = []
@@ -183,92 +209,172 @@ def _assemble(devices: dict[str, Device], clock: LoopClock, period_s: float, wor
             extra.append(device)
     return ClockedHardwareLayer(joints=joints, load_cell=slots["load_cell"],  # type: ignore[arg-type]
                                 insole=slots["insole"], imu=slots["imu"],  # type: ignore[arg-type]
-                                world=world, extra_devices=extra, clock=clock, plan=plan,
-                                period_s=period_s, duration_s=duration_s)
+                                extra_devices=extra, clock=clock, period_s=period_s,
+                                duration_s=duration_s)
 
 
-def build_hardware_hal(config: RunConfig) -> HardwareLayer:
-    """Drivers from ``hal.devices`` through the ``prosthesis.devices`` registry."""
+def _open_devices(config: RunConfig, specs: dict[str, PluginSpec], clock: LoopClock,
+                  registry: Registry, built: dict[str, Device] | None = None) -> ClockedHardwareLayer:
+    devices: dict[str, Device] = dict(built or {})
+    try:
+        for name, spec in specs.items():
+            if name not in devices:
+                devices[name] = _build_device(registry, config, clock, name, spec)
+        return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz, config.duration_s)
+    except BaseException:
+        for device in devices.values():
+            device.stop()  # e.g. the insole's socket, bound before the child started
+        raise
+
+
+def open_hardware(config: RunConfig, services: ServiceSet) -> HardwareLayer:
+    """``hal.mode: hardware``: drivers from ``hal.devices`` through the ``prosthesis.devices``
+    registry (no services)."""
     if not config.hal.devices:
         raise HalBuildConfigError("hal.mode 'hardware' needs hal.devices (name -> {type, params})")
-    registry = default_registry()
-    clock = LoopClock()
-    devices: dict[str, Device] = {}
-    for name, spec in config.hal.devices.items():
-        cls = registry.load(DEVICES, spec.type)
-        kind = _KIND_KEYS.get(getattr(cls, "kind", ""), "joints")
-        devices[name] = cls.from_config(name, dict(spec.params), _context(config, clock, kind))
-    return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz, duration_s=config.duration_s)
+    return _open_devices(config, dict(config.hal.devices), LoopClock(), default_registry())
 
 
 # --- emulated ---------------------------------------------------------------------------
 
+#: (device name, registered type, default params) of the emulated rig; the config's
+#: ``hal.devices.<name>.params`` override the defaults, the emulated transports override both.
+EMULATED_DEVICES: tuple[tuple[str, str, dict[str, Any]], ...] = (
+    ("knee", "elmo_canopen", {"node_id": 1, "joint": "knee", "auto_recover": True}),
+    ("ankle", "elmo_canopen", {"node_id": 2, "joint": "ankle", "auto_recover": True}),
+    ("load_cell", "sri_loadcell_can", {"layout": "m8123b2", "mode": "poll"}),
+    ("imu", "yost_imu_serial", {}),
+    ("insole", "insole_udp", {}),
+)
 
-def _params(config: RunConfig, name: str, defaults: dict[str, Any],
-            transport: dict[str, Any]) -> dict[str, Any]:
-    """Defaults, then the config's ``hal.devices.<name>.params``, then the emulated transport."""
-    spec = config.hal.devices.get(name)
-    merged = {**defaults, **(dict(spec.params) if spec is not None else {})}
-    merged.update(transport)
-    return merged
+
+def emulated_device_specs(config: RunConfig, ports: Any = None, insole_port: int = 0) -> dict[str, PluginSpec]:
+    """The device specs of the emulated rig; ``ports`` (:class:`EmulatorPorts`) fills in the
+    transports (placeholders until the child has reported them)."""
+    transport: dict[str, dict[str, Any]] = {
+        "knee": {"can": _slcan(ports.drives if ports else "pending")},
+        "ankle": {"can": _slcan(ports.drives if ports else "pending")},
+        "load_cell": {"can": _slcan(ports.load_cell if ports else "pending")},
+        "imu": {"port": ports.imu if ports else "pending"},
+        "insole": {"host": "127.0.0.1", "port": insole_port},
+    }
+    specs: dict[str, PluginSpec] = {}
+    for name, type_, defaults in EMULATED_DEVICES:
+        user = config.hal.devices.get(name)
+        if user is not None and user.type != type_:
+            raise HalBuildConfigError(f"hal.devices.{name}: emulated mode emulates a '{type_}', "
+                                      f"not '{user.type}'")
+        params = dict(defaults)
+        if name == "imu":
+            params["rate_hz"] = config.sim.sensors.imu.rate_hz
+        params.update(dict(user.params) if user is not None else {})
+        params.update(transport[name])
+        specs[name] = PluginSpec(type=type_, params=params)
+    return specs
 
 
-def build_emulated_hal(config: RunConfig) -> HardwareLayer:
-    """Real drivers here; world and emulators in a child process (see
-    :mod:`hal.emulators.process`): drives and load cell over SLCAN ptys, IMU
-    over a pty, insole over UDP on 127.0.0.1."""
-    from hal.drivers.elmo import ElmoDrive
-    from hal.drivers.insole_udp import InsoleUdpDriver
-    from hal.drivers.sri_loadcell import SriLoadCellDriver
-    from hal.drivers.yost_imu import YostImuDriver
+def open_emulated(config: RunConfig, services: ServiceSet) -> HardwareLayer:
+    """``hal.mode: emulated``: the hardware drivers against emulators in a child process,
+    which becomes the ``emulators`` service."""
+    from hal.emulators.layout import EmulatorLayout, LoadCellLayout
     from hal.emulators.process import EmulatorProcess
 
     try:
         FaultPlanConfig.model_validate(config.hal.faults)
     except ValueError as exc:
         raise HalBuildConfigError(f"hal.faults: {exc}") from exc
+    registry = default_registry()
     clock = LoopClock()
-    ctx = {kind: _context(config, clock, kind) for kind in ("joints", "load_cell", "imu", "insole")}
-    insole = InsoleUdpDriver.from_config(
-        "insole", _params(config, "insole", {}, {"host": "127.0.0.1", "port": 0}), ctx["insole"])
-    insole.bind()  # the sender in the child needs the port; the receiver starts with the HAL
-    placeholder = CanBusConfig(interface="slcan", channel="pending")
-    cell = SriLoadCellDriver.from_config(
-        "load_cell", _params(config, "load_cell", {"layout": "m8123b2", "mode": "poll"},
-                             {"can": placeholder.model_dump()}), ctx["load_cell"])
-    c = cell.config
-    drives = {joint: node for node, joint in enumerate(("knee", "ankle"), start=1)}
-    for joint in drives:
-        spec = config.hal.devices.get(joint)
-        if spec is not None and "node_id" in spec.params:
-            drives[joint] = int(spec.params["node_id"])
-    layout = {"drives": drives, "insole_port": insole.port, "link": EMULATED_LINK,
-              "load_cell": {"layout": c.layout, "request_id": c.request_id, "data_id": c.data_id,
-                            "request": c.request, "stream_start": c.stream_start,
-                            "stream_stop": c.stream_stop}}
+    specs = emulated_device_specs(config)
+    # The insole binds first: the sender in the child needs its port (its receiver thread
+    # starts with the HAL).
+    insole = _build_device(registry, config, clock, "insole", specs["insole"])
+    bind = getattr(insole, "bind", None)
+    insole_port = int(bind()) if callable(bind) else int(specs["insole"].params.get("port", 0))
     try:
+        cell_cls = _device_class(registry, "load_cell", specs["load_cell"])
+        c = cell_cls.parse_config("load_cell", dict(specs["load_cell"].params))
+        drives = {name: int(specs[name].params["node_id"]) for name in ("knee", "ankle")}
+        layout = EmulatorLayout(
+            drives=drives, insole_port=insole_port, link=EMULATED_LINK,
+            load_cell=LoadCellLayout(layout=c.layout, request_id=c.request_id, data_id=c.data_id,
+                                     request=c.request, stream_start=c.stream_start,
+                                     stream_stop=c.stream_stop))
         emulators = EmulatorProcess(config, layout)
-    except Exception:
+    except BaseException:
         insole.stop()
         raise
-    devices: dict[str, Device] = {}
-    for joint, node_id in drives.items():
-        params = _params(config, joint, {"node_id": node_id, "joint": joint, "auto_recover": True},
-                         {"can": _slcan(emulators.ports["drives"])})
-        devices[joint] = ElmoDrive.from_config(joint, params, ctx["joints"])
-    devices["load_cell"] = SriLoadCellDriver.from_config(
-        "load_cell", {**c.model_dump(), "can": _slcan(emulators.ports["load_cell"])}, ctx["load_cell"])
-    devices["imu"] = YostImuDriver.from_config(
-        "imu", _params(config, "imu", {"rate_hz": config.sim.sensors.imu.rate_hz},
-                       {"port": emulators.ports["imu"]}), ctx["imu"])
-    devices["insole"] = insole
+    try:
+        hal = _open_devices(config, emulated_device_specs(config, emulators.ports, insole_port),
+                            clock, registry, built={"insole": insole})
+    except BaseException:
+        emulators.stop()
+        raise
+    services.add(emulators)
     log.info("emulated HAL: drives on %s, load cell on %s, IMU on %s, insole on udp:%d",
-             emulators.ports["drives"], emulators.ports["load_cell"], emulators.ports["imu"], insole.port)
-    return _assemble(devices, clock, 1.0 / config.scheduler.rate_hz, world=emulators,
-                     duration_s=config.duration_s)
+             emulators.ports.drives, emulators.ports.load_cell, emulators.ports.imu, insole_port)
+    return hal
 
 
 def _slcan(port: str) -> dict[str, Any]:
     # Our chunked SLCAN bus, not python-can's slcan: that one reads a byte per call and
     # drains the port after every frame, so the loop's write waited on the emulator process.
     return CanBusConfig(interface=SLCAN_CHUNKED, channel=port, bitrate=1_000_000).model_dump()
+
+
+# --- until framework.loop opens the HAL through hal.open ---------------------------------
+
+
+class _ServicesAsWorld:
+    """The old ``HardwareLayer.world`` surface over a ServiceSet (transitional: the
+    loop on main still calls ``hal.world_events()`` / ``hal.truth()``; remove with it)."""
+
+    def __init__(self, services: ServiceSet, layer: ClockedHardwareLayer) -> None:
+        self.services = services
+        self._layer = layer
+
+    def start(self) -> None:
+        self.services.start()
+
+    def stop(self) -> None:
+        self.services.stop()
+
+    def truth(self) -> dict[str, Any] | None:
+        found = self.services.truth()
+        if found is None:
+            return None
+        sample: TruthSample = found[1]
+        return {"t_s": sample.t_s, "q": sample.q, "qd": sample.qd, "ground": sample.ground_wrench,
+                "socket_wrench": sample.socket_wrench, "cop_x_m": sample.cop_x_m}
+
+    def drain_events(self) -> list[tuple[str, str]]:
+        events, stops = self.services.drain()
+        out = [(ev.kind, ev.detail) for _name, ev in events]
+        out += [("fall" if s.kind == "fall" else s.kind, s.reason) for s in stops]
+        out += [(ev.kind, ev.detail) for ev in self._layer.drain_events()]
+        return out
+
+    def __getattr__(self, name: str) -> Any:  # injected, emulator_stats, ... of the one service
+        for service in self.services:
+            if hasattr(service, name):
+                return getattr(service, name)
+        raise AttributeError(name)
+
+
+def _legacy(opener: Any, config: RunConfig) -> HardwareLayer:
+    services = ServiceSet()
+    hal = opener(config, services)
+    if "world" in {f.name for f in dataclasses.fields(hal)}:
+        # the field exists only on the old HardwareLayer
+        setattr(hal, "world", _ServicesAsWorld(services, hal))  # noqa: B010
+    return hal
+
+
+def build_emulated_hal(config: RunConfig) -> HardwareLayer:
+    """Transitional, for the loop on main: :func:`open_emulated` with the services as ``world``."""
+    return _legacy(open_emulated, config)
+
+
+def build_hardware_hal(config: RunConfig) -> HardwareLayer:
+    """Transitional, for the loop on main: :func:`open_hardware`."""
+    return _legacy(open_hardware, config)

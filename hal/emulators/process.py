@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import multiprocessing as mp
 import os
 import threading
@@ -24,12 +25,35 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
+import numpy as np
+
+from framework.services import ServiceEvent, StopRequest, TruthSample
+from hal.emulators.layout import EmulatorLayout, EmulatorPorts
+from hal.errors import HalError
+from hal.transports.receiver import ReceiverThread
+
 log = logging.getLogger(__name__)
 _REPORT_PERIOD_S = 0.01
+#: World events the record does not take from here (the estimator finds its own gait events).
+_GAIT_EVENTS = frozenset({"foot_strike", "lift_off"})
+SERVICE_NAME = "emulators"
 
 
-class EmulatorProcessError(RuntimeError):
+class EmulatorProcessError(HalError):
     """The emulator process failed to start or answer (says which step)."""
+
+
+def truth_sample(truth: Any) -> TruthSample | None:
+    """The world's truth as the typed sample (child side; a dict from ``SimWorld.truth``)."""
+    if truth is None or isinstance(truth, TruthSample):
+        return truth
+
+    def vec(key: str, n: int) -> np.ndarray:
+        value = truth.get(key)
+        return np.full(n, math.nan) if value is None else np.asarray(value, dtype=np.float64)[:n]
+
+    return TruthSample(float(truth.get("t_s", math.nan)), vec("q", 5), vec("qd", 5), vec("ground", 3),
+                       vec("socket_wrench", 3), float(truth.get("cop_x_m", math.nan)))
 
 
 def _apply_priority(config: Any) -> str:
@@ -59,7 +83,7 @@ def _aligned(world: Any, prefix: str, margin: float) -> tuple[float, float | Non
     return float(period), float(phase) + delay + margin * float(period)
 
 
-def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
+def _child(conn: Connection, config_json: str, layout_json: str) -> None:
     import sys
 
     from framework.config.models import RunConfig
@@ -79,6 +103,7 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
 
     sys.setswitchinterval(0.001)  # emulator threads answer the bus within ~1 ms, not 5
     config = RunConfig.model_validate_json(config_json)
+    layout = EmulatorLayout.model_validate_json(layout_json)
     log.info("emulator process: %s", _apply_priority(config))
     plan = FaultPlan(FaultPlanConfig.model_validate(config.hal.faults))
     sim_world = SimWorld.from_config(config)
@@ -86,30 +111,31 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
     clock = DeviceClock(world)
     drive_can = CanBusConfig(interface="slcan_gateway", channel="drives")
     cell_can = CanBusConfig(interface="slcan_gateway", channel="load_cell")
-    link = layout.get("link", "pty")
+    link = layout.link
     gateways = [SlcanGateway(drive_can, link), SlcanGateway(cell_can, link)]
     emulators: list[Any] = []
-    for joint, node_id in layout["drives"].items():
+    for joint, node_id in layout.drives.items():
         spec = getattr(config.device.joints, joint)
         scale = TorqueScale(spec.rated_torque_mnm, spec.gear_ratio, spec.efficiency,
                             spec.encoder_counts_per_rev)
         emulators.append(Cia402DriveEmulator(world, joint, node_id, drive_can, scale, plan.channel(joint),
                                              bus=gateways[0].bus))
-    c = layout["load_cell"]
-    emulators.append(SriLoadCellEmulator(world, cell_can, c["layout"], c["request_id"], c["data_id"],
-                                         bytes(c["request"]), bytes(c["stream_start"]),
-                                         bytes(c["stream_stop"]), faults=plan.channel("load_cell"),
+    c = layout.load_cell
+    emulators.append(SriLoadCellEmulator(world, cell_can, c.layout, c.request_id, c.data_id,
+                                         bytes(c.request), bytes(c.stream_start),
+                                         bytes(c.stream_stop), faults=plan.channel("load_cell"),
                                          bus=gateways[1].bus))
     yost = YostEmulator(world, plan.channel("imu"), link, clock=clock,
                         align_world_s=_aligned(sim_world, "imu", 0.25)[1])
     emulators.append(yost)
     geometry = config.device.foot.insole
     rate = config.sim.sensors.insole.scan_rate_hz
-    sender = InsoleSender(("127.0.0.1", layout["insole_port"]), WorldInsoleSource(world),
+    sender = InsoleSender(("127.0.0.1", layout.insole_port), WorldInsoleSource(world),
                           insole_layout(geometry), rate, geometry.full_scale_kpa,
                           faults=plan.channel("insole"))
     clock.every("insole", 1.0 / rate, sender.step, _aligned(sim_world, "insole", 0.1)[1])
-    conn.send({"drives": gateways[0].port, "load_cell": gateways[1].port, "imu": yost.port})
+    conn.send(EmulatorPorts(drives=gateways[0].port, load_cell=gateways[1].port,
+                            imu=yost.port).model_dump_json())
     if conn.recv() != "start":
         return
     # Set-up garbage out of the collector's way: a full collection over the world's
@@ -126,7 +152,7 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
     try:
         while not conn.poll(_REPORT_PERIOD_S):
             events = plan.drain_events() + sim_world.drain_events()
-            conn.send(("report", events, sim_world.truth(), clock.world_lag_s))
+            conn.send(("report", events, truth_sample(sim_world.truth()), clock.world_lag_s))
     finally:
         for part in [clock, sender, *reversed(emulators), *gateways]:
             try:
@@ -145,30 +171,39 @@ def _child(conn: Connection, config_json: str, layout: dict[str, Any]) -> None:
 
 
 class EmulatorProcess:
-    """Parent side: spawn, hand out transport paths, relay events and truth.
+    """Parent side: spawn, hand out transport addresses, relay events and truth.
 
     After :meth:`start` a reader thread blocks on the pipe and keeps the newest
-    truth and the pending events, so :meth:`truth` and :meth:`drain_events`
-    (called by the loop every tick) never unpickle or wait.
+    truth and the pending events and stop requests, so the loop's per-tick
+    calls never unpickle or wait.
     """
 
-    def __init__(self, config: Any, layout: dict[str, Any], timeout_s: float = 30.0) -> None:
+    name = SERVICE_NAME
+
+    def __init__(self, config: Any, layout: EmulatorLayout, timeout_s: float = 30.0) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
-        self.process = ctx.Process(target=_child, args=(child_conn, config.model_dump_json(), layout),
+        self.process = ctx.Process(target=_child, args=(child_conn, config.model_dump_json(),
+                                                        layout.model_dump_json()),
                                    name="prosthesis-emulators", daemon=True)
         self.process.start()
         self.timeout_s = timeout_s
-        self.ports: dict[str, str] = self._expect(dict, "report its transports")
-        self._events: list[tuple[str, str]] = []
-        self._events_lock = threading.Lock()
-        self._truth: dict[str, Any] | None = None
+        try:
+            self.ports = EmulatorPorts.model_validate_json(self._expect(str, "report its transports"))
+        except ValueError as exc:
+            self.process.kill()
+            raise EmulatorProcessError(f"emulator process: bad transport report: {exc}") from exc
+        self._lock = threading.Lock()
+        self._events: list[ServiceEvent] = []
+        self._stops: list[StopRequest] = []
+        self._truth: TruthSample | None = None
         self.world_lag_s = 0.0
         self.max_world_lag_s = 0.0
         self.injected: dict[str, dict[str, int]] = {}
         self.emulator_stats: dict[str, Any] = {}
         self._started = False
-        self._reader: threading.Thread | None = None
+        self._stopping = False
+        self._reader = ReceiverThread("emulator-pipe", self._read_step)
         self._stopped = threading.Event()
 
     def _expect(self, kind: type, what: str) -> Any:
@@ -185,58 +220,94 @@ class EmulatorProcess:
             raise EmulatorProcessError(f"emulator process: expected {kind.__name__}, got {message!r}")
         return message
 
+    # --- Service --------------------------------------------------------------------
     def start(self) -> None:
         if self._started:
             return
         self._conn.send("start")
         self._expect(str, "start its emulators")
         self._started = True
-        self._reader = threading.Thread(target=self._read, name="emulator-pipe", daemon=True)
         self._reader.start()
 
-    def _read(self) -> None:
-        """Blocks in the kernel on the pipe until the child reports or stops."""
-        try:
-            while True:
-                message = self._conn.recv()
-                if isinstance(message, tuple) and message[0] == "stopped":
-                    self.injected, self.emulator_stats = message[1], message[2]
-                    break
-                self._absorb(message)
-        except (OSError, EOFError):
-            pass
-        finally:
-            self._stopped.set()
-
     def stop(self) -> None:
+        self._stopping = True
         if not self.process.is_alive():
+            self._reader.stop()
             return
         try:
             self._conn.send("stop")
-            if self._reader is not None:
+            if self._started:
                 self._stopped.wait(5.0)
         except (OSError, EOFError):
             pass
+        self._reader.stop()
         self.process.join(3.0)
         if self.process.is_alive():
             self.process.kill()
 
-    def _absorb(self, message: Any) -> None:
-        if isinstance(message, tuple) and message[0] == "report":
-            if message[1]:
-                with self._events_lock:
-                    self._events += message[1]
-            self._truth = message[2]
-            self.world_lag_s = message[3]
-            self.max_world_lag_s = max(self.max_world_lag_s, message[3])
+    def step(self, t_next_s: float) -> None:
+        """Real time: the child's world follows the wall clock, nothing to step."""
 
-    def truth(self) -> dict[str, Any] | None:
-        """The world's latest truth snapshot (<= 10 ms old: reported by the child)."""
+    def truth(self) -> TruthSample | None:
+        """The world's latest truth (<= 10 ms old: reported by the child)."""
         return self._truth
 
-    def drain_events(self) -> list[tuple[str, str]]:
+    def drain_events(self) -> list[ServiceEvent]:
         if not self._events:
             return []
-        with self._events_lock:
+        with self._lock:
             events, self._events = self._events, []
         return events
+
+    def drain_stop_requests(self) -> list[StopRequest]:
+        if not self._stops:
+            return []
+        with self._lock:
+            stops, self._stops = self._stops, []
+        return stops
+
+    # --- the pipe -------------------------------------------------------------------
+    def _read_step(self) -> None:
+        """Blocks in the kernel on the pipe (up to 50 ms) until the child reports."""
+        try:
+            if not self._conn.poll(0.05):
+                return
+            message = self._conn.recv()
+        except (OSError, EOFError):
+            self._lost()
+            return
+        if isinstance(message, tuple) and message[0] == "stopped":
+            self.injected, self.emulator_stats = message[1], message[2]
+            self._stopped.set()
+            self._reader.request_stop()
+            return
+        self._absorb(message)
+
+    def _lost(self) -> None:
+        self._stopped.set()
+        self._reader.request_stop()
+        if self._stopping:
+            return
+        self.process.join(0.5)
+        code = self.process.exitcode
+        with self._lock:
+            self._stops.append(StopRequest(
+                "service_lost", f"emulator process exited (code {code}): the devices are gone",
+                SERVICE_NAME))
+
+    def _absorb(self, message: Any) -> None:
+        if not (isinstance(message, tuple) and message[0] == "report"):
+            return
+        if message[1]:
+            events, stops = [], []
+            for kind, detail in message[1]:
+                if kind == "fall":
+                    stops.append(StopRequest("fall", detail, SERVICE_NAME))
+                elif kind not in _GAIT_EVENTS:
+                    events.append(ServiceEvent(kind, detail))
+            with self._lock:
+                self._events += events
+                self._stops += stops
+        self._truth = message[2]
+        self.world_lag_s = message[3]
+        self.max_world_lag_s = max(self.max_world_lag_s, message[3])

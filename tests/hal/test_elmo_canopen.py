@@ -20,7 +20,7 @@ from hal.emulators.cia402_drive import Cia402DriveEmulator
 from hal.emulators.world import LockedWorld
 from hal.faults import FaultKind, FaultPlan, FaultPlanConfig, FaultSpec
 from hal.transports.can_bus import CanBusConfig
-from tests.hal.conftest import wait_until
+from tests.hal.conftest import ManualClock, wait_until, walk_windows
 
 _channels = itertools.count()
 KNEE = TorqueScale(330.0, 120.0, 0.8, 8000)
@@ -126,6 +126,7 @@ def test_lost_controller_heartbeat_quick_stops_and_recovers(
 
 
 def test_drive_fault_bus_off_stale_loss_detected_and_recovered(world: LockedWorld) -> None:
+    clock = ManualClock()
     plan = FaultPlan(FaultPlanConfig(seed=2, faults=[
         FaultSpec(device="knee", kind=FaultKind.LOSS, probability=0.05),
         FaultSpec(device="knee", kind=FaultKind.CORRUPT, probability=0.03),
@@ -133,52 +134,57 @@ def test_drive_fault_bus_off_stale_loss_detected_and_recovered(world: LockedWorl
         FaultSpec(device="knee", kind=FaultKind.DEVICE_FAULT, start_s=0.3, duration_s=0.1),
         FaultSpec(device="knee", kind=FaultKind.DISCONNECT, start_s=0.7, duration_s=0.15),
         FaultSpec(device="knee", kind=FaultKind.STALE, start_s=1.2, duration_s=0.1),
-    ]))
+    ]), clock=clock)
     emulators, drives = rig(world, plan)
     emulator, drive = emulators[0], drives[0]
-    plan.restart_clock()
-    seen: dict[str, str] = {}
+    reasons: dict[Health, str] = {}
+
+    def state(want: Health) -> bool:
+        health = drive.health(time.monotonic())
+        if health.health is want:
+            reasons.setdefault(want, health.reason)
+            return True
+        return False
+
     try:
-        while plan.now_s() < 1.9:
-            tick([drive], 3.0, 1)
-            health = drive.health(time.monotonic())
-            t = plan.now_s()
-            if 0.32 < t < 0.4 and health.health is Health.FAULT:
-                seen.setdefault("device_fault", health.reason)
-            if 0.8 < t < 0.85 and health.health is Health.FAULT:
-                seen.setdefault("bus_off", health.reason)
-            if 1.24 < t < 1.3 and health.health is Health.STALE:
-                seen.setdefault("stale", health.reason)
-            if t > 1.5 and health.health is Health.OK:
-                seen.setdefault("recovered", "")
+        seen = walk_windows(clock, [
+            (0.1, "frame faults", lambda: (h := drive.health(time.monotonic())).lost >= 1 and h.errors >= 1),
+            (0.35, "device_fault", lambda: state(Health.FAULT)),
+            (0.5, "reset", lambda: state(Health.OK)),
+            (0.75, "bus_off", lambda: "heartbeat lost" in drive.health(time.monotonic()).reason),
+            (1.0, "back", lambda: state(Health.OK)),
+            (1.25, "stale", lambda: state(Health.STALE)),
+            (1.5, "recovered", lambda: state(Health.OK) and drive.drive_state is DriveState.OPERATION_ENABLED),
+        ], between=lambda: tick([drive], 3.0, 1))
     finally:
         drive.stop()
         emulator.stop()
-    assert set(seen) == {"device_fault", "bus_off", "stale", "recovered"}, (seen, drive.health(time.monotonic()), drive.drive_state)
-    assert "EMCY 0x2310" in seen["device_fault"]
-    assert "heartbeat lost" in seen["bus_off"]
+    assert all(seen.values()), (seen, drive.health(time.monotonic()), drive.drive_state)
+    assert "EMCY 0x2310" in reasons[Health.FAULT]
     assert drive.recoveries >= 1
-    assert drive.stats.lost >= 1 and drive.stats.errors >= 1
     assert world.inner.torque["knee"] == pytest.approx(3.0, abs=0.02)
 
 
 def test_without_auto_recover_the_drive_stays_off_until_reset(world: LockedWorld) -> None:
+    clock = ManualClock()
     plan = FaultPlan(FaultPlanConfig(faults=[
-        FaultSpec(device="knee", kind=FaultKind.DEVICE_FAULT, start_s=0.3, duration_s=0.05)]))
+        FaultSpec(device="knee", kind=FaultKind.DEVICE_FAULT, start_s=0.3, duration_s=0.05)]),
+        clock=clock)
     emulators, drives = rig(world, plan, auto_recover=False)
     emulator, drive = emulators[0], drives[0]
-    plan.restart_clock()
     try:
         tick([drive], 2.0, 10)
         assert world.inner.torque["knee"] == pytest.approx(2.0, abs=0.02)
-        while plan.now_s() < 0.45:
-            tick([drive], 2.0, 1)
+        clock.t_s = 0.32
+        assert wait_until(lambda: (tick([drive], 2.0, 1), drive.drive_state is DriveState.FAULT)[1], 10.0)
+        clock.t_s = 0.45  # the cause is gone, but nobody reset the drive
         tick([drive], 2.0, 20)
         assert drive.drive_state is DriveState.FAULT
         assert world.inner.torque["knee"] == 0.0
         drive.reset_fault()
-        tick([drive], 2.0, 10)
-        assert drive.drive_state is DriveState.OPERATION_ENABLED
+        assert wait_until(lambda: (tick([drive], 2.0, 1),
+                                   drive.drive_state is DriveState.OPERATION_ENABLED)[1], 10.0)
+        tick([drive], 2.0, 3)
         assert world.inner.torque["knee"] == pytest.approx(2.0, abs=0.02)
     finally:
         drive.stop()

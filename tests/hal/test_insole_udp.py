@@ -24,7 +24,7 @@ from hal.drivers.insole_udp import InsoleUdpDriver
 from hal.emulators.insole import WorldInsoleSource
 from hal.emulators.world import LockedWorld
 from hal.faults import FaultKind, FaultPlan, FaultPlanConfig, FaultSpec
-from tests.hal.conftest import wait_until
+from tests.hal.conftest import ManualClock, wait_until, walk_windows
 
 LAYOUT = insole_layout(InsoleGeometry())
 
@@ -85,35 +85,33 @@ def test_every_fault_class_is_detected_and_counted(world: LockedWorld) -> None:
 
 
 def test_fault_flag_disconnect_and_recovery(world: LockedWorld) -> None:
+    clock = ManualClock()
     plan = FaultPlan(FaultPlanConfig(faults=[
         FaultSpec(device="insole", kind=FaultKind.DEVICE_FAULT, start_s=0.10, duration_s=0.10),
         FaultSpec(device="insole", kind=FaultKind.DISCONNECT, start_s=0.30, duration_s=0.10),
         FaultSpec(device="insole", kind=FaultKind.STALE, start_s=0.50, duration_s=0.10),
-    ]))
+    ]), clock=clock)
     driver = make_driver()
     sender = InsoleSender(("127.0.0.1", driver.port), WorldInsoleSource(world), LAYOUT,
                           rate_hz=200.0, faults=plan.channel("insole"))
-    plan.restart_clock()
     sender.start()
-    seen: set[str] = set()
+
+    def state() -> Health:
+        return driver.health(time.monotonic()).health
+
     try:
-        deadline = time.monotonic() + 0.8
-        while time.monotonic() < deadline:
-            health = driver.health(time.monotonic())
-            t = plan.now_s()
-            if 0.13 < t < 0.19 and health.health is Health.FAULT:
-                seen.add("fault")
-            if 0.34 < t < 0.39 and health.health is Health.STALE:
-                seen.add("disconnect")
-            if 0.54 < t < 0.59 and health.health is Health.STALE:
-                seen.add("stale")
-            if t > 0.72 and health.health is Health.OK:
-                seen.add("recovered")
-            time.sleep(0.002)
+        seen = walk_windows(clock, [
+            (0.05, "ok", lambda: state() is Health.OK),
+            (0.15, "fault", lambda: state() is Health.FAULT),
+            (0.25, "fault over", lambda: state() is Health.OK),
+            (0.35, "disconnect", lambda: state() is Health.STALE),
+            (0.45, "back", lambda: state() is Health.OK),
+            (0.55, "stale", lambda: state() is Health.STALE),
+            (0.80, "recovered", lambda: state() is Health.OK)])
     finally:
         sender.stop()
         driver.stop()
-    assert seen == {"fault", "disconnect", "stale", "recovered"}
+    assert all(seen.values()), seen
     kinds = [k for k, _ in plan.drain_events()]
     assert kinds.count("fault_start") == 3 and kinds.count("fault_end") == 3
 

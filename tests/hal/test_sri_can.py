@@ -15,7 +15,7 @@ from hal.emulators.sri_loadcell import SriLoadCellEmulator
 from hal.emulators.world import LockedWorld
 from hal.faults import FaultKind, FaultPlan, FaultPlanConfig, FaultSpec
 from hal.transports.can_bus import CanBusConfig
-from tests.hal.conftest import wait_until
+from tests.hal.conftest import ManualClock, wait_until, walk_windows
 
 _channels = itertools.count()
 
@@ -68,35 +68,33 @@ def test_poll_once_per_tick_matches_world_and_calibration(world: LockedWorld, la
 
 
 def test_streaming_mode_and_fault_classes(world: LockedWorld) -> None:
+    clock = ManualClock()
     plan = FaultPlan(FaultPlanConfig(seed=4, faults=[
         FaultSpec(device="load_cell", kind=FaultKind.CORRUPT, probability=0.02),
         FaultSpec(device="load_cell", kind=FaultKind.LOSS, probability=0.02),
         FaultSpec(device="load_cell", kind=FaultKind.DEVICE_FAULT, start_s=0.3, duration_s=0.1),
         FaultSpec(device="load_cell", kind=FaultKind.STALE, start_s=0.6, duration_s=0.1),
-    ]))
+    ]), clock=clock)
     emulator, driver = rig(world, "m8128", "stream", plan)
-    plan.restart_clock()
-    seen: set[str] = set()
+
+    def state() -> Health:
+        return driver.health(time.monotonic()).health
+
     try:
-        while plan.now_s() < 0.9:
-            health = driver.health(time.monotonic())
-            t = plan.now_s()
-            if 0.33 < t < 0.4 and health.health is Health.FAULT:
-                seen.add("device_fault")
-            if 0.64 < t < 0.7 and health.health is Health.STALE:
-                seen.add("stale")
-            if t > 0.8 and health.health is Health.OK:
-                seen.add("recovered")
-            time.sleep(0.003)
+        # enough stream before the windows for the 2 % frame faults to have struck
+        seen = walk_windows(clock, [
+            (0.1, "streaming", lambda: emulator.samples_sent > 300),
+            (0.35, "device_fault", lambda: state() is Health.FAULT),
+            (0.5, "back", lambda: state() is Health.OK),
+            (0.65, "stale", lambda: state() is Health.STALE),
+            (0.8, "recovered", lambda: state() is Health.OK)])
     finally:
         driver.stop()
         emulator.stop()
-    assert seen == {"device_fault", "stale", "recovered"}
-    # The driver takes the stream the emulator actually sent (its thread's rate depends on the
-    # machine's load). Not received by design: the 2 % loss, the 2 % corruption, and the 0.1 s
-    # device-fault and 0.1 s stale windows (NaN values, repeated packet numbers): 0.2 s of the
-    # 0.9 s run. Half of what was sent must arrive.
-    assert emulator.samples_sent > 100
+    assert all(seen.values()), seen
+    # Not received by design: the 2 % loss, the 2 % corruption, and what was sent in the
+    # device-fault (NaN values) and stale (repeated packet numbers) windows. Half of what
+    # was sent must arrive.
     assert driver.stats.received >= 0.5 * emulator.samples_sent
     assert driver.health(time.monotonic()).errors >= 1  # checksums caught the flipped bits
     assert driver.stats.lost >= 1  # packet-number gaps

@@ -15,7 +15,7 @@ from hal.drivers.yost_imu import YostImuDriver
 from hal.emulators.world import LockedWorld
 from hal.emulators.yost import YostEmulator
 from hal.faults import FaultKind, FaultPlan, FaultPlanConfig, FaultSpec
-from tests.hal.conftest import wait_until
+from tests.hal.conftest import ManualClock, wait_until, walk_windows
 
 
 @pytest.fixture
@@ -83,29 +83,27 @@ def test_corruption_loss_duplicates_resync(world: LockedWorld) -> None:
 
 
 def test_header_failure_stream_kill_and_recovery(world: LockedWorld) -> None:
+    clock = ManualClock()
     plan = FaultPlan(FaultPlanConfig(faults=[
         FaultSpec(device="imu", kind=FaultKind.DEVICE_FAULT, start_s=0.15, duration_s=0.1),
         FaultSpec(device="imu", kind=FaultKind.DISCONNECT, start_s=0.35, duration_s=0.2),
         FaultSpec(device="imu", kind=FaultKind.STALE, start_s=0.65, duration_s=0.1),
-    ]))
+    ]), clock=clock)
     emulator, driver = pair(world, plan)
-    plan.restart_clock()
-    seen: set[str] = set()
+
+    def state() -> Health:
+        return driver.health(time.monotonic()).health
+
     try:
-        deadline = time.monotonic() + 0.95
-        while time.monotonic() < deadline:
-            state = driver.health(time.monotonic()).health
-            t = plan.now_s()
-            if 0.18 < t < 0.24 and state is Health.FAULT:
-                seen.add("fault")
-            if 0.40 < t < 0.54 and state is Health.STALE:
-                seen.add("killed")
-            if 0.70 < t < 0.74 and state is Health.STALE:
-                seen.add("stale")
-            if t > 0.85 and state is Health.OK:
-                seen.add("recovered")
-            time.sleep(0.002)
+        seen = walk_windows(clock, [
+            (0.05, "ok", lambda: state() is Health.OK),
+            (0.20, "fault", lambda: state() is Health.FAULT),
+            (0.30, "fault over", lambda: state() is Health.OK),
+            (0.40, "killed", lambda: state() is Health.STALE),
+            (0.60, "back", lambda: state() is Health.OK),
+            (0.70, "stale", lambda: state() is Health.STALE),
+            (0.90, "recovered", lambda: state() is Health.OK)])
     finally:
         driver.stop()
         emulator.stop()
-    assert seen == {"fault", "killed", "stale", "recovered"}
+    assert all(seen.values()), seen
