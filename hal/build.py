@@ -20,7 +20,6 @@ Both stamp samples on the loop's clock (:class:`LoopClock`), which
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -31,7 +30,7 @@ import numpy as np
 from framework.config.base import PluginSpec
 from framework.config.models import RunConfig
 from framework.registry import DEVICES, PluginError, Registry, default_registry
-from framework.services import ServiceEvent, ServiceSet, TruthSample
+from framework.services import ServiceEvent, ServiceSet
 from framework.signals import SampleMeta, SensorFrame
 from hal.drivers.base import DeviceContext
 from hal.errors import HalConfigError
@@ -320,61 +319,3 @@ def _slcan(port: str) -> dict[str, Any]:
     # Our chunked SLCAN bus, not python-can's slcan: that one reads a byte per call and
     # drains the port after every frame, so the loop's write waited on the emulator process.
     return CanBusConfig(interface=SLCAN_CHUNKED, channel=port, bitrate=1_000_000).model_dump()
-
-
-# --- until framework.loop opens the HAL through hal.open ---------------------------------
-
-
-class _ServicesAsWorld:
-    """The old ``HardwareLayer.world`` surface over a ServiceSet (transitional: the
-    loop on main still calls ``hal.world_events()`` / ``hal.truth()``; remove with it)."""
-
-    def __init__(self, services: ServiceSet, layer: ClockedHardwareLayer) -> None:
-        self.services = services
-        self._layer = layer
-
-    def start(self) -> None:
-        self.services.start()
-
-    def stop(self) -> None:
-        self.services.stop()
-
-    def truth(self) -> dict[str, Any] | None:
-        found = self.services.truth()
-        if found is None:
-            return None
-        sample: TruthSample = found[1]
-        return {"t_s": sample.t_s, "q": sample.q, "qd": sample.qd, "ground": sample.ground_wrench,
-                "socket_wrench": sample.socket_wrench, "cop_x_m": sample.cop_x_m}
-
-    def drain_events(self) -> list[tuple[str, str]]:
-        events, stops = self.services.drain()
-        out = [(ev.kind, ev.detail) for _name, ev in events]
-        out += [("fall" if s.kind == "fall" else s.kind, s.reason) for s in stops]
-        out += [(ev.kind, ev.detail) for ev in self._layer.drain_events()]
-        return out
-
-    def __getattr__(self, name: str) -> Any:  # injected, emulator_stats, ... of the one service
-        for service in self.services:
-            if hasattr(service, name):
-                return getattr(service, name)
-        raise AttributeError(name)
-
-
-def _legacy(opener: Any, config: RunConfig) -> HardwareLayer:
-    services = ServiceSet()
-    hal = opener(config, services)
-    if "world" in {f.name for f in dataclasses.fields(hal)}:
-        # the field exists only on the old HardwareLayer
-        setattr(hal, "world", _ServicesAsWorld(services, hal))  # noqa: B010
-    return hal
-
-
-def build_emulated_hal(config: RunConfig) -> HardwareLayer:
-    """Transitional, for the loop on main: :func:`open_emulated` with the services as ``world``."""
-    return _legacy(open_emulated, config)
-
-
-def build_hardware_hal(config: RunConfig) -> HardwareLayer:
-    """Transitional, for the loop on main: :func:`open_hardware`."""
-    return _legacy(open_hardware, config)

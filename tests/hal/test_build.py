@@ -109,7 +109,7 @@ def test_emulated_hal_streams_every_device_through_the_child_process() -> None:
         source, truth = services.truth()  # type: ignore[misc]
         assert source == "emulators" and isinstance(truth, TruthSample)
         assert truth.q.shape == (5,) and truth.q[3] == pytest.approx(truth.q[3])  # finite knee
-        report = layer.latency_report()  # type: ignore[attr-defined]
+        report = layer.latency_report()
         assert set(report) == set(health) and all(r["n"] >= 1 for r in report.values())
         assert services.drain()[1] == []  # no stop request: nobody fell, the child lives
     finally:

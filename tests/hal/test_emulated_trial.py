@@ -26,6 +26,7 @@ from framework.config.loader import load_config
 from framework.loop import ControlLoop
 from framework.safety import InputStatus
 from framework.signals import SensorFrame
+from hal.emulators.process import EmulatorProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 DURATION_S = 10.0  # the plan kills the IMU stream at 8.0 s (plan clock) for 0.2 s
@@ -95,7 +96,7 @@ def test_trial_runs_in_real_time_through_the_faults(
         assert d["received"] > 0 and d["health"] != "fault", d
     assert devices["imu"]["received"] > summary["ticks"]  # the IMU streams faster than the loop
     # per-device latency from the HAL's log, also reported as device_latency events
-    latency = loop.hal.latency_report()  # type: ignore[attr-defined]
+    latency = loop.hal.latency_report()
     assert set(latency) == set(devices)
     assert all(r["n"] > 0 and 0.0 <= r["p50_ms"] <= r["p99_ms"] <= r["max_ms"] for r in latency.values())
     assert _events(summary, "device_latency", "imu p50")
@@ -106,10 +107,8 @@ def test_insole_loss_is_counted_within_tolerance_of_the_plan(
         trial: tuple[dict[str, Any], list[TickNote], ControlLoop]) -> None:
     summary, _notes, loop = trial
     insole = next(d for d in summary["devices"] if d["name"] == "insole")
-    # the emulators service: loop.services once the loop holds a ServiceSet, before that
-    # the transitional world adapter of hal.build
-    services = getattr(loop, "services", None)
-    world: Any = services.get("emulators") if services is not None else loop.hal.world
+    world = loop.services.get("emulators")
+    assert isinstance(world, EmulatorProcess)
     injected = world.injected["insole"]["loss"]
     sent = world.emulator_stats["insole"]["sent"]  # frames that left the sender
     planned = injected / (sent + injected)
