@@ -11,7 +11,13 @@ over SLCAN/TCP; the Yost stream over a pty and over TCP; INSL over UDP.
 Baseline (same run): a thread handing a timestamp to a single-slot mailbox
 that the same 166 Hz loop snapshots - the floor any transport adds to.
 ``--priority N`` runs the whole bench SCHED_FIFO (as the emulated trial does).
-Prints one JSON object.
+
+``emulated_mode``: the emulated HAL as the loop opens it (``hal.open``: the
+child process with the simulated world, the real drivers over SLCAN/TCP,
+serial/TCP and UDP) ticked at the config's rate for ``--trial-s`` seconds:
+per-device samples, receive rate and sample -> snapshot latency. These are the
+numbers the tests no longer assert (a loaded machine changes them, not the
+behaviour). ``--quick`` (<= 15 s): shorter runs. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -51,6 +57,7 @@ from tests.hal.world_double import WorldDouble
 
 RATE_HZ = 166.0
 DURATION_S = 6.0
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 SCALE = TorqueScale(330.0, 120.0, 0.8, 8000)
 #: What the emulated HAL uses (hal/build.py): the read+write share is over these.
 EMULATED_SET = ("can_slcan_tcp", "load_cell_slcan_tcp", "imu_serial_tcp", "insole_udp")
@@ -167,7 +174,49 @@ def _seq(device: Device) -> int:
     return int(frame.meta.seq) if frame is not None else 0
 
 
-def run(rig: Rig) -> dict[str, Any]:
+def emulated_mode(duration_s: float) -> dict[str, Any]:
+    """The emulated HAL through hal.open, ticked on the wall clock as the scheduler does."""
+    import hal
+    from framework.config.loader import load_config
+    from framework.services import ServiceSet
+    from framework.signals import JointCommand
+
+    config = load_config(ROOT / "configs/emulated_rubber_floor.yaml", [])
+    services = ServiceSet()
+    t_open = time.perf_counter()
+    layer = hal.open(config, services)
+    services.start()
+    layer.start()
+    opened_s = time.perf_counter() - t_open
+    period = 1.0 / config.scheduler.rate_hz
+    n = int(duration_s * config.scheduler.rate_hz)
+    lateness: list[float] = []
+    frame = None
+    try:
+        t0 = time.perf_counter() + period
+        for k in range(n):
+            deadline = t0 + k * period
+            while time.perf_counter() < deadline:
+                time.sleep(0.0002)
+            lateness.append(time.perf_counter() - deadline)
+            frame = layer.read(k * period)
+            layer.write(JointCommand(k * period, {"knee": 0.0, "ankle": 0.0}))
+            services.step((k + 1) * period)
+        _events, stops = services.drain()
+        report = layer.latency_report()
+    finally:
+        layer.stop()
+        services.stop()
+    devices = {h.name: {"received": h.received, "lost": h.lost, "errors": h.errors,
+                        "rate_hz": round(h.rate_hz, 1), "health": h.health.name}
+               for h in (frame.devices if frame is not None else ())}
+    return {"config": "configs/emulated_rubber_floor.yaml", "rate_hz": config.scheduler.rate_hz,
+            "ticks": n, "duration_s": duration_s, "open_and_start_s": round(opened_s, 2),
+            "tick_lateness_us": _pcts(lateness), "devices": devices, "latency_ms": report,
+            "stop_requests": [s.kind for s in stops]}
+
+
+def run(rig: Rig, duration_s: float = DURATION_S) -> dict[str, Any]:
     devices, sends = rig.devices, rig.sends
     for label in sends:  # latency pairs count from here: drop set-up traffic
         sends[label].clear()
@@ -183,7 +232,7 @@ def run(rig: Rig) -> dict[str, Any]:
     threading.Thread(target=baseline_thread, daemon=True).start()
     latency: dict[str, list[float]] = {label: [] for label in devices}
     last_seq = dict(seq0)
-    n_ticks = int(DURATION_S * RATE_HZ)
+    n_ticks = int(duration_s * RATE_HZ)
     read_us = {label: np.zeros(n_ticks) for label in devices}
     write_us = {label: np.zeros(n_ticks) for label in devices}
     last_baseline: float | None = None
@@ -239,7 +288,12 @@ def run(rig: Rig) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority for the bench")
+    parser.add_argument("--quick", action="store_true", help="short runs (<= 15 s in all)")
+    parser.add_argument("--trial-s", type=float, default=None,
+                        help="seconds of the emulated-mode run (default 6, quick 2; 0 = skip)")
     args = parser.parse_args()
+    duration_s = 1.5 if args.quick else DURATION_S
+    trial_s = args.trial_s if args.trial_s is not None else (2.0 if args.quick else DURATION_S)
     scheduling = "default"
     if args.priority is not None:
         try:
@@ -250,12 +304,14 @@ def main() -> None:
     rig = Rig()
     rig.build()
     try:
-        result = run(rig)
+        result = run(rig, duration_s)
     finally:
         health = rig.stop()
+    emulated = emulated_mode(trial_s) if trial_s > 0 else None
     print(json.dumps({
-        "bench": "hal_latency", "rate_hz": RATE_HZ, "duration_s": DURATION_S, "scheduling": scheduling,
-        "load_average_1min": round(os.getloadavg()[0], 2), **result, "health_at_end": health,
+        "bench": "hal_latency", "quick": args.quick, "rate_hz": RATE_HZ, "duration_s": duration_s,
+        "scheduling": scheduling, "load_average_1min": round(os.getloadavg()[0], 2), **result,
+        "health_at_end": health, "emulated_mode": emulated,
         "note": "CAN feedback is answered on the SYNC sent after the write and the load cell on the "
                 "request sent in poll, so both reach the next tick's snapshot: about one period. "
                 "can_slcan_pty_pythoncan is python-can's slcan interface (the old emulated path).",
