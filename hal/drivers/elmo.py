@@ -1,10 +1,15 @@
 """Elmo Gold drive over CANopen CiA 402, cyclic torque mode.
 
-``start()``: NMT pre-operational, SDO configuration (producer heartbeat
-0x1017, the controller as heartbeat consumer 0x1016 with abort option 0x6007 =
-quick stop, mode 0x6060, rated torque 0x6076 read back), PDO mapping through
-``canopen`` (RPDO1 / TPDO1 / TPDO2 of REFERENCE_DATA.md, transmission type 1),
-NMT start. ``enable()`` runs 0x06 -> 0x07 -> 0x0F until the statusword reads
+``start()`` meets the drive as a CiA 301 master does: NMT reset communication
+and wait for the boot-up message; check the device type 0x1000 (CiA 402) and
+the identity 0x1018 (vendor, and product code when configured); SDO
+configuration (producer heartbeat 0x1017, the controller as heartbeat consumer
+0x1016 with abort option 0x6007 = quick stop, quick-stop option 0x605A, rated
+torque 0x6076 read back); the operating mode only if 0x6502 lists it, written
+to 0x6060 and confirmed on 0x6061; PDO mapping through ``canopen`` (RPDO1 /
+TPDO1 / TPDO2 of REFERENCE_DATA.md, transmission type 1), read back through
+SDO and compared; NMT start. A drive that answers otherwise is refused with a
+:class:`DriveError` naming what it answered. ``enable()`` runs 0x06 -> 0x07 -> 0x0F until the statusword reads
 operation enabled. Every tick ``command_torque`` sends RPDO1 (the master sends
 SYNC when all drives on the bus have written). TPDO payloads are decoded by
 :mod:`hal.codecs.cia402` on the notifier thread into a single-slot mailbox.
@@ -26,7 +31,15 @@ from pydantic import Field
 from framework.signals import Health, JointState, SampleMeta
 from hal.codecs import cia402
 from hal.codecs.cia402 import DriveState, TorqueScale
-from hal.codecs.cia402_od import build_object_dictionary
+from hal.codecs.cia402_od import (
+    ELMO_VENDOR_ID,
+    MODE_BITS,
+    PROFILE_402,
+    RPDO1_MAP,
+    TPDO1_MAP,
+    TPDO2_MAP,
+    build_object_dictionary,
+)
 from hal.drivers.base import DeviceContext, DriverConfig, StreamingDevice
 from hal.drivers.canopen_master import CanopenMaster, master_for, release_master
 from hal.errors import DeviceOpenError
@@ -56,6 +69,13 @@ class ElmoConfig(DriverConfig):
     drive_heartbeat_ms: int = Field(50, ge=1, le=1000)
     mode: int = Field(cia402.MODE_CYCLIC_SYNC_TORQUE, description="0x6060: 4 profile, 10 cyclic sync torque")
     enable_timeout_s: float = Field(1.0, gt=0.0)
+    boot_timeout_s: float = Field(2.0, gt=0.0, description="boot-up after NMT reset communication")
+    expected_vendor_id: int | None = Field(ELMO_VENDOR_ID, ge=0,
+                                           description="0x1018:1 must read this (None: any)")
+    expected_product_code: int | None = Field(None, ge=0, description="0x1018:2 (None: any)")
+    quick_stop_option: int = Field(6, ge=0, le=8, description=(
+        "0x605A: 6 = quick-stop ramp, then stay in quick stop active (recovery is the "
+        "master's decision)"))
     auto_recover: bool = Field(False, description="reset faults and re-enable without an operator")
     recover_interval_s: float = Field(0.2, gt=0.0)
     rated_torque_mnm: float | None = Field(None, gt=0.0, description="override; default: read 0x6076")
@@ -82,6 +102,9 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
         self._tpdo1: tuple[int, int] | None = None  # (statusword, position) awaiting TPDO2
         self._sync_base = 0
         self._last_heartbeat_s = -math.inf
+        self._booted = threading.Event()
+        #: what the drive reported at start: device type, identity, supported modes
+        self.identity: dict[str, int] = {}
         self.emcy: cia402.Emcy | None = None
         self.emcy_count = 0
         #: Set when the drive faults or quick-stops without auto_recover: stays
@@ -130,14 +153,47 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
         return [(cia402.TPDO1_BASE + n, self._on_tpdo1), (cia402.TPDO2_BASE + n, self._on_tpdo2),
                 (cia402.EMCY_BASE + n, self._on_emcy), (cia402.HEARTBEAT_BASE + n, self._on_heartbeat)]
 
+    def _refuse(self, what: str) -> DriveError:
+        return DriveError(f"drive '{self.name}' (node {self.node_id} on {self.config.can.channel}): "
+                          f"{what}; not enabled")
+
     def _configure(self) -> None:
         node, cfg = self.node, self.config
         assert node is not None and self.master is not None
-        node.nmt.send_command(cia402.NMT_PRE_OPERATIONAL)
+        # A known state whatever the drive did before: reset communication, wait for boot-up.
+        self._booted.clear()
+        node.nmt.send_command(cia402.NMT_RESET_COMMUNICATION)
+        if not self._booted.wait(cfg.boot_timeout_s):
+            raise self._refuse(f"no boot-up message within {cfg.boot_timeout_s} s of NMT reset "
+                               "communication (not powered, wrong node id or bit rate?)")
+        device_type = int(node.sdo[0x1000].raw)
+        if device_type & 0xFFFF != PROFILE_402:
+            raise self._refuse(f"device type 0x{device_type:08X} is not a CiA 402 drive")
+        identity = node.sdo[0x1018]
+        vendor, product = int(identity[1].raw), int(identity[2].raw)
+        self.identity = {"device_type": device_type, "vendor_id": vendor, "product_code": product,
+                         "revision": int(identity[3].raw), "serial": int(identity[4].raw)}
+        if cfg.expected_vendor_id is not None and vendor != cfg.expected_vendor_id:
+            raise self._refuse(f"vendor id 0x{vendor:08X}, expected 0x{cfg.expected_vendor_id:08X}")
+        if cfg.expected_product_code is not None and product != cfg.expected_product_code:
+            raise self._refuse(f"product code 0x{product:08X}, expected "
+                               f"0x{cfg.expected_product_code:08X}")
+        supported = int(node.sdo[0x6502].raw)
+        self.identity["supported_modes"] = supported
+        bit = MODE_BITS.get(cfg.mode, 0)
+        if not bit or supported & bit != bit:
+            raise self._refuse(f"mode {cfg.mode} is not among its supported modes 0x{supported:04X}")
         node.sdo[0x1017].raw = cfg.drive_heartbeat_ms
         node.sdo[0x1016][1].raw = cfg.controller_node_id << 16 | cfg.consumer_timeout_ms
         node.sdo[0x6007].raw = 3  # abort connection -> quick stop
+        node.sdo[0x605A].raw = cfg.quick_stop_option
         node.sdo[0x6060].raw = cfg.mode
+        deadline = time.monotonic() + 0.5
+        while int(node.sdo[0x6061].raw) != cfg.mode:
+            if time.monotonic() > deadline:
+                raise self._refuse(f"0x6061 shows mode {int(node.sdo[0x6061].raw)} after 0x6060 "
+                                   f"was set to {cfg.mode}")
+            time.sleep(0.01)
         rated = int(node.sdo[0x6076].raw)
         if cfg.rated_torque_mnm is None and abs(rated - self.scale.rated_torque_mnm) > 0.5:
             log.warning("drive %s: 0x6076 reads %d mNm, device file says %.0f; using the drive's",
@@ -145,6 +201,7 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
             self.scale = TorqueScale(float(rated), self.scale.gear_ratio, self.scale.efficiency,
                                      self.scale.counts_per_rev)
         self._map_pdos(node)
+        self._verify_pdos(node)
         node.nmt.send_command(cia402.NMT_START)
 
     def _map_pdos(self, node: canopen.RemoteNode) -> None:
@@ -163,6 +220,21 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
         assert self.master is not None
         for number in (1, 2):
             self.master.network.unsubscribe(node.tpdo[number].cob_id)
+
+    def _verify_pdos(self, node: canopen.RemoteNode) -> None:
+        """Read the mapping back through SDO: the drive must hold what was written."""
+        expected = {(0x1400, 0x1600): (cia402.RPDO1_BASE, RPDO1_MAP),
+                    (0x1800, 0x1A00): (cia402.TPDO1_BASE, TPDO1_MAP),
+                    (0x1801, 0x1A01): (cia402.TPDO2_BASE, TPDO2_MAP)}
+        for (com, mapping), (cob_base, entries) in expected.items():
+            read = tuple(int(node.sdo[mapping][sub].raw)
+                         for sub in range(1, int(node.sdo[mapping][0].raw) + 1))
+            cob, trans = int(node.sdo[com][1].raw), int(node.sdo[com][2].raw)
+            if read != entries or cob & 0x800007FF != cob_base + self.node_id or trans != 1:
+                raise self._refuse(
+                    f"PDO 0x{mapping:04X} reads back as {[hex(e) for e in read]}, COB-ID 0x{cob:08X}, "
+                    f"transmission type {trans}; written {[hex(e) for e in entries]}, "
+                    f"0x{cob_base + self.node_id:03X}, 1")
 
     def _close(self) -> None:
         if self._bus is None:
@@ -261,7 +333,7 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
             self.stats.errors += 1
             return
         state = cia402.state_from_statusword(statusword)
-        stopped = (DriveState.FAULT, DriveState.QUICK_STOP_ACTIVE)
+        stopped = (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE, DriveState.QUICK_STOP_ACTIVE)
         if state in stopped and self.drive_state not in stopped and not self.config.auto_recover:
             self._latched = True
         self.drive_state = state
@@ -307,6 +379,9 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
         log.warning("drive %s: EMCY 0x%04X (register 0x%02X)", self.name, emcy.code, emcy.register)
 
     def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if data[:1] == bytes([cia402.HB_BOOTUP]):
+            self._booted.set()  # a boot-up is not a heartbeat: the producer starts later
+            return
         self._last_heartbeat_s = time.monotonic()
 
     # state ------------------------------------------------------------------------
@@ -315,9 +390,9 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
         hb_limit = 3.0 * self.config.drive_heartbeat_ms * 1e-3
         if self._bus is not None and now - self._last_heartbeat_s > hb_limit:
             return f"drive heartbeat lost ({(now - self._last_heartbeat_s) * 1e3:.0f} ms)"
-        if self.drive_state is DriveState.FAULT:
+        if self.drive_state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
             code = f" (EMCY 0x{self.emcy.code:04X})" if self.emcy else ""
-            return f"drive in fault{code}"
+            return f"drive in {self.drive_state.value}{code}"
         if self._want_enabled and self.drive_state is not DriveState.OPERATION_ENABLED:
             return f"drive not enabled ({self.drive_state.value})"
         if self.emcy is not None:

@@ -59,7 +59,9 @@ def test_poll_once_per_tick_matches_world_and_calibration(world: LockedWorld, la
         health = driver.health(time.monotonic())
         assert health.health is Health.OK and health.lost == 0 and health.errors == 0
         driver.zero()
-        poll_ticks(driver, 2)
+        seq = wrench.meta.seq
+        poll_ticks(driver, 2)  # the answers arrive asynchronously: wait for one, not for time
+        assert wait_until(lambda: (w := driver.latest()) is not None and w.meta.seq > seq)
         wrench = driver.latest()
         assert wrench is not None and abs(wrench.fy_n) < 1e-6  # fy is constant in the world
     finally:
