@@ -110,8 +110,70 @@ class CommandPacket:
 
 _ACK_COMMANDS = frozenset({CMD_SET_STREAM_SLOTS, CMD_SET_STREAM_TIMING, CMD_START_STREAMING,
                            CMD_STOP_STREAMING, CMD_SET_HEADER_BITS})
-_PARAM_LENGTH: dict[int, int] = {CMD_SET_STREAM_SLOTS: 8, CMD_SET_STREAM_TIMING: 12,
-                                 CMD_SET_HEADER_BITS: 4}
+
+CMD_TARED_EULER = 0x01
+CMD_CORRECTED_COMPASS = 0x28
+CMD_TEMPERATURE_C = 0x2B
+CMD_CONFIDENCE = 0x2D
+CMD_GET_STREAM_SLOTS = 0x51
+CMD_GET_STREAM_TIMING = 0x53
+CMD_GET_STREAM_BATCH = 0x54
+CMD_UPDATE_TIMESTAMP = 0x5F
+CMD_TARE_CURRENT = 0x60
+CMD_TARE_QUATERNION = 0x61
+CMD_GET_TARE_QUATERNION = 0x80
+CMD_GET_HEADER_BITS = 0xDE
+CMD_FIRMWARE_VERSION = 0xDF
+CMD_COMMIT_SETTINGS = 0xE1
+CMD_SOFTWARE_RESET = 0xE2
+CMD_HARDWARE_VERSION = 0xE6
+CMD_SET_BAUD = 0xE7
+CMD_GET_BAUD = 0xE8
+CMD_SERIAL_NUMBER = 0xED
+STREAM_FOREVER = 0xFFFFFFFF
+
+#: Parameter bytes of every command of the 2.x wired protocol (the sensor family's
+#: command table, as the vendor's ``threespace`` library lists it): the device frames
+#: a command by its byte, so a parser that does not know a command's length misframes
+#: every packet after it. Commands not listed take no parameters.
+PARAM_LENGTH: dict[int, int] = {
+    0x10: 1, 0x11: 16, 0x12: 8, 0x15: 16, 0x50: 8, 0x52: 12, 0x5F: 4, 0x61: 16, 0x62: 36,
+    0x63: 4, 0x64: 8, 0x65: 4, 0x66: 8, 0x67: 4, 0x69: 1, 0x6A: 1, 0x6B: 1, 0x6C: 1, 0x6D: 1,
+    0x74: 1, 0x75: 4, 0x76: 12, 0x77: 12, 0x79: 1, 0x7B: 1, 0x7C: 1, 0x7D: 1, 0x7E: 1,
+    0xA0: 48, 0xA1: 48, 0xA6: 48, 0xA9: 1, 0xAC: 14, 0xAD: 2, 0xC4: 1, 0xDD: 4, 0xE3: 1,
+    0xE7: 4, 0xEE: 12, 0xF0: 1, 0xF1: 1, 0xF4: 3, 0xF5: 7, 0xF6: 2, 0xF7: 3, 0xFB: 1, 0xFD: 2,
+}
+#: Response data bytes of the read commands (same table). 0x54 answers with the
+#: current stream slots' data.
+RESPONSE_LENGTH: dict[int, int] = {
+    0x00: 16, 0x01: 12, 0x02: 36, 0x03: 16, 0x04: 24, 0x05: 16, 0x06: 16, 0x07: 12, 0x08: 36,
+    0x09: 16, 0x0A: 24, 0x0B: 24, 0x0C: 24, 0x19: 1, 0x20: 36, 0x21: 12, 0x22: 12, 0x23: 12,
+    0x25: 36, 0x26: 12, 0x27: 12, 0x28: 12, 0x29: 12, 0x2B: 4, 0x2C: 4, 0x2D: 4, 0x40: 36,
+    0x41: 12, 0x42: 12, 0x43: 12, 0x51: 8, 0x53: 12, 0x80: 16, 0x81: 36, 0x82: 8, 0x83: 8,
+    0x84: 4, 0x85: 12, 0x86: 12, 0x8C: 1, 0x8D: 1, 0x8E: 1, 0x8F: 1, 0x90: 1, 0x91: 4, 0x92: 4,
+    0x94: 1, 0x98: 1, 0x99: 1, 0x9A: 1, 0x9B: 1, 0x9C: 1, 0x9D: 16, 0x9E: 8, 0x9F: 16,
+    0xA2: 48, 0xA3: 48, 0xA4: 48, 0xAA: 1, 0xAD: 12, 0xC8: 1, 0xDE: 4, 0xDF: 12, 0xE4: 1,
+    0xE6: 32, 0xE8: 4, 0xED: 4, 0xEF: 12, 0xF2: 1, 0xF3: 1, 0xF6: 1, 0xF7: 4, 0xFA: 1, 0xFC: 1,
+    0xFE: 2,
+}
+_PARAM_LENGTH = PARAM_LENGTH
+
+
+def query(command: int, params: bytes = b"", response_header: bool = False) -> bytes:
+    """A command packet whose answer the caller reads (e.g. ``query(0xDF)``)."""
+    return command_packet(command, params, response_header)
+
+
+def get_header_bits() -> bytes:
+    return command_packet(CMD_GET_HEADER_BITS)
+
+
+def get_stream_slots() -> bytes:
+    return command_packet(CMD_GET_STREAM_SLOTS)
+
+
+def get_stream_timing() -> bytes:
+    return command_packet(CMD_GET_STREAM_TIMING)
 
 
 def parse_commands(buffer: bytearray) -> list[CommandPacket]:

@@ -1,9 +1,12 @@
 """Yost 3-Space IMU over serial, 2.x binary protocol.
 
-``start()`` stops any stream, sets the response header bits (0x4F, so the
-stream can be resynchronised), the stream slots (tared quaternion, corrected
-gyro, corrected accel: 48 B per packet) and the timing, then starts
-streaming. A receiver thread blocks in ``select`` and feeds whole chunks to
+``start()`` stops any stream, reads the firmware version (0xDF, the query the
+vendor's host library starts with), hardware version (0xE6) and serial number
+(0xED) and refuses a device that is not a 3-Space 2.x sensor (or not the
+configured serial); sets the response header bits (0x4F, so the stream can be
+resynchronised), the stream slots (tared quaternion, corrected gyro, corrected
+accel: 48 B per packet) and the timing, reads all three back (0xDE, 0x51,
+0x53) and refuses a mismatch, then starts streaming. A receiver thread blocks in ``select`` and feeds whole chunks to
 :class:`hal.codecs.yost.StreamParser`;
 device timestamps are mapped onto the loop clock with a minimum filter. A
 serial error (USB unplugged) closes, reopens and reconfigures the port.
@@ -15,6 +18,7 @@ import contextlib
 import logging
 import os
 import select
+import struct
 import time
 
 import numpy as np
@@ -24,8 +28,8 @@ from pydantic import Field
 from framework.signals import Health, ImuSample, SampleMeta
 from hal.codecs import yost
 from hal.drivers.base import ClockMapper, DeviceContext, DriverConfig, StreamingDevice
+from hal.errors import DeviceOpenError, HalError
 from hal.interfaces import Imu
-from hal.transports import TransportError
 from hal.transports.serial_port import open_serial
 
 log = logging.getLogger(__name__)
@@ -42,6 +46,8 @@ class YostImuConfig(DriverConfig):
                                                       yost.CMD_CORRECTED_ACCEL])
     header_bits: int = Field(yost.HEADER_BITS_DEFAULT, ge=0, le=0x7F)
     reopen_after_s: float = Field(0.5, gt=0.0)
+    query_timeout_s: float = Field(0.5, gt=0.0, description="one-shot answers at start-up")
+    expected_serial: int | None = Field(None, ge=0, description="0xED must read this (None: any)")
 
 
 class YostImuDriver(StreamingDevice[ImuSample], Imu):
@@ -57,20 +63,78 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
         self._last_stamp_us: int | None = None
         self._unwrapped_us = 0
         self.reopens = 0
+        #: what the sensor reported at start: firmware, hardware family, serial number
+        self.identity: dict[str, str] = {}
 
     def _open(self) -> None:
         self._serial = open_serial(self.config.port, self.config.baudrate)
         self._configure()
 
     def _configure(self) -> None:
-        assert self._serial is not None
-        interval_us = round(1e6 / self.config.rate_hz)
+        """Meet the sensor as its vendor's host library does, then set it up and read
+        every setting back; refuse a device that answers otherwise."""
+        port, cfg = self._serial, self.config
+        assert port is not None
+        port.write(yost.stop_streaming())
+        port.flush()
+        self._drain(port)  # a stream left running by an earlier session
+        firmware = self._query(port, yost.CMD_FIRMWARE_VERSION).decode("ascii", "replace")
+        try:
+            time.strptime(firmware[:9], "%d%b%Y")
+        except ValueError:
+            raise self._refuse(f"firmware version {firmware!r} is not a 3-Space 2.x date") from None
+        hardware = self._query(port, yost.CMD_HARDWARE_VERSION).decode("ascii", "replace")
+        if not hardware.startswith("TSS-"):
+            raise self._refuse(f"hardware version {hardware!r} is not a 3-Space sensor")
+        (serial_number,) = struct.unpack(">I", self._query(port, yost.CMD_SERIAL_NUMBER))
+        if cfg.expected_serial is not None and serial_number != cfg.expected_serial:
+            raise self._refuse(f"serial number {serial_number:08X}, expected {cfg.expected_serial:08X}")
+        self.identity = {"firmware": firmware.strip(), "hardware": hardware[4:-8].strip(),
+                         "serial": f"{serial_number:08X}"}
+        interval_us = round(1e6 / cfg.rate_hz)
+        for packet in (yost.set_header_bits(cfg.header_bits), yost.set_stream_slots(cfg.slots),
+                       yost.set_stream_timing(interval_us)):
+            port.write(packet)
+        slots = list(cfg.slots) + [yost.EMPTY_SLOT] * (8 - len(cfg.slots))
+        read_back = {
+            "header bits": (struct.unpack(">I", self._query(port, yost.CMD_GET_HEADER_BITS))[0],
+                            cfg.header_bits),
+            "stream slots": (list(self._query(port, yost.CMD_GET_STREAM_SLOTS)), slots),
+            "stream timing": (struct.unpack(">III", self._query(port, yost.CMD_GET_STREAM_TIMING)),
+                              (interval_us, yost.STREAM_FOREVER, 0)),
+        }
+        for what, (got, want) in read_back.items():
+            if got != want:
+                raise self._refuse(f"{what} read back as {got}, set to {want}")
         self.parser.expect_ack(1)  # start_streaming is sent with a response header
-        for packet in (yost.stop_streaming(), yost.set_header_bits(self.config.header_bits),
-                       yost.set_stream_slots(self.config.slots),
-                       yost.set_stream_timing(interval_us), yost.start_streaming()):
-            self._serial.write(packet)
-        self._serial.flush()
+        port.write(yost.start_streaming())
+        port.flush()
+
+    def _refuse(self, what: str) -> DeviceOpenError:
+        return DeviceOpenError(f"imu '{self.name}' on {self.config.port}: {what}; not started")
+
+    def _query(self, port: serial.Serial, command: int) -> bytes:
+        """A one-shot read without header (0xF7): exactly the command's answer length."""
+        n = yost.RESPONSE_LENGTH[command]
+        port.write(yost.query(command))
+        port.flush()
+        answer = b""
+        deadline = time.monotonic() + self.config.query_timeout_s
+        while len(answer) < n and time.monotonic() < deadline:
+            answer += port.read(n - len(answer))
+        if len(answer) != n:
+            raise self._refuse(f"command 0x{command:02X} answered {len(answer)} of {n} bytes "
+                               f"within {self.config.query_timeout_s} s")
+        return bytes(answer)
+
+    @staticmethod
+    def _drain(port: serial.Serial, quiet_s: float = 0.03) -> None:
+        """Read until the line has been quiet for ``quiet_s`` (at most 1 s)."""
+        deadline = time.monotonic() + 1.0
+        last = time.monotonic()
+        while time.monotonic() < deadline and time.monotonic() - last < quiet_s:
+            if port.read(4096):
+                last = time.monotonic()
 
     def _close(self) -> None:
         if self._serial is not None:
@@ -121,7 +185,7 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
         try:
             self._open()
             self.reopens += 1
-        except (TransportError, serial.SerialException, OSError) as exc:
+        except (HalError, serial.SerialException, OSError) as exc:
             log.debug("imu %s: reopen failed: %s", self.name, exc)
             self._serial = None
 

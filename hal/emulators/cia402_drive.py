@@ -318,6 +318,8 @@ class Cia402DriveEmulator:
             return self.statusword()
         if index == 0x6061:
             return self._mode_display
+        if index == 0x6502:
+            return self.supported_modes
         if index in (0x6064, 0x606C, 0x6077):
             return self._actual[(0x6064, 0x606C, 0x6077).index(index)]
         if index == 0x1001:

@@ -197,3 +197,23 @@ def test_missing_drive_fails_to_start_with_a_named_error() -> None:
     drive = ElmoDrive.from_config("knee", params, DeviceContext(device=device))
     with pytest.raises(DriveError, match=r"drive 'knee' \(node 9 on nobody-home\)"):
         drive.start()
+
+
+def test_a_drive_that_does_not_answer_as_expected_is_refused(world: LockedWorld) -> None:
+    cases = [({"supported_modes": 0x0001}, {}, r"mode 10 is not among its supported modes 0x0001"),
+             ({}, {"expected_product_code": 0xDEAD}, r"product code 0x00010000, expected 0x0000DEAD"),
+             ({}, {"expected_vendor_id": 0x1234}, r"vendor id 0x0000009A, expected 0x00001234")]
+    for emulator_kwargs, params, message in cases:
+        can = {"interface": "virtual", "channel": f"elmo-refuse-{next(_channels)}"}
+        emulator = Cia402DriveEmulator(world, "knee", 3, CanBusConfig(**can), KNEE, **emulator_kwargs)
+        emulator.start()
+        drive = ElmoDrive.from_config("knee", {
+            "can": can, "node_id": 3, "joint": "knee", "rated_torque_mnm": 330.0, "gear_ratio": 120.0,
+            "efficiency": 0.8, "counts_per_rev": 8000, **params}, DeviceContext())
+        try:
+            with pytest.raises(DriveError, match=r"drive 'knee' \(node 3 on elmo-refuse-\d+\): " + message):
+                drive.start()
+            assert emulator.nmt_state != 5 and emulator.state is DriveState.SWITCH_ON_DISABLED
+        finally:
+            drive.stop()
+            emulator.stop()

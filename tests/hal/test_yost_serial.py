@@ -47,7 +47,10 @@ def test_configures_and_streams(world: LockedWorld,
     emulator, driver = streaming
     assert wait_until(lambda: driver.stats.received >= 300)
     # the driver configured the device the documented way
-    assert emulator.commands[:5] == [0x56, 0xDD, 0x50, 0x52, 0x55]
+    # identity first, then the settings, each read back, then the stream
+    assert emulator.commands[:10] == [0x56, 0xDF, 0xE6, 0xED, 0xDD, 0x50, 0x52, 0xDE, 0x51, 0x53]
+    assert emulator.commands[10] == 0x55 and emulator.failures == 0
+    assert driver.identity == {"firmware": "08Aug2013A00", "hardware": "USB", "serial": "0012ABCD"}
     assert emulator.header_bits == 0x4F and emulator.interval_us == 1333
     assert emulator.slots == [0x00, 0x26, 0x27]
     assert yost.CMD_START_STREAMING in driver.parser.acks
@@ -107,3 +110,22 @@ def test_header_failure_stream_kill_and_recovery(world: LockedWorld) -> None:
         driver.stop()
         emulator.stop()
     assert all(seen.values()), seen
+
+
+def test_a_sensor_that_does_not_answer_as_expected_is_refused(world: LockedWorld) -> None:
+    from hal.errors import DeviceOpenError
+
+    cases = [({"firmware": "garbage-fw!!"}, {}, r"firmware version 'garbage-fw!!' is not a 3-Space"),
+             ({"serial_number": 0x1234}, {"expected_serial": 0x9999},
+              r"serial number 00001234, expected 00009999")]
+    for emulator_kwargs, params, message in cases:
+        emulator = YostEmulator(world, link="pty", **emulator_kwargs)  # type: ignore[arg-type]
+        emulator.start()
+        driver = YostImuDriver.from_config("imu", {"port": emulator.port, **params}, DeviceContext())
+        try:
+            with pytest.raises(DeviceOpenError, match=message):
+                driver.start()
+            assert yost.CMD_START_STREAMING not in emulator.commands and not emulator.streaming
+        finally:
+            driver.stop()
+            emulator.stop()
