@@ -15,7 +15,7 @@ from hal.drivers.yost_imu import YostImuDriver
 from hal.emulators.world import LockedWorld
 from hal.emulators.yost import YostEmulator
 from hal.faults import FaultKind, FaultPlan, FaultPlanConfig, FaultSpec
-from tests.hal.conftest import wait_until
+from tests.hal.conftest import ManualClock, wait_until, walk_windows
 
 
 @pytest.fixture
@@ -47,7 +47,10 @@ def test_configures_and_streams(world: LockedWorld,
     emulator, driver = streaming
     assert wait_until(lambda: driver.stats.received >= 300)
     # the driver configured the device the documented way
-    assert emulator.commands[:5] == [0x56, 0xDD, 0x50, 0x52, 0x55]
+    # identity first, then the settings, each read back, then the stream
+    assert emulator.commands[:10] == [0x56, 0xDF, 0xE6, 0xED, 0xDD, 0x50, 0x52, 0xDE, 0x51, 0x53]
+    assert emulator.commands[10] == 0x55 and emulator.failures == 0
+    assert driver.identity == {"firmware": "08Aug2013A00", "hardware": "USB", "serial": "0012ABCD"}
     assert emulator.header_bits == 0x4F and emulator.interval_us == 1333
     assert emulator.slots == [0x00, 0x26, 0x27]
     assert yost.CMD_START_STREAMING in driver.parser.acks
@@ -83,29 +86,46 @@ def test_corruption_loss_duplicates_resync(world: LockedWorld) -> None:
 
 
 def test_header_failure_stream_kill_and_recovery(world: LockedWorld) -> None:
+    clock = ManualClock()
     plan = FaultPlan(FaultPlanConfig(faults=[
         FaultSpec(device="imu", kind=FaultKind.DEVICE_FAULT, start_s=0.15, duration_s=0.1),
         FaultSpec(device="imu", kind=FaultKind.DISCONNECT, start_s=0.35, duration_s=0.2),
         FaultSpec(device="imu", kind=FaultKind.STALE, start_s=0.65, duration_s=0.1),
-    ]))
+    ]), clock=clock)
     emulator, driver = pair(world, plan)
-    plan.restart_clock()
-    seen: set[str] = set()
+
+    def state() -> Health:
+        return driver.health(time.monotonic()).health
+
     try:
-        deadline = time.monotonic() + 0.95
-        while time.monotonic() < deadline:
-            state = driver.health(time.monotonic()).health
-            t = plan.now_s()
-            if 0.18 < t < 0.24 and state is Health.FAULT:
-                seen.add("fault")
-            if 0.40 < t < 0.54 and state is Health.STALE:
-                seen.add("killed")
-            if 0.70 < t < 0.74 and state is Health.STALE:
-                seen.add("stale")
-            if t > 0.85 and state is Health.OK:
-                seen.add("recovered")
-            time.sleep(0.002)
+        seen = walk_windows(clock, [
+            (0.05, "ok", lambda: state() is Health.OK),
+            (0.20, "fault", lambda: state() is Health.FAULT),
+            (0.30, "fault over", lambda: state() is Health.OK),
+            (0.40, "killed", lambda: state() is Health.STALE),
+            (0.60, "back", lambda: state() is Health.OK),
+            (0.70, "stale", lambda: state() is Health.STALE),
+            (0.90, "recovered", lambda: state() is Health.OK)])
     finally:
         driver.stop()
         emulator.stop()
-    assert seen == {"fault", "killed", "stale", "recovered"}
+    assert all(seen.values()), seen
+
+
+def test_a_sensor_that_does_not_answer_as_expected_is_refused(world: LockedWorld) -> None:
+    from hal.errors import DeviceOpenError
+
+    cases = [({"firmware": "garbage-fw!!"}, {}, r"firmware version 'garbage-fw!!' is not a 3-Space"),
+             ({"serial_number": 0x1234}, {"expected_serial": 0x9999},
+              r"serial number 00001234, expected 00009999")]
+    for emulator_kwargs, params, message in cases:
+        emulator = YostEmulator(world, link="pty", **emulator_kwargs)  # type: ignore[arg-type]
+        emulator.start()
+        driver = YostImuDriver.from_config("imu", {"port": emulator.port, **params}, DeviceContext())
+        try:
+            with pytest.raises(DeviceOpenError, match=message):
+                driver.start()
+            assert yost.CMD_START_STREAMING not in emulator.commands and not emulator.streaming
+        finally:
+            driver.stop()
+            emulator.stop()
