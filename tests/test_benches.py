@@ -26,6 +26,8 @@ KEY_FIELDS: dict[str, tuple[str, ...]] = {
                         "ratio_p99", "backends.daqp_native", "ticks", "failed_updates"),
     "dashboard_load": ("phases", "baseline_lateness_p99_us", "loaded_lateness_p99_us",
                        "tick_to_client_p95_ms", "dashboard_loop_rate_hz_p50", "loop_rate_hz"),
+    "estop_latency": ("p99_ms.idle", "p99_ms.flooded", "baseline_p99_ms.idle", "period_ms", "target_ms",
+                      "refused.flooded", "flood_sent"),
     "hal_latency": ("bench", "rate_hz", "health_at_end"),
     "loop_jitter": ("machine_floor.lateness_us.p99", "idle.lateness_us.p99", "idle.rate_hz",
                     "with_reader.reader.read", "p99_ratio_reader_vs_idle"),
@@ -44,9 +46,6 @@ def _cases() -> list[Any]:
     cases = []
     for name in sorted(KEY_FIELDS):
         marks = []
-        if name == "hal_latency" and not _has_quick(name):
-            marks.append(pytest.mark.xfail(reason="hal_latency --quick lands with the hal-devices branch",
-                                           strict=False))
         cases.append(pytest.param(name, marks=marks, id=name))
     return cases
 
