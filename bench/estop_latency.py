@@ -181,7 +181,7 @@ def _measure_all(name: str, port: int, n: int, proc: subprocess.Popen[bytes]) ->
         stop = threading.Event()
         flooders: list[threading.Thread] = []
         if case == "flooded":
-            def hammer() -> None:
+            def hammer(stop: threading.Event = stop) -> None:
                 spam = MailboxClient(name, retry_s=0.0)
                 while not stop.is_set():
                     try:
