@@ -23,7 +23,7 @@ from typing import Any
 
 from framework.config.loader import load_config
 from framework.loop import ControlLoop
-from framework.services import ServiceEvent, StopRequest
+from framework.services import ServiceBase
 
 log = logging.getLogger(__name__)
 RECORDER_START_TIMEOUT_S = 30.0
@@ -89,7 +89,7 @@ class RecordingSetupError(Exception):
     """Recording was asked for and cannot work (names the directory or the recorder's failure)."""
 
 
-class RecorderSupervisor:
+class RecorderSupervisor(ServiceBase):
     """A loop service that watches the recorder process (one ``waitpid(WNOHANG)`` per
     tick, ~2 us): its loss is an event, a dashboard banner and a summary field, and with
     ``recording.required`` it e-stops or stops the run as ``on_recorder_loss`` says."""
@@ -98,20 +98,13 @@ class RecorderSupervisor:
 
     def __init__(self, child: ChildProcess, required: bool, policy: str,
                  estop: Callable[[float, str], None]) -> None:
+        super().__init__()
         self.child = child
         self.required = required
         self.policy = policy
         self._estop = estop
         self.lost_at_s: float | None = None
         self.exit_code: int | None = None
-        self._events: list[ServiceEvent] = []
-        self._stops: list[StopRequest] = []
-
-    def start(self) -> None:
-        pass
-
-    def stop(self) -> None:
-        pass
 
     def step(self, t_next_s: float) -> None:
         proc = self.child.proc
@@ -124,22 +117,11 @@ class RecorderSupervisor:
         action = self.policy if self.required else "continue"
         detail = (f"recorder exited (code {code}) at t={t_next_s:.2f} s: the trial is no longer "
                   f"recorded" + {"continue": "", "estop": "; e-stop", "stop": "; run stopped"}[action])
-        self._events.append(ServiceEvent("recorder_lost", detail[:192]))
+        self.emit("recorder_lost", detail[:192])
         if action == "estop":
             self._estop(t_next_s, "recorder lost")
         elif action == "stop":
-            self._stops.append(StopRequest("recorder_lost", detail, self.name))
-
-    def truth(self) -> None:
-        return None
-
-    def drain_events(self) -> list[ServiceEvent]:
-        events, self._events = self._events, []
-        return events
-
-    def drain_stop_requests(self) -> list[StopRequest]:
-        stops, self._stops = self._stops, []
-        return stops
+            self.request_stop("recorder_lost", detail)
 
 
 def check_record_dir(directory: str) -> Path:

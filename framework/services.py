@@ -100,6 +100,45 @@ class Service(Protocol):
         """Stop requests since the last call."""
 
 
+class ServiceBase:
+    """The generic work of a service, as python-can's ``BusABC`` does for buses: event
+    and stop-request queues, and no-op lifecycle hooks. A service overrides what it
+    does (usually ``step``, and ``truth`` if it has one) and calls :meth:`emit` and
+    :meth:`request_stop`."""
+
+    name = "service"
+
+    def __init__(self) -> None:
+        self._events: list[ServiceEvent] = []
+        self._stops: list[StopRequest] = []
+
+    def start(self) -> None:
+        """Before the first tick. Idempotent."""
+
+    def stop(self) -> None:
+        """After the last tick. Idempotent, never raises."""
+
+    def step(self, t_next_s: float) -> None:
+        """Bring the service to loop time ``t_next_s``."""
+
+    def truth(self) -> TruthSample | None:
+        return None
+
+    def emit(self, kind: str, detail: str) -> None:
+        self._events.append(ServiceEvent(kind, detail))
+
+    def request_stop(self, kind: str, reason: str) -> None:
+        self._stops.append(StopRequest(kind, reason, self.name))
+
+    def drain_events(self) -> list[ServiceEvent]:
+        events, self._events = self._events, []
+        return events
+
+    def drain_stop_requests(self) -> list[StopRequest]:
+        stops, self._stops = self._stops, []
+        return stops
+
+
 class ServiceSet:
     """The services of one run, in the order they were added (keyed by name,
     so teardown is one call and the record names its sources)."""

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from framework.config.device import DeviceSpec, JointSpec
-from framework.services import ServiceEvent, ServiceSet, StopRequest
+from framework.services import ServiceBase, ServiceSet
 from framework.signals import DeviceHealth, Health, JointState, SampleMeta
 from hal.interfaces import HardwareLayer, JointActuator
 
@@ -104,32 +104,18 @@ class StandJoint(JointActuator):
         return DeviceHealth(self.name, Health.OK, 0.0, now_s - self.stand.t, self.seq, 0, 0)
 
 
-class BenchStandService:
+class BenchStandService(ServiceBase):
     """The stand as a lockstep service: stepped once per tick, no truth of its own
     (its joints are measured exactly)."""
 
     name = "bench_stand"
 
     def __init__(self, stand: BenchStand) -> None:
+        super().__init__()
         self.stand = stand
-
-    def start(self) -> None:
-        pass
-
-    def stop(self) -> None:
-        pass
 
     def step(self, t_next_s: float) -> None:
         self.stand.advance(t_next_s)
-
-    def truth(self) -> None:
-        return None
-
-    def drain_events(self) -> list[ServiceEvent]:
-        return []
-
-    def drain_stop_requests(self) -> list[StopRequest]:
-        return []
 
 
 def build_standin_hal(device: DeviceSpec, services: ServiceSet) -> HardwareLayer:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from framework.services import ServiceEvent, StopRequest, TruthSample
+from framework.services import ServiceBase, TruthSample
 from hal.interfaces import HardwareLayer, JointActuator
 
 if TYPE_CHECKING:
@@ -26,15 +26,14 @@ __all__ = ["SimWorldService", "build_sim_devices", "open_sim"]
 _QUIET = frozenset({"foot_strike", "lift_off"})
 
 
-class SimWorldService:
+class SimWorldService(ServiceBase):
     """A :class:`SimWorld` as a lockstep service of the loop."""
 
     name = "sim"
 
     def __init__(self, world: SimWorld) -> None:
+        super().__init__()
         self.world = world
-        self._events: list[ServiceEvent] = []
-        self._stops: list[StopRequest] = []
 
     def start(self) -> None:
         self.world.start()
@@ -46,22 +45,14 @@ class SimWorldService:
         self.world.advance(t_next_s)
         for kind, detail in self.world.drain_events():
             if kind == "fall":
-                self._stops.append(StopRequest("fall", detail, self.name))
+                self.request_stop("fall", detail)
             elif kind not in _QUIET:
-                self._events.append(ServiceEvent(kind, detail))
+                self.emit(kind, detail)
 
     def truth(self) -> TruthSample:
         truth = self.world.truth()
         return TruthSample(float(truth["t_s"]), truth["q"], truth["qd"], truth["ground"],
                            truth["socket_wrench"], float(truth["cop_x_m"]))
-
-    def drain_events(self) -> list[ServiceEvent]:
-        events, self._events = self._events, []
-        return events
-
-    def drain_stop_requests(self) -> list[StopRequest]:
-        stops, self._stops = self._stops, []
-        return stops
 
 
 def build_sim_devices(config: RunConfig, world: SimWorld) -> HardwareLayer:
