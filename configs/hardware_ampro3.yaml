@@ -47,8 +47,16 @@ hal:
     insole:
       type: insole_udp
       params:
-        host: 0.0.0.0                 # the insole computer sends here (private network)
+        # [verify] The controller's own address on the private insole network (a
+        # dedicated NIC or VLAN, docs/hardware.md): binding here keeps the receiver
+        # off every other interface. Never 0.0.0.0.
+        host: 192.168.87.1
         port: 9870
+        sender: 192.168.87.2          # [verify] the insole computer; other sources are dropped
+        # HMAC-SHA256 key as hex, the same file the insole computer's sender is given
+        # (`prosthesis insole-sender --hmac-key-file ...`). The key itself never goes
+        # into a config: configs are copied into every trial record.
+        hmac_key_file: /etc/prosthesis/insole.key
 controllers:
   knee:
     type: id_clf_qp

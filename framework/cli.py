@@ -173,13 +173,18 @@ def insole_sender(host: Annotated[str, typer.Option(help="controller address")] 
                   source: Annotated[str, typer.Option(help="simulated | replay")] = "simulated",
                   rate: Annotated[float, typer.Option(help="scan rate, Hz")] = 200.0,
                   duration: Annotated[float | None, typer.Option(help="stop after S seconds")] = None,
-                  replay: Annotated[str | None, typer.Option(help="recording for source 'replay'")] = None) -> None:
+                  replay: Annotated[str | None, typer.Option(help="recording for source 'replay'")] = None,
+                  hmac_key_file: Annotated[str | None, typer.Option(
+                      help="sign frames with the HMAC-SHA256 key in this file (hex)")] = None,
+                  hmac_key_env: Annotated[str | None, typer.Option(
+                      help="sign frames with the key in this environment variable (hex)")] = None) -> None:
     """The program on the insole computer: scans to UDP frames."""
     from hal.insole_sender import InsoleSenderError, insole_sender_main
 
     try:
         sent = insole_sender_main(host, port, source=source, rate_hz=rate, duration_s=duration,
-                                  replay_path=replay)
+                                  replay_path=replay, hmac_key_file=hmac_key_file,
+                                  hmac_key_env=hmac_key_env)
     except InsoleSenderError as exc:
         typer.echo(f"insole-sender: {exc}", err=True)
         raise typer.Exit(2) from exc

@@ -137,7 +137,8 @@ class InsoleSender:
 
     def __init__(self, target: tuple[str, int], source: InsoleSource, layout: InsoleLayout,
                  rate_hz: float = 200.0, full_scale_kpa: float = 206.8, clock_synced: bool = True,
-                 faults: FaultChannel | None = None, poll_factor: float = 1.0) -> None:
+                 faults: FaultChannel | None = None, poll_factor: float = 1.0,
+                 key: bytes | None = None) -> None:
         if not 1.0 <= rate_hz <= 2000.0:
             raise InsoleSenderError(f"rate_hz {rate_hz} outside 1..2000")
         self.target = target
@@ -150,6 +151,10 @@ class InsoleSender:
         self.full_scale_kpa = full_scale_kpa
         self.clock_synced = clock_synced
         self.faults = faults
+        if key is not None and len(key) < codec.MIN_KEY_BYTES:
+            raise InsoleSenderError(f"HMAC key of {len(key)} bytes, at least {codec.MIN_KEY_BYTES} needed")
+        #: HMAC-SHA256 key: each frame is signed before it leaves (faults act on the wire).
+        self.key = key
         self._sock = open_udp_sender()
         self.link = self._link = FaultyLink(faults, self._transmit) if faults is not None else None
         self._seq = 0
@@ -181,6 +186,8 @@ class InsoleSender:
             return
         self._last_scan = scan.number
         datagram = codec.encode(self._packet(scan, FaultKind.DEVICE_FAULT in states))
+        if self.key is not None:
+            datagram = codec.sign(datagram, self.key)
         self._last_datagram = datagram
         self._send(datagram)
 
@@ -235,11 +242,17 @@ class InsoleSender:
 def insole_sender_main(target_host: str, target_port: int, source: str = "simulated",
                        rate_hz: float = 200.0, duration_s: float | None = None,
                        replay_path: str | None = None,
-                       geometry: InsoleGeometry | None = None) -> int:
+                       geometry: InsoleGeometry | None = None, hmac_key_file: str | None = None,
+                       hmac_key_env: str | None = None) -> int:
     """Entry of ``prosthesis insole-sender``: send until interrupted or ``duration_s``.
 
-    Returns the number of frames sent.
+    ``hmac_key_file`` / ``hmac_key_env``: sign every frame with the key the receiver
+    has (hex text in a file or an environment variable). Returns the number of frames sent.
     """
+    try:
+        key = codec.load_key(hmac_key_file, hmac_key_env)
+    except codec.KeyLoadError as exc:
+        raise InsoleSenderError(str(exc)) from exc
     layout = insole_layout(geometry or InsoleGeometry())
     src: InsoleSource
     if source == "simulated":
@@ -250,8 +263,9 @@ def insole_sender_main(target_host: str, target_port: int, source: str = "simula
         src = ReplaySource(replay_path)
     else:
         raise InsoleSenderError(f"unknown insole source '{source}' (known: simulated, replay)")
-    sender = InsoleSender((target_host, target_port), src, layout, rate_hz)
-    log.info("insole sender: %s -> %s:%d at %.0f Hz", source, target_host, target_port, rate_hz)
+    sender = InsoleSender((target_host, target_port), src, layout, rate_hz, key=key)
+    log.info("insole sender: %s -> %s:%d at %.0f Hz%s", source, target_host, target_port, rate_hz,
+             " (HMAC-SHA256)" if key is not None else "")
     try:
         sender.run(duration_s)
     except KeyboardInterrupt:

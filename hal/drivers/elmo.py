@@ -92,6 +92,15 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
     def __init__(self, name: str, config: ElmoConfig, context: DeviceContext) -> None:
         super().__init__(name, config, context)
         self.scale = self._scale(config, context)
+        # Bounds past which a TPDO is a corrupt frame, not a joint state: half a turn beyond
+        # the mechanical range, 4x the rated speed, 2x the peak torque (None: no device file).
+        spec = getattr(context.device.joints, config.joint, None) if context.device else None
+        self._plausible: tuple[float, float, float, float] | None = None
+        if spec is not None:
+            self._plausible = (spec.position_min_rad - math.pi, spec.position_max_rad + math.pi,
+                               4.0 * spec.velocity_max_rad_s, 2.0 * spec.torque_limit_nm)
+        #: TPDO samples refused as implausible (also in stats.errors).
+        self.implausible = 0
         self.node_id = config.node_id
         self._bus: SharedCanBus | None = None
         self.master: CanopenMaster | None = None
@@ -356,8 +365,18 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
         now = self._clock()
         scale = self.scale
         seq = self.stats.received + 1
-        state = JointState(self.config.joint, scale.counts_to_rad(first[1]),
-                           velocity * scale.rad_per_count, scale.permille_to_nm(torque),
+        position_rad = scale.counts_to_rad(first[1])
+        velocity_rad_s = velocity * scale.rad_per_count
+        torque_nm = scale.permille_to_nm(torque)
+        bounds = self._plausible
+        if not (math.isfinite(position_rad) and math.isfinite(velocity_rad_s)
+                and math.isfinite(torque_nm)) or (bounds is not None and not (
+                    bounds[0] <= position_rad <= bounds[1] and abs(velocity_rad_s) <= bounds[2]
+                    and abs(torque_nm) <= bounds[3])):
+            self.stats.errors += 1
+            self.implausible += 1
+            return
+        state = JointState(self.config.joint, position_rad, velocity_rad_s, torque_nm,
                            SampleMeta(master.last_sync_s, now, seq, *self._sample_health()))
         self._publish(state, now, master.last_sync_s)
 

@@ -4,31 +4,91 @@ Rules (REFERENCE_DATA.md section 5): reject on CRC / magic / length; a gap in
 the sequence is loss; a sequence at or before the last is late or duplicate and
 dropped; stale beyond about two periods; one-way delay from a minimum filter on
 ``t_rx - t_send``.
+
+The insole network is an input anyone on it can write to, so before a datagram
+becomes a sample it passes, in order: the sender address (only the configured
+insole computer), the HMAC tag (when a key is configured), the codec (magic,
+length, CRC), the times (transit and in-sender age plausible, so one forged
+``t_send`` cannot poison the delay filter), the sequence (a jump is followed
+only after ``resync_after`` consecutive in-order frames, so one forged sequence
+number cannot make the driver drop the genuine stream), and the content (the
+layout's cell count, cells and summary finite and within physical range).
+Every rejection is counted by reason (:attr:`InsoleUdpDriver.rejected`) and in
+``DeviceHealth.errors``; none raises into the loop.
 """
 
 from __future__ import annotations
 
+import ipaddress
+import math
 import socket
 import time
+from collections import Counter
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
+from framework.config.device import InsoleGeometry
 from framework.signals import Health, InsoleFrame, SampleMeta
 from hal.codecs import CodecError
 from hal.codecs import insole_udp as codec
-from hal.drivers.base import DeviceContext, DriverConfig, StreamingDevice, WindowMin
+from hal.drivers.base import (
+    DeviceContext,
+    DriverConfig,
+    DriverConfigError,
+    StreamingDevice,
+    WindowMin,
+)
 from hal.interfaces import Insole
 from hal.transports.udp import MAX_DATAGRAM, bound_port, open_udp_receiver
 
-#: A sequence this far below the last one means the sender restarted.
-_RESTART_GAP = 10_000
+#: Largest |CoP| coordinate accepted, m: an insole is < 0.35 m long, so beyond this
+#: the summary is not a centre of pressure on this foot.
+_MAX_COP_M = 0.5
 
 
 class InsoleUdpConfig(DriverConfig):
-    host: str = Field("127.0.0.1", description="address to bind")
+    host: str = Field("127.0.0.1", description="address to bind: the insole network's interface "
+                      "(a wildcard address is refused unless allow_any_interface)")
     port: int = Field(9870, ge=0, le=65535, description="0 = any free port (tests)")
+    sender: str | None = Field(None, description="the insole computer's address; datagrams from "
+                               "any other are dropped and counted. Default: loopback senders only "
+                               "(required when host is not a loopback address)")
+    allow_any_interface: bool = Field(False, description="permit host 0.0.0.0 / :: (bench set-ups)")
+    hmac_key_file: str | None = Field(None, description="file holding the HMAC-SHA256 key as hex")
+    hmac_key_env: str | None = Field(None, description="environment variable holding the key as hex")
     delay_window: int = Field(400, ge=1, description="samples in the one-way delay minimum filter")
+    resync_after: int = Field(5, ge=1, le=1000, description="consecutive in-order frames needed "
+                              "before a sequence jump or restart is followed")
+    max_seq_gap: int = Field(400, ge=1, description="largest forward jump taken as loss, frames "
+                             "(larger jumps need resync_after in-order frames)")
+    max_transit_s: float = Field(1.0, gt=0.0, le=60.0, description="t_rx - t_send beyond which a "
+                                 "frame is implausible (synced clocks: absolute; else relative "
+                                 "to the filter's minimum)")
+    n_cells: int | None = Field(None, ge=1, le=4096, description="cells per frame (default: the "
+                                "device file's insole geometry)")
+
+    @model_validator(mode="after")
+    def _interfaces(self) -> InsoleUdpConfig:
+        try:
+            host = ipaddress.ip_address(self.host)
+        except ValueError as exc:
+            raise ValueError(f"host '{self.host}' is not an IP address (bind the insole "
+                             "network's interface address)") from exc
+        if host.is_unspecified and not self.allow_any_interface:
+            raise ValueError(f"host {self.host} binds every interface: give the insole network's "
+                             "address (or set allow_any_interface)")
+        if self.sender is not None:
+            try:
+                ipaddress.ip_address(self.sender)
+            except ValueError as exc:
+                raise ValueError(f"sender '{self.sender}' is not an IP address") from exc
+        elif not host.is_loopback:
+            raise ValueError(f"host {self.host} is not loopback: give 'sender', the insole "
+                             "computer's address")
+        if self.hmac_key_file and self.hmac_key_env:
+            raise ValueError("give hmac_key_file or hmac_key_env, not both")
+        return self
 
 
 class InsoleUdpDriver(StreamingDevice[InsoleFrame], Insole):
@@ -37,10 +97,25 @@ class InsoleUdpDriver(StreamingDevice[InsoleFrame], Insole):
 
     def __init__(self, name: str, config: InsoleUdpConfig, context: DeviceContext) -> None:
         super().__init__(name, config, context)
+        try:  # a missing or bad key file is a start-up error, before any socket is opened
+            self._key = codec.load_key(config.hmac_key_file, config.hmac_key_env)
+        except codec.KeyLoadError as exc:
+            raise DriverConfigError(f"device '{name}' ({type(self).__name__}): {exc}") from exc
+        geometry = context.device.foot.insole if context.device is not None else InsoleGeometry()
+        self.n_cells = config.n_cells or geometry.expected_cells
+        self.max_cell_kpa = geometry.full_scale_kpa + codec.CELL_UNIT_KPA  # + one rounding unit
+        # Every cell at full scale: no genuine Fz can be larger (cell area from the pitch).
+        self.max_fz_n = self.n_cells * geometry.full_scale_kpa * 1e3 * geometry.cell_pitch_m ** 2
+        self._sender = ipaddress.ip_address(config.sender) if config.sender else None
         self._last_seq: int | None = None
+        self._candidate: tuple[int, int] | None = None  # (last seq of a new run, its length)
+        self._offset_run: tuple[float, int] | None = None  # (transit, run) of a clock jump
         self._delay = WindowMin(config.delay_window)
         self._sock: socket.socket | None = None
         self.port = config.port
+        #: Datagrams refused before becoming a sample, by reason.
+        self.rejected: Counter[str] = Counter()
+        self.resyncs = 0
 
     # Device surface -----------------------------------------------------------------
     def bind(self) -> int:
@@ -63,29 +138,69 @@ class InsoleUdpDriver(StreamingDevice[InsoleFrame], Insole):
         self._close()  # a socket bound without start() is closed too
 
     @property
+    def authenticated(self) -> bool:
+        return self._key is not None
+
+    @property
     def one_way_delay_s(self) -> float:
         """Minimum of ``t_rx - t_send`` (valid as a delay when the clocks are synced)."""
         return self._delay.value
+
+    def _extra_errors(self) -> int:
+        # Codec errors are already in stats.errors, late frames and jumps in stats.dropped.
+        return sum(n for reason, n in self.rejected.items() if reason not in ("codec", "late", "jump"))
 
     # Receive path ---------------------------------------------------------------------
     def _receive(self) -> None:
         assert self._sock is not None
         try:
-            datagram = self._sock.recv(MAX_DATAGRAM)
+            datagram, source = self._sock.recvfrom(MAX_DATAGRAM)
         except TimeoutError:
             return
-        self.handle_datagram(datagram, time.time_ns(), self._clock())
+        self.handle_datagram(datagram, time.time_ns(), self._clock(), source[0])
 
-    def handle_datagram(self, datagram: bytes, t_rx_ns: int, t_rx_s: float) -> InsoleFrame | None:
-        """Decode, check order, stamp and publish one datagram (also the fuzz entry)."""
+    def _sender_ok(self, address: str | None) -> bool:
+        if address is None:  # direct call (fuzzing the decoder): no network source
+            return True
+        try:
+            ip = ipaddress.ip_address(address)
+        except ValueError:
+            return False
+        if self._sender is not None:
+            return ip == self._sender
+        return ip.is_loopback
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] += 1
+
+    def handle_datagram(self, datagram: bytes, t_rx_ns: int, t_rx_s: float,
+                        source: str | None = None) -> InsoleFrame | None:
+        """Check, decode, order, stamp and publish one datagram (also the fuzz entry);
+        None when refused (counted)."""
+        if not self._sender_ok(source):
+            self._reject("sender")
+            return None
+        if self._key is not None:
+            try:
+                datagram = codec.verify(datagram, self._key)
+            except CodecError:
+                self._reject("auth")
+                return None
         try:
             packet = codec.decode(datagram)
         except CodecError:
             self.stats.errors += 1
+            self._reject("codec")
+            return None
+        transit_s = (t_rx_ns - packet.t_send_ns) * 1e-9
+        if not self._times_ok(packet, transit_s):
+            self._reject("time")
+            return None
+        if not self._content_ok(packet):
+            self._reject("content")
             return None
         if not self._accept_seq(packet.seq):
             return None
-        transit_s = (t_rx_ns - packet.t_send_ns) * 1e-9
         d_min = self._delay.push(transit_s)
         # Age = time in the sender + this frame's extra transit over the fastest one,
         # + the fastest transit itself when both clocks are synced.
@@ -93,29 +208,76 @@ class InsoleUdpDriver(StreamingDevice[InsoleFrame], Insole):
         if packet.clock_synced:
             age_s += max(d_min, 0.0)
         frame = self._frame(packet, t_rx_s - max(age_s, 0.0), t_rx_s)
-        if frame is None:
-            self.stats.errors += 1
-            return None
         self._publish(frame, t_rx_s, frame.meta.t_sample_s)
         return frame
 
+    def _times_ok(self, packet: codec.InsolePacket, transit_s: float) -> bool:
+        limit = self.config.max_transit_s
+        in_sender_s = (packet.t_send_ns - packet.t_sample_ns) * 1e-9
+        if not 0.0 <= in_sender_s <= limit:  # sent before it was scanned, or held for long
+            return False
+        if packet.clock_synced:
+            return -limit <= transit_s <= limit
+        # Unsynced clocks: transit = offset + delay, judged against the filter's minimum.
+        d_min = self._delay.value
+        if math.isnan(d_min) or d_min - limit <= transit_s <= d_min + limit:
+            self._offset_run = None
+            return True
+        # The sender's clock may really have jumped: follow it after resync_after frames
+        # that agree with each other (one forged t_send cannot).
+        run = self._offset_run
+        if run is not None and abs(transit_s - run[0]) <= limit:
+            run = (transit_s, run[1] + 1)
+        else:
+            run = (transit_s, 1)
+        self._offset_run = run
+        if run[1] >= self.config.resync_after:
+            self._delay = WindowMin(self.config.delay_window)
+            self._offset_run = None
+            return True
+        return False
+
+    def _content_ok(self, packet: codec.InsolePacket) -> bool:
+        cells = packet.cells_kpa
+        if cells is None or cells.shape != (self.n_cells,):
+            return False
+        if float(cells.max(initial=0.0)) > self.max_cell_kpa:
+            return False
+        fz, my, cop_x, cop_y = packet.fz_n, packet.my_nm, packet.cop_x_m, packet.cop_y_m
+        if not all(math.isfinite(v) for v in (fz, my, cop_x, cop_y)):
+            return False
+        tolerance = 1e-3 * self.max_fz_n  # f32 rounding of a zero-load summary
+        return (-tolerance <= fz <= self.max_fz_n + tolerance
+                and abs(cop_x) <= _MAX_COP_M and abs(cop_y) <= _MAX_COP_M
+                and abs(my) <= (self.max_fz_n + tolerance) * _MAX_COP_M)
+
     def _accept_seq(self, seq: int) -> bool:
         last = self._last_seq
-        if last is not None and seq <= last and last - seq < _RESTART_GAP:
-            self.stats.dropped += 1
-            return False
-        if last is not None and seq > last:
-            self.stats.lost += seq - last - 1
-        self._last_seq = seq
-        return True
+        if last is None or last < seq <= last + self.config.max_seq_gap:
+            if last is not None:
+                self.stats.lost += seq - last - 1
+            self._last_seq = seq
+            self._candidate = None
+            return True
+        # Late, duplicate, a restart or a jump: follow a new numbering only once it has
+        # shown resync_after consecutive in-order frames.
+        cand = self._candidate
+        in_order = cand is not None and cand[0] < seq <= cand[0] + 2  # one loss allowed
+        cand = (seq, cand[1] + 1) if cand is not None and in_order else (seq, 1)
+        if cand[1] >= self.config.resync_after:
+            self._last_seq = seq
+            self._candidate = None
+            self.resyncs += 1
+            return True
+        self._candidate = cand
+        self.stats.dropped += 1
+        self._reject("late" if seq <= last else "jump")
+        return False
 
-    def _frame(self, packet: codec.InsolePacket, t_sample_s: float, t_rx_s: float) -> InsoleFrame | None:
-        cells = packet.cells_kpa
-        summary = (packet.fz_n, packet.my_nm, packet.cop_x_m, packet.cop_y_m)
-        if cells is None or not all(np.isfinite(summary)):
-            return None
+    def _frame(self, packet: codec.InsolePacket, t_sample_s: float, t_rx_s: float) -> InsoleFrame:
+        assert packet.cells_kpa is not None  # _content_ok
         health = Health.FAULT if packet.fault else Health.OK
         reason = "insole reports a fault" if packet.fault else ""
         meta = SampleMeta(t_sample_s, t_rx_s, packet.seq, health, reason)
-        return InsoleFrame(np.asarray(cells, dtype=np.float64), packet.fz_n, packet.my_nm,
+        return InsoleFrame(np.asarray(packet.cells_kpa, dtype=np.float64), packet.fz_n, packet.my_nm,
                            packet.cop_x_m, packet.cop_y_m, meta, packet.saturated)

@@ -37,6 +37,10 @@ class SriLoadCellConfig(DriverConfig):
     calibration: list[list[float]] = Field(default_factory=lambda: np.eye(6).tolist(),
                                            description="6x6 matrix applied to the raw values")
     zero_on_start: bool = False
+    # A six-axis cell for a prosthesis is rated at a few kN / ~100 N m; a reading ten times
+    # beyond is a corrupt frame, not a load (the loop must never see it as one).
+    max_force_n: float = Field(20_000.0, gt=0.0, le=1e6, description="|Fx|,|Fy|,|Fz| above: frame rejected")
+    max_moment_nm: float = Field(1_000.0, gt=0.0, le=1e5, description="|Mx|,|My|,|Mz| above: frame rejected")
 
     @field_validator("calibration")
     @classmethod
@@ -109,6 +113,13 @@ class SriLoadCellDriver(StreamingDevice[Wrench], LoadCell):
         return self._m8128.errors + self._m8123.errors
 
     def _on_frame(self, can_id: int, data: bytes, timestamp: float) -> None:
+        try:
+            self._decode(can_id, data)
+        except Exception as exc:  # a frame must never take the notifier down: count it
+            self.stats.errors += 1
+            self._fault = f"load cell frame not understood: {type(exc).__name__}"
+
+    def _decode(self, can_id: int, data: bytes) -> None:
         if self.config.layout == "m8128":
             for packet in self._m8128.feed(data):
                 self._accept(packet)
@@ -122,6 +133,12 @@ class SriLoadCellDriver(StreamingDevice[Wrench], LoadCell):
         raw = np.array(sample.values, dtype=np.float64)
         if not np.all(np.isfinite(raw)):
             self._fault = "load cell sends non-finite values"
+            self.stats.errors += 1
+            return
+        w = self.matrix @ raw - self.offset
+        if (not np.all(np.isfinite(w)) or np.max(np.abs(w[:3])) > self.config.max_force_n
+                or np.max(np.abs(w[3:])) > self.config.max_moment_nm):
+            self._fault = "load cell reading out of range"
             self.stats.errors += 1
             return
         self._fault = ""
@@ -141,7 +158,6 @@ class SriLoadCellDriver(StreamingDevice[Wrench], LoadCell):
         else:
             self._frozen = 0
         self._raw = raw
-        w = self.matrix @ raw - self.offset
         meta = SampleMeta(now, now, sample.packet_no, Health.OK, "")
         self._publish(Wrench(float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]),
                              float(w[5]), meta), now, now)

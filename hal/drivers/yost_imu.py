@@ -35,6 +35,19 @@ from hal.transports.serial_port import open_serial
 log = logging.getLogger(__name__)
 _WRAP_US = 1 << 32
 _READ_WAIT_S = 0.05  # the receiver thread checks for stop this often
+#: Beyond the 3-Space's largest ranges (2000 deg/s = 34.9 rad/s, 24 g = 235 m/s^2) with
+#: margin; the tared quaternion is unit to f32 rounding, far from it it is not an attitude.
+_MAX_GYRO_RAD_S = 40.0
+_MAX_ACCEL_M_S2 = 300.0
+_QUAT_NORM_TOL = 0.05
+
+
+def _plausible(raw: yost.StreamSample) -> bool:
+    q = raw.quat_wxyz
+    norm = float(np.sqrt(sum(v * v for v in q)))
+    return (abs(norm - 1.0) <= _QUAT_NORM_TOL
+            and max(abs(v) for v in raw.gyro_rad_s) <= _MAX_GYRO_RAD_S
+            and max(abs(v) for v in raw.accel_m_s2) <= _MAX_ACCEL_M_S2)
 
 
 class YostImuConfig(DriverConfig):
@@ -206,7 +219,7 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
 
     def _accept(self, raw: yost.StreamSample, t_rx_s: float) -> ImuSample | None:
         values = (*raw.quat_wxyz, *raw.gyro_rad_s, *raw.accel_m_s2)
-        if not all(np.isfinite(values)):
+        if not all(np.isfinite(values)) or not _plausible(raw):
             self.stats.errors += 1
             return None
         stamp = self._unwrap(raw.timestamp_us)

@@ -150,3 +150,241 @@ def test_sender_main_and_replay(tmp_path) -> None:  # type: ignore[no-untyped-de
     with pytest.raises(InsoleSenderError, match="t_s and cells_kpa"):
         np.savez(tmp_path / "bad.npz", x=np.zeros(3))
         ReplaySource(tmp_path / "bad.npz")
+
+
+# --- the insole network is an input: every finding of issue 11, on real sockets -----------
+
+def _packet(seq: int, t_ns: int, cells: np.ndarray | None = None, flags: int = insl.FLAG_CLOCK_SYNCED,
+            t_send_ns: int | None = None, summary: tuple[float, float, float, float] = (0.0,) * 4
+            ) -> bytes:
+    cells = np.zeros(101) if cells is None else cells
+    return insl.encode(insl.InsolePacket(seq, t_ns, t_ns if t_send_ns is None else t_send_ns, flags,
+                                         cells, *summary))
+
+
+class _Wire:
+    """A UDP socket on a chosen loopback address sending to the driver."""
+
+    def __init__(self, port: int, source: str = "127.0.0.1") -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((source, 0))
+        self.target = ("127.0.0.1", port)
+
+    def send(self, datagram: bytes) -> None:
+        self.sock.sendto(datagram, self.target)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _seen(driver: InsoleUdpDriver) -> int:
+    """Datagrams the driver has dealt with (published or refused)."""
+    return driver.stats.received + sum(driver.rejected.values())
+
+
+def _started(params: dict[str, object]) -> InsoleUdpDriver:
+    driver = InsoleUdpDriver.from_config("insole", {"port": 0, **params}, DeviceContext())
+    driver.start()
+    return driver
+
+
+def test_a_three_cell_datagram_is_a_counted_error_not_a_sample() -> None:
+    driver = _started({})
+    wire = _Wire(driver.port)
+    try:
+        now = time.time_ns()
+        wire.send(_packet(1, now, cells=np.zeros(3)))  # CRC-valid, the layout has 101
+        wire.send(_packet(2, now, cells=np.full(101, 1e4)))  # cells above full scale
+        wire.send(_packet(3, now, summary=(float("nan"), 0.0, 0.0, 0.0)))
+        wire.send(_packet(4, now, summary=(1e9, 0.0, 0.0, 0.0)))  # Fz beyond every cell at full scale
+        wire.send(_packet(5, now))
+        assert wait_until(lambda: _seen(driver) == 5)
+        assert driver.rejected["content"] == 4 and driver.stats.received == 1
+        frame = driver.latest()
+        assert frame is not None and frame.meta.seq == 5 and frame.cells_kpa.shape == (101,)
+        assert driver.health(time.monotonic()).errors == 4
+    finally:
+        wire.close()
+        driver.stop()
+
+
+def test_only_the_configured_sender_is_heard() -> None:
+    driver = _started({"sender": "127.0.0.1"})
+    stranger, insole = _Wire(driver.port, "127.0.0.2"), _Wire(driver.port, "127.0.0.1")
+    try:
+        now = time.time_ns()
+        for seq in range(1, 11):
+            stranger.send(_packet(seq + 100, now))
+        for seq in range(1, 6):
+            insole.send(_packet(seq, now))
+        assert wait_until(lambda: _seen(driver) == 15)
+        assert driver.rejected["sender"] == 10 and driver.stats.received == 5
+        latest = driver.latest()
+        assert latest is not None and latest.meta.seq == 5
+        assert driver.health(time.monotonic()).errors == 10
+    finally:
+        stranger.close()
+        insole.close()
+        driver.stop()
+
+
+def test_interface_and_sender_config_refusals() -> None:
+    from hal.drivers.base import DriverConfigError
+
+    with pytest.raises(DriverConfigError, match="binds every interface"):
+        InsoleUdpDriver.from_config("insole", {"host": "0.0.0.0"}, DeviceContext())
+    with pytest.raises(DriverConfigError, match="give 'sender'"):
+        InsoleUdpDriver.from_config("insole", {"host": "192.168.87.1"}, DeviceContext())
+    with pytest.raises(DriverConfigError, match="not an IP address"):
+        InsoleUdpDriver.from_config("insole", {"host": "192.168.87.1", "sender": "insole-pc"},
+                                    DeviceContext())
+    driver = InsoleUdpDriver.from_config("insole", {"host": "192.168.87.1", "sender": "192.168.87.2"},
+                                         DeviceContext())
+    assert driver.config.sender == "192.168.87.2"
+
+
+def test_hmac_signed_stream_and_forgeries(tmp_path, world: LockedWorld) -> None:  # type: ignore[no-untyped-def]
+    import secrets
+
+    key = secrets.token_bytes(32)
+    key_file = tmp_path / "insole.key"
+    key_file.write_text(key.hex() + "\n")
+    driver = _started({"hmac_key_file": str(key_file)})
+    assert driver.authenticated
+    sender = InsoleSender(("127.0.0.1", driver.port), WorldInsoleSource(world), LAYOUT, rate_hz=200.0,
+                          key=key)
+    forger = _Wire(driver.port)
+    sender.start()
+    try:
+        assert wait_until(lambda: driver.stats.received >= 20)
+        now = time.time_ns()
+        forger.send(_packet(10**6, now))  # CRC-valid but unsigned
+        forger.send(insl.sign(_packet(10**6 + 1, now), secrets.token_bytes(32)))  # wrong key
+        signed = insl.sign(_packet(10**6 + 2, now), key)
+        forger.send(signed[:-1] + bytes([signed[-1] ^ 1]))  # one bit of the tag flipped
+        assert wait_until(lambda: driver.rejected["auth"] == 3)
+        received = driver.stats.received
+        assert wait_until(lambda: driver.stats.received >= received + 20)  # the stream goes on
+        assert driver.stats.errors == 0 and driver.rejected["jump"] == 0
+    finally:
+        sender.stop()
+        forger.close()
+        driver.stop()
+
+
+def test_hmac_key_sources_and_start_up_errors(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from hal.drivers.base import DriverConfigError
+
+    with pytest.raises(DriverConfigError, match="cannot read"):
+        InsoleUdpDriver.from_config("insole", {"hmac_key_file": str(tmp_path / "missing.key")},
+                                    DeviceContext())
+    with pytest.raises(DriverConfigError, match=r"\$INSOLE_KEY is not set"):
+        InsoleUdpDriver.from_config("insole", {"hmac_key_env": "INSOLE_KEY"}, DeviceContext())
+    (tmp_path / "short.key").write_text("abcd")
+    with pytest.raises(DriverConfigError, match="2 bytes, at least 16"):
+        InsoleUdpDriver.from_config("insole", {"hmac_key_file": str(tmp_path / "short.key")},
+                                    DeviceContext())
+    (tmp_path / "text.key").write_text("my secret password")
+    with pytest.raises(DriverConfigError, match="not hex"):
+        InsoleUdpDriver.from_config("insole", {"hmac_key_file": str(tmp_path / "text.key")},
+                                    DeviceContext())
+    with pytest.raises(DriverConfigError, match="not both"):
+        InsoleUdpDriver.from_config("insole", {"hmac_key_file": "a", "hmac_key_env": "B"},
+                                    DeviceContext())
+    with pytest.raises(InsoleSenderError, match="cannot read"):
+        insole_sender_main("127.0.0.1", 9, hmac_key_file=str(tmp_path / "missing.key"))
+    key = bytes(range(32))
+    monkeypatch.setenv("INSOLE_KEY", key.hex())
+    driver = _started({"hmac_key_env": "INSOLE_KEY"})
+    try:
+        sent = insole_sender_main("127.0.0.1", driver.port, duration_s=0.2, hmac_key_env="INSOLE_KEY")
+        assert sent >= 5
+        assert wait_until(lambda: driver.stats.received >= sent - 2)
+        assert driver.rejected["auth"] == 0
+    finally:
+        driver.stop()
+
+
+def test_one_spoofed_sequence_number_does_not_drop_the_stream() -> None:
+    driver = _started({})
+    wire = _Wire(driver.port)
+    try:
+        now = time.time_ns()
+        for seq in range(1, 21):
+            wire.send(_packet(seq, now))
+        wire.send(_packet(9020, now))  # one packet 9000 ahead (on main: the next 8000 dropped)
+        for seq in range(21, 101):
+            wire.send(_packet(seq, now))
+        assert wait_until(lambda: _seen(driver) == 101)
+        assert driver.stats.received == 100 and driver.rejected["jump"] == 1
+        assert driver.stats.lost == 0 and driver.resyncs == 0
+        latest = driver.latest()
+        assert latest is not None and latest.meta.seq == 100
+        # A genuine restart (the sender rebooted: seq from 1) is followed after 5 in-order frames.
+        for seq in range(1, 11):
+            wire.send(_packet(seq, now))
+        assert wait_until(lambda: _seen(driver) == 111)
+        assert driver.stats.received == 106 and driver.resyncs == 1
+        assert driver.rejected["late"] == 4
+        latest = driver.latest()
+        assert latest is not None and latest.meta.seq == 10
+    finally:
+        wire.close()
+        driver.stop()
+
+
+def test_implausible_transit_times_never_reach_the_delay_filter() -> None:
+    driver = _started({})
+    wire = _Wire(driver.port)
+    hour_ns = 3600 * 10**9
+    try:
+        for seq in range(1, 11):
+            now = time.time_ns()
+            wire.send(_packet(seq, now))
+        assert wait_until(lambda: _seen(driver) == 10)
+        delay_before = driver.one_way_delay_s
+        now = time.time_ns()
+        wire.send(_packet(11, now + hour_ns, t_send_ns=now + hour_ns))  # an hour ahead
+        wire.send(_packet(12, now - hour_ns, t_send_ns=now - hour_ns))  # an hour late
+        wire.send(_packet(13, now - 10**9 * 5, t_send_ns=now))  # held 5 s in the sender
+        wire.send(_packet(14, now + 10**9, t_send_ns=now))  # sent before it was scanned
+        for seq in range(15, 25):
+            now = time.time_ns()
+            wire.send(_packet(seq, now))
+        assert wait_until(lambda: _seen(driver) == 24)
+        assert driver.rejected["time"] == 4 and driver.stats.received == 20
+        # On main the filter held -3600 s for 400 samples and every age read 3600 s.
+        assert driver.one_way_delay_s == pytest.approx(delay_before, abs=0.05)
+        latest = driver.latest()
+        assert latest is not None and latest.meta.age_s(latest.meta.t_receive_s) < 0.1
+    finally:
+        wire.close()
+        driver.stop()
+
+
+def test_unsynced_clock_jump_is_followed_one_forged_stamp_is_not() -> None:
+    driver = _started({})
+    wire = _Wire(driver.port)
+    offset_ns = 50 * 10**9  # the sender's clock runs 50 s behind: fine, unsynced
+    try:
+        def send(seq: int, shift_ns: int = 0) -> None:
+            t = time.time_ns() - offset_ns + shift_ns
+            wire.send(_packet(seq, t, flags=0))
+
+        for seq in range(1, 11):
+            send(seq)
+        send(11, 3600 * 10**9)  # one forged stamp an hour ahead
+        for seq in range(12, 16):
+            send(seq)
+        assert wait_until(lambda: _seen(driver) == 15)
+        assert driver.rejected["time"] == 1 and driver.stats.received == 14
+        # the sender's clock really steps by 20 s: the sixth frame on is a sample again
+        for seq in range(16, 26):
+            send(seq, 20 * 10**9)
+        assert wait_until(lambda: _seen(driver) == 25)
+        assert driver.rejected["time"] == 1 + 4 and driver.stats.received == 14 + 6
+    finally:
+        wire.close()
+        driver.stop()
