@@ -40,6 +40,9 @@ _READ_WAIT_S = 0.05  # the receiver thread checks for stop this often
 _MAX_GYRO_RAD_S = 40.0
 _MAX_ACCEL_M_S2 = 300.0
 _QUAT_NORM_TOL = 0.05
+#: Larger forward steps of the device timestamp are followed after _JUMP_RUN packets.
+_MAX_STEP_US = 1_000_000
+_JUMP_RUN = 5
 
 
 def _plausible(raw: yost.StreamSample) -> bool:
@@ -75,6 +78,7 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
         self._seq = 0
         self._last_stamp_us: int | None = None
         self._unwrapped_us = 0
+        self._jump: tuple[int, int] | None = None  # (stamp, run) of a forward jump not yet followed
         self.reopens = 0
         #: what the sensor reported at start: firmware, hardware family, serial number
         self.identity: dict[str, str] = {}
@@ -247,5 +251,16 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
         if step == 0 or step > _WRAP_US // 2:
             self._last_stamp_us = last  # keep the newest good stamp
             return None
+        if step > _MAX_STEP_US:
+            # One packet whose stamp passed the 8-bit checksum corrupted (1 in 256) would
+            # otherwise make every genuine packet "older" for up to 35 min: follow a jump
+            # only once _JUMP_RUN packets continue from it.
+            jump = self._jump
+            run = jump[1] + 1 if jump is not None and 0 < (stamp_us - jump[0]) % _WRAP_US <= _MAX_STEP_US else 1
+            self._jump = (stamp_us, run)
+            if run < _JUMP_RUN:
+                self._last_stamp_us = last
+                return None
+        self._jump = None
         self._unwrapped_us += step
         return self._unwrapped_us
