@@ -127,7 +127,7 @@ def drive(world: LockedWorld) -> Iterator[tuple[ElmoDrive, can.BusABC, list[Join
 
     channel = f"robust-elmo-{next(_channels)}"
     can_cfg = {"interface": "virtual", "channel": channel}
-    emulator = Cia402DriveEmulator(world, "knee", 1, can=CanBusConfig(**can_cfg), scale=KNEE)  # type: ignore[arg-type]
+    emulator = Cia402DriveEmulator(world, "knee", 1, can=CanBusConfig(**can_cfg), scale=KNEE)
     emulator.start()
     spec = load_config(CONFIGS / "emulated_rubber_floor.yaml").device
     driver = ElmoDrive.from_config("knee", {
@@ -228,8 +228,8 @@ def test_yost_serial_bytes(imu: tuple[YostImuDriver, YostEmulator, list[ImuSampl
     n = len(seen)
     wait_until(lambda: len(seen) > n + 5, what="the stream after the bad bytes")
     for sample in seen:
-        q = np.asarray(sample.quat_wxyz)
-        assert np.all(np.isfinite(q)) and abs(float(np.linalg.norm(q)) - 1.0) <= 0.05
+        quat = np.asarray(sample.quat_wxyz)
+        assert np.all(np.isfinite(quat)) and abs(float(np.linalg.norm(quat)) - 1.0) <= 0.05
         assert np.max(np.abs(sample.gyro_rad_s)) <= 40.0 and np.max(np.abs(sample.accel_m_s2)) <= 300.0
 
 

@@ -15,6 +15,7 @@ An observer wraps ``hal.write`` to note what the real loop wrote; it changes not
 from __future__ import annotations
 
 import gc
+import itertools
 import math
 import os
 import socket
@@ -80,7 +81,7 @@ def running() -> Iterator[Running]:
         written.append(Written(loop.seq, dict(cmd.torque_nm), cmd.enabled, loop.safety.estopped))
         write(cmd)
 
-    loop.hal.write = observed  # type: ignore[method-assign]
+    loop.hal.write = observed  # type: ignore[method-assign, assignment]
     summary: dict[str, Any] = {}
     thread = threading.Thread(target=lambda: summary.update(loop.run()), name="robust-loop", daemon=True)
     thread.start()
@@ -99,7 +100,7 @@ def running() -> Iterator[Running]:
 def _check(run: Running, start: int) -> None:
     """The invariants on every tick written since ``start``."""
     ticks = run.written[start:]
-    for prev, cur in zip(ticks, ticks[1:], strict=False):
+    for prev, cur in itertools.pairwise(ticks):
         assert cur.seq == prev.seq + 1, f"tick {prev.seq} followed by {cur.seq}"
     for tick in ticks:
         for joint, tau in tick.torques.items():
@@ -177,7 +178,7 @@ def test_the_three_cell_datagram_of_issue_11_never_reaches_the_estimator(running
     assert rejected is not None
     before = rejected["content"]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
-        for burst in range(5):
+        for _burst in range(5):
             for raw in _insole_bytes((3, 1, 0, 50.0), getattr(insole, "_last_seq", None) or 0):
                 udp.sendto(raw, ("127.0.0.1", getattr(insole, "port", 0)))
             start = _advance(run, 4)
