@@ -388,3 +388,28 @@ def test_unsynced_clock_jump_is_followed_one_forged_stamp_is_not() -> None:
     finally:
         wire.close()
         driver.stop()
+
+
+def test_cli_insole_sender_signs_with_the_key_file_and_names_a_missing_one(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from typer.testing import CliRunner
+
+    from framework.cli import app
+
+    key_file = tmp_path / "insole.key"
+    key_file.write_text(bytes(range(16, 48)).hex())
+    driver = _started({"hmac_key_file": str(key_file)})
+    try:
+        result = CliRunner().invoke(app, ["insole-sender", "--port", str(driver.port), "--duration", "0.2",
+                                          "--hmac-key-file", str(key_file)])
+        assert result.exit_code == 0, result.output
+        sent = int(result.output.split()[1])
+        assert sent >= 5
+        assert wait_until(lambda: driver.stats.received >= sent - 2)
+        assert driver.rejected["auth"] == 0
+    finally:
+        driver.stop()
+    missing = CliRunner().invoke(app, ["insole-sender", "--duration", "0.1",
+                                       "--hmac-key-file", str(tmp_path / "nope.key")])
+    assert missing.exit_code == 2 and "nope.key" in missing.output
+    with pytest.raises(InsoleSenderError, match="at least 16"):
+        InsoleSender(("127.0.0.1", 9), SyntheticGaitSource(LAYOUT), LAYOUT, key=b"short")
