@@ -137,19 +137,20 @@ def test_drive_fault_bus_off_stale_loss_detected_and_recovered(world: LockedWorl
     ]), clock=clock)
     emulators, drives = rig(world, plan)
     emulator, drive = emulators[0], drives[0]
-    reasons: dict[Health, str] = {}
+    reasons: dict[Health, list[str]] = {}
 
-    def state(want: Health) -> bool:
+    def state(want: Health, reason: str = "") -> bool:
         health = drive.health(time.monotonic())
         if health.health is want:
-            reasons.setdefault(want, health.reason)
-            return True
+            reasons.setdefault(want, []).append(health.reason)
+            return reason in health.reason
         return False
 
     try:
         seen = walk_windows(clock, [
             (0.1, "frame faults", lambda: (h := drive.health(time.monotonic())).lost >= 1 and h.errors >= 1),
-            (0.35, "device_fault", lambda: state(Health.FAULT)),
+            # (on a loaded machine a late heartbeat can be the first fault reason seen)
+            (0.35, "device_fault", lambda: state(Health.FAULT, "EMCY 0x2310")),
             (0.5, "reset", lambda: state(Health.OK)),
             (0.75, "bus_off", lambda: "heartbeat lost" in drive.health(time.monotonic()).reason),
             (1.0, "back", lambda: state(Health.OK)),
@@ -160,7 +161,7 @@ def test_drive_fault_bus_off_stale_loss_detected_and_recovered(world: LockedWorl
         drive.stop()
         emulator.stop()
     assert all(seen.values()), (seen, drive.health(time.monotonic()), drive.drive_state)
-    assert "EMCY 0x2310" in reasons[Health.FAULT]
+    assert any("drive in fault" in r for r in reasons[Health.FAULT])
     assert drive.recoveries >= 1
     assert world.inner.torque["knee"] == pytest.approx(3.0, abs=0.02)
 
