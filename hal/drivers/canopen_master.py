@@ -55,6 +55,11 @@ class CanopenMaster:
         elif not self._bridge.wait(self.heartbeat_s):
             self.heartbeat()
 
+    @property
+    def loop_started(self) -> bool:
+        """The control loop has written a tick (it sends SYNC and the heartbeat from now on)."""
+        return self._loop_started
+
     def register(self, node_id: int) -> None:
         self.drives.add(node_id)
 

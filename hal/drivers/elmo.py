@@ -253,9 +253,14 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
         self.node = None
 
     def enable(self) -> None:
-        """Run the enable sequence; raises :class:`DriveError` on timeout."""
+        """Before the loop runs (start-up): run the enable sequence and wait for
+        operation enabled; raises :class:`DriveError` on timeout. Once the loop writes
+        every tick (e.g. the layer re-enabling drives that were lost): only ask, and the
+        next ticks' controlwords carry the sequence out, so a tick never waits here."""
         self._want_enabled = True
         self._latched = False
+        if self.master is not None and self.master.loop_started:
+            return
         deadline = time.monotonic() + self.config.enable_timeout_s
         while time.monotonic() < deadline:
             self._send_rpdo(0.0)

@@ -218,3 +218,17 @@ def test_a_drive_that_does_not_answer_as_expected_is_refused(world: LockedWorld)
         finally:
             drive.stop()
             emulator.stop()
+
+
+def test_enable_from_a_running_loop_is_carried_out_by_the_ticks(
+        world: LockedWorld, knee: tuple[Cia402DriveEmulator, ElmoDrive]) -> None:
+    emulator, drive = knee
+    tick([drive], 2.0, 5)
+    drive.disable()  # as the layer does when the safety layer reports the drives lost
+    tick([drive], 2.0, 5)
+    assert emulator.state is not DriveState.OPERATION_ENABLED and world.inner.torque["knee"] == 0.0
+    drive.enable()  # returns at once: the loop's ticks run the sequence
+    assert drive._want_enabled
+    assert wait_until(lambda: (tick([drive], 2.0, 1), emulator.state is DriveState.OPERATION_ENABLED)[1])
+    tick([drive], 2.0, 3)
+    assert world.inner.torque["knee"] == pytest.approx(2.0, abs=0.02)
