@@ -35,8 +35,9 @@ CiA 402 (drive): the full power state machine with its controlword commands
 (shutdown, switch on, enable / disable operation, disable voltage, quick stop,
 fault reset on the rising edge of bit 7), the quick-stop option code 0x605A
 (0 disable drive function; 1-4 stop, then switch on disabled; 5-8 stop and stay
-in quick stop active, from where enable operation resumes), the fault reaction
-option code 0x605E (fault reaction active for one watchdog period, then fault),
+in quick stop active, from where enable operation resumes), fault reaction
+active (torque off) for ``STOP_TIME_S`` and then fault (0x605E is stored, every
+reaction is the same),
 supported modes 0x6502 and the modes display 0x6061 following 0x6060 (torque
 is applied in profile torque 4 and cyclic synchronous torque 10). Statusword
 bits: the state bits, voltage enabled (4) while the power stage may be on,
