@@ -136,3 +136,30 @@ def test_a_dead_emulator_process_is_a_stop_request() -> None:
     finally:
         layer.stop()
         services.stop()
+
+
+def test_one_error_hierarchy_and_named_open_failures() -> None:
+    from hal.drivers.base import DeviceContext, DriverConfig, DriverConfigError, StreamingDevice
+    from hal.emulators.process import EmulatorProcessError
+    from hal.errors import DeviceOpenError, HalError
+    from hal.interfaces import Imu
+    from hal.transports import TransportError
+
+    assert issubclass(TransportError, HalError) and issubclass(TransportError, OSError)
+    assert issubclass(DriverConfigError, HalConfigError) and issubclass(EmulatorProcessError, HalError)
+
+    class Broken(StreamingDevice, Imu):  # type: ignore[type-arg]
+        closed = 0
+
+        def _open(self) -> None:
+            raise RuntimeError("bus exploded")
+
+        def _close(self) -> None:
+            Broken.closed += 1
+
+    device = Broken("imu", DriverConfig(), DeviceContext())
+    with pytest.raises(DeviceOpenError, match=r"device 'imu' \(Broken\): cannot open: RuntimeError: bus exploded"):
+        device.start()
+    assert Broken.closed == 1 and not device.is_open
+    device.stop()  # idempotent after a failed start
+    assert device.latest() is None and device.health(0.0).reason == "no sample yet"

@@ -47,17 +47,17 @@ def test_streaming_frames_match_the_world(world: LockedWorld) -> None:
         fz, my, _, _ = summarize(frame.cells_kpa, LAYOUT)
         assert frame.fz_n == pytest.approx(fz, rel=1e-3)  # 0.1 kPa quantisation
         assert frame.my_nm == pytest.approx(my, rel=1e-2, abs=1e-3)
-        now = time.monotonic()
-        health = driver.health(now)
-        assert health.health is Health.OK
+        # fresh at some instant (a loaded machine can make any one instant stale)
+        assert wait_until(lambda: driver.health(time.monotonic()).health is Health.OK)
+        health = driver.health(time.monotonic())
         assert health.lost == 0 and health.errors == 0
-        assert 0.0 <= frame.meta.age_s(now) < 0.05
-        assert 0.0 <= driver.one_way_delay_s < 0.01
+        # sane stamps, not a latency bound (bench/hal_latency.py measures those)
+        assert 0.0 <= frame.meta.age_s(time.monotonic()) < 5.0
+        assert 0.0 <= driver.one_way_delay_s < 1.0
     finally:
         sender.stop()
         driver.stop()
-    time.sleep(0.03)
-    assert driver.health(time.monotonic()).health is Health.STALE
+    assert wait_until(lambda: driver.health(time.monotonic()).health is Health.STALE)
 
 
 def test_every_fault_class_is_detected_and_counted(world: LockedWorld) -> None:
