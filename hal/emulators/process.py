@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from framework.services import ServiceEvent, StopRequest, TruthSample
+from framework.services import ServiceBase, ServiceEvent, StopRequest, TruthSample
 from hal.emulators.layout import EmulatorLayout, EmulatorPorts
 from hal.errors import HalError
 from hal.transports.receiver import ReceiverThread
@@ -170,17 +170,19 @@ def _child(conn: Connection, config_json: str, layout_json: str) -> None:
         conn.send(("stopped", plan.injected(), stats))
 
 
-class EmulatorProcess:
+class EmulatorProcess(ServiceBase):
     """Parent side: spawn, hand out transport addresses, relay events and truth.
 
     After :meth:`start` a reader thread blocks on the pipe and keeps the newest
     truth and the pending events and stop requests, so the loop's per-tick
-    calls never unpickle or wait.
+    calls never unpickle or wait. The queues are ServiceBase's, filled from the
+    reader thread, so every access takes one lock.
     """
 
     name = SERVICE_NAME
 
     def __init__(self, config: Any, layout: EmulatorLayout, timeout_s: float = 30.0) -> None:
+        super().__init__()
         ctx = mp.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
         self.process = ctx.Process(target=_child, args=(child_conn, config.model_dump_json(),
@@ -194,8 +196,6 @@ class EmulatorProcess:
             self.process.kill()
             raise EmulatorProcessError(f"emulator process: bad transport report: {exc}") from exc
         self._lock = threading.Lock()
-        self._events: list[ServiceEvent] = []
-        self._stops: list[StopRequest] = []
         self._truth: TruthSample | None = None
         self.world_lag_s = 0.0
         self.max_world_lag_s = 0.0
@@ -245,26 +245,31 @@ class EmulatorProcess:
         if self.process.is_alive():
             self.process.kill()
 
-    def step(self, t_next_s: float) -> None:
-        """Real time: the child's world follows the wall clock, nothing to step."""
-
     def truth(self) -> TruthSample | None:
         """The world's latest truth (<= 10 ms old: reported by the child)."""
         return self._truth
+
+    # step: ServiceBase's no-op (real time: the child's world follows the wall clock)
+
+    def emit(self, kind: str, detail: str) -> None:
+        with self._lock:
+            self._events.append(ServiceEvent(kind, detail))
+
+    def request_stop(self, kind: str, reason: str) -> None:
+        with self._lock:
+            self._stops.append(StopRequest(kind, reason, self.name))
 
     def drain_events(self) -> list[ServiceEvent]:
         if not self._events:
             return []
         with self._lock:
-            events, self._events = self._events, []
-        return events
+            return super().drain_events()
 
     def drain_stop_requests(self) -> list[StopRequest]:
         if not self._stops:
             return []
         with self._lock:
-            stops, self._stops = self._stops, []
-        return stops
+            return super().drain_stop_requests()
 
     # --- the pipe -------------------------------------------------------------------
     def _read_step(self) -> None:
@@ -289,25 +294,17 @@ class EmulatorProcess:
         if self._stopping:
             return
         self.process.join(0.5)
-        code = self.process.exitcode
-        with self._lock:
-            self._stops.append(StopRequest(
-                "service_lost", f"emulator process exited (code {code}): the devices are gone",
-                SERVICE_NAME))
+        self.request_stop("service_lost", f"emulator process exited (code {self.process.exitcode}): "
+                          "the devices are gone")
 
     def _absorb(self, message: Any) -> None:
         if not (isinstance(message, tuple) and message[0] == "report"):
             return
-        if message[1]:
-            events, stops = [], []
-            for kind, detail in message[1]:
-                if kind == "fall":
-                    stops.append(StopRequest("fall", detail, SERVICE_NAME))
-                elif kind not in _GAIT_EVENTS:
-                    events.append(ServiceEvent(kind, detail))
-            with self._lock:
-                self._events += events
-                self._stops += stops
+        for kind, detail in message[1]:
+            if kind == "fall":
+                self.request_stop("fall", detail)
+            elif kind not in _GAIT_EVENTS:
+                self.emit(kind, detail)
         self._truth = message[2]
         self.world_lag_s = message[3]
         self.max_world_lag_s = max(self.max_world_lag_s, message[3])

@@ -14,7 +14,7 @@ from framework.config.base import PluginSpec
 from framework.config.loader import load_config
 from framework.registry import HAL_MODES, default_registry
 from framework.scheduler import apply_realtime_settings, restore_realtime_state, save_realtime_state
-from framework.services import Service, ServiceSet, TruthSample
+from framework.services import Service, ServiceEvent, ServiceSet, StopRequest, TruthSample
 from framework.signals import Health, JointCommand
 from hal.build import ClockedHardwareLayer, emulated_device_specs, open_emulated, open_hardware
 from hal.drivers.insole_udp import InsoleUdpDriver
@@ -127,6 +127,11 @@ def test_a_dead_emulator_process_is_a_stop_request() -> None:
     assert isinstance(emulators, EmulatorProcess)
     services.start()
     try:
+        # what the child reports becomes events and stop requests (a report as the pipe carries it)
+        emulators._absorb(("report", [("fall", "knee collapse at 3.2 s"), ("foot_strike", "x"),
+                                      ("fault_start", "imu: disconnect")], None, 0.0))
+        assert emulators.drain_events() == [ServiceEvent("fault_start", "imu: disconnect")]
+        assert emulators.drain_stop_requests() == [StopRequest("fall", "knee collapse at 3.2 s", "emulators")]
         emulators.process.kill()
         assert wait_until(lambda: bool(emulators._stops), 20.0)
         stops = emulators.drain_stop_requests()
