@@ -37,6 +37,7 @@ sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]
 
 from framework.config.device import InsoleGeometry
 from framework.insole import insole_layout
+from hal.codecs import insole_udp as insl
 from hal.codecs.cia402 import TorqueScale
 from hal.drivers.base import DeviceContext
 from hal.drivers.elmo import ElmoDrive
@@ -84,6 +85,7 @@ class Rig:
         self.plan = FaultPlan()
         self.ctx = DeviceContext(clock=time.perf_counter, stale_after_s=0.05)
         self.sends: dict[str, list[float]] = {}
+        self.insole_sent_at: dict[int, float] = {}
         self.parts: list[Any] = []
         self.devices: dict[str, Device] = {}
 
@@ -132,7 +134,13 @@ class Rig:
                               poll_factor=4.0)
         self.sends[label] = []
         assert sender.link is not None
-        sender.link.observer = _recorder(self.sends[label])
+        # INSL carries its sequence number: pair by it (the sender may skip a world scan)
+        sent_at = self.insole_sent_at
+
+        def observe(data: bytes) -> None:
+            sent_at[insl.decode(data).seq] = time.perf_counter()
+
+        sender.link.observer = observe
         sender.start()
         self.parts.append(sender)
         self.devices[label] = driver
@@ -252,7 +260,11 @@ def run(rig: Rig, duration_s: float = DURATION_S) -> dict[str, Any]:
         for label, frame in snapshot.items():
             if frame is None or frame.meta.seq == last_seq[label]:
                 continue
-            if label.startswith("imu"):
+            if label.startswith("insole"):
+                sent = rig.insole_sent_at.get(frame.meta.seq)
+                if sent is not None:
+                    latency[label].append(now - sent)
+            elif label.startswith("imu"):
                 # bytes in flight break the k-th send <-> seq k pairing on a stream; the
                 # device stamp mapped onto this clock is the send time up to the minimum transit
                 latency[label].append(now - frame.meta.t_sample_s)
