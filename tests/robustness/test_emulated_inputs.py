@@ -183,6 +183,7 @@ def test_the_three_cell_datagram_of_issue_11_never_reaches_the_estimator(running
                 udp.sendto(raw, ("127.0.0.1", getattr(insole, "port", 0)))
             start = _advance(run, 4)
             _check(run, start)
+    wait_until(lambda: rejected["content"] - before >= 40, what="40 refused frames")
     assert rejected["content"] - before == 40
     stages = [e for e in run.loop.events if e["kind"] == "stage_failed"]
     assert stages == [], stages
