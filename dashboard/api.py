@@ -2,13 +2,15 @@
 
 Every route but ``POST /api/login`` and the login page needs a principal:
 a bearer token (``Authorization: Bearer ...``) or the session cookie set by
-login. Errors: 401 no or bad credentials, 403 role too low, 422 bad input,
-409 no control loop to take the command. All have ``{"detail": "..."}``.
+login. Errors: 401 no or bad credentials, 403 role too low or a foreign
+``Origin`` (:mod:`dashboard.guard`), 422 bad input, 409 no control loop to take
+the command, 429/503 login rate limit. All have ``{"detail": "..."}``.
 """
 
 
 import asyncio
 import contextlib
+import math
 import time
 from importlib import resources
 from typing import Annotated, Any
@@ -22,6 +24,7 @@ from starlette.websockets import WebSocketDisconnect
 from dashboard import relay
 from dashboard.auth import SESSION_COOKIE, Principal, Role
 from dashboard.commands import CommandError, Pending
+from dashboard.guard import Guard
 from dashboard.schemas import (
     CandidateModel,
     CommandStatus,
@@ -66,6 +69,7 @@ def create_app(dash: Dashboard) -> FastAPI:
     app = FastAPI(title="Prosthesis trial dashboard", version="1", docs_url=None, redoc_url=None,
                   openapi_url=None, description=__doc__)
     app.state.dash = dash
+    app.add_middleware(Guard, allowed_origins=dash.config.dashboard.allowed_origins)
 
     async def principal(request: Request,
                         bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
@@ -116,20 +120,42 @@ def create_app(dash: Dashboard) -> FastAPI:
         return _status(pending)
 
     # -- session -------------------------------------------------------------
-    @app.post("/api/login", response_model=LoginResponse, responses=VIEWER, tags=["auth"])
-    async def login(body: LoginRequest, response: Response) -> LoginResponse:
-        """Log in with a bearer token or a password; sets the session cookie."""
+    @app.post("/api/login", response_model=LoginResponse, tags=["auth"], responses={
+        **VIEWER, 429: {"model": ErrorBody, "description": "too many failed logins (Retry-After)"},
+        503: {"model": ErrorBody, "description": "too many password checks in progress"}})
+    async def login(body: LoginRequest, request: Request, response: Response) -> LoginResponse:
+        """Log in with a bearer token or a password; sets the HttpOnly session cookie
+        (the session id is never in the body). Failed logins are limited per client
+        address and per user name (429 with Retry-After); password checks in flight
+        are bounded (503 at once beyond that)."""
+        limiter = dash.auth.logins
+        address = request.client.host if request.client else "unknown"
+        name = body.username
+        wait = limiter.retry_after(address, name)
+        if wait > 0:
+            after = str(max(1, math.ceil(wait)))
+            raise HTTPException(429, f"too many failed logins from {address}"
+                                f"{f' or for {name!r}' if name else ''}: try again in {after} s",
+                                headers={"Retry-After": after})
         if body.token is not None:
             who = dash.auth.from_token(body.token)
         else:
-            assert body.username is not None and body.password is not None
-            who = await asyncio.to_thread(dash.auth.from_password, body.username, body.password)
+            assert name is not None and body.password is not None
+            if not limiter.checks.acquire(blocking=False):
+                raise HTTPException(503, "too many password checks in progress: try again",
+                                    headers={"Retry-After": "1"})
+            try:
+                who = await asyncio.to_thread(dash.auth.from_password, name, body.password)
+            finally:
+                limiter.checks.release()
         if who is None:
+            limiter.failed(address, name)
             raise _unauthorized("wrong credentials")
+        limiter.succeeded(name)
         sid = dash.auth.open_session(who)
         response.set_cookie(SESSION_COOKIE, sid, httponly=True, samesite="strict",
                             max_age=int(dash.config.dashboard.session_ttl_s), path="/")
-        return LoginResponse(name=who.name, role=who.role, session=sid)
+        return LoginResponse(name=who.name, role=who.role)
 
     @app.post("/api/logout", status_code=204, responses=R401, tags=["auth"])
     async def logout(who: Viewer, session: Annotated[str | None, Depends(_cookie)]) -> Response:
@@ -248,11 +274,12 @@ def create_app(dash: Dashboard) -> FastAPI:
         return HTMLResponse(_page("index.html"))
 
     @app.websocket("/ws/telemetry")
-    async def telemetry(ws: WebSocket, format: str = "msgpack", hz: float = 0.0,
-                        fields: str = "", token: str = "") -> None:
+    async def telemetry(ws: WebSocket, format: str = "msgpack", hz: str = "",
+                        fields: str = "") -> None:
+        # ``?token=`` never gets here: the guard refuses credentials in URLs.
         await ws.accept()
         header = ws.headers.get("authorization", "")
-        bearer = header[7:] if header.lower().startswith("bearer ") else (token or None)
+        bearer = header[7:] if header.lower().startswith("bearer ") else None
         try:
             resolve(ws, bearer, ws.cookies.get(SESSION_COOKIE))  # type: ignore[arg-type]
         except HTTPException as exc:
@@ -260,8 +287,9 @@ def create_app(dash: Dashboard) -> FastAPI:
             return
         publish_hz = dash.config.dashboard.publish_hz
         try:
+            rate = parse_hz(hz)
             enc = StreamEncoder(parse_fields(fields), format,
-                                min(hz, publish_hz) if hz > 0 else publish_hz)
+                                min(rate, publish_hz) if rate else publish_hz)
         except StreamError as exc:
             await ws.close(code=4422, reason=str(exc))
             return
@@ -269,6 +297,23 @@ def create_app(dash: Dashboard) -> FastAPI:
 
     relay.install(app, dash, resolve)
     return app
+
+
+HZ_MIN, HZ_MAX = 0.1, 1000.0
+
+
+def parse_hz(text: str) -> float | None:
+    """``?hz=``: empty = the dashboard's publish rate; else a number in [0.1, 1000]
+    (rates above ``publish_hz`` are served at ``publish_hz``)."""
+    if text == "":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise StreamError(f"hz must be a number, got {text[:40]!r}") from None
+    if not (HZ_MIN <= value <= HZ_MAX):  # also false for NaN
+        raise StreamError(f"hz must be between {HZ_MIN} and {HZ_MAX:g}, got {text[:40]!r}")
+    return value
 
 
 def _active_type(dash: Dashboard, slot: str) -> str:

@@ -24,8 +24,8 @@ def serve(config: RunConfig) -> None:
     server = uvicorn.Server(uvicorn.Config(app, host=dash_cfg.host, port=dash_cfg.port,
                                            log_level="warning", ws="websockets-sansio",
                                            lifespan="off"))
-    log.info("dashboard on http://%s:%d (live view relayed from 127.0.0.1:%s)",
-             dash_cfg.host, dash_cfg.port, dash.viser_port)
+    # viser's internal port is not printed: only the relay (with its secret) talks to it
+    log.info("dashboard on http://%s:%d", dash_cfg.host, dash_cfg.port)
     try:
         server.run()
     finally:

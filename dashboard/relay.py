@@ -1,6 +1,8 @@
 """Serves the viser client through the public port, after checking auth.
 
-viser binds 127.0.0.1 on an internal port. Its client computes its WebSocket
+viser binds 127.0.0.1 on an internal port and answers only requests that carry
+the per-process secret (:data:`SECRET_HEADER`), which only this
+relay sends: its port is no way around the checks here. Its client computes its WebSocket
 address from the page address, so the page at ``/viewer/`` connects to
 ``/viewer``: this module proxies that page (and any asset) and relays the
 WebSocket both ways. Browser-to-viser messages that could act (GUI widget
@@ -31,6 +33,8 @@ log = logging.getLogger(__name__)
 #: Message types from the browser that the relay never forwards.
 BLOCKED_PREFIXES: tuple[str, ...] = ("Gui", "ShareUrl", "FileTransfer", "GetRenderResponse")
 MAX_MESSAGE = 50 * 1024 * 1024
+#: Header carrying ``LiveView.secret`` from the relay to viser (checked in dashboard/scene.py).
+SECRET_HEADER = "X-Dashboard-Relay-Secret"
 
 
 def blocked(raw: bytes) -> bool:
@@ -43,10 +47,11 @@ def blocked(raw: bytes) -> bool:
     return not isinstance(kind, str) or kind.startswith(BLOCKED_PREFIXES)
 
 
-def _fetch(port: int, path: str) -> tuple[int, bytes, str]:
+def _fetch(port: int, path: str, secret: str) -> tuple[int, bytes, str]:
     url = f"http://127.0.0.1:{port}/{path}"
+    request = urllib.request.Request(url, headers={SECRET_HEADER: secret})
     try:
-        with urllib.request.urlopen(url, timeout=5.0) as resp:  # fixed local URL
+        with urllib.request.urlopen(request, timeout=5.0) as resp:  # fixed local URL
             return int(resp.status), resp.read(), resp.headers.get("Content-Type", "text/html")
     except urllib.error.HTTPError as exc:
         return int(exc.code), b"not found", "text/plain"
@@ -56,10 +61,11 @@ def install(app: FastAPI, dash: Any,
             resolve: Callable[[Any, str | None, str | None], Principal]) -> None:
     cache: dict[str, tuple[int, bytes, str]] = {}
 
-    def who(request: Any, token: str | None) -> Principal:
+    def who(request: Any) -> Principal:
+        # ``?token=`` never gets here: the guard refuses credentials in URLs.
         header = request.headers.get("authorization", "")
         bearer = header[7:] if header.lower().startswith("bearer ") else None
-        return resolve(request, token or bearer, request.cookies.get(SESSION_COOKIE))
+        return resolve(request, bearer, request.cookies.get(SESSION_COOKIE))
 
     @app.get("/viewer", include_in_schema=False)
     async def viewer_redirect(request: Request) -> RedirectResponse:
@@ -67,30 +73,25 @@ def install(app: FastAPI, dash: Any,
         return RedirectResponse(f"/viewer/{query}", status_code=307)
 
     @app.get("/viewer/{path:path}", include_in_schema=False, response_model=None)
-    async def viewer_asset(request: Request, path: str = "", token: str = "") -> Response:
-        principal = who(request, token)
+    async def viewer_asset(request: Request, path: str = "") -> Response:
+        who(request)
         port = dash.viser_port
         if port is None:
             raise HTTPException(404, "the live view is disabled in this dashboard")
         if any(seg == ".." for seg in path.split("/")):
             raise HTTPException(404, "not found")
         if path not in cache:
-            result = await asyncio.to_thread(_fetch, port, path)
+            result = await asyncio.to_thread(_fetch, port, path, dash.view.secret)
             if result[0] != 200:
                 raise HTTPException(404, "not found")
             cache[path] = result
         _, body, ctype = cache[path]
-        response = Response(body, media_type=ctype.split(";")[0],
-                            headers={"Cache-Control": "no-store"})
-        if token:  # an embedded link with ?token= gets a session for the WebSocket
-            sid = dash.auth.open_session(principal)
-            response.set_cookie(SESSION_COOKIE, sid, httponly=True, samesite="strict", path="/")
-        return response
+        return Response(body, media_type=ctype.split(";")[0], headers={"Cache-Control": "no-store"})
 
     @app.websocket("/viewer")
     async def viewer_socket(ws: WebSocket) -> None:
         try:
-            who(ws, ws.query_params.get("token"))
+            who(ws)
         except HTTPException as exc:
             await ws.close(code=4401, reason=str(exc.detail))
             return
@@ -102,6 +103,7 @@ def install(app: FastAPI, dash: Any,
         try:
             upstream = await websockets.connect(
                 f"ws://127.0.0.1:{port}/", subprotocols=offered or None,
+                additional_headers={SECRET_HEADER: dash.view.secret},
                 max_size=MAX_MESSAGE, compression=None, open_timeout=5.0)
         except (OSError, websockets.WebSocketException) as exc:
             await ws.close(code=1011, reason=f"live view unavailable: {exc}"[:120])

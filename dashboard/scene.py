@@ -9,17 +9,26 @@ value changed.
 
 from __future__ import annotations
 
+import contextlib
+import hmac
+import http
+import inspect
 import itertools
 import logging
+import secrets
+import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import viser
+import websockets.asyncio.server
 from viser import uplot
 
 from dashboard.insole_svg import InsoleMap
 from dashboard.kinematics import leg_pose, standing_q
+from dashboard.relay import SECRET_HEADER
 from dashboard.source import Frame, LoopStatus
 from dashboard.state import active_controllers, finite
 from framework.config.models import RunConfig
@@ -66,8 +75,12 @@ class LiveView:
     def __init__(self, config: RunConfig, port: int = 0) -> None:
         self.config = config
         self.device = config.device
-        self.server = viser.ViserServer(host="127.0.0.1", port=port or _free_port(),
-                                        label="Prosthesis trial", verbose=False)
+        #: Only the relay knows this: viser answers nothing (page, asset or WebSocket)
+        #: without it, so its loopback port is no way around the relay's checks.
+        self.secret = secrets.token_urlsafe(32)
+        with _guarded_serve(self.secret):
+            self.server = viser.ViserServer(host="127.0.0.1", port=port or _free_port(),
+                                            label="Prosthesis trial", verbose=False)
         self.port = int(self.server.get_port())
         self.server.gui.configure_theme(show_share_button=False, show_logo=False,
                                         control_width="large")
@@ -268,6 +281,36 @@ def _qp_name(value: int) -> str:
 
 def _num(value: float, fmt: str) -> str:
     return format(value, fmt) if np.isfinite(value) else "–"
+
+
+_serve_patch = threading.Lock()
+
+
+@contextlib.contextmanager
+def _guarded_serve(secret: str) -> Iterator[None]:
+    """viser 1.1.1 has no authentication hook: while its server starts, its call of
+    ``websockets.asyncio.server.serve`` gets a ``process_request`` that answers 403
+    to any request without the secret before viser's own HTTP handler sees it."""
+    original = websockets.asyncio.server.serve
+    expected = secret.encode()
+
+    def serve(handler: Any, *args: Any, process_request: Any = None, **kwargs: Any) -> Any:
+        async def check(connection: Any, request: Any) -> Any:
+            given = request.headers.get(SECRET_HEADER, "").encode()
+            if not hmac.compare_digest(given, expected):
+                return connection.respond(http.HTTPStatus.FORBIDDEN, "forbidden\n")
+            if process_request is None:
+                return None
+            answer = process_request(connection, request)
+            return await answer if inspect.isawaitable(answer) else answer
+        return original(handler, *args, process_request=check, **kwargs)
+
+    with _serve_patch:
+        websockets.asyncio.server.serve = serve  # type: ignore[assignment,misc]
+        try:
+            yield
+        finally:
+            websockets.asyncio.server.serve = original  # type: ignore[misc]
 
 
 def _free_port() -> int:

@@ -6,6 +6,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from framework.telemetry.commands import NAME_MAX, NOTE_MAX
+
+#: The loop's ``TrialMeta`` command takes at most this many fields (framework/telemetry/commands.py).
+META_FIELDS_MAX = 16
+
 _TEXT = r"^[^\x00-\x1f\x7f]*$"  # printable: a note lands in a fixed-size event record
 
 
@@ -38,7 +43,7 @@ class WhoAmI(BaseModel):
 
 
 class LoginResponse(WhoAmI):
-    session: str = Field(description="session id (also set as the pc_session cookie)")
+    """Who logged in. The session id is only in the HttpOnly ``pc_session`` cookie."""
 
 
 class SwapRequest(Strict):
@@ -56,7 +61,9 @@ class MarkRequest(Strict):
 
 
 class TrialMetaRequest(Strict):
-    """Subject and trial fields; at least one."""
+    """Subject and trial fields; at least one. Within the loop command's limits
+    (at most 16 fields, names of 64 and texts of 160 characters), so what the API
+    accepts the loop applies whole."""
 
     subject: str | None = Field(None, min_length=1, max_length=40, pattern=_TEXT)
     operator: str | None = Field(None, min_length=1, max_length=40, pattern=_TEXT)
@@ -66,8 +73,15 @@ class TrialMetaRequest(Strict):
 
     @model_validator(mode="after")
     def _not_empty(self) -> TrialMetaRequest:
-        if not self.model_dump(exclude_none=True):
+        fields = self.model_dump(exclude_none=True)
+        if not fields:
             raise ValueError("give at least one of subject, operator, site, condition, notes")
+        if len(fields) > META_FIELDS_MAX:
+            raise ValueError(f"{len(fields)} fields, at most {META_FIELDS_MAX}")
+        for key, value in fields.items():
+            if len(key) > NAME_MAX or (isinstance(value, str) and len(value) > NOTE_MAX):
+                raise ValueError(f"{key[:NAME_MAX]}: longer than the loop takes "
+                                 f"(names {NAME_MAX}, texts {NOTE_MAX} characters)")
         return self
 
 

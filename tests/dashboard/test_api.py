@@ -214,12 +214,13 @@ def test_password_login_session_and_logout(client: TestClient) -> None:
     assert nobody.status_code == 401
     ok = client.post("/api/login", json={"username": "victor", "password": VIEWER_PASSWORD})
     assert ok.status_code == 200 and ok.json()["role"] == "viewer"
-    assert "pc_session" in ok.cookies
+    assert "pc_session" in ok.cookies and "session" not in ok.json()  # cookie only
+    sid = ok.cookies["pc_session"]
     assert client.get("/api/whoami").json() == {"name": "victor", "role": "viewer"}
     refused = client.post("/api/trial/start")
     assert refused.status_code == 403  # the cookie carries the viewer role, not more
     assert client.post("/api/logout").status_code == 204
-    client.cookies.set("pc_session", ok.json()["session"])
+    client.cookies.set("pc_session", sid)
     after = client.get("/api/whoami")
     assert after.status_code == 401 and "session expired or unknown" in after.json()["detail"]
 
@@ -230,7 +231,7 @@ def test_token_login_and_malformed_login(client: TestClient) -> None:
     half = client.post("/api/login", json={"username": "victor"})
     assert half.status_code == 422
     ok = client.post("/api/login", json={"token": OP["Authorization"][7:]})
-    assert ok.json() == {"name": "olivia", "role": "operator", "session": ok.json()["session"]}
+    assert ok.json() == {"name": "olivia", "role": "operator"}
 
 
 def test_pages_need_a_session(client: TestClient) -> None:

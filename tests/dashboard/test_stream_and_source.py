@@ -74,7 +74,7 @@ def test_stream_carries_events_once(client: TestClient, loop: SyntheticLoop) -> 
 
 @pytest.mark.parametrize(("query", "headers", "code", "reason"), [
     ("", {}, 4401, "authentication required"),
-    ("?token=nope", {}, 4401, "invalid bearer token"),
+    ("", {"Authorization": "Bearer nope"}, 4401, "invalid bearer token"),
     ("?fields=t_s,nonsense", VIEW, 4422, "unknown fields: nonsense"),
     ("?format=xml", VIEW, 4422, "format must be"),
 ])
