@@ -22,6 +22,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+import rich
 import viser
 import websockets.asyncio.server
 from viser import uplot
@@ -288,7 +289,7 @@ _serve_patch = threading.Lock()
 
 @contextlib.contextmanager
 def _guarded_serve(secret: str) -> Iterator[None]:
-    """viser 1.1.1 has no authentication hook: while its server starts, its call of
+    """viser 1.1.1 has no authentication hook (its server listens on TCP only): while it starts, its call of
     ``websockets.asyncio.server.serve`` gets a ``process_request`` that answers 403
     to any request without the secret before viser's own HTTP handler sees it."""
     original = websockets.asyncio.server.serve
@@ -305,12 +306,22 @@ def _guarded_serve(secret: str) -> Iterator[None]:
             return await answer if inspect.isawaitable(answer) else answer
         return original(handler, *args, process_request=check, **kwargs)
 
+    # viser also prints its address (a rich panel, whatever ``verbose``) and websockets
+    # logs "server listening on": the address stays unprinted, so both are muted here
+    printer = rich.print
+    logging.getLogger("websockets.server").setLevel(logging.WARNING)
     with _serve_patch:
         websockets.asyncio.server.serve = serve  # type: ignore[assignment,misc]
+        rich.print = _quiet
         try:
             yield
         finally:
             websockets.asyncio.server.serve = original  # type: ignore[misc]
+            rich.print = printer
+
+
+def _quiet(*args: Any, **kwargs: Any) -> None:
+    pass
 
 
 def _free_port() -> int:

@@ -25,7 +25,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from playwright.sync_api import Browser, Page, sync_playwright
+from playwright.sync_api import Browser, Page, expect, sync_playwright
 
 from framework.telemetry import TelemetryReader, decode_event
 from tests.dashboard.conftest import OPERATOR_TOKEN, free_port, wait_for, write_config
@@ -44,6 +44,15 @@ ENV_TOKENS = {"PROSTHESIS_OPERATOR_TOKEN": "env-op-token-3c1d", "PROSTHESIS_VIEW
 #: Deadlines for the page (ms): generous bounds on a hang, not speed checks (software WebGL
 #: on a loaded 2-core box is slow).
 PAGE_TIMEOUT_MS = int(DEFAULT_TIMEOUT_S * 1000)
+#: Console reports of anything the Content-Security-Policy blocked (must stay empty).
+CSP_VIOLATIONS: list[str] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_csp_violations() -> Iterator[None]:
+    CSP_VIOLATIONS.clear()
+    yield
+    assert CSP_VIOLATIONS == [], CSP_VIOLATIONS
 
 
 @pytest.fixture(scope="module")
@@ -88,13 +97,16 @@ def _process(argv: list[str], env: dict[str, str], log: Path) -> Iterator[subpro
 
 def _login(browser: Browser, base: str, token: str) -> Page:
     page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+    page.on("console", lambda msg: CSP_VIOLATIONS.append(msg.text)
+            if "Content Security Policy" in msg.text else None)
     page.goto(f"{base}/login")
     page.fill("#token", token)
     page.click("#login")
     page.wait_for_url(f"{base}/")
     page.goto(f"{base}/?dpr=0.5")  # software WebGL on 2 cores: render fewer pixels
-    page.wait_for_function("document.getElementById('loop-status').textContent === 'loop live'",
-                           timeout=PAGE_TIMEOUT_MS)
+    # expect() polls from Playwright's own world: the page's CSP forbids eval, so
+    # wait_for_function(<string>) would be refused in the page
+    expect(page.locator("#loop-status")).to_have_text("loop live", timeout=PAGE_TIMEOUT_MS)
     return page
 
 
@@ -160,8 +172,7 @@ def _answered_mark(base: str, token: str, note: str) -> dict[str, Any]:
 
 
 def _message(page: Page, needle: str) -> str:
-    page.wait_for_function(f"document.getElementById('msg').textContent.includes({needle!r})",
-                           timeout=PAGE_TIMEOUT_MS)
+    expect(page.locator("#msg")).to_contain_text(needle, timeout=PAGE_TIMEOUT_MS)
     return str(page.locator("#msg").text_content())
 
 
@@ -196,8 +207,7 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         pre, post = ticks[ticks["seq"] < applied["tick_seq"]], ticks[ticks["seq"] > applied["tick_seq"]]
         assert np.abs(pre["torque_cmd_nm"]).max() > 0.5  # the controllers were working
         assert np.all(post["torque_cmd_nm"] == 0.0) and np.all(post["estop"] == 1)
-        page.wait_for_function("document.getElementById('estop-status').textContent.includes('LATCHED')",
-                               timeout=PAGE_TIMEOUT_MS)
+        expect(page.locator("#estop-status")).to_contain_text("LATCHED", timeout=PAGE_TIMEOUT_MS)
         page.screenshot(path=str(ARTIFACTS / "real_trial_estop.png"))
         page.click("#reset")
         _message(page, "reset: applied")
@@ -210,8 +220,7 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         page.select_option("#swap-knee-select", target)
         page.click("#swap-knee")
         _message(page, "swap knee: applied")
-        page.wait_for_function(f"document.getElementById('slot-knee-active').textContent === {target!r}",
-                               timeout=PAGE_TIMEOUT_MS)
+        expect(page.locator("#slot-knee-active")).to_have_text(target, timeout=PAGE_TIMEOUT_MS)
         swaps = [e for e in _ring_events(telemetry_name) if e["kind"] == "swap"]
         assert len(swaps) == 1 and swaps[0]["detail"] == f"knee: {before_type} -> {target}"
         assert swaps[0]["source"] == "operator:operator"
