@@ -60,8 +60,9 @@ def page_csp(script_hashes: Iterable[str]) -> str:
         "form-action 'self'", "frame-ancestors 'none'"])
 
 
-#: viser's bundled client (React, three.js) builds workers from blobs, compiles wasm and
-#: sets inline styles; it is served as shipped, so its policy only keeps it same-origin.
+#: viser's single-file client is one inline script that unpacks itself at run time (eval),
+#: builds workers from blobs and sets inline styles; it is served as shipped, so its policy
+#: only keeps every fetch and socket same-origin.
 VIEWER_CSP = "; ".join([
     "default-src 'self'", "script-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob:",
     "worker-src 'self' blob:", "style-src 'self' 'unsafe-inline'", "img-src 'self' data: blob:",
