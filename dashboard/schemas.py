@@ -10,6 +10,16 @@ from framework.telemetry.commands import NAME_MAX, NOTE_MAX
 
 #: The loop's ``TrialMeta`` command takes at most this many fields (framework/telemetry/commands.py).
 META_FIELDS_MAX = 16
+#: An event's detail in the record is 192 bytes (``S192`` in framework/telemetry/record.py);
+#: the loop records a mark's note, and each metadata field as ``key=value``, as one detail.
+EVENT_DETAIL_BYTES = 192
+
+
+def _fits_event(label: str, text: str) -> None:
+    size = len(text.encode())
+    if size > EVENT_DETAIL_BYTES:
+        raise ValueError(f"{label}: {size} bytes in UTF-8, the record keeps {EVENT_DETAIL_BYTES} "
+                         "(fewer non-ASCII characters)")
 
 _TEXT = r"^[^\x00-\x1f\x7f]*$"  # printable: a note lands in a fixed-size event record
 
@@ -59,6 +69,11 @@ class ParamsRequest(Strict):
 class MarkRequest(Strict):
     note: str = Field(min_length=1, max_length=160, pattern=_TEXT)
 
+    @model_validator(mode="after")
+    def _fits(self) -> MarkRequest:
+        _fits_event("note", self.note)
+        return self
+
 
 class TrialMetaRequest(Strict):
     """Subject and trial fields; at least one. Within the loop command's limits
@@ -82,6 +97,7 @@ class TrialMetaRequest(Strict):
             if len(key) > NAME_MAX or (isinstance(value, str) and len(value) > NOTE_MAX):
                 raise ValueError(f"{key[:NAME_MAX]}: longer than the loop takes "
                                  f"(names {NAME_MAX}, texts {NOTE_MAX} characters)")
+            _fits_event(key, f"{key}={value}")
         return self
 
 

@@ -474,6 +474,8 @@ def test_good_hz_is_served_capped_at_publish_hz(client: TestClient, loop: Synthe
     ({"subject": "S07", **{f"f{i}": "v" for i in range(META_FIELDS_MAX)}}, "f0: Extra inputs"),
     ({"notes": "line\nbreak"}, "notes: String should match pattern"),
     ({"subject": 7}, "subject: Input should be a valid string"),
+    # 150 characters but 300 bytes: the record's 192-byte detail would cut it
+    ({"notes": "é" * 150}, "notes: 306 bytes in UTF-8, the record keeps 192"),
 ])
 def test_oversized_meta_is_422_before_anything_is_sent(client: TestClient, loop: SyntheticLoop,
                                                        body: dict[str, Any], needle: str) -> None:
@@ -481,6 +483,16 @@ def test_oversized_meta_is_422_before_anything_is_sent(client: TestClient, loop:
     resp = client.put("/api/trial/meta", json=body, headers=OP)
     assert resp.status_code == 422 and needle in resp.json()["detail"], resp.text
     assert loop.commands_seen == []
+
+
+def test_mark_that_the_record_would_cut_is_422(client: TestClient, loop: SyntheticLoop) -> None:
+    live(client)
+    resp = client.post("/api/trial/mark", json={"note": "ü" * 100}, headers=VIEW)
+    assert resp.status_code == 422 and "note: 200 bytes in UTF-8" in resp.json()["detail"]
+    fits = client.post("/api/trial/mark?wait_s=5", json={"note": "ü" * 96}, headers=VIEW)
+    assert fits.status_code == 202
+    wait_for(lambda: len(loop.commands_seen) == 1)
+    assert loop.commands_seen[0][2]["note"] == "ü" * 96
 
 
 def test_meta_model_stays_within_the_loop_command_limits() -> None:
