@@ -407,7 +407,8 @@ def test_token_in_the_telemetry_url_is_401(client: TestClient, served: Served) -
 def test_static_pages_and_docs_carry_no_token_urls() -> None:
     for path in [*(REPO / "dashboard" / "static").glob("*.html"), REPO / "docs" / "dashboard.md",
                  REPO / "README.md"]:
-        assert "token=" not in path.read_text(), path
+        # a token value in a URL (the docs may name the refused form "?token=" itself)
+        assert not re.search(r"[?&]token=[\w$<{]", path.read_text()), path
 
 
 # -- 5. sessions expire, are swept and stay in the cookie ------------------------------
