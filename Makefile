@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test check lint typecheck pytest install clean browser-deps
+.PHONY: demo test check lint typecheck pytest install clean browser-deps postgres-deps
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,13 +27,21 @@ browser-deps:
 	    (sudo apt-get update -qq && sudo apt-get install -y -qq chromium) >/dev/null 2>&1 || \
 	    echo "could not install chromium: browser tests will fail"; }
 
+# the trial-database tests start a real PostgreSQL server (initdb/pg_ctl in a temp dir)
+postgres-deps:
+	@ls /usr/lib/postgresql/*/bin/pg_ctl >/dev/null 2>&1 || \
+	  { echo "installing Debian postgresql for the trial-database tests"; \
+	    (apt-get update -qq && apt-get install -y -qq postgresql) >/dev/null 2>&1 || \
+	    (sudo apt-get update -qq && sudo apt-get install -y -qq postgresql) >/dev/null 2>&1 || \
+	    echo "could not install postgresql: the PostgreSQL tests will fail"; }
+
 lint: $(STAMP)
 	$(BIN)/ruff check framework hal plugins dashboard tests bench
 
 typecheck: $(STAMP)
 	$(BIN)/mypy framework hal plugins dashboard
 
-pytest: $(STAMP) browser-deps
+pytest: $(STAMP) browser-deps postgres-deps
 	$(BIN)/pytest -q -p no:cacheprovider
 
 check: lint typecheck

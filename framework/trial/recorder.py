@@ -16,6 +16,7 @@ It never runs in the control process and never slows the loop: it only reads.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import signal
@@ -27,6 +28,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import FrameType
 
+from framework.clinic.blinding import blind_event, blind_info, secret_names
+from framework.clinic.outcome import TickAccumulator
+from framework.clinic.registration import TrialRegistration
 from framework.config.loader import load_config
 from framework.config.models import RunConfig
 from framework.telemetry import RingError, TelemetryReader, decode_event
@@ -56,6 +60,8 @@ class RecorderSummary:
     ticks_lost: int
     events_lost: int
     stop_reason: str
+    database: str = ""
+    database_error: str = ""
 
 
 class Recorder:
@@ -64,7 +70,14 @@ class Recorder:
     def __init__(self, config: RunConfig, parent_dir: Path, *, attach_timeout_s: float | None = None,
                  poll_s: float = 0.01, stop_grace_s: float = 1.0) -> None:
         self.config = config
-        self.info: TrialInfo = new_trial_info(config)
+        info = new_trial_info(config)
+        self.code = config.trial.study_code
+        #: controller names a blinded record replaces by the code
+        self._secret = secret_names(config) if self.code else []
+        if self.code:
+            info = blind_info(info, self.code)
+            info.config_hash = config_hash_blinded(info)
+        self.info: TrialInfo = info
         self.trial_dir = create_trial_dir(parent_dir, self.info)
         self.attach_timeout_s = attach_timeout_s
         self.poll_s = poll_s
@@ -73,6 +86,8 @@ class Recorder:
         self._next_tick = 0
         self._next_event = 0
         self._events_dirty = False
+        self.ticks = TickAccumulator()
+        self.registration = TrialRegistration(config, self.trial_dir, self.info)
 
     def stop(self) -> None:
         """Ask ``run()`` to drain and finish (safe from a signal handler)."""
@@ -99,11 +114,16 @@ class Recorder:
             time.sleep(0.02)
 
     def run(self, on_attached: Callable[[str], None] | None = None) -> RecorderSummary:
+        # the row before the first tick: a crash from here on leaves a row to repair
+        self.registration.start()
         reader = self.attach()
         if on_attached is not None:
             on_attached(reader.name)
         writer = TrialWriter(self.trial_dir / RECORD_FILE, self.config.recording.flush_interval_s)
         self.info.ring = reader.metadata
+        if self.code:
+            self.info = blind_info(self.info, self.code)
+            self.registration.info = self.info
         writer.add_metadata("trial", {"trial_id": self.info.trial_id, "subject": self.info.subject,
                                       "device": self.info.device, "terrain": self.info.terrain,
                                       "config_hash": self.info.config_hash})
@@ -120,12 +140,16 @@ class Recorder:
         self.info.stop_reason = reason
         self.info.ticks_recorded = writer.ticks_written
         write_trial_info(self.trial_dir, self.info)
+        self.registration.complete(self.ticks.outcome(self.info.events, stop_reason=reason))
         loss = self.info.loss
         if loss.ticks_lost or loss.events_lost:
             log.warning("recorder lost %d ticks %s and %d events", loss.ticks_lost,
                         loss.tick_ranges[:10], loss.events_lost)
+        db = self.registration.db
         return RecorderSummary(str(self.trial_dir), writer.ticks_written, writer.events_written,
-                               loss.ticks_lost, loss.events_lost, reason)
+                               loss.ticks_lost, loss.events_lost, reason,
+                               database=db.url if db is not None else "",
+                               database_error=self.registration.error)
 
     def _record(self, reader: TelemetryReader, writer: TrialWriter) -> str:
         stop_since: float | None = None
@@ -159,6 +183,7 @@ class Recorder:
             if result.lost:
                 self.info.loss.add_ticks(result.lost)
             writer.write_ticks(result.records)
+            self.ticks.add(result.records)
             total += len(result.records)
             # flush inside a long catch-up too: the crash horizon holds while behind
             if writer.maybe_flush() and self._events_dirty:
@@ -171,10 +196,19 @@ class Recorder:
         self.info.loss.events_lost += len(events.lost)
         for rec in events.records:
             event = decode_event(rec)
+            if self._secret:
+                event = blind_event(event, self._secret, self.code)
             writer.write_event(event)
             self.info.events.append(event)
             self._events_dirty = True
         return total
+
+
+def config_hash_blinded(info: TrialInfo) -> str:
+    """A blinded trial's hash is of the blinded config: the real one would give the
+    controller away to anyone hashing the few candidates."""
+    canonical = json.dumps(info.config, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
 
 
 def _emit(key: str, value: str) -> None:

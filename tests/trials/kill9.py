@@ -32,7 +32,7 @@ def kill9_recorded_run(config: Path, trials: Path, delay_s: float, open_timeout_
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    (trial_dir,) = list(trials.iterdir())
+    (trial_dir,) = [p for p in trials.iterdir() if p.is_dir()]  # beside it: clinic.sqlite
     return read_record(trial_dir / RECORD_FILE), kill_ns
 
 
