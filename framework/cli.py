@@ -20,6 +20,12 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Model-based control of powered prostheses: run, validate, inspect.")
 gait_app = typer.Typer(no_args_is_help=True, help="Gait library tools.")
 app.add_typer(gait_app, name="gait")
+from framework.clinic.cli import model_app, study_app, subjects_app, trials_app  # noqa: E402
+
+app.add_typer(subjects_app, name="subjects")
+app.add_typer(trials_app, name="trials")
+app.add_typer(study_app, name="study")
+app.add_typer(model_app, name="model")
 
 SetOption = Annotated[list[str] | None, typer.Option("--set", help="override: dotted.path=value (repeatable)")]
 JsonOption = Annotated[bool, typer.Option("--json", help="machine-readable output")]

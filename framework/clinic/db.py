@@ -44,6 +44,8 @@ from sqlalchemy import (
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
+from framework.clinic.errors import DatabaseError
+
 log = logging.getLogger(__name__)
 
 DATABASE_ENV = "PROSTHESIS_DATABASE_URL"
@@ -53,10 +55,6 @@ SIDES = ("left", "right", "unknown")
 #: Trial status values.
 RUNNING, COMPLETED, REPAIRED = "running", "completed", "repaired"
 _MIGRATIONS = Path(__file__).resolve().parent / "migrations"
-
-
-class DatabaseError(Exception):
-    """The database cannot be opened, or a request names something that is not there."""
 
 
 class Base(DeclarativeBase):
@@ -185,10 +183,10 @@ def _sqlite_setup(engine: Engine) -> None:
 def migrate(engine: Engine, revision: str = "head") -> None:
     """Bring the schema to ``revision`` (Alembic). Safe to race: a recorder and a dashboard
     may open a fresh database at the same moment; the loser retries once the winner is done."""
+    logging.getLogger("alembic").setLevel(logging.WARNING)  # not one line per plugin
     from alembic import command
     from alembic.config import Config
 
-    logging.getLogger("alembic").setLevel(logging.WARNING)  # not one line per plugin
     last: Exception | None = None
     for attempt in range(8):
         try:

@@ -1,0 +1,221 @@
+"""``prosthesis subjects|trials|study|model`` command groups (wired in framework/cli.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from framework.clinic.errors import DatabaseError
+
+if TYPE_CHECKING:
+    from framework.clinic.db import TrialDatabase
+
+subjects_app = typer.Typer(no_args_is_help=True, help="Subjects in the trial database.")
+trials_app = typer.Typer(no_args_is_help=True, help="Recorded trials in the trial database.")
+study_app = typer.Typer(no_args_is_help=True, help="Blinded, randomised controller studies.")
+model_app = typer.Typer(no_args_is_help=True, help="Robot descriptions of a device.")
+
+DbOption = Annotated[str, typer.Option("--db", help="database URL (else PROSTHESIS_DATABASE_URL, "
+                                                    "else DIR/clinic.sqlite)")]
+DirOption = Annotated[Path, typer.Option("--dir", help="trial directory holding clinic.sqlite")]
+JsonOption = Annotated[bool, typer.Option("--json", help="machine-readable output")]
+
+
+def _fail(message: str) -> None:
+    typer.echo(message, err=True)
+    raise typer.Exit(2)
+
+
+def _open(db: str, directory: Path) -> TrialDatabase:
+    from framework.clinic.db import TrialDatabase  # SQLAlchemy only for these commands
+
+    try:
+        return TrialDatabase.open(db, directory)
+    except DatabaseError as exc:
+        _fail(str(exc))
+        raise AssertionError("unreachable") from exc
+
+
+def _num(value: float | None, digits: int = 4) -> str:
+    return "–" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+# -- subjects --------------------------------------------------------------------
+@subjects_app.command("add")
+def subjects_add(subject_id: Annotated[str, typer.Argument(help="pseudonymous id, e.g. S07")],
+                 side: Annotated[str, typer.Option(help="prosthesis side: left | right")],
+                 height: Annotated[float | None, typer.Option(help="height, m")] = None,
+                 mass: Annotated[float | None, typer.Option(help="body mass, kg")] = None,
+                 notes: Annotated[str, typer.Option(help="free text (no names)")] = "",
+                 db: DbOption = "", directory: DirOption = Path("trials")) -> None:
+    """Add a subject."""
+    if side not in ("left", "right"):
+        _fail(f"--side must be left or right, got {side!r}")
+    database = _open(db, directory)
+    try:
+        row = database.add_subject(subject_id, side=side, height_m=height, mass_kg=mass,
+                                   notes=notes)
+    except DatabaseError as exc:
+        _fail(str(exc))
+        return
+    finally:
+        database.close()
+    typer.echo(f"added subject {row.id} ({row.side} prosthesis)")
+
+
+@subjects_app.command("list")
+def subjects_list(db: DbOption = "", directory: DirOption = Path("trials"),
+                  as_json: JsonOption = False) -> None:
+    """List subjects with their number of trials."""
+    database = _open(db, directory)
+    try:
+        rows = [{**s.as_dict(), "trials": len(database.trials(subject=s.id))}
+                for s in database.subjects()]
+    finally:
+        database.close()
+    if as_json:
+        typer.echo(json.dumps(rows))
+        return
+    for r in rows:
+        typer.echo(f"{r['id']:<16} {r['side']:<7} height {_num(r['height_m'], 2)} m  "
+                   f"mass {_num(r['mass_kg'], 1)} kg  trials {r['trials']}  {r['notes']}")
+
+
+@subjects_app.command("show")
+def subjects_show(subject_id: str, db: DbOption = "", directory: DirOption = Path("trials"),
+                  as_json: JsonOption = False) -> None:
+    """A subject, the sessions and the trials."""
+    database = _open(db, directory)
+    try:
+        subject = database.get_subject(subject_id)
+        if subject is None:
+            _fail(f"no subject '{subject_id}' in the trial database")
+            return
+        out: dict[str, Any] = {**subject.as_dict(),
+                               "sessions": [v.as_dict() for v in database.sessions_of(subject_id)],
+                               "trials": [t.as_dict() for t in database.trials(subject=subject_id)]}
+    finally:
+        database.close()
+    if as_json:
+        typer.echo(json.dumps(out))
+        return
+    typer.echo(f"subject {out['id']}: {out['side']} prosthesis, height {_num(out['height_m'], 2)} m, "
+               f"mass {_num(out['mass_kg'], 1)} kg {out['notes']}")
+    for visit in out["sessions"]:
+        typer.echo(f"  session {visit['id']} {visit['date']} at {visit['site'] or '-'} "
+                   f"({visit['device']}, operator {visit['operator']})")
+        for t in out["trials"]:
+            if t["session_id"] == visit["id"]:
+                typer.echo("    " + _trial_line(t))
+
+
+# -- trials ----------------------------------------------------------------------
+def _trial_line(t: dict[str, Any]) -> str:
+    rmse = t["knee_rmse_rad"]
+    return (f"{t['id']}  {t['subject_id']}  {t['controllers'].get('knee', '-'):<22} "
+            f"{t['status']:<9} steps {t['steps'] if t['steps'] is not None else '-':>4}  "
+            f"falls {t['falls'] if t['falls'] is not None else '-'}  "
+            f"RMSE stance {_num(rmse['stance'])} swing {_num(rmse['swing'])}")
+
+
+@trials_app.command("list")
+def trials_list(subject: Annotated[str | None, typer.Option(help="only this subject")] = None,
+                controller: Annotated[str | None, typer.Option(help="only this knee controller")] = None,
+                study: Annotated[str | None, typer.Option(help="only this study")] = None,
+                db: DbOption = "", directory: DirOption = Path("trials"),
+                as_json: JsonOption = False) -> None:
+    """List trials (newest last)."""
+    database = _open(db, directory)
+    try:
+        rows = [t.as_dict() for t in database.trials(subject=subject, controller=controller,
+                                                     study=study)]
+    finally:
+        database.close()
+    if as_json:
+        typer.echo(json.dumps(rows))
+        return
+    for t in rows:
+        typer.echo(_trial_line(t))
+    if not rows:
+        typer.echo("no trials")
+
+
+@trials_app.command("show")
+def trials_show(trial_id: str, db: DbOption = "", directory: DirOption = Path("trials"),
+                as_json: JsonOption = False) -> None:
+    """One trial with its events."""
+    database = _open(db, directory)
+    try:
+        row = database.get_trial(trial_id)
+        if row is None:
+            _fail(f"no trial '{trial_id}' in the trial database")
+            return
+        out = row.as_dict(events=True)
+    finally:
+        database.close()
+    if as_json:
+        typer.echo(json.dumps(out))
+        return
+    for key, value in out.items():
+        if key != "events":
+            typer.echo(f"{key}: {value}")
+    typer.echo(f"events ({len(out['events'])}):")
+    for e in out["events"]:
+        t = e.get("t")
+        typer.echo(f"  {t if t is None else round(t, 3)} {e.get('kind')} [{e.get('source')}] "
+                   f"{e.get('detail')}")
+
+
+@trials_app.command("compare")
+def trials_compare(trial_ids: Annotated[list[str], typer.Argument(help="two or more trial ids")],
+                   out: Annotated[Path, typer.Option(help="output directory")],
+                   db: DbOption = "", directory: DirOption = Path("trials")) -> None:
+    """Knee tracking and torque over phase, RMSE bars and a table (HTML and PNG)."""
+    from framework.clinic.compare import CompareError, compare_trials
+
+    database = _open(db, directory)
+    try:
+        rows = [database.require_trial(t) for t in trial_ids]
+        page = compare_trials(rows, out)
+    except (DatabaseError, CompareError) as exc:
+        _fail(str(exc))
+        return
+    finally:
+        database.close()
+    typer.echo(f"comparison: {page}")
+
+
+@trials_app.command("export")
+def trials_export(trial_id: str,
+                  fmt: Annotated[str, typer.Option("--format", help="csv | c3d")] = "csv",
+                  out: Annotated[Path | None, typer.Option(help="file to write (default: in "
+                                                                "the trial directory)")] = None,
+                  db: DbOption = "", directory: DirOption = Path("trials")) -> None:
+    """Export a trial's record as CSV or C3D (analog channels and angle points)."""
+    from framework.clinic.export import ExportError, export_trial
+
+    database = _open(db, directory)
+    try:
+        row = database.require_trial(trial_id)
+        path = export_trial(Path(row.record_path), fmt, out)
+    except (DatabaseError, ExportError) as exc:
+        _fail(str(exc))
+        return
+    finally:
+        database.close()
+    typer.echo(f"exported: {path}")
+
+
+@trials_app.command("repair")
+def trials_repair(db: DbOption = "", directory: DirOption = Path("trials")) -> None:
+    """Complete rows left running by killed recorders on this host, from their records."""
+    database = _open(db, directory)
+    try:
+        repaired = database.repair_stale()
+    finally:
+        database.close()
+    typer.echo(f"repaired {len(repaired)} trial(s){': ' + ', '.join(repaired) if repaired else ''}")
