@@ -8,6 +8,7 @@ directory's ``allocation.json``, read by ``prosthesis study unblind``.
 from __future__ import annotations
 
 import copy
+import re
 from typing import Any
 
 from framework.trial.model import TrialInfo
@@ -33,13 +34,18 @@ def blind_ring(ring: dict[str, Any], code: str, slot: str = BLINDED_SLOT) -> dic
 
 
 def blind_config(config: dict[str, Any], code: str, slot: str = BLINDED_SLOT) -> dict[str, Any]:
+    """The config (as data) with the slot's controller, params, fallback and alternatives
+    replaced: the fallback may be one of the compared controllers."""
     out = copy.deepcopy(config)
-    slots = out.get("controllers", {})
+    controllers = out.get("controllers", {})
+    slots = controllers.get("slots", controllers) if isinstance(controllers, dict) else {}
     target = slots.get(slot) if isinstance(slots, dict) else None
     if isinstance(target, dict):
         target["type"] = blinded_name(code)
         target["params"] = {}
         target["alternatives"] = []
+        if isinstance(target.get("fallback"), dict):
+            target["fallback"] = {"type": f"{BLINDED_PREFIX}fallback", "params": {}}
     return out
 
 
@@ -61,12 +67,16 @@ def secret_names(config: Any, slot: str = BLINDED_SLOT) -> list[str]:
     if spec is None:
         return []
     names = {spec.type, *(a.type for a in spec.alternatives)}
+    if spec.fallback is not None:
+        names.add(spec.fallback.type)
     return sorted(names, key=len, reverse=True)
 
 
 def blind_text(text: str, names: list[str], code: str) -> str:
+    """Whole names only: ``pd`` inside ``ankle_setpoint_pd`` stays."""
     for name in names:
-        text = text.replace(name, blinded_name(code))
+        text = re.sub(rf"(?<![A-Za-z0-9_:]){re.escape(name)}(?![A-Za-z0-9_])",
+                      blinded_name(code), text)
     return text
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -219,3 +220,93 @@ def trials_repair(db: DbOption = "", directory: DirOption = Path("trials")) -> N
     finally:
         database.close()
     typer.echo(f"repaired {len(repaired)} trial(s){': ' + ', '.join(repaired) if repaired else ''}")
+
+
+# -- studies ---------------------------------------------------------------------
+@study_app.command("run")
+def study_run(study: Annotated[Path, typer.Argument(help="study file (configs/studies/...)")],
+              out: Annotated[Path, typer.Option(help="new study directory")],
+              db: DbOption = "") -> None:
+    """Run a whole blinded study in simulation (simulated subject, seeded ratings)."""
+    from framework.clinic.study import StudyError, run_study
+    from framework.config import ConfigError
+
+    try:
+        state = run_study(study, out, db)
+    except ConfigError as exc:
+        _fail(exc.message)
+        return
+    except (StudyError, DatabaseError) as exc:
+        _fail(str(exc))
+        return
+    typer.echo(f"study {state['study_id']}: {len(state['blocks'])} blocks, codes "
+               f"{', '.join(state['codes'])} (blinded) in {out}")
+    for block in state["blocks"]:
+        typer.echo(f"  block {block['block']} (round {block['round']}): {block['code']}  "
+                   f"trials {', '.join(block['trials'])}  ratings {block['ratings']}")
+    typer.echo(f"unblind with: prosthesis study unblind {out}")
+
+
+@study_app.command("show")
+def study_show(directory: Annotated[Path, typer.Argument(help="study directory")],
+               as_json: JsonOption = False) -> None:
+    """The study plan as anyone may see it: codes, blocks, trials, ratings."""
+    from framework.clinic.study import StudyError, blinded_view
+
+    try:
+        view = blinded_view(directory)
+    except StudyError as exc:
+        _fail(str(exc))
+        return
+    if as_json:
+        typer.echo(json.dumps(view))
+        return
+    typer.echo(f"study {view['study_id']} ({view['status']}), subject {view['subject']}")
+    for block in view["blocks"]:
+        typer.echo(f"  block {block['block']}: {block['code']} trials {len(block['trials'])} "
+                   f"ratings {block['ratings']}")
+
+
+@study_app.command("rate")
+def study_rate(directory: Annotated[Path, typer.Argument(help="study directory")],
+               block: Annotated[int, typer.Option(help="block number")],
+               rating: Annotated[list[str], typer.Option(help="name=value (repeatable)")]) -> None:
+    """Enter the subject's ratings of one block."""
+    from framework.clinic.study import StudyError, record_rating
+
+    values: dict[str, float] = {}
+    for item in rating:
+        name, sep, raw = item.partition("=")
+        try:
+            values[name] = float(raw)
+        except ValueError:
+            _fail(f"--rating {item!r}: expected name=number")
+        if not sep:
+            _fail(f"--rating {item!r}: expected name=number")
+    try:
+        record_rating(directory, block, values)
+    except StudyError as exc:
+        _fail(str(exc))
+    typer.echo(f"block {block}: {values}")
+
+
+@study_app.command("unblind")
+def study_unblind(directory: Annotated[Path, typer.Argument(help="study directory")],
+                  db: DbOption = "",
+                  operator: Annotated[str, typer.Option(help="who unblinds")] = "") -> None:
+    """Unblind: per-controller RMSE and ratings with paired tests (report.html/json)."""
+    from framework.clinic.study import REPORT_JSON, StudyError, unblind
+
+    try:
+        page = unblind(directory, db, operator or os.environ.get("USER", ""))
+    except (StudyError, DatabaseError) as exc:
+        _fail(str(exc))
+        return
+    report = json.loads((directory / REPORT_JSON).read_text())
+    for code, entry in report["controllers"].items():
+        typer.echo(f"{code} = {entry['controller']['type']}: stance RMSE "
+                   f"{_num(entry['stance_rmse_rad']['mean'])}, swing RMSE "
+                   f"{_num(entry['swing_rmse_rad']['mean'])}, falls {entry['falls']}, ratings "
+                   + ", ".join(f"{k[7:]} {_num(v['mean'], 2)}" for k, v in entry.items()
+                               if k.startswith("rating_")))
+    typer.echo(f"report: {page}")

@@ -42,13 +42,19 @@ class TrialRegistration:
         self.db: TrialDatabase | None = None
         self.error = ""
         self.repaired: list[str] = []
+        self._owns_db = False
 
-    def start(self) -> bool:
-        if not self.config.recording.database_enabled:
+    def start(self, db: TrialDatabase | None = None) -> bool:
+        """Write the row (``db``: an open database, else the config's, repaired first)."""
+        if db is None and not self.config.recording.database_enabled:
             return False
         try:
-            self.db = TrialDatabase.open(self.config.recording.database, self.trial_dir.parent)
-            self.repaired = self.db.repair_stale()
+            if db is None:
+                self.db = TrialDatabase.open(self.config.recording.database, self.trial_dir.parent)
+                self._owns_db = True
+                self.repaired = self.db.repair_stale()
+            else:
+                self.db = db
             subject = subject_id_of(self.config)
             spec = self.config.subject
             from_file = subject == spec.name
@@ -85,8 +91,21 @@ class TrialRegistration:
             self._failed(exc)
             return False
         finally:
-            self.db.close()
+            if self._owns_db:
+                self.db.close()
 
     def _failed(self, exc: Exception) -> None:
         self.error = f"{type(exc).__name__}: {exc}"
         log.error("trial database: %s (the trial is recorded all the same)", self.error)
+
+
+def clinic_trial_info(config: RunConfig) -> TrialInfo:
+    """``new_trial_info`` with the database subject: the trial's id and subject are the
+    pseudonymous ``trial.subject_id`` when the run names one."""
+    from framework.trial.model import new_trial_id, new_trial_info
+
+    info = new_trial_info(config)
+    if config.trial.subject_id:
+        info.subject = config.trial.subject_id
+        info.trial_id = new_trial_id(config.trial.subject_id)
+    return info

@@ -30,7 +30,7 @@ from types import FrameType
 
 from framework.clinic.blinding import blind_event, blind_info, secret_names
 from framework.clinic.outcome import TickAccumulator
-from framework.clinic.registration import TrialRegistration
+from framework.clinic.registration import TrialRegistration, clinic_trial_info
 from framework.config.loader import load_config
 from framework.config.models import RunConfig
 from framework.telemetry import RingError, TelemetryReader, decode_event
@@ -40,7 +40,6 @@ from framework.trial.model import (
     RECORD_FILE,
     TrialInfo,
     create_trial_dir,
-    new_trial_info,
     utc_now,
     write_trial_info,
 )
@@ -70,7 +69,7 @@ class Recorder:
     def __init__(self, config: RunConfig, parent_dir: Path, *, attach_timeout_s: float | None = None,
                  poll_s: float = 0.01, stop_grace_s: float = 1.0) -> None:
         self.config = config
-        info = new_trial_info(config)
+        info = clinic_trial_info(config)
         self.code = config.trial.study_code
         #: controller names a blinded record replaces by the code
         self._secret = secret_names(config) if self.code else []
