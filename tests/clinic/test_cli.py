@@ -55,7 +55,8 @@ def test_trials_list_json_after_two_recorded_trials(recorded: dict[str, Any]) ->
         assert row["controllers"]["ankle"] == "ankle_setpoint_pd"
         assert row["record_path"] == str(Path(summary["trial_dir"]).resolve())
         assert row["steps"] == walking["steps"] >= 8
-        assert row["falls"] == walking["falls"] == 0
+        falls = sum(1 for r in summary["stop_requests"] if r["kind"] == "fall")
+        assert row["falls"] == falls == 0
         assert row["ticks"] == summary["ticks"] == 1328
         for domain in ("stance", "swing"):  # the run summary's numbers (float32 columns)
             assert row["knee_rmse_rad"][domain] == pytest.approx(
