@@ -310,3 +310,29 @@ def study_unblind(directory: Annotated[Path, typer.Argument(help="study director
                    + ", ".join(f"{k[7:]} {_num(v['mean'], 2)}" for k, v in entry.items()
                                if k.startswith("rating_")))
     typer.echo(f"report: {page}")
+
+
+# -- model -----------------------------------------------------------------------
+@model_app.command("urdf")
+def model_urdf(device: Annotated[str, typer.Argument(help="device file name (configs/devices/) "
+                                                          "or path")],
+               out: Annotated[Path | None, typer.Option(help="file to write (default: stdout)")] = None) -> None:
+    """Export the device and its socket as URDF (for Foxglove, RViz, Pinocchio)."""
+    from framework.config import ConfigError
+    from framework.config.device import DeviceSpec
+    from framework.config.loader import find_data_file, load_data_file
+    from framework.urdf import device_urdf
+
+    root = Path(__file__).resolve().parents[2]  # the checkout's configs/ after the cwd's
+    base = Path.cwd() if find_data_file("devices", device, Path.cwd()) else root
+    try:
+        spec = load_data_file("devices", device, DeviceSpec, base, "command line", "device", None)
+    except ConfigError as exc:
+        _fail(exc.message)
+        return
+    text = device_urdf(spec)
+    if out is None:
+        typer.echo(text, nl=False)
+    else:
+        out.write_text(text)
+        typer.echo(f"wrote {out}")

@@ -260,7 +260,7 @@ def save_blinded_trial(trials_dir: Path, config: Any, ticks: np.ndarray,
     TrialRegistration(config, trial_dir, info).start(db)
     names = secret_names(config)
     events = [blind_event(e, names, code) for e in events]
-    writer = TrialWriter(trial_dir / RECORD_FILE, flush_interval_s=1e9)
+    writer = TrialWriter(trial_dir / RECORD_FILE, flush_interval_s=1e9, device=config.device)
     writer.add_metadata("trial", {"trial_id": info.trial_id, "subject": info.subject,
                                   "device": info.device, "terrain": info.terrain,
                                   "config_hash": info.config_hash, "study_code": code})

@@ -20,7 +20,7 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import msgspec
 import numpy as np
@@ -29,6 +29,7 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
+from framework.config.device import DeviceSpec
 from framework.telemetry.record import TICK_DTYPE, empty_tick
 from framework.trial.schemas import (
     EVENT_SCHEMA,
@@ -42,6 +43,9 @@ from framework.trial.schemas import (
     encode_block,
     json_schema,
 )
+
+if TYPE_CHECKING:
+    from framework.trial.foxglove import FoxgloveScene
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +61,9 @@ class RecordError(Exception):
 class TrialWriter:
     """Writes tick blocks and events of one trial to an MCAP file."""
 
-    def __init__(self, path: Path, flush_interval_s: float = 0.5) -> None:
+    def __init__(self, path: Path, flush_interval_s: float = 0.5,
+                 device: DeviceSpec | None = None, foxglove_hz: float = 50.0) -> None:
+        """``device``: also write the Foxglove 3D topics (``framework.trial.foxglove``)."""
         self.path = path
         self.flush_interval_s = flush_interval_s
         self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed in finish()
@@ -68,6 +74,16 @@ class TrialWriter:
         for spec in TICK_CHANNELS:
             self._channels[spec.topic] = self._register(spec.topic, json_schema(spec))
         self._channels[EVENT_TOPIC] = self._register(EVENT_TOPIC, EVENT_SCHEMA)
+        self._scene: FoxgloveScene | None = None
+        if device is not None:
+            from framework.trial import foxglove
+
+            self._scene = foxglove.FoxgloveScene(device, foxglove_hz)
+            for topic, schema in ((foxglove.TF_TOPIC, foxglove.FRAME_TRANSFORMS_SCHEMA),
+                                  (foxglove.GRF_TOPIC, foxglove.SCENE_UPDATE_SCHEMA),
+                                  (foxglove.DESCRIPTION_TOPIC, foxglove.STRING_SCHEMA)):
+                self._channels[topic] = self._register(topic, schema)
+            self._description_written = False
         self._epoch_ns: int | None = None
         self._last_flush = time.monotonic()
         self.ticks_written = 0
@@ -103,7 +119,31 @@ class TrialWriter:
             for channel_id, messages in encoded:
                 self._writer.add_message(channel_id, log_time=log_time, data=messages[i],
                                          publish_time=log_time, sequence=seqs[i])
+        if self._scene is not None:
+            self._write_scene(block, times)
         self.ticks_written += len(block)
+
+    def _write_scene(self, block: np.ndarray, times: list[int]) -> None:
+        from framework.trial import foxglove
+
+        scene = self._scene
+        assert scene is not None
+        if not self._description_written:
+            self._description_written = True
+            t0 = times[0]
+            self._writer.add_message(self._channels[foxglove.DESCRIPTION_TOPIC], log_time=t0,
+                                     data=scene.description_message(), publish_time=t0)
+            self._writer.add_attachment(create_time=t0, log_time=t0,
+                                        name=foxglove.URDF_ATTACHMENT, media_type="application/xml",
+                                        data=scene.urdf.encode())
+        for i in scene.pick(block["t_s"]):
+            tick, log_time = block[i], times[i]
+            self._writer.add_message(self._channels[foxglove.TF_TOPIC], log_time=log_time,
+                                     data=json.dumps(scene.transforms(tick, log_time)).encode(),
+                                     publish_time=log_time)
+            self._writer.add_message(self._channels[foxglove.GRF_TOPIC], log_time=log_time,
+                                     data=json.dumps(scene.grf(tick, log_time)).encode(),
+                                     publish_time=log_time)
 
     def write_event(self, event: dict[str, Any]) -> None:
         log_time = self._log_time(float(event["t"]), int(event["wall_ns"]))
@@ -214,10 +254,10 @@ def read_record(path: Path) -> RecordData:
                     complete = True
                 elif isinstance(record, Message):
                     topic = channels[record.channel_id].topic
-                    body = msgspec.json.decode(record.data)
                     if topic == EVENT_TOPIC:
-                        events.append(body)
+                        events.append(msgspec.json.decode(record.data))
                     elif topic in specs:
+                        body = msgspec.json.decode(record.data)
                         seq = int(body[SEQ_KEY])
                         if seq in messages[topic]:
                             duplicates[topic] += 1

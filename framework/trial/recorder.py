@@ -119,7 +119,8 @@ class Recorder:
         reader = self.attach()
         if on_attached is not None:
             on_attached(reader.name)
-        writer = TrialWriter(self.trial_dir / RECORD_FILE, self.config.recording.flush_interval_s)
+        writer = TrialWriter(self.trial_dir / RECORD_FILE, self.config.recording.flush_interval_s,
+                             device=self.config.device)
         # normalised through the one typed contract, so every record names the same fields
         self.info.ring = RunMetadata.from_dict(reader.metadata).to_dict()
         if self.code:
