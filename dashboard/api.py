@@ -268,6 +268,17 @@ def create_app(dash: Dashboard) -> FastAPI:
         await _stream(ws, dash, enc)
 
     relay.install(app, dash, resolve)
+    from dashboard import clinic  # subjects, history, comparison, per-step metrics, study
+
+    clinic.install(app, dash, Viewer, Operator)
+
+    @app.get("/history", include_in_schema=False, response_model=None)
+    async def history_page(request: Request) -> Response:
+        sid = request.cookies.get(SESSION_COOKIE)
+        if not sid or dash.auth.from_session(sid) is None:
+            return RedirectResponse("/login", status_code=303)
+        return HTMLResponse(_page("history.html"))
+
     return app
 
 

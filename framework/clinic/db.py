@@ -355,6 +355,20 @@ class TrialDatabase:
             row.ticks = outcome.ticks
             return row
 
+    def reassign_trial(self, trial_id: str, subject_id: str) -> Trial:
+        """Move a trial to another subject (chosen on the dashboard during the trial)."""
+        if self.get_subject(subject_id) is None:
+            raise DatabaseError(f"no subject '{subject_id}' in the trial database")
+        with self.session() as s:
+            row = s.get(Trial, trial_id)
+            if row is None:
+                raise DatabaseError(f"no trial '{trial_id}' in the database")
+            old = s.get(ClinicSession, row.session_id)
+            assert old is not None
+            visit = self._session_for(s, subject_id, old.date, old.site, old.device, old.operator)
+            row.subject_id, row.session_id = subject_id, visit.id
+            return row
+
     def get_trial(self, trial_id: str) -> Trial | None:
         with self.session() as s:
             return s.get(Trial, trial_id)

@@ -81,6 +81,19 @@ class TrialRegistration:
             self._failed(exc)
         return False
 
+    def set_subject(self, subject_id: str) -> bool:
+        """The dashboard chose the trial's subject: move the row to it (created if new)."""
+        if self.db is None:
+            return False
+        try:
+            self.db.ensure_subject(subject_id, height_m=None, mass_kg=None, side="unknown",
+                                   notes=f"named on the dashboard in trial {self.info.trial_id}")
+            self.db.reassign_trial(self.info.trial_id, subject_id)
+            return True
+        except Exception as exc:
+            self._failed(exc)
+            return False
+
     def complete(self, outcome: TrialOutcome) -> bool:
         if self.db is None:
             return False

@@ -306,6 +306,8 @@ def run_study(study_file: Path, out: Path, database: str = "") -> dict[str, Any]
     allocation = _allocation(out)
     codes = {c: PluginSpec.model_validate(s) for c, s in allocation["codes"].items()}
     db = TrialDatabase.open(database, out / TRIALS_DIR)
+    state["database"] = db.url  # unblinding finds the rows where the study wrote them
+    write_study(out, state)
     try:
         base = spec.base_path()
         from framework.config.loader import load_config
@@ -380,7 +382,7 @@ def unblind(directory: Path, database: str = "", operator: str = "") -> Path:
     allocation = _allocation(directory)
     codes: dict[str, dict[str, Any]] = allocation["codes"]
     slot = state["slot"]
-    db = TrialDatabase.open(database, directory / TRIALS_DIR)
+    db = TrialDatabase.open(database or state.get("database", ""), directory / TRIALS_DIR)
     try:
         per_block: list[dict[str, Any]] = []
         for block in state["blocks"]:
@@ -500,6 +502,7 @@ def blinded_view(directory: Path) -> dict[str, Any]:
     """What the dashboard's study panel shows: the plan with codes only (no allocation)."""
     state = copy.deepcopy(read_study(directory))
     state.pop("base_config", None)
+    state.pop("database", None)
     return state
 
 

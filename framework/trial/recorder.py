@@ -202,6 +202,11 @@ class Recorder:
                 event = blind_event(event, self._secret, self.code)
             writer.write_event(event)
             self.info.events.append(event)
+            detail = str(event.get("detail", ""))
+            if event.get("kind") == "trial_meta" and detail.startswith("subject="):
+                # the subject picked on the dashboard: trial.json and the database follow it
+                self.info.subject = detail.split("=", 1)[1] or self.info.subject
+                self.registration.set_subject(self.info.subject)
             self._events_dirty = True
         return total
 

@@ -195,9 +195,11 @@ def test_real_trial_in_the_browser(browser: Browser, tmp_path: Path, telemetry_n
         page.context.close()  # one rendering page at a time on a small machine
         viewer = _login(browser, base, view_token)
         viewer.select_option("#swap-knee-select", before_type)
-        viewer.click("#swap-knee")
-        text = _message(viewer, "refused (403)")
-        assert "needs operator" in text
+        assert viewer.locator("#swap-knee").is_disabled()  # shown, not usable by a viewer
+        status, detail = viewer.evaluate(f"""async () => {{ const r = await fetch('/api/controllers/knee',
+            {{method: 'POST', headers: {{'Content-Type': 'application/json'}},
+              body: JSON.stringify({{type: {before_type!r}}})}}); return [r.status, (await r.json()).detail]; }}""")
+        assert status == 403 and "needs operator" in detail
         viewer.screenshot(path=str(ARTIFACTS / "real_trial_viewer_refused.png"))
         time.sleep(0.3)
         assert len([e for e in _ring_events(telemetry_name) if e["kind"] == "swap"]) == 1
