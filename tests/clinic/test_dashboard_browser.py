@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import subprocess
 import sys
 import time
 import uuid
@@ -155,7 +154,7 @@ def test_clinic_dashboard(browser: Browser, clinic: dict[str, Any], tmp_path: Pa
                                timeout=20000)
         rows = page.locator("#step-table tbody tr").all()
         cells = [r.locator("td").all_text_contents() for r in rows]
-        for step, cadence, stance, rmse_st, rmse_sw, _, peak_sw in cells:
+        for _step, cadence, stance, rmse_st, rmse_sw, _, peak_sw in cells:
             assert float(cadence) == pytest.approx(120.0, abs=0.2)  # 1 s strides
             assert float(stance) == pytest.approx(0.6, abs=0.01)
             assert float(rmse_st) == pytest.approx(0.02, abs=1e-3)
