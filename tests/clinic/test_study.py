@@ -83,7 +83,7 @@ def test_records_database_and_study_file_show_codes_only(study_dir: Path) -> Non
     texts = [p.read_text() for p in public] + [(d / "trial.json").read_text() for d in trial_dirs]
     for d in trial_dirs:
         data = read_record(d / RECORD_FILE)
-        assert len(data.ticks) > 1000
+        assert len(data.ticks) > 100  # a trial may end early in a fall: it is still recorded
         texts.append(_strings(data.metadata) + _strings(data.events) + _strings(data.schemas))
     rows = json.loads(cli("trials", "list", "--json", "--dir", str(study_dir / "trials")).stdout)
     texts.append(_strings(rows))
