@@ -247,6 +247,35 @@ def study_run(study: Annotated[Path, typer.Argument(help="study file (configs/st
     typer.echo(f"unblind with: prosthesis study unblind {out}")
 
 
+@study_app.command("prepare")
+def study_prepare(study: Annotated[Path, typer.Argument(help="study file (configs/studies/...)")],
+                  out: Annotated[Path, typer.Option(help="new study directory")],
+                  db: DbOption = "") -> None:
+    """Draw the codes and the block order for a study run block by block (codes only)."""
+    from framework.clinic.db import resolve_url
+    from framework.clinic.study import (
+        TRIALS_DIR,
+        StudyError,
+        load_study,
+        prepare_study,
+        write_study,
+    )
+    from framework.config import ConfigError
+
+    try:
+        state = prepare_study(load_study(study), out)
+    except ConfigError as exc:
+        _fail(exc.message)
+        return
+    except StudyError as exc:
+        _fail(str(exc))
+        return
+    state["database"] = resolve_url(db, out / TRIALS_DIR)
+    write_study(out, state)
+    typer.echo(f"study {state['study_id']}: blocks " + ", ".join(
+        f"{b['block']}:{b['code']}" for b in state["blocks"]))
+
+
 @study_app.command("show")
 def study_show(directory: Annotated[Path, typer.Argument(help="study directory")],
                as_json: JsonOption = False) -> None:
@@ -336,3 +365,24 @@ def model_urdf(device: Annotated[str, typer.Argument(help="device file name (con
     else:
         out.write_text(text)
         typer.echo(f"wrote {out}")
+
+
+@study_app.command("block")
+def study_block(directory: Annotated[Path, typer.Argument(help="study directory")],
+                block: Annotated[int, typer.Option(help="block number")],
+                config: Annotated[Path, typer.Option(help="run config of the session")],
+                duration: Annotated[float | None, typer.Option(help="stop after S seconds")] = None,
+                set_: Annotated[list[str] | None, typer.Option("--set", help="override")] = None) -> None:
+    """Run one trial of a block with its (hidden) controller; records show only the code."""
+    from framework.clinic.study import StudyError, run_block
+    from framework.config import ConfigError
+
+    try:
+        result = run_block(directory, block, config, list(set_ or []), duration)
+    except ConfigError as exc:
+        _fail(exc.message)
+        return
+    except StudyError as exc:
+        _fail(str(exc))
+        return
+    typer.echo(f"block {result['block']} ({result['code']}): trials {', '.join(result['trials'])}")

@@ -509,3 +509,49 @@ def blinded_view(directory: Path) -> dict[str, Any]:
 def study_dirs(root: Path) -> list[Path]:
     return sorted(p.parent for p in root.glob(f"*/{STUDY_FILE}"))
 
+
+
+# -- one block of a live study ------------------------------------------------------
+def run_block(directory: Path, block_number: int, config_path: Path, overrides: list[str],
+              duration_s: float | None = None) -> dict[str, Any]:
+    """Run one trial of a block through ``prosthesis run`` machinery (loop here, recorder
+    as its child) with the block's controller taken from the sealed allocation; the record
+    and the database get only the code. Returns the block (codes only).
+
+    The dashboard stays off for a blinded block: its controller panel names the active
+    controller."""
+    from framework.run import run
+
+    state = read_study(directory)
+    if state["status"] != "blinded":
+        raise StudyError("the study is unblinded: no more blocks")
+    blocks = {b["block"]: b for b in state["blocks"]}
+    if block_number not in blocks:
+        raise StudyError(f"no block {block_number} (blocks 1..{len(blocks)})")
+    block = blocks[block_number]
+    if len(block["trials"]) >= int(state.get("trials_per_block", 1)):
+        raise StudyError(f"block {block_number} already has its {len(block['trials'])} trial(s)")
+    allocation = _allocation(directory)
+    controller = PluginSpec.model_validate(allocation["codes"][block["code"]])
+    slot = state["slot"]
+    trials_dir = directory / TRIALS_DIR
+    forced = [
+        f"controllers.{slot}.type={controller.type}",
+        f"controllers.{slot}.params={json.dumps(controller.params)}",
+        f"controllers.{slot}.alternatives=[]",
+        "dashboard.enabled=false", "recording.enabled=true",
+        f"trial.subject_id={state['subject']}", f"trial.study_id={state['study_id']}",
+        f"trial.study_block={block_number}", f"trial.study_code={block['code']}",
+    ]
+    if state.get("database"):
+        forced.append(f"recording.database={state['database']}")
+    summary = run(str(config_path), [*overrides, *forced], duration_s=duration_s,
+                  record_dir=str(trials_dir))
+    trial_dir = summary.get("trial_dir")
+    if not trial_dir:
+        raise StudyError("the block's trial was not recorded (no trial directory)")
+    state = read_study(directory)  # re-read: ratings may have been entered meanwhile
+    target = next(b for b in state["blocks"] if b["block"] == block_number)
+    target["trials"].append(Path(trial_dir).name)
+    write_study(directory, state)
+    return target

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import uuid
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -147,3 +148,34 @@ def test_unblind_reports_per_controller_with_paired_tests(study_dir: Path) -> No
     assert page.count("<tr>") >= 1 + 3 + 1 + 12 + 1 + 6
     with pytest.raises(StudyError, match="ratings are closed"):
         record_rating(study_dir, 1, {"comfort": 3})
+
+
+def test_live_block_runs_the_hidden_controller(tmp_path: Path) -> None:
+    out = tmp_path / "live"
+    db = f"sqlite:///{tmp_path / 'lab.sqlite'}"
+    prepared = cli("study", "prepare", str(STUDY), "--out", str(out), "--db", db).stdout
+    assert "blocks 1:" in prepared
+    result = cli("study", "block", str(out), "--block", "1", "--config",
+                 "configs/sim_rubber_floor.yaml", "--duration", "3",
+                 "--set", f"telemetry.name=lb{uuid.uuid4().hex[:8]}")
+    state = read_study(out)
+    block = state["blocks"][0]
+    assert f"block 1 ({block['code']})" in result.stdout and len(block["trials"]) == 1
+    trial_dir = out / "trials" / block["trials"][0]
+    info = json.loads((trial_dir / "trial.json").read_text())
+    data = read_record(trial_dir / RECORD_FILE)
+    text = json.dumps(info) + _strings(data.metadata) + _strings(data.events) + result.stdout
+    for name in NAMES:
+        assert not re.search(rf"(?<![A-Za-z0-9_]){name}(?![A-Za-z0-9_])", text), name
+    assert info["controllers"]["knee"] == block["code"] and info["subject"] == "S01"
+    assert len(data.ticks) == 498  # 3 s at 166 Hz
+    rows = json.loads(cli("trials", "list", "--json", "--db", db).stdout)
+    assert [(r["id"], r["study_code"], r["blinded"], r["status"]) for r in rows] == [
+        (trial_dir.name, block["code"], True, "completed")]
+    # the controller that ran is the allocation's (the record's torques say which slot ran
+    # what only through the code; the sealed allocation names it)
+    allocation = json.loads((out / ALLOCATION_FILE).read_text())["codes"][block["code"]]
+    assert allocation["type"] in NAMES
+    again = cli("study", "block", str(out), "--block", "1", "--config",
+                "configs/sim_rubber_floor.yaml", "--duration", "3", check=False)
+    assert again.returncode == 2 and "already has its 1 trial" in again.stderr
