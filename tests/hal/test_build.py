@@ -14,7 +14,7 @@ from framework.config.base import PluginSpec
 from framework.config.loader import load_config
 from framework.registry import HAL_MODES, default_registry
 from framework.scheduler import apply_realtime_settings, restore_realtime_state, save_realtime_state
-from framework.services import Service, ServiceSet, TruthSample
+from framework.services import Service, ServiceEvent, ServiceSet, StopRequest, TruthSample
 from framework.signals import Health, JointCommand
 from hal.build import ClockedHardwareLayer, emulated_device_specs, open_emulated, open_hardware
 from hal.drivers.insole_udp import InsoleUdpDriver
@@ -127,6 +127,11 @@ def test_a_dead_emulator_process_is_a_stop_request() -> None:
     assert isinstance(emulators, EmulatorProcess)
     services.start()
     try:
+        # what the child reports becomes events and stop requests (a report as the pipe carries it)
+        emulators._absorb(("report", [("fall", "knee collapse at 3.2 s"), ("foot_strike", "x"),
+                                      ("fault_start", "imu: disconnect")], None, 0.0))
+        assert emulators.drain_events() == [ServiceEvent("fault_start", "imu: disconnect")]
+        assert emulators.drain_stop_requests() == [StopRequest("fall", "knee collapse at 3.2 s", "emulators")]
         emulators.process.kill()
         assert wait_until(lambda: bool(emulators._stops), 20.0)
         stops = emulators.drain_stop_requests()
@@ -136,3 +141,30 @@ def test_a_dead_emulator_process_is_a_stop_request() -> None:
     finally:
         layer.stop()
         services.stop()
+
+
+def test_one_error_hierarchy_and_named_open_failures() -> None:
+    from hal.drivers.base import DeviceContext, DriverConfig, DriverConfigError, StreamingDevice
+    from hal.emulators.process import EmulatorProcessError
+    from hal.errors import DeviceOpenError, HalError
+    from hal.interfaces import Imu
+    from hal.transports import TransportError
+
+    assert issubclass(TransportError, HalError) and issubclass(TransportError, OSError)
+    assert issubclass(DriverConfigError, HalConfigError) and issubclass(EmulatorProcessError, HalError)
+
+    class Broken(StreamingDevice, Imu):  # type: ignore[type-arg]
+        closed = 0
+
+        def _open(self) -> None:
+            raise RuntimeError("bus exploded")
+
+        def _close(self) -> None:
+            Broken.closed += 1
+
+    device = Broken("imu", DriverConfig(), DeviceContext())
+    with pytest.raises(DeviceOpenError, match=r"device 'imu' \(Broken\): cannot open: RuntimeError: bus exploded"):
+        device.start()
+    assert Broken.closed == 1 and not device.is_open
+    device.stop()  # idempotent after a failed start
+    assert device.latest() is None and device.health(0.0).reason == "no sample yet"
