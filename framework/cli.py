@@ -37,6 +37,12 @@ def trial_repair(trial: Annotated[Path, typer.Argument(help="trial directory")])
         typer.echo(f"cannot repair {trial}: {exc}", err=True)
         raise typer.Exit(2) from exc
     typer.echo(result.detail if result.repaired else f"{trial}: {result.detail}, nothing to do")
+from framework.clinic.cli import model_app, study_app, subjects_app, trials_app  # noqa: E402
+
+app.add_typer(subjects_app, name="subjects")
+app.add_typer(trials_app, name="trials")
+app.add_typer(study_app, name="study")
+app.add_typer(model_app, name="model")
 
 SetOption = Annotated[list[str] | None, typer.Option("--set", help="override: dotted.path=value (repeatable)")]
 JsonOption = Annotated[bool, typer.Option("--json", help="machine-readable output")]
