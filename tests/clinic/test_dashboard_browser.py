@@ -64,6 +64,17 @@ def clinic(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"root": root, "trials": trials, "db": db_url, "study": root / "study"}
 
 
+def _wait_js(page: Any, expression: str, timeout: float = 10000) -> None:
+    """Poll a page expression until it is true. (``wait_for_function`` builds its
+    predicate with ``new Function``, which the dashboard's CSP refuses, as it should;
+    ``evaluate`` goes through the debugger protocol, outside the page's CSP.)"""
+    deadline = time.monotonic() + timeout / 1000.0
+    while not page.evaluate(expression):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"still false after {timeout / 1000.0:.0f} s: {expression}")
+        time.sleep(0.05)
+
+
 def _login(browser: Browser, base: str, token: str, width: int = 1024, height: int = 768) -> Page:
     page = browser.new_context(viewport={"width": width, "height": height}).new_page()
     page.goto(f"{base}/login")
@@ -71,13 +82,13 @@ def _login(browser: Browser, base: str, token: str, width: int = 1024, height: i
     page.click("#login")
     page.wait_for_url(f"{base}/")
     page.goto(f"{base}/?dpr=0.5")
-    page.wait_for_function("document.getElementById('loop-status').textContent === 'loop live'",
+    _wait_js(page, "document.getElementById('loop-status').textContent === 'loop live'",
                            timeout=15000)
     return page
 
 
 def _msg(page: Page, needle: str) -> str:
-    page.wait_for_function(f"document.getElementById('msg').textContent.includes({needle!r})",
+    _wait_js(page, f"document.getElementById('msg').textContent.includes({needle!r})",
                            timeout=10000)
     return str(page.locator("#msg").text_content())
 
@@ -107,7 +118,7 @@ def test_clinic_dashboard(browser: Browser, clinic: dict[str, Any], tmp_path: Pa
         frame = page.frame_locator("#view")
         frame.locator(".uplot canvas").first.wait_for(timeout=30000)
         view = page.frames[1]
-        view.wait_for_function("document.getElementById('clinic-view-css') !== null", timeout=10000)
+        _wait_js(view, "document.getElementById('clinic-view-css') !== null", timeout=10000)
         geometry = view.evaluate("""() => {
             const p = document.querySelector('[data-floating-window]').getBoundingClientRect();
             const n = [...document.querySelectorAll('.mantine-Notifications-root')]
@@ -125,13 +136,13 @@ def test_clinic_dashboard(browser: Browser, clinic: dict[str, Any], tmp_path: Pa
         _msg(page, "e-stop: applied")
         assert loop.estop
         page.click("#drawer-toggle")
-        page.wait_for_function("document.getElementById('side').getBoundingClientRect().x >= 0",
+        _wait_js(page, "document.getElementById('side').getBoundingClientRect().x >= 0",
                                timeout=5000)
         page.click("#reset")
         _msg(page, "reset: applied")
 
         # -- subject picker: the database's subjects, create one, choose one for the trial
-        page.wait_for_function("document.querySelectorAll('#subject-select option').length > 0",
+        _wait_js(page, "document.querySelectorAll('#subject-select option').length > 0",
                                timeout=10000)
         options = page.locator("#subject-select option").all_text_contents()
         assert options == ["S01 (right, 6 trials)"]  # 2 recorded + 4 study trials
@@ -150,7 +161,7 @@ def test_clinic_dashboard(browser: Browser, clinic: dict[str, Any], tmp_path: Pa
         assert ("trial_meta", "olivia", {"fields": {"subject": "S01"}}) in loop.commands_seen
 
         # -- live per-step metrics (the synthetic knee trails its desired by 0.02 rad)
-        page.wait_for_function("document.querySelectorAll('#step-table tbody tr').length >= 3",
+        _wait_js(page, "document.querySelectorAll('#step-table tbody tr').length >= 3",
                                timeout=20000)
         rows = page.locator("#step-table tbody tr").all()
         cells = [r.locator("td").all_text_contents() for r in rows]
@@ -194,7 +205,7 @@ def test_clinic_dashboard(browser: Browser, clinic: dict[str, Any], tmp_path: Pa
 
         # -- history page: the subject's trials, two compared
         page.goto(f"{base}/history?subject=S01")
-        page.wait_for_function("document.querySelectorAll('#trials tbody tr').length === 6",
+        _wait_js(page, "document.querySelectorAll('#trials tbody tr').length === 6",
                                timeout=10000)
         recorded = [t for t in db.trials(subject="S01") if not t.study_id]
         for row in recorded:

@@ -237,7 +237,8 @@ def test_security_headers_on_every_response(client: TestClient, method: str, pat
 def test_csp_allows_exactly_the_pages_inline_scripts(client: TestClient) -> None:
     csp = client.get("/login").headers["content-security-policy"]
     script_src = csp.split("script-src")[1].split(";")[0]
-    expected = _script_hashes("login.html") + _script_hashes("index.html")
+    pages = sorted(f.name for f in (REPO / "dashboard" / "static").iterdir() if f.name.endswith(".html"))
+    expected = [d for page in pages for d in _script_hashes(page)]
     assert len(expected) >= 2
     for digest in expected:
         assert digest in script_src
