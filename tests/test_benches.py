@@ -33,6 +33,9 @@ KEY_FIELDS: dict[str, tuple[str, ...]] = {
                     "with_reader.reader.read", "p99_ratio_reader_vs_idle"),
     "sim_speed": ("real_time_factor", "cpu_real_time_factor", "plant_step_us.p50",
                   "baseline_aba_us.p50", "trial.share"),
+    "tick_profile": ("stages_us.read.p99", "stages_us.publish.p50", "tick_us.p99", "world_us.p50",
+                     "plant_step_us.p50", "baseline_aba_us.p50", "plant_step_over_aba",
+                     "profile.top_tottime", "profile.top_cumtime"),
     "trial_recorder": ("ring_publish_read_us_per_tick", "mcap_write_us_per_tick", "read_back_ok",
                        "crash.horizon_ms_max", "crash.flush_interval_ms"),
 }
@@ -76,6 +79,9 @@ def test_bench_quick_prints_one_json_object(name: str) -> None:
         assert result["crash"]["runs"][0]["ticks_on_disk"] > 0
     elif name == "loop_jitter":
         assert result["idle"]["ticks"] == result["with_reader"]["ticks"] == 1000  # 1 s at 1 kHz
+    elif name == "tick_profile":
+        assert result["ticks"] == 1500  # 1.5 s at 1 kHz
+        assert result["profile"]["top_tottime"] and result["profile"]["top_cumtime"]
     elif name == "controller_tick":
         assert result["failed_updates"] == 0
 

@@ -59,105 +59,150 @@ class TickSnapshot:
     truth: TruthSample | None
 
 
+class _Views:
+    """A view per field of one record (and byte views of it and its blank), made once.
+
+    Indexing a structured record by field name builds a new view on every access (about
+    0.2 us each, 60-odd per tick), and ``rec[...] = blank`` copies field by field (about
+    30 us); a byte copy into a cached view does the same in under 1 us. The dtype is packed
+    (no padding), so the bytes are exactly the fields.
+    """
+
+    def __init__(self, rec: np.ndarray, blank: np.ndarray) -> None:
+        self.rec = rec
+        self.blank = blank
+        self.rec_bytes = rec.reshape(1).view(np.uint8)
+        self.blank_bytes = blank.reshape(1).view(np.uint8)
+        self.fields: dict[str, np.ndarray] = {name: rec[name] for name in rec.dtype.names or ()}
+
+
+#: views per record, keyed by the record's id (the entry holds the record, so the id
+#: cannot be reused while cached); a loop packs into one record for its whole life
+_VIEWS: dict[int, _Views] = {}
+_MAX_VIEWS = 16
+
+
+def _views(rec: np.ndarray, blank: np.ndarray) -> _Views:
+    views = _VIEWS.get(id(rec))
+    if views is None or views.rec is not rec or views.blank is not blank:
+        if rec.shape != () or rec.dtype != blank.dtype or blank.shape != ():
+            raise ValueError(f"pack_tick needs two 0-d records of one dtype, got {rec.shape} {rec.dtype} "
+                             f"and {blank.shape} {blank.dtype}")
+        if len(_VIEWS) >= _MAX_VIEWS:
+            del _VIEWS[next(iter(_VIEWS))]
+        views = _VIEWS[id(rec)] = _Views(rec, blank)
+    return views
+
+
 def pack_tick(rec: np.ndarray, blank: np.ndarray, tick: TickSnapshot) -> None:
     """Write ``tick`` into ``rec`` (a 0-d ``TICK_DTYPE`` array), starting from ``blank``."""
-    rec[...] = blank
-    rec["seq"] = tick.seq
-    rec["t_s"] = tick.t_s
-    rec["wall_ns"] = tick.wall_ns
+    views = _views(rec, blank)
+    views.rec_bytes[...] = views.blank_bytes
+    f = views.fields
+    f["seq"][...] = tick.seq
+    f["t_s"][...] = tick.t_s
+    f["wall_ns"][...] = tick.wall_ns
     state = tick.state
-    rec["q"] = state.q
-    rec["qd"] = state.qd
-    rec["domain"] = int(state.domain)
-    rec["phase"] = state.phase
-    rec["in_contact"] = state.in_contact
-    rec["est_ground"] = state.ground
-    rec["socket_wrench"] = state.socket_wrench
-    _pack_joints(rec, tick)
-    _pack_controllers(rec, tick.outputs)
+    f["q"][...] = state.q
+    f["qd"][...] = state.qd
+    f["domain"][...] = int(state.domain)
+    f["phase"][...] = state.phase
+    f["in_contact"][...] = state.in_contact
+    f["est_ground"][...] = state.ground
+    f["socket_wrench"][...] = state.socket_wrench
+    _pack_joints(f, tick)
+    _pack_controllers(f, tick.outputs)
+    active, fallback = f["active_controller"], f["fallback_active"]
     for slot in tick.slots:
-        rec["active_controller"][slot.joint_index] = slot.active_index
-        rec["fallback_active"][slot.joint_index] = slot.fallback_active
-    _pack_sensors(rec, tick.frame)
-    _pack_devices(rec, tick.frame.devices)
-    rec["lateness_us"] = tick.lateness_us
-    rec["overruns"] = tick.overruns
-    rec["safety_flags"] = tick.safety_flags
-    rec["estop"] = tick.estop
-    rec["trial_active"] = tick.trial_active
-    rec["steps"] = tick.steps
-    rec["stage_us"] = tick.stage_us
+        active[slot.joint_index] = slot.active_index
+        fallback[slot.joint_index] = slot.fallback_active
+    _pack_sensors(f, tick.frame)
+    _pack_devices(f, tick.frame.devices)
+    f["lateness_us"][...] = tick.lateness_us
+    f["overruns"][...] = tick.overruns
+    f["safety_flags"][...] = tick.safety_flags
+    f["estop"][...] = tick.estop
+    f["trial_active"][...] = tick.trial_active
+    f["steps"][...] = tick.steps
+    f["stage_us"][...] = tick.stage_us
     if tick.truth is not None:
         truth = tick.truth
-        rec["true_q"] = truth.q
-        rec["true_qd"] = truth.qd
-        rec["true_ground"] = truth.ground_wrench
-        rec["true_socket_wrench"] = truth.socket_wrench
-        rec["true_cop_x_m"] = truth.cop_x_m
+        f["true_q"][...] = truth.q
+        f["true_qd"][...] = truth.qd
+        f["true_ground"][...] = truth.ground_wrench
+        f["true_socket_wrench"][...] = truth.socket_wrench
+        f["true_cop_x_m"][...] = truth.cop_x_m
 
 
-def _pack_joints(rec: np.ndarray, tick: TickSnapshot) -> None:
+def _pack_joints(f: dict[str, np.ndarray], tick: TickSnapshot) -> None:
     joints = tick.frame.joints
+    pos, vel, meas = f["joint_pos_rad"], f["joint_vel_rad_s"], f["joint_torque_meas_nm"]
+    ctrl, cmd = f["torque_ctrl_nm"], f["torque_cmd_nm"]
     for i, joint in enumerate(JOINT_NAMES):
         js = joints.get(joint)
         if js is not None:
-            rec["joint_pos_rad"][i] = js.position_rad
-            rec["joint_vel_rad_s"][i] = js.velocity_rad_s
-            rec["joint_torque_meas_nm"][i] = js.torque_nm
-        rec["torque_ctrl_nm"][i] = tick.ctrl_torques_nm.get(joint, 0.0)
-        rec["torque_cmd_nm"][i] = tick.cmd_torques_nm.get(joint, 0.0)
+            pos[i] = js.position_rad
+            vel[i] = js.velocity_rad_s
+            meas[i] = js.torque_nm
+        ctrl[i] = tick.ctrl_torques_nm.get(joint, 0.0)
+        cmd[i] = tick.cmd_torques_nm.get(joint, 0.0)
 
 
-def _pack_controllers(rec: np.ndarray, outputs: dict[str, ControllerOutput]) -> None:
+def _pack_controllers(f: dict[str, np.ndarray], outputs: dict[str, ControllerOutput]) -> None:
     knee_output = None
+    desired, desired_vel = f["desired_rad"], f["desired_vel_rad_s"]
     for output in outputs.values():
         for i, joint in enumerate(JOINT_NAMES):
             if joint in output.desired_rad:
-                rec["desired_rad"][i] = output.desired_rad[joint]
-                rec["desired_vel_rad_s"][i] = output.desired_vel_rad_s.get(joint, math.nan)
+                desired[i] = output.desired_rad[joint]
+                desired_vel[i] = output.desired_vel_rad_s.get(joint, math.nan)
         if "knee" in output.torque_nm:
             knee_output = output
     if knee_output is None:
-        rec["qp_status"] = int(QpStatus.NOT_APPLICABLE)
+        f["qp_status"][...] = int(QpStatus.NOT_APPLICABLE)
         return
-    rec["clf_v"] = knee_output.clf_v
-    rec["clf_vdot"] = knee_output.clf_vdot
-    rec["clf_bound"] = knee_output.clf_bound
-    rec["delta"] = knee_output.delta
-    rec["qp_status"] = int(knee_output.qp_status)
-    rec["qp_iterations"] = knee_output.qp_iterations
-    rec["solve_us"] = knee_output.solve_time_s * 1e6
+    f["clf_v"][...] = knee_output.clf_v
+    f["clf_vdot"][...] = knee_output.clf_vdot
+    f["clf_bound"][...] = knee_output.clf_bound
+    f["delta"][...] = knee_output.delta
+    f["qp_status"][...] = int(knee_output.qp_status)
+    f["qp_iterations"][...] = knee_output.qp_iterations
+    f["solve_us"][...] = knee_output.solve_time_s * 1e6
 
 
-def _pack_sensors(rec: np.ndarray, frame: SensorFrame) -> None:
+def _pack_sensors(f: dict[str, np.ndarray], frame: SensorFrame) -> None:
     metas: list[SampleMeta | None] = [None, None, None, None]
     if frame.joints:
         metas[0] = next(iter(frame.joints.values())).meta
     if frame.load_cell is not None:
-        rec["load_cell"] = frame.load_cell.as_array()
-        metas[1] = frame.load_cell.meta
+        lc = frame.load_cell
+        # the six floats as Wrench.as_array() orders them, without building the array
+        f["load_cell"][...] = (lc.fx_n, lc.fy_n, lc.fz_n, lc.mx_nm, lc.my_nm, lc.mz_nm)
+        metas[1] = lc.meta
     if frame.insole is not None:
         ins = frame.insole
         n = min(N_INSOLE_CELLS, ins.cells_kpa.shape[0])
-        rec["insole_cells_kpa"][:n] = ins.cells_kpa[:n]
-        rec["insole_fz_n"] = ins.fz_n
-        rec["insole_my_nm"] = ins.my_nm
-        rec["insole_cop_m"] = (ins.cop_x_m, ins.cop_y_m)
+        f["insole_cells_kpa"][:n] = ins.cells_kpa[:n]
+        f["insole_fz_n"][...] = ins.fz_n
+        f["insole_my_nm"][...] = ins.my_nm
+        f["insole_cop_m"][...] = (ins.cop_x_m, ins.cop_y_m)
         metas[2] = ins.meta
     if frame.imu is not None:
-        rec["imu_quat_wxyz"] = frame.imu.quat_wxyz
-        rec["imu_gyro_rad_s"] = frame.imu.gyro_rad_s
-        rec["imu_accel_m_s2"] = frame.imu.accel_m_s2
+        f["imu_quat_wxyz"][...] = frame.imu.quat_wxyz
+        f["imu_gyro_rad_s"][...] = frame.imu.gyro_rad_s
+        f["imu_accel_m_s2"][...] = frame.imu.accel_m_s2
         metas[3] = frame.imu.meta
+    seq, t_sample, health = f["sensor_seq"], f["sensor_t_sample_s"], f["sensor_health"]
     for i, meta in enumerate(metas):
         if meta is not None:
-            rec["sensor_seq"][i] = meta.seq
-            rec["sensor_t_sample_s"][i] = meta.t_sample_s
-            rec["sensor_health"][i] = int(meta.health)
+            seq[i] = meta.seq
+            t_sample[i] = meta.t_sample_s
+            health[i] = int(meta.health)
 
 
-def _pack_devices(rec: np.ndarray, devices: tuple[DeviceHealth, ...]) -> None:
-    for i, health in enumerate(devices[:MAX_DEVICES]):
-        rec["device_health"][i] = int(health.health)
-        rec["device_age_ms"][i] = health.age_s * 1e3
-        rec["device_lost"][i] = health.lost
+def _pack_devices(f: dict[str, np.ndarray], devices: tuple[DeviceHealth, ...]) -> None:
+    health, age, lost = f["device_health"], f["device_age_ms"], f["device_lost"]
+    for i, device in enumerate(devices[:MAX_DEVICES]):
+        health[i] = int(device.health)
+        age[i] = device.age_s * 1e3
+        lost[i] = device.lost

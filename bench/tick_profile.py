@@ -1,0 +1,139 @@
+"""Where a 1 kHz simulated tick goes. Prints one JSON object.
+
+The headless lockstep trial ``configs/sim_rubber_floor.yaml`` (force-sensing ID-CLF-QP on
+the knee, 2 kHz plant, telemetry off) with the loop at 1 kHz, run three times:
+
+- ``stages_us``: the loop's own per-stage timers (p50 / p99) of an unprofiled run, with
+  ``tick_us`` (read to publish, the world excluded) and ``world_us`` (the lockstep world's
+  advance: two plant steps per tick at 1 kHz) beside them.
+- ``profile``: cProfile of a second run of the same trial: the top entries by own time
+  (``top_tottime``) and by cumulative time (``top_cumtime``), in microseconds per tick
+  (cProfile inflates small calls; read the ranking, not the absolute numbers).
+- ``plant_step_us`` against ``baseline_aba_us``: one plant step while walking with an ideal
+  knee and a bare ``pinocchio.aba`` on the same model, timed interleaved in the same loop
+  (``bench/sim_speed.py``'s measurement), and their ratio: the machine is shared, read ratios.
+
+Usage: python bench/tick_profile.py [--duration 5] [--samples 4000] [--top 25] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import pstats
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from sim_speed import plant_steps  # noqa: E402
+
+from framework.config.loader import load_config  # noqa: E402
+from framework.loop import ControlLoop  # noqa: E402
+from framework.telemetry.record import STAGES  # noqa: E402
+
+CONFIG = ROOT / "configs" / "sim_rubber_floor.yaml"
+RATE_HZ = 1000.0
+
+
+def lockstep(duration_s: float, profiler: cProfile.Profile | None = None) -> ControlLoop:
+    """Tick the loop in lockstep (no pacing) for ``duration_s`` simulated seconds."""
+    config = load_config(CONFIG, [f"duration_s={duration_s}", f"scheduler.rate_hz={RATE_HZ}",
+                                  "scheduler.realtime=false"])
+    loop = ControlLoop.from_config(config, telemetry=False)
+    loop.services.start()
+    loop.hal.start()
+    try:
+        if profiler is not None:
+            profiler.enable()
+        i = 0
+        while loop.tick(i, i * loop.dt, 0.0):
+            i += 1
+    finally:
+        if profiler is not None:
+            profiler.disable()
+        loop.hal.stop()
+        loop.services.stop()
+    return loop
+
+
+def pct(values: np.ndarray) -> dict[str, float]:
+    p50, p99 = np.percentile(values, [50, 99]).tolist() if values.size else (0.0, 0.0)
+    return {"p50": round(p50, 2), "p99": round(p99, 2)}
+
+
+def _where(func: tuple[str, int, str]) -> str:
+    filename, line, name = func
+    path = Path(filename)
+    try:
+        filename = str(path.relative_to(ROOT))
+    except ValueError:
+        filename = path.name if filename not in ("~", "") else filename
+    return f"{filename}:{line}({name})" if line else name
+
+
+def top_entries(profiler: cProfile.Profile, ticks: int, key: str, n: int) -> list[dict[str, Any]]:
+    stats = pstats.Stats(profiler)
+    rows = []
+    for func, (_cc, ncalls, tottime, cumtime, _callers) in stats.stats.items():  # type: ignore[attr-defined]
+        rows.append({"function": _where(func), "calls_per_tick": round(ncalls / ticks, 2),
+                     "tottime_us_per_tick": round(tottime / ticks * 1e6, 2),
+                     "cumtime_us_per_tick": round(cumtime / ticks * 1e6, 2)})
+    rows.sort(key=lambda r: r[key], reverse=True)
+    return rows[:n]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--duration", type=float, default=5.0, help="simulated seconds per run")
+    parser.add_argument("--samples", type=int, default=4000, help="plant steps timed")
+    parser.add_argument("--top", type=int, default=25, help="profile entries listed")
+    parser.add_argument("--quick", action="store_true", help="1.5 s runs, 1000 plant steps (<= 15 s)")
+    args = parser.parse_args()
+    if args.quick:
+        args.duration, args.samples = min(args.duration, 1.5), min(args.samples, 1000)
+
+    wall0 = time.perf_counter()
+    loop = lockstep(args.duration)
+    run_wall_s = time.perf_counter() - wall0
+    valid = loop.stats.valid()
+    stages = loop.stats.stages_us[valid]
+    ticks = int(stages.shape[0])
+    stage_us = {name: pct(stages[:, k]) for k, name in enumerate(STAGES)}
+    world = loop.world_us[valid]
+    loop.close()
+
+    profiler = cProfile.Profile()
+    profiled = lockstep(args.duration, profiler)
+    profiled_ticks = max(int(profiled.stats.count), 1)
+    profiled.close()
+
+    times = plant_steps(args.samples)
+    step, aba = pct(times["step"]), pct(times["aba"])
+    print(json.dumps({
+        "bench": "tick_profile", "quick": args.quick, "rate_hz": RATE_HZ, "ticks": ticks,
+        "simulated_s": round(ticks / RATE_HZ, 3), "wall_s": round(run_wall_s, 3),
+        "real_time_factor": round(ticks / RATE_HZ / run_wall_s, 3),
+        "stages_us": stage_us,
+        "tick_us": pct(stages.sum(axis=1)),
+        "world_us": pct(world),
+        "plant_step_us": step, "baseline_aba_us": aba,
+        "plant_step_over_aba": round(step["p50"] / aba["p50"], 2),
+        "human_wrench_us": pct(times["human"]),
+        "profile": {
+            "ticks": profiled_ticks,
+            "top_tottime": top_entries(profiler, profiled_ticks, "tottime_us_per_tick", args.top),
+            "top_cumtime": top_entries(profiler, profiled_ticks, "cumtime_us_per_tick", args.top),
+        },
+    }))
+
+
+if __name__ == "__main__":
+    main()
