@@ -34,6 +34,26 @@ class SafetyFlag(enum.IntFlag):
     FAULTED_INPUT = 1024
 
 
+#: the flags as plain ints, for the per-tick arithmetic in SafetyLayer.apply
+_TORQUE_SATURATED = int(SafetyFlag.TORQUE_SATURATED)
+_RATE_LIMITED = int(SafetyFlag.RATE_LIMITED)
+_JOINT_LIMIT = int(SafetyFlag.JOINT_LIMIT)
+_STALE_INPUT = int(SafetyFlag.STALE_INPUT)
+_FALLBACK = int(SafetyFlag.FALLBACK)
+_ESTOP = int(SafetyFlag.ESTOP)
+_DRIVES_LOST = int(SafetyFlag.DRIVES_LOST)
+_NON_FINITE = int(SafetyFlag.NON_FINITE)
+_FAULTED_INPUT = int(SafetyFlag.FAULTED_INPUT)
+
+#: event kind of each flag's rising edge (and, with ``_cleared``, of an input flag's falling one)
+_EDGE_NAMES: dict[SafetyFlag, str] = {
+    SafetyFlag.TORQUE_SATURATED: "torque_saturated", SafetyFlag.RATE_LIMITED: "rate_limited",
+    SafetyFlag.JOINT_LIMIT: "joint_limit", SafetyFlag.DRIVES_LOST: "drives_lost",
+    SafetyFlag.NON_FINITE: "non_finite_torque",
+    SafetyFlag.STALE_INPUT: "stale_input", SafetyFlag.FAULTED_INPUT: "faulted_input",
+}
+
+
 @dataclass(frozen=True, slots=True)
 class SafetyEvent:
     t: float
@@ -75,6 +95,8 @@ class SafetyLayer:
                  present_inputs: frozenset[str] = frozenset({"joints", "load_cell", "insole", "imu"})) -> None:
         self.config = config
         self.present_inputs = present_inputs
+        # the optional inputs this device set has, in the order they are classified
+        self._optional_inputs = tuple(n for n in ("load_cell", "insole", "imu") if n in present_inputs)
         self.stale_after = dict(hal.stale_after_s)
         self.joint_names = joint_names
         self.dt = 1.0 / rate_hz
@@ -102,24 +124,19 @@ class SafetyLayer:
         stale: set[str] = set()
         faulted: set[str] = set()
         reasons: dict[str, str] = {}
-        metas: dict[str, SampleMeta | None] = {
-            "load_cell": frame.load_cell.meta if frame.load_cell else None,
-            "insole": frame.insole.meta if frame.insole else None,
-            "imu": frame.imu.meta if frame.imu else None,
-        }
+        joints_after = self.stale_after.get("joints", 0.02)
         for joint in self.joint_names:
             state = frame.joints.get(joint)
-            verdict, why = _classify(state.meta if state else None, now, self.stale_after.get("joints", 0.02))
+            verdict, why = _classify(state.meta if state else None, now, joints_after)
             if verdict == "ok" and state is not None and not (
                     math.isfinite(state.position_rad) and math.isfinite(state.velocity_rad_s)):
                 verdict, why = "faulted", "non-finite position or velocity"
             if verdict != "ok":
                 (stale if verdict == "stale" else faulted).add("joints")
                 reasons["joints"] = f"{joint}: {why}"
-        for name, meta in metas.items():
-            if name not in self.present_inputs:
-                continue
-            verdict, why = _classify(meta, now, self.stale_after.get(name, 0.02))
+        for name in self._optional_inputs:
+            sample = frame.load_cell if name == "load_cell" else frame.insole if name == "insole" else frame.imu
+            verdict, why = _classify(sample.meta if sample else None, now, self.stale_after.get(name, 0.02))
             if verdict == "stale":
                 stale.add(name)
                 reasons[name] = why
@@ -148,55 +165,62 @@ class SafetyLayer:
     def apply(self, t: float, requested: dict[str, float], frame: SensorFrame,
               inputs: InputStatus, extra_flags: SafetyFlag = SafetyFlag.NONE) -> tuple[dict[str, float], bool, SafetyFlag]:
         """Return (torques to write, drives enabled, flags)."""
-        flags = extra_flags
+        # flags as a plain int until the return: every IntFlag operation builds an enum
+        # member (about 1 us each, a dozen per tick)
+        flags = int(extra_flags)
         if inputs.stale:
-            flags |= SafetyFlag.STALE_INPUT
+            flags |= _STALE_INPUT
         if inputs.faulted:
-            flags |= SafetyFlag.FAULTED_INPUT
+            flags |= _FAULTED_INPUT
         enabled = True
         out: dict[str, float] = {}
-        drives_lost = "joints" in inputs.unusable
-        changed = (flags ^ self._last_flags) & SafetyFlag.FALLBACK
-        recovered = self._last_flags & SafetyFlag.DRIVES_LOST and not drives_lost
+        drives_lost = "joints" in inputs.stale or "joints" in inputs.faulted
+        last = int(self._last_flags)
+        changed = (flags ^ last) & _FALLBACK
+        recovered = last & _DRIVES_LOST and not drives_lost
         if changed or recovered:
             self.gentle_until_s = t + self.config.restart_ramp_s
         gentle = t < self.gentle_until_s
+        estopped = self.estopped
+        joints = frame.joints
         for joint in self.joint_names:
             tau = requested.get(joint, 0.0)
-            state = frame.joints.get(joint)
+            state = joints.get(joint)
             if not math.isfinite(tau):
-                flags |= SafetyFlag.NON_FINITE
+                flags |= _NON_FINITE
                 tau = 0.0
-            if self.estopped:
-                flags |= SafetyFlag.ESTOP
+            if estopped:
+                flags |= _ESTOP
                 damping = self.config.estop_mode == "damping" and state is not None and not drives_lost
                 tau = -self.config.estop_damping_nm_s_rad * state.velocity_rad_s if damping and state else 0.0
             elif state is not None:
                 tau, hit = self._joint_limit_guard(joint, tau, state.position_rad)
                 if hit:
-                    flags |= SafetyFlag.JOINT_LIMIT
+                    flags |= _JOINT_LIMIT
             limit = self.torque_limit[joint]
             if abs(tau) > limit:
                 tau = math.copysign(limit, tau)
-                flags |= SafetyFlag.TORQUE_SATURATED
+                flags |= _TORQUE_SATURATED
             rate = min(self.rate_limit[joint], self.gentle_rate[joint]) if gentle else self.rate_limit[joint]
             step = rate * self.dt
             previous = self.previous[joint]
-            if not self.estopped and abs(tau - previous) > step:
+            if not estopped and abs(tau - previous) > step:
                 tau = previous + math.copysign(step, tau - previous)
-                flags |= SafetyFlag.RATE_LIMITED
+                flags |= _RATE_LIMITED
             if drives_lost:
                 tau = 0.0
             if not math.isfinite(tau):  # checked last: nothing above may pass a NaN to a drive
-                flags |= SafetyFlag.NON_FINITE
+                flags |= _NON_FINITE
                 tau = 0.0
             out[joint] = tau
             self.previous[joint] = tau
         if drives_lost:
-            flags |= SafetyFlag.DRIVES_LOST
+            flags |= _DRIVES_LOST
             enabled = False
-        self._edge_events(t, flags, inputs)
-        return out, enabled, flags
+        result = SafetyFlag(flags)
+        if flags != last:  # no edge, no event: the common tick skips the scan
+            self._edge_events(t, result, inputs)
+        return out, enabled, result
 
     def _joint_limit_guard(self, joint: str, tau: float, q: float) -> tuple[float, bool]:
         """Beyond the soft limit: remove torque into the limit, add a restoring spring."""
@@ -209,13 +233,7 @@ class SafetyLayer:
 
     def _edge_events(self, t: float, flags: SafetyFlag, inputs: InputStatus) -> None:
         rising = flags & ~self._last_flags
-        names = {
-            SafetyFlag.TORQUE_SATURATED: "torque_saturated", SafetyFlag.RATE_LIMITED: "rate_limited",
-            SafetyFlag.JOINT_LIMIT: "joint_limit", SafetyFlag.DRIVES_LOST: "drives_lost",
-            SafetyFlag.NON_FINITE: "non_finite_torque",
-            SafetyFlag.STALE_INPUT: "stale_input", SafetyFlag.FAULTED_INPUT: "faulted_input",
-        }
-        for flag, kind in names.items():
+        for flag, kind in _EDGE_NAMES.items():
             if rising & flag:
                 detail = ""
                 if flag is SafetyFlag.STALE_INPUT:
@@ -228,7 +246,7 @@ class SafetyLayer:
         cleared = self._last_flags & ~flags
         for flag in (SafetyFlag.STALE_INPUT, SafetyFlag.FAULTED_INPUT, SafetyFlag.DRIVES_LOST):
             if cleared & flag:
-                self._pending.append(SafetyEvent(t, names[flag] + "_cleared", "input recovered"))
+                self._pending.append(SafetyEvent(t, _EDGE_NAMES[flag] + "_cleared", "input recovered"))
         self._last_flags = flags
 
     def drain_events(self) -> list[SafetyEvent]:
