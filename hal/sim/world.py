@@ -63,6 +63,9 @@ class SimWorld:
         self._init_sensors(rngs)
         self.history = np.zeros((HISTORY_ROWS, _CELLS + self.layout.n_cells))
         self.history[:, _T] = -math.inf
+        # the rows' times again as Python floats: the sensor reads walk them back every
+        # tick, and a list index is several times cheaper than a numpy scalar one
+        self._row_t: list[float] = [-math.inf] * HISTORY_ROWS
         self._head = -1
         self._events: list[tuple[str, str]] = []
         self._loaded = False
@@ -153,6 +156,7 @@ class SimWorld:
         self._head = (self._head + 1) % HISTORY_ROWS
         row = self.history[self._head]
         row[_T] = t
+        self._row_t[self._head] = float(row[_T])
         # q, qd, qdd, socket wrench, knee and ankle torque: the plant's contiguous state.
         row[_Q:_CELLS] = self.plant.state
         np.multiply(self.plant.contact.pressure_pa, 1e-3, out=row[_CELLS:])  # kPa
@@ -162,16 +166,16 @@ class SimWorld:
 
         Rows are written in time order, so walking back from the newest is a
         handful of steps for any sensor delay (a full scan would cost more)."""
-        history = self.history
+        times = self._row_t
         index = self._head
         for _ in range(HISTORY_ROWS - 1):
-            if history[index, _T] <= t + 1e-12:
-                return history[index]
+            if times[index] <= t + 1e-12:
+                return self.history[index]
             previous = index - 1 if index > 0 else HISTORY_ROWS - 1
-            if history[previous, _T] == -math.inf:
+            if times[previous] == -math.inf:
                 break
             index = previous
-        return history[index]
+        return self.history[index]
 
     # -- events -----------------------------------------------------------
     def _contact_events(self) -> None:
@@ -259,16 +263,17 @@ class SimWorld:
         row = self._row_at(t_sample)
         i = JOINT_INDEX[name]
         encoder = self.encoders[name]
-        position = encoder.position(float(row[_Q + i]))
+        # row.item(k): the same double as float(row[k]), without a numpy scalar in between
+        position = encoder.position(row.item(_Q + i))
         if encoder.ideal:
-            velocity = float(row[_QD + i])
+            velocity = row.item(_QD + i)
         else:
             earlier = self._row_at(t_sample - cfg.velocity_window_s)
-            window = float(row[_T] - earlier[_T])
-            velocity = ((position - encoder.position(float(earlier[_Q + i]))) / window
-                        if window > 0.0 else float(row[_QD + i]))
-        torque = encoder.torque(float(row[_TAU + (0 if name == "knee" else 1)]))
-        return float(row[_T]), position, velocity, torque
+            window = row.item(_T) - earlier.item(_T)
+            velocity = ((position - encoder.position(earlier.item(_Q + i))) / window
+                        if window > 0.0 else row.item(_QD + i))
+        torque = encoder.torque(row.item(_TAU + (0 if name == "knee" else 1)))
+        return row.item(_T), position, velocity, torque
 
     def set_joint_torque(self, name: str, torque_nm: float) -> None:
         self.plant.set_command(name, torque_nm)
