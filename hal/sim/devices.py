@@ -17,6 +17,7 @@ from framework.insole import InsoleLayout
 from framework.signals import (
     DeviceHealth,
     FloatArray,
+    Health,
     ImuSample,
     InsoleFrame,
     JointState,
@@ -36,8 +37,11 @@ class _Counted:
         self.t_sample = -math.inf
 
     def counted_health(self, name: str, now_s: float) -> DeviceHealth:
-        age = now_s - self.t_sample if self.received else math.inf
-        return ok_health(name, self.rate_hz, age, self.received, stale_after_s=self.stale_after_s)
+        received = self.received
+        age = now_s - self.t_sample if received else math.inf
+        if age <= self.stale_after_s:  # every tick of a healthy device: ok_health's result, built directly
+            return DeviceHealth(name, Health.OK, self.rate_hz, age, received, 0, 0, "")
+        return ok_health(name, self.rate_hz, age, received, stale_after_s=self.stale_after_s)
 
 
 class SimJoint(JointActuator):
