@@ -9,6 +9,7 @@ never the previous tick's value.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +81,7 @@ class _Views:
 #: cannot be reused while cached); a loop packs into one record for its whole life
 _VIEWS: dict[int, _Views] = {}
 _MAX_VIEWS = 16
+_VIEWS_LOCK = threading.Lock()  # only taken on a miss: two threads packing may both add
 
 
 def _views(rec: np.ndarray, blank: np.ndarray) -> _Views:
@@ -88,9 +90,11 @@ def _views(rec: np.ndarray, blank: np.ndarray) -> _Views:
         if rec.shape != () or rec.dtype != blank.dtype or blank.shape != ():
             raise ValueError(f"pack_tick needs two 0-d records of one dtype, got {rec.shape} {rec.dtype} "
                              f"and {blank.shape} {blank.dtype}")
-        if len(_VIEWS) >= _MAX_VIEWS:
-            del _VIEWS[next(iter(_VIEWS))]
-        views = _VIEWS[id(rec)] = _Views(rec, blank)
+        views = _Views(rec, blank)
+        with _VIEWS_LOCK:
+            while len(_VIEWS) >= _MAX_VIEWS:
+                del _VIEWS[next(iter(_VIEWS))]
+            _VIEWS[id(rec)] = views
     return views
 
 

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 import framework.loop as loop_module
+import framework.telemetry.pack as pack_module
 from framework.config.loader import load_config
 from framework.loop import ControlLoop
 from framework.signals import JOINT_NAMES, QpStatus
@@ -131,6 +132,7 @@ def run(monkeypatch: pytest.MonkeyPatch | None = None) -> dict[str, Any]:
         def pack_and_check(rec: np.ndarray, blank: np.ndarray, tick: TickSnapshot) -> None:
             fast_pack(rec, blank, tick)
             checks["packs"] += 1
+            checks["last_snapshot"] = (blank, tick)
             if rec.tobytes() != reference_pack(blank, tick).tobytes():
                 checks["pack_mismatch"].append(tick.seq)
 
@@ -189,6 +191,25 @@ def test_same_seed_gives_the_same_bits(checked: dict[str, Any]) -> None:
     # and the trial did something: the knee moved and the QP solved
     assert np.ptp(first["joint_pos_rad"][:, 0]) > 0.2
     assert (first["qp_status"] == int(QpStatus.SOLVED)).mean() > 0.5
+
+
+def test_packing_into_many_records_and_blanks(checked: dict[str, Any]) -> None:
+    """More records than the view cache holds, and a new blank for a cached record: each
+    packing still equals the reference, and the cache stays bounded."""
+    blank, tick = checked["last_snapshot"]
+    want = reference_pack(blank, tick).tobytes()
+    records = [empty_tick() for _ in range(3 * pack_module._MAX_VIEWS)]
+    for rec in records + records[:3]:
+        pack_module.pack_tick(rec, blank, tick)
+        assert rec.tobytes() == want
+    assert len(pack_module._VIEWS) <= pack_module._MAX_VIEWS
+    other = empty_tick()
+    other["device_health"][MAX_DEVICES - 1] = 3  # an unused slot: only the blank sets it
+    pack_module.pack_tick(records[0], other, tick)
+    assert records[0].tobytes() == reference_pack(other, tick).tobytes()
+    assert records[0]["device_health"][MAX_DEVICES - 1] == 3
+    with pytest.raises(ValueError, match="0-d records"):
+        pack_module.pack_tick(np.zeros(2, dtype=blank.dtype), blank, tick)
 
 
 def test_reference_pack_sees_a_changed_field() -> None:
