@@ -37,6 +37,12 @@ def trial_repair(trial: Annotated[Path, typer.Argument(help="trial directory")])
         typer.echo(f"cannot repair {trial}: {exc}", err=True)
         raise typer.Exit(2) from exc
     typer.echo(result.detail if result.repaired else f"{trial}: {result.detail}, nothing to do")
+from framework.clinic.cli import model_app, study_app, subjects_app, trials_app  # noqa: E402
+
+app.add_typer(subjects_app, name="subjects")
+app.add_typer(trials_app, name="trials")
+app.add_typer(study_app, name="study")
+app.add_typer(model_app, name="model")
 
 SetOption = Annotated[list[str] | None, typer.Option("--set", help="override: dotted.path=value (repeatable)")]
 JsonOption = Annotated[bool, typer.Option("--json", help="machine-readable output")]
@@ -173,13 +179,18 @@ def insole_sender(host: Annotated[str, typer.Option(help="controller address")] 
                   source: Annotated[str, typer.Option(help="simulated | replay")] = "simulated",
                   rate: Annotated[float, typer.Option(help="scan rate, Hz")] = 200.0,
                   duration: Annotated[float | None, typer.Option(help="stop after S seconds")] = None,
-                  replay: Annotated[str | None, typer.Option(help="recording for source 'replay'")] = None) -> None:
+                  replay: Annotated[str | None, typer.Option(help="recording for source 'replay'")] = None,
+                  hmac_key_file: Annotated[str | None, typer.Option(
+                      help="sign frames with the HMAC-SHA256 key in this file (hex)")] = None,
+                  hmac_key_env: Annotated[str | None, typer.Option(
+                      help="sign frames with the key in this environment variable (hex)")] = None) -> None:
     """The program on the insole computer: scans to UDP frames."""
     from hal.insole_sender import InsoleSenderError, insole_sender_main
 
     try:
         sent = insole_sender_main(host, port, source=source, rate_hz=rate, duration_s=duration,
-                                  replay_path=replay)
+                                  replay_path=replay, hmac_key_file=hmac_key_file,
+                                  hmac_key_env=hmac_key_env)
     except InsoleSenderError as exc:
         typer.echo(f"insole-sender: {exc}", err=True)
         raise typer.Exit(2) from exc

@@ -48,7 +48,7 @@ def kill9_recorded_run(config: Path, trials: Path, kill_after_ticks: int,
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    (trial_dir,) = list(trials.iterdir())
+    (trial_dir,) = [p for p in trials.iterdir() if p.is_dir()]  # beside it: clinic.sqlite
     return read_record(trial_dir / RECORD_FILE), before
 
 
