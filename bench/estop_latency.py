@@ -58,7 +58,8 @@ def write_config(path: Path, name: str, port: int) -> None:
                                                     "amplitude_rad": 0.3, "frequency_hz": 0.5}},
             "ankle": {"type": "joint_pd", "params": {"kp_nm_rad": 60.0, "kd_nm_s_rad": 2.0, "setpoint_rad": 0.2}},
         },
-        "scheduler": {"rate_hz": RATE_HZ, "realtime": True},
+        # as a deployment runs the loop: SCHED_FIFO where permitted (the summary says if it was not)
+        "scheduler": {"rate_hz": RATE_HZ, "realtime": True, "rt": {"priority": 50}},
         "safety": {"estop_mode": "zero_torque", "restart_ramp_s": 0.0},
         "telemetry": {"name": name},
         "dashboard": {"enabled": True, "port": port, "publish_hz": 10.0,
