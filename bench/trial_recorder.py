@@ -91,14 +91,14 @@ def one_kill(tmp: Path, delay_s: float, flush_s: float) -> dict[str, float]:
     name = f"bk{os.getpid()}_{uuid.uuid4().hex[:6]}"
     config = _config(tmp / f"{name}.yaml", name, flush_s)
     producer = subprocess.Popen([sys.executable, "-m", "tests.trials.synthetic", name, "--rate", "500",
-                                 "--seconds", str(delay_s + 30)], stdout=subprocess.PIPE, text=True,
+                                 "--seconds", str(delay_s + 300)], stdout=subprocess.PIPE, text=True,
                                 cwd=ROOT, process_group=0)
     try:
         assert producer.stdout is not None
         if producer.stdout.readline().strip() != "ready":
             raise RuntimeError("synthetic producer did not start")
         recorder = subprocess.Popen([sys.executable, "-m", "framework.trial.recorder", str(config), "--dir",
-                                     str(tmp / name), "--attach-timeout", "20"], stdout=subprocess.PIPE,
+                                     str(tmp / name), "--attach-timeout", "120"], stdout=subprocess.PIPE,
                                     stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
                                     process_group=producer.pid)
         assert recorder.stdout is not None
@@ -110,7 +110,7 @@ def one_kill(tmp: Path, delay_s: float, flush_s: float) -> dict[str, float]:
     finally:
         os.killpg(producer.pid, signal.SIGKILL)
         producer.wait()
-    recorder.wait(timeout=30)
+    recorder.wait(timeout=120)
     data = read_record(trial_dir / RECORD_FILE)
     last_ns = int(data.ticks["wall_ns"][-1]) if len(data.ticks) else 0
     return {"delay_s": round(delay_s, 3), "ticks_on_disk": len(data.ticks),

@@ -40,7 +40,7 @@ class RecorderProcess:
     def __init__(self, config: Path, directory: Path, *extra: str) -> None:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "framework.trial.recorder", str(config), "--dir", str(directory),
-             "--attach-timeout", "20", *extra],
+             "--attach-timeout", "60", *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
             start_new_session=True)
         assert self.proc.stdout is not None

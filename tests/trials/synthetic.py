@@ -130,35 +130,39 @@ RING_METADATA = {"slots": ["ankle", "knee"],
 
 
 def publish_realtime(writer: TelemetryWriter, ticks: np.ndarray, rate_hz: float,
-                     event_every: int = 0) -> None:
-    """Publish at the wall clock rate, stamping ``wall_ns`` at publish like the loop."""
+                     event_every: int = 0, total: int | None = None) -> None:
+    """Publish at the wall clock rate, stamping ``wall_ns`` at publish like the loop.
+    With ``total`` beyond ``len(ticks)`` the block repeats (seq and t_s keep counting), so a
+    long-lived producer needs no long precomputed trial."""
     start = time.perf_counter()
     rec = empty_tick()
-    for i in range(len(ticks)):
+    for i in range(len(ticks) if total is None else total):
         due = start + i / rate_hz
         delay = due - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
-        rec[...] = ticks[i]
+        rec[...] = ticks[i % len(ticks)]
+        rec["seq"] = i
+        rec["t_s"] = i / rate_hz
         rec["wall_ns"] = time.time_ns()
         writer.ticks.publish(rec)
         if event_every and i % event_every == 0:
-            writer.event(float(ticks["t_s"][i]), i, "mark", "operator:test", f"mark {i}",
+            writer.event(float(rec["t_s"]), i, "mark", "operator:test", f"mark {i}",
                          time.time_ns())
-
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("name")
     parser.add_argument("--rate", type=float, default=500.0)
-    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--seconds", type=float, default=600.0,
+                        help="lifetime; long, so a loaded machine never outlives it in a test")
     args = parser.parse_args()
     n = int(args.seconds * args.rate)
-    ticks = synthetic_ticks(n, args.rate)
+    ticks = synthetic_ticks(min(n, int(10 * args.rate)), args.rate)  # a 10 s block, repeated
     writer = TelemetryWriter(args.name, 1 << 16, {**RING_METADATA, "rate_hz": args.rate})
     print("ready", flush=True)  # the producer protocol of this test helper
     try:
-        publish_realtime(writer, ticks, args.rate, event_every=int(args.rate))
+        publish_realtime(writer, ticks, args.rate, event_every=int(args.rate), total=n)
     finally:
         writer.close()
 

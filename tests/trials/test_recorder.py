@@ -79,7 +79,7 @@ def test_lost_records_are_reported_exactly(config_file: Path, tmp_path: Path, te
     assert data.ticks["seq"].tolist() == list(range(436, 500))
 
 
-def _start_producer(name: str, seconds: float = 60.0) -> subprocess.Popen[str]:
+def _start_producer(name: str, seconds: float = 600.0) -> subprocess.Popen[str]:
     proc = subprocess.Popen([sys.executable, "-m", "tests.trials.synthetic", name, "--rate", "500",
                              "--seconds", str(seconds)], stdout=subprocess.PIPE, text=True,
                             cwd=REPO, process_group=0)  # its own group, for killpg
@@ -90,7 +90,7 @@ def _start_producer(name: str, seconds: float = 60.0) -> subprocess.Popen[str]:
 
 def _spawn_recorder_in_group(config: Path, directory: Path, pgid: int) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-m", "framework.trial.recorder", str(config), "--dir",
-                             str(directory), "--attach-timeout", "20"], stdout=subprocess.PIPE,
+                             str(directory), "--attach-timeout", "60"], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True, cwd=REPO, process_group=pgid)
 
 
@@ -104,7 +104,7 @@ def test_sigterm_finishes_a_complete_file(config_file: Path, tmp_path: Path,
         assert recorder.stdout is not None
         trial_dir = Path(recorder.stdout.readline().strip().split("=", 1)[1])
         assert recorder.stdout.readline().startswith("attached=")
-        wait_for_ticks_on_disk(tmp_path / "trials", 500, timeout_s=60)  # recording, mid-trial
+        wait_for_ticks_on_disk(tmp_path / "trials", 500, timeout_s=120)  # recording, mid-trial
         published = ring.ticks.write_seq  # the producer keeps publishing through the stop
         recorder.send_signal(signal.SIGTERM)
         assert recorder.wait(timeout=60) == 0
@@ -133,7 +133,7 @@ def test_kill9_of_the_whole_group_keeps_what_was_on_disk(
         assert recorder.stdout is not None
         trial_dir = Path(recorder.stdout.readline().strip().split("=", 1)[1])
         assert recorder.stdout.readline().startswith("attached=")
-        before = wait_for_ticks_on_disk(tmp_path / "trials", kill_after, timeout_s=60)
+        before = wait_for_ticks_on_disk(tmp_path / "trials", kill_after, timeout_s=120)
     finally:
         os.killpg(producer.pid, signal.SIGKILL)
         producer.wait()
