@@ -3,9 +3,11 @@ figures in the paper's layout (Table A: terrains, Table B: controllers x subject
 
 ``results.json`` is ``{"cells": [{"table", "terrain", "subject", "controller",
 "stance_rmse_rad": {"mean", "std"}, "swing_rmse_rad": {"mean", "std"},
-"steps", "falls", "seeds"}]}`` (plus ``speed_m_s``/``gains`` only for cells of
-a speed or gain sweep). Mean and sample std are over seeds; ``steps`` is the
-fewest steps any seed walked; ``falls`` the total over seeds.
+"steps", "falls", "seeds", "trials", "n_complete", "complete_seeds", "cycles_scored",
+"epsilon", "stance_saturation_max", "safety_events"}]}`` (plus ``speed_m_s``/``gains``
+only for cells of a speed or gain sweep). Mean and sample std are over the
+*complete* trials (all scored cycles walked, no fall); ``steps`` is the fewest
+steps any seed walked; ``falls`` the total over seeds.
 """
 
 from __future__ import annotations
@@ -41,29 +43,30 @@ from framework.trial.protocol import (
     load_protocol,
     unique_jobs,
 )
-from framework.trial.scoring import STANCE, SWING
+from framework.trial.scoring import STANCE, SWING, TrialResult, aggregate_cell
 
 log = logging.getLogger(__name__)
 EXECUTORS = ("local", "ray")
 
 
-def _stats(values: list[float]) -> dict[str, float | None]:
+def trial_result(outcome: TrialOutcome) -> TrialResult:
+    return TrialResult(outcome.stance_rmse_rad, outcome.swing_rmse_rad, outcome.cycles_scored,
+                       outcome.falls, outcome.steps, outcome.job.seed, outcome.error)
+
+
+def _worst(values: list[float]) -> float | None:
     finite = [v for v in values if math.isfinite(v)]
-    if not finite:
-        return {"mean": None, "std": None}
-    std = float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0
-    return {"mean": float(np.mean(finite)), "std": std}
+    return max(finite) if finite else None
 
 
-def cell_result(key: CellKey, outcomes: list[TrialOutcome]) -> dict[str, Any]:
+def cell_result(key: CellKey, outcomes: list[TrialOutcome], scored_cycles: int) -> dict[str, Any]:
     cell: dict[str, Any] = {
         "table": key.table, "terrain": key.terrain, "subject": key.subject,
         "controller": key.controller,
-        "stance_rmse_rad": _stats([o.stance_rmse_rad for o in outcomes]),
-        "swing_rmse_rad": _stats([o.swing_rmse_rad for o in outcomes]),
-        "steps": min((o.steps for o in outcomes), default=0),
-        "falls": sum(o.falls for o in outcomes),
-        "seeds": [o.job.seed for o in outcomes],
+        **aggregate_cell([trial_result(o) for o in outcomes], scored_cycles),
+        "epsilon": outcomes[0].epsilon if outcomes else None,
+        "stance_saturation_max": _worst([o.stance_saturation for o in outcomes]),
+        "safety_events": sum(o.safety_events for o in outcomes),
     }
     if key.speed_m_s is not None:
         cell["speed_m_s"] = key.speed_m_s
@@ -75,9 +78,15 @@ def cell_result(key: CellKey, outcomes: list[TrialOutcome]) -> dict[str, Any]:
     return cell
 
 
-def _fmt(stat: dict[str, float | None]) -> str:
+def _fmt(cell: dict[str, Any], part: str) -> str:
+    """``mean ± std``; ``(k/n)`` when the cell rests on fewer complete trials than seeds."""
+    stat = cell[part]
     mean, std = stat["mean"], stat["std"]
-    return "n/a" if mean is None else f"{mean:.4f} ± {std or 0.0:.4f}"
+    short = cell["n_complete"] < cell["trials"]
+    if mean is None:
+        return f"n/a ({cell['n_complete']}/{cell['trials']})"
+    text = f"{mean:.4f} ± {std or 0.0:.4f}"
+    return f"{text} ({cell['n_complete']}/{cell['trials']})" if short else text
 
 
 def _value(cell: dict[str, Any], table: TableSpec, dim: str) -> str:
@@ -92,16 +101,37 @@ def table_markdown(protocol: Protocol, table: TableSpec, cells: list[dict[str, A
     index = {(_value(c, table, table.rows), _value(c, table, table.columns)): c for c in mine}
     head = [""] + [f"Stance {protocol.label(c)}" for c in cols] + [f"Swing {protocol.label(c)}" for c in cols]
     lines = [f"### {table.title or table.name}", "",
-             "Knee tracking RMSE (rad), mean ± std over seeds " + str(protocol.seeds), "",
+             "Knee tracking RMSE (rad), mean ± std over the complete trials of seeds "
+             + str(protocol.seeds) + " (k/n: only k of n trials complete)", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        stance = [_fmt(index[(r, c)]["stance_rmse_rad"]) if (r, c) in index else "" for c in cols]
-        swing = [_fmt(index[(r, c)]["swing_rmse_rad"]) if (r, c) in index else "" for c in cols]
+        stance = [_fmt(index[(r, c)], "stance_rmse_rad") if (r, c) in index else "" for c in cols]
+        swing = [_fmt(index[(r, c)], "swing_rmse_rad") if (r, c) in index else "" for c in cols]
         lines.append("| " + " | ".join([protocol.label(r), *stance, *swing]) + " |")
-    falls = sum(c["falls"] for c in mine)
-    lines += ["", f"Steps per trial (fewest): {min((c['steps'] for c in mine), default=0)}; "
-              f"falls: {falls}.", ""]
+    lines += ["", table_footer(protocol, mine), ""]
     return "\n".join(lines)
+
+
+def table_footer(protocol: Protocol, cells: list[dict[str, Any]]) -> str:
+    """Counts under a table: trials, complete trials, scored cycles, falls, and every cell
+    that rests on fewer complete trials than seeds (its RMSE is over those only)."""
+    trials = sum(c["trials"] for c in cells)
+    complete = sum(c["n_complete"] for c in cells)
+    falls = sum(c["falls"] for c in cells)
+    cycles = sum(c["cycles_scored"] for c in cells)
+    eps = sorted({c["epsilon"] for c in cells if c.get("epsilon") is not None})
+    text = (f"Trials: {trials}; complete (all {protocol.trial.scored_cycles} scored cycles, no fall): "
+            f"{complete}; scored cycles: {cycles}; falls: {falls}; fewest steps in a trial: "
+            f"{min((c['steps'] for c in cells), default=0)}"
+            + (f"; epsilon {', '.join(f'{e:g}' for e in eps)}" if eps else "") + ". "
+            "RMSE is over complete trials only.")
+    short = [c for c in cells if c["n_complete"] < c["trials"]]
+    if short:
+        text += " Cells on fewer complete trials than seeds: " + "; ".join(
+            f"{protocol.label(c['controller'])} / {protocol.label(c['terrain'])} / "
+            f"{protocol.label(c['subject'])}: {c['n_complete']} of {c['trials']} "
+            f"({c['falls']} falls)" for c in short) + "."
+    return text
 
 
 def _series_profile(outcomes: list[TrialOutcome], domain: int, signal: str) -> tuple[np.ndarray, np.ndarray]:
@@ -186,7 +216,8 @@ def run_evaluation(protocol_path: Path, out: Path, workers: int = 2, executor: s
         bar.close()
     by_key = {o.key: o for o in outcomes}
     by_cell = {key: [by_key[j.key] for j in cell_jobs] for key, cell_jobs in cells.items()}
-    results = {"cells": [cell_result(key, v) for key, v in by_cell.items()]}
+    scored = protocol.trial.scored_cycles
+    results = {"cells": [cell_result(key, v, scored) for key, v in by_cell.items()]}
     results_path = out / "results.json"
     results_path.write_text(json.dumps(results, indent=2))
     figures = [table_figure(protocol, t, by_cell, out / f"figure_{t.name}.png") for t in protocol.tables]
@@ -199,6 +230,8 @@ def run_evaluation(protocol_path: Path, out: Path, workers: int = 2, executor: s
            "trials": len(jobs), "wall_s": time.perf_counter() - start,
            "trials_detail": {o.key: {"stance_rmse_rad": o.stance_rmse_rad, "swing_rmse_rad": o.swing_rmse_rad,
                                      "cycles_scored": o.cycles_scored, "steps": o.steps, "falls": o.falls,
+                                     "epsilon": o.epsilon, "stance_saturation": o.stance_saturation,
+                                     "safety_events": o.safety_events,
                                      "stop_reason": o.stop_reason, "wall_s": o.wall_s, "trial_dir": o.trial_dir}
                              for o in sorted(outcomes, key=lambda o: o.key)},
            "failed": failed}

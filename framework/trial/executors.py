@@ -59,6 +59,13 @@ class TrialOutcome:
     profiles: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
     trial_dir: str = ""
     error: str = ""
+    #: output-dynamics spec of the knee controller (None: explicitly tuned gains)
+    epsilon: float | None = None
+    #: share of stance / all ticks with the knee torque at its limit (saturation criterion)
+    stance_saturation: float = float("nan")
+    saturation: float = float("nan")
+    #: safety actions (events of kind safety/joint_limit...) during the trial
+    safety_events: int = 0
 
 
 #: The project checkout: its configs/ is searched after the protocol's own directory.
@@ -75,6 +82,31 @@ def _resolve(kind: str, value: str, base: Path) -> str:
         raise EvaluationError(f"protocol: no {kind} file named '{value}' (searched from {base} "
                               f"and {PROJECT_ROOT / 'configs'})")
     return str(found)
+
+
+def knee_params(protocol: Protocol, job: TrialJob) -> dict[str, Any]:
+    """The knee controller's params of one job: the shared gains its ``Config`` has, then
+    the controller's own params, then the job's gain-grid values."""
+    spec = protocol.controllers[job.controller]
+    plugin = default_registry().load("prosthesis.controllers", spec.type)
+    fields = set(getattr(getattr(plugin, "Config", None), "model_fields", {}))
+    params = {k: v for k, v in protocol.shared_gains.items() if k in fields}
+    params.update(spec.params)
+    params.update(dict(job.gains))
+    return params
+
+
+def job_epsilon(protocol: Protocol, job: TrialJob) -> float | None:
+    """The output-dynamics spec (epsilon) the job's knee controller runs with, or None for a
+    controller that does not take one (an explicitly tuned PD)."""
+    params = knee_params(protocol, job)
+    spec = protocol.controllers[job.controller]
+    plugin = default_registry().load("prosthesis.controllers", spec.type)
+    uses = getattr(plugin, "uses_epsilon", None)
+    if callable(uses) and not uses(params):
+        return None
+    eps = params.get("epsilon")
+    return float(eps) if eps is not None else None
 
 
 def job_config_data(protocol: Protocol, job: TrialJob, telemetry_name: str) -> dict[str, Any]:
@@ -95,11 +127,7 @@ def job_config_data(protocol: Protocol, job: TrialJob, telemetry_name: str) -> d
     sim["seed"] = job.seed
     data["sim"] = sim
     spec = protocol.controllers[job.controller]
-    plugin = default_registry().load("prosthesis.controllers", spec.type)
-    fields = set(getattr(getattr(plugin, "Config", None), "model_fields", {}))
-    params = {k: v for k, v in protocol.shared_gains.items() if k in fields}
-    params.update(spec.params)
-    params.update(dict(job.gains))
+    params = knee_params(protocol, job)
     controllers = copy.deepcopy(data.get("controllers", {}))
     knee = dict(controllers.get(KNEE_SLOT, {}))
     knee.update({"type": spec.type, "params": params})
@@ -198,12 +226,34 @@ def run_job(protocol: Protocol, job: TrialJob, out_dir: str) -> TrialOutcome:
     walking = summary.get("walking", {})
     trial_dir = _save_record(out / "trials", config, ticks, events, summary.get("stop_reason", "")) \
         if protocol.record else ""
+    stance_sat, all_sat = saturation_of(config, ticks, cycles)
     return TrialOutcome(
         key=job.key, job=job, stance_rmse_rad=score.stance_rmse_rad,
         swing_rmse_rad=score.swing_rmse_rad, cycles_scored=score.cycles_scored,
         steps=score.steps * length.steps_per_cycle, falls=int(walking.get("falls", 0)),
         stop_reason=str(summary.get("stop_reason", "")), sim_s=float(summary.get("duration_s", 0.0)),
-        wall_s=time.perf_counter() - start, profiles=profiles, trial_dir=trial_dir)
+        wall_s=time.perf_counter() - start, profiles=profiles, trial_dir=trial_dir,
+        epsilon=job_epsilon(protocol, job), stance_saturation=stance_sat, saturation=all_sat,
+        safety_events=sum(1 for e in events if str(e.get("kind", "")) in SAFETY_KINDS))
+
+
+#: Event kinds that are a safety action of the loop (consistent limits: none in normal walking).
+SAFETY_KINDS = frozenset({"joint_limit", "rate_limited", "non_finite_torque", "drives_lost", "estop",
+                          "fallback", "fallback_failed"})
+
+
+def saturation_of(config: RunConfig, ticks: np.ndarray, cycles: list[Any]) -> tuple[float, float]:
+    """Share of the scored ticks (stance, and all) at which the knee command is within 1 %
+    of the knee's torque limit: the protocol's epsilon criterion reads these."""
+    limit = float(config.device.joints.knee.torque_limit_nm)
+    if not cycles or limit <= 0.0:
+        return float("nan"), float("nan")
+    idx = np.concatenate([np.arange(c.start, c.end) for c in cycles])
+    torque = np.abs(np.asarray(ticks["torque_cmd_nm"][idx, 0], dtype=np.float64))
+    at_limit = torque >= 0.99 * limit
+    stance = np.asarray(ticks["domain"][idx]) == STANCE
+    return (float(np.mean(at_limit[stance])) if stance.any() else float("nan"),
+            float(np.mean(at_limit)))
 
 
 def _safe_run(protocol: Protocol, job: TrialJob, out_dir: str) -> TrialOutcome:
@@ -213,7 +263,14 @@ def _safe_run(protocol: Protocol, job: TrialJob, out_dir: str) -> TrialOutcome:
         log.exception("trial %s failed", job.key)
         nan = float("nan")
         return TrialOutcome(job.key, job, nan, nan, 0, 0, 0, "error", 0.0, 0.0,
-                            error=f"{type(exc).__name__}: {exc}")
+                            error=f"{type(exc).__name__}: {exc}", epsilon=_epsilon_or_none(protocol, job))
+
+
+def _epsilon_or_none(protocol: Protocol, job: TrialJob) -> float | None:
+    try:
+        return job_epsilon(protocol, job)
+    except Exception:  # the job failed already; its epsilon is only informative
+        return None
 
 
 Progress = Callable[[TrialOutcome], None]

@@ -10,6 +10,7 @@ the non-stance (swing) samples of those cycles.
 from __future__ import annotations
 
 import itertools
+import math
 import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -198,3 +199,50 @@ def cycle_profiles(ticks: np.ndarray, values: np.ndarray, cycles: list[StepCycle
     domain = ticks["domain"]
     return {STANCE: domain_profile(ticks["phase"], values, stance, n_grid, domain == STANCE),
             SWING: domain_profile(ticks["phase"], values, swing, n_grid, domain == SWING)}
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """What one trial brings to a table cell."""
+
+    stance_rmse_rad: float
+    swing_rmse_rad: float
+    cycles_scored: int
+    falls: int
+    steps: int
+    seed: int
+    error: str = ""
+
+
+def trial_complete(result: TrialResult, scored_cycles: int) -> bool:
+    """A trial counts only if it walked all its scored cycles without a fall or an error.
+
+    A trial that fell has scored at most the cycles before the fall: its RMSE describes
+    the strides the controller managed, not the walk, so averaging it into a cell would
+    hide the fall (issue 12: "Force Est 0.1659 +- 0.0000" was one trial)."""
+    return (not result.error and result.falls == 0 and result.cycles_scored >= scored_cycles
+            and math.isfinite(result.stance_rmse_rad) and math.isfinite(result.swing_rmse_rad))
+
+
+def _mean_std(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"mean": None, "std": None}
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    return {"mean": float(np.mean(values)), "std": std}
+
+
+def aggregate_cell(results: list[TrialResult], scored_cycles: int) -> dict[str, Any]:
+    """Cell statistics: RMSE mean and sample std over *complete* trials only; counts of
+    trials, complete trials, scored cycles (of complete trials) and falls over all."""
+    complete = [r for r in results if trial_complete(r, scored_cycles)]
+    return {
+        "stance_rmse_rad": _mean_std([r.stance_rmse_rad for r in complete]),
+        "swing_rmse_rad": _mean_std([r.swing_rmse_rad for r in complete]),
+        "steps": min((r.steps for r in results), default=0),
+        "falls": sum(r.falls for r in results),
+        "seeds": [r.seed for r in results],
+        "trials": len(results),
+        "n_complete": len(complete),
+        "complete_seeds": [r.seed for r in complete],
+        "cycles_scored": sum(r.cycles_scored for r in complete),
+    }

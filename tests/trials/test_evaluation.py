@@ -36,7 +36,8 @@ tables:
 labels: {id_clf_qp: Sensor, pd: PD Control, subject1: Subject 1}
 """
 CELL_KEYS = {"table", "terrain", "subject", "controller", "stance_rmse_rad", "swing_rmse_rad",
-             "steps", "falls", "seeds"}
+             "steps", "falls", "seeds", "trials", "n_complete", "complete_seeds", "cycles_scored",
+             "epsilon", "stance_saturation_max", "safety_events"}
 
 
 @pytest.fixture
@@ -57,6 +58,27 @@ def test_paper_protocol_expands_to_both_tables_with_shared_trials() -> None:
     assert len(unique_jobs(cells)) == (16 - 2) * len(protocol.seeds)
     assert protocol.trial.cycles >= 30
     assert protocol.shared_gains["epsilon"] == 0.1
+
+
+def test_tables_say_when_a_cell_rests_on_fewer_trials_than_seeds(tiny: Path) -> None:
+    from framework.trial.evaluation import table_markdown
+
+    protocol = load_protocol(tiny)
+    base = {"table": "controllers", "terrain": "rubber_floor", "subject": "subject1", "seeds": [0, 1],
+            "trials": 2, "steps": 30, "epsilon": 0.1}
+    cells = [
+        {**base, "controller": "id_clf_qp", "stance_rmse_rad": {"mean": 0.05, "std": 0.01},
+         "swing_rmse_rad": {"mean": 0.08, "std": 0.02}, "falls": 0, "n_complete": 2, "cycles_scored": 4},
+        {**base, "controller": "pd", "stance_rmse_rad": {"mean": 0.07, "std": 0.0},
+         "swing_rmse_rad": {"mean": 0.09, "std": 0.0}, "falls": 1, "n_complete": 1, "cycles_scored": 2},
+    ]
+    text = table_markdown(protocol, protocol.tables[0], cells)
+    assert "| Sensor | 0.0500 ± 0.0100 | 0.0800 ± 0.0200 |" in text
+    assert "| PD Control | 0.0700 ± 0.0000 (1/2) | 0.0900 ± 0.0000 (1/2) |" in text
+    assert "Trials: 4; complete (all 2 scored cycles, no fall): 3; scored cycles: 6; falls: 1" in text
+    assert "PD Control / rubber_floor / Subject 1: 1 of 2 (1 falls)" in text
+    cells[1].update(n_complete=0, stance_rmse_rad={"mean": None, "std": None})
+    assert "| PD Control | n/a (0/2) |" in table_markdown(protocol, protocol.tables[0], cells)
 
 
 def test_protocol_errors_name_the_problem(tmp_path: Path) -> None:

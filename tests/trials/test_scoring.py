@@ -54,3 +54,21 @@ def test_short_contact_blips_in_swing_are_not_steps() -> None:
     assert raw.steps == 11 and merged.steps == 5  # raw: two per cycle plus the final strike
     assert merged.cycles_total == 4
     assert step_cycles(domain, min_run=5)[0] == StepCycle(5, 25, 45)
+
+
+def test_cells_average_complete_trials_only_and_count_the_rest() -> None:
+    from framework.trial.scoring import TrialResult, aggregate_cell, trial_complete
+
+    walked = [TrialResult(0.05, 0.08, 11, 0, 30, 0), TrialResult(0.07, 0.10, 11, 0, 31, 1)]
+    fell = TrialResult(0.30, 0.40, 3, 1, 5, 2)              # fell after 3 scored cycles
+    short = TrialResult(0.04, 0.05, 9, 0, 20, 3)            # ended before its 11 cycles
+    broken = TrialResult(float("nan"), float("nan"), 0, 0, 0, 4, error="RuntimeError: x")
+    assert [trial_complete(r, 11) for r in (*walked, fell, short, broken)] == [True, True, False, False, False]
+    cell = aggregate_cell([*walked, fell, short, broken], scored_cycles=11)
+    assert cell["trials"] == 5 and cell["n_complete"] == 2 and cell["complete_seeds"] == [0, 1]
+    assert cell["falls"] == 1 and cell["cycles_scored"] == 22 and cell["steps"] == 0
+    assert cell["seeds"] == [0, 1, 2, 3, 4]
+    assert cell["stance_rmse_rad"]["mean"] == pytest.approx(0.06)       # the fall's 0.30 is not in it
+    assert cell["stance_rmse_rad"]["std"] == pytest.approx(np.std([0.05, 0.07], ddof=1))
+    none = aggregate_cell([fell], scored_cycles=11)
+    assert none["n_complete"] == 0 and none["stance_rmse_rad"] == {"mean": None, "std": None}
