@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -180,6 +181,105 @@ class SocketForceEstimator:
         self._buf.append(sample)
         self._sum += sample
         return self._sum / len(self._buf)
+
+
+class SocketWrenchObserver:
+    """Socket wrench F_f from the dynamics the prosthesis itself measures (the
+    force-estimating controller's estimate; docs/decisions/control.md).
+
+    Per tick the residual r = D qdd + H - B u of the five rows of the model, with
+    qdd from differenced velocities (in non-stance the base's linear acceleration
+    from the IMU's specific force, since the base x/z velocity is not observed there)
+    and u the joints' measured torques, is what the external wrenches do:
+    r = J_f^T F_f + J_h^T F_g. In non-stance F_g = 0 and the socket rows give F_f
+    directly. In stance there are six unknowns (F_f and the ground wrench F_g at the
+    sole point) for five rows: the knee and ankle rows are what make the load visible
+    (the old estimate discarded them and carried its swing value through stance).
+    A rigid sole rolled onto its heel or toe adds one exact row (no ground moment
+    about the edge it rests on). With the foot flat one direction stays unobservable:
+    a force along the line through the knee and the ankle, felt by neither joint.
+    Along that direction the estimate holds its last value (Tikhonov toward the
+    previous solution); the QP's free ground wrench absorbs exactly that direction,
+    so the knee torque does not depend on it. The raw estimate is then averaged over
+    ``window`` ticks (the paper's 30).
+    """
+
+    #: Weight of the "hold the previous value" rows relative to the dynamics rows: only
+    #: directions with a lever arm below ~1 mm are decided by it.
+    HOLD = 1e-3
+
+    def __init__(self, device: DeviceSpec, window: int = 30) -> None:
+        if window < 1:
+            raise ValueError("window must be >= 1")
+        self.average = SocketForceEstimator(window)
+        imu = device.imu
+        if imu.link != "socket":
+            raise ValueError(f"SocketWrenchObserver needs the IMU on the socket, it is on '{imu.link}'")
+        self._imu = (imu.x_m, imu.z_m, imu.pitch_rad)
+        self._heel_x, self._toe_x = device.foot.heel_x_m, device.foot.toe_x_m
+        self._a = np.zeros((5, 6))
+        self._a[0:3, 0:3] = np.eye(3)
+        self._m = np.zeros((12, 6))
+        self._m[5:11] = self.HOLD * np.eye(6)
+        self._b = np.zeros(12)
+        self.reset()
+
+    def reset(self) -> None:
+        self.average.reset()
+        self._z: FloatArray = np.zeros(6)
+        self._qd_prev: FloatArray | None = None
+        self.raw: FloatArray = np.zeros(3)
+        self.ground: FloatArray = np.zeros(3)
+
+    def base_accel_from_imu(self, imu: ImuSample, pitch: float, rate: float, alpha: float) -> tuple[float, float]:
+        """Socket-origin (x, z) acceleration from the IMU's specific force (inverse of the
+        sensor model: sensor axes to world, add gravity back, remove the mount's lever arm)."""
+        mx, mz, mp = self._imu
+        ax_s, az_s = float(imu.accel_m_s2[0]), float(imu.accel_m_s2[2])
+        th = pitch + mp
+        c, s = math.cos(th), math.sin(th)
+        ax, az = c * ax_s + s * az_s, -s * ax_s + c * az_s - 9.81
+        cb, sb = math.cos(pitch), math.sin(pitch)
+        rx, rz = cb * mx + sb * mz, -sb * mx + cb * mz
+        return ax - alpha * rz + rate * rate * rx, az + alpha * rx + rate * rate * rz
+
+    def update(self, model: Any, state: EstimatedState, torques_nm: tuple[float, float], dt: float,
+               imu: ImuSample | None = None) -> FloatArray:
+        """One tick; ``model`` has been computed at the state's (q, qd). Returns the
+        averaged F_f (world axes, moment about the socket origin)."""
+        qd = state.qd
+        qdd = np.zeros(5) if self._qd_prev is None else (qd - self._qd_prev) / dt
+        self._qd_prev = qd.copy()
+        stance = state.domain == _STANCE
+        if not stance and imu is not None and imu.meta.health == _OK:
+            alpha = float(qdd[2])
+            qdd[0], qdd[1] = self.base_accel_from_imu(imu, float(state.q[2]), float(qd[2]), alpha)
+        r = model.D @ qdd + model.H - model.B @ np.asarray(torques_nm, dtype=float)
+        if stance:
+            a, m, b = self._a, self._m, self._b
+            a[:, 3:6] = model.J_h.T
+            m[0:5] = a
+            b[0:5] = r
+            b[5:11] = self.HOLD * self._z
+            pitch, knee, ankle = (float(v) for v in state.q[2:5])
+            foot = pitch + knee - ankle  # > 0 toe down (docs/conventions.md)
+            if abs(foot) > FLAT_FOOT_RAD:
+                # no ground moment about the edge the sole rests on: my_sole + (s - p) x f = 0
+                px = self._toe_x if foot > 0 else self._heel_x
+                c3, s3 = math.cos(pitch + knee - ankle), math.sin(pitch + knee - ankle)
+                dx, dz = -px * c3, px * s3  # sole point minus pivot, world axes
+                m[11] = (0.0, 0.0, 0.0, dz, -dx, 1.0)
+            else:
+                m[11] = 0.0
+            b[11] = 0.0
+            z = np.linalg.lstsq(m, b, rcond=None)[0]
+        else:
+            z = np.zeros(6)
+            z[0:3] = r[0:3]
+        self._z = np.asarray(z, dtype=np.float64)
+        self.raw = np.array(z[0:3], dtype=np.float64)
+        self.ground = np.array(z[3:6], dtype=np.float64)
+        return self.average.update(self.raw)
 
 
 def socket_wrench_world(wrench: Wrench, base_pitch: float, device: DeviceSpec) -> FloatArray:

@@ -7,8 +7,10 @@ come from:
   decision variable held by the soft x contact row, socket wrench F_f measured
   (load cell).
 - ``id_clf_qp_no_sensor``: ground wrench from the soft holonomic rows, F_f = 0.
-- ``id_clf_qp_force_estimate``: ground wrench holonomic, F_f from a moving
-  average (window 30) of the socket-wrench residual of the model.
+- ``id_clf_qp_force_estimate``: ground wrench holonomic, F_f from a joint
+  least-squares fit of the socket and ground wrenches to the model's residual
+  (measured accelerations and torques), averaged over 30 ticks
+  (:class:`framework.estimation.SocketWrenchObserver`).
 
 Decision variables x = (qdd[5], u_knee, lambda[3], delta). The ankle torque
 decided earlier in the tick enters as known. Cost:
@@ -30,7 +32,7 @@ from pydantic import Field
 from framework.clf import ResClf, ScalarClf
 from framework.config.base import StrictModel, bounded
 from framework.controller import ControlInputs, Controller, ControllerContext
-from framework.estimation import SocketForceEstimator
+from framework.estimation import SocketWrenchObserver
 from framework.gait import Gait, load_gait, resolve_gait_path
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
@@ -101,10 +103,8 @@ class IdClfQp(Controller):
         self.gait: Gait | None = None
         self.model: DeviceModel | None = None
         self.u_max = 0.0
-        self.force_estimator: SocketForceEstimator | None = None
-        self._qd_prev: FloatArray | None = None
+        self.force_estimator: SocketWrenchObserver | None = None
         self._u_prev = np.zeros(2)
-        self._jc_prev = np.zeros((3, NQ))
         self._dt = 0.006
         self._init_fast_path(config)
 
@@ -173,7 +173,7 @@ class IdClfQp(Controller):
         if window is None:
             est = context.extras.get("estimation")
             window = int(getattr(est, "force_estimator_window", 30))
-        self.force_estimator = SocketForceEstimator(window)
+        self.force_estimator = SocketWrenchObserver(context.device, window)
         ph = self.gait.phase
         self._span = ph.stance_socket_x_end_m - ph.stance_socket_x_start_m
         self._non_stance_s = ph.non_stance_duration_s
@@ -183,7 +183,6 @@ class IdClfQp(Controller):
 
     def activate(self, state: EstimatedState) -> None:
         self.x_prev[:] = 0.0
-        self._qd_prev = None
         self._u_prev[:] = 0.0
         if self.force_estimator is not None:
             self.force_estimator.reset()
@@ -195,8 +194,9 @@ class IdClfQp(Controller):
         return ControllerOutput({"knee": math.nan}, clf_v=clf_v, clf_bound=clf_bound, qp_status=status,
                                 solve_time_s=solve_time_s, ok=False, reason=reason)
 
-    def _forces(self, state: EstimatedState, stance: bool, model: DeviceModel) -> str:
+    def _forces(self, inputs: ControlInputs, stance: bool, model: DeviceModel) -> str:
         """Set lambda bounds, contact-row weights and F_f; returns an error reason or ''."""
+        state = inputs.state
         if self._sensed:
             sw = state.socket_wrench
             f0, f1, f2 = sw.tolist()
@@ -216,23 +216,25 @@ class IdClfQp(Controller):
         self._ub[LAM] = INF if free else 0.0
         self._sw[:] = self._sw_f = self._sw_contact if free else self._sw_zero
         if self._estimate:
-            self.last_ff[:] = self._estimate_ff(state, model)
+            self.last_ff[:] = self._estimate_ff(inputs, model)
         else:
             self.last_ff[:] = 0.0
         f0, f1, f2 = self.last_ff.tolist()
         self._ff = (f0, f1, f2)
         return ""
 
-    def _estimate_ff(self, state: EstimatedState, model: DeviceModel) -> FloatArray:
-        """Socket rows of the dynamics residual with the previous tick's torque and wrench."""
+    def _estimate_ff(self, inputs: ControlInputs, model: DeviceModel) -> FloatArray:
+        """F_f from the rows of the model that carry the load (see SocketWrenchObserver),
+        with the joints' measured torques (the previous command where a drive reports none)."""
         assert self.force_estimator is not None
-        if self._qd_prev is None:
-            self._qd_prev = state.qd.copy()
-        qdd = (state.qd - self._qd_prev) / self._dt
-        self._qd_prev = state.qd.copy()
-        lam = self.x_prev[LAM]
-        resid = model.D @ qdd + model.H - model.B @ self._u_prev - self._jc_prev.T @ lam
-        return self.force_estimator.update(resid[0:3])
+        joints = inputs.sensors.joints
+        torques = []
+        for i, name in enumerate(("knee", "ankle")):
+            js = joints.get(name)
+            tau = js.torque_nm if js is not None and math.isfinite(js.torque_nm) else math.nan
+            torques.append(tau if math.isfinite(tau) else float(self._u_prev[i]))
+        return self.force_estimator.update(model, inputs.state, (torques[0], torques[1]), self._dt,
+                                           inputs.sensors.imu)
 
     def _output(self, state: EstimatedState, model: DeviceModel,
                 stance: bool) -> tuple[float, float, float, float, FloatArray, float]:
@@ -312,7 +314,7 @@ class IdClfQp(Controller):
             return self._fail(QpStatus.NOT_APPLICABLE, f"state invalid: {state.reason}")
         model.compute(state.q, state.qd)
         stance = state.domain == _STANCE
-        reason = self._forces(state, stance, model)
+        reason = self._forces(inputs, stance, model)
         if reason:
             return self._fail(QpStatus.NOT_APPLICABLE, reason)
         pinned = not stance and not self._sensed and self._pinned_swing
@@ -336,7 +338,6 @@ class IdClfQp(Controller):
         u = xs[U]
         if self._estimate:
             self._u_prev[0], self._u_prev[1] = u, u_ankle
-            np.copyto(self._jc_prev, jc)
         vdot = lf + lg * (float(np.dot(jy, x[:NQ])) + by)
         return ControllerOutput({"knee": u}, clf_v=v, clf_vdot=vdot, clf_bound=bound,
                                 delta=xs[DELTA], qp_status=res.status,

@@ -197,7 +197,7 @@ def test_failed_solve_gives_no_torque(device: DeviceSpec, gait: Gait) -> None:
 
 
 def test_force_estimate_explains_the_measured_motion(device: DeviceSpec, gait: Gait) -> None:
-    # A leg held still in the air (qd constant at zero): the residual estimator converges
+    # A leg held still in the air (qd constant at zero, no IMU: base acceleration from qd): the observer converges
     # to the static socket wrench, which carries the weight of the leg.
     ctrl = make(IdClfQpForceEstimate, device, force_window=30)
     st = swing_state(gait, 0.5, np.random.default_rng(4))
@@ -217,7 +217,7 @@ def test_force_estimate_explains_the_measured_motion(device: DeviceSpec, gait: G
     np.testing.assert_allclose(partial, plant.H[:3], atol=1e-9)
     # it carries the leg's weight: F_f,z about +m g
     assert ctrl.last_ff[1] == pytest.approx(device.total_mass_kg * 9.81, rel=0.05)
-    assert len(ctrl.force_estimator._buf) == 30  # type: ignore[union-attr]
+    assert len(ctrl.force_estimator.average._buf) == 30  # type: ignore[union-attr]
 
 
 def test_clf_as_cost_mode_tracks_like_constraint_mode(device: DeviceSpec, gait: Gait) -> None:
