@@ -15,14 +15,18 @@ base:
   controllers:
     ankle: {type: ankle_setpoint_pd}   # the paper's varying set-point PD on the ankle
   sim: {model_perturbation: 0.03}
-seeds: [0, 1, 2]
+seeds: [0, 1, 2, 3, 4]   # five seeds (issue 12 item 8)
 trial:
   steps: 30            # prosthesis steps walked per trial (>= 30, as in the paper)
   steps_per_cycle: 1   # one prosthesis step per step cycle
   warmup_cycles: 2
   scored_cycles: 11
 # nu_pd gains and every user-selected QP term, shared by all ID-CLF-QP variants
-# ("kept consistent between controllers", paper section V).
+# ("kept consistent between controllers", paper section V). The paper reports no gains:
+# epsilon is a protocol decision. `epsilon` here is only the fallback when no sweep runs;
+# with `epsilon_sweep` below the headline epsilon is set by its criterion. The matched PD
+# (`pd`, gain_source: epsilon) takes the same epsilon: its gains are the CARE Kp, Kd times
+# the device's effective knee inertia per domain (plugins/trajectory_pd.py).
 shared_gains:
   epsilon: 0.1
   q_diag: [1.0, 1.0]
@@ -34,7 +38,20 @@ controllers:
   id_clf_qp: {type: id_clf_qp}
   id_clf_qp_no_sensor: {type: id_clf_qp_no_sensor}
   id_clf_qp_force_estimate: {type: id_clf_qp_force_estimate, params: {force_window: 30}}
-  pd: {type: pd}
+  pd: {type: pd, params: {gain_source: epsilon}}   # matched output dynamics
+  pd_tuned: {type: pd}   # the explicitly tuned PD (150 / 5 stance, 60 / 2 swing): its own row
+# Epsilon sweep, run before the tables. CRITERION (written before the run, issue 12 item 1):
+# the headline epsilon is the stiffest (smallest) swept value at which every trial of every
+# swept controller completes its scored cycles without a fall and commands the knee torque
+# at its limit (>= 99 % of the drive's peak) in at most 1 % of its scored stance ticks. If
+# no value qualifies, the softest is used and tables.md says so. Tracking RMSE plays no part.
+epsilon_sweep:
+  values: [0.1, 0.05, 0.034, 0.025]
+  terrain: rubber_floor
+  subject: subject1
+  controllers: [id_clf_qp, id_clf_qp_no_sensor, id_clf_qp_force_estimate, pd]
+  max_stance_saturation: 0.01
+  require_complete: true
 tables:
   - name: terrains
     title: "Table A: tracking RMSE of 4 terrains for 2 controllers (subject 1)"
@@ -47,7 +64,7 @@ tables:
     title: "Table B: tracking RMSE of 4 controllers for 2 subjects (rubber floor)"
     terrains: [rubber_floor]
     subjects: [subject1, subject2]
-    controllers: [id_clf_qp, id_clf_qp_no_sensor, id_clf_qp_force_estimate, pd]
+    controllers: [id_clf_qp, id_clf_qp_no_sensor, id_clf_qp_force_estimate, pd, pd_tuned]
     rows: controller
     columns: subject
 labels:
@@ -59,5 +76,6 @@ labels:
   id_clf_qp_no_sensor: No Sensor
   id_clf_qp_force_estimate: Force Est
   pd: PD Control
+  pd_tuned: PD (tuned 150/5)
   subject1: Subject 1
   subject2: Subject 2

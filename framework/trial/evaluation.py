@@ -12,6 +12,7 @@ steps any seed walked; ``falls`` the total over seeds.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -32,15 +33,19 @@ from framework.trial.executors import (
     EvaluationError,
     TrialOutcome,
     job_config_data,
+    knee_params,
     run_local,
     run_ray,
 )
 from framework.trial.protocol import (
     CellKey,
+    EpsilonSweep,
     Protocol,
     TableSpec,
+    TrialJob,
     expand,
     load_protocol,
+    sweep_jobs,
     unique_jobs,
 )
 from framework.trial.scoring import STANCE, SWING, TrialResult, aggregate_cell
@@ -186,21 +191,13 @@ def table_figure(protocol: Protocol, table: TableSpec, by_cell: dict[CellKey, li
     return path
 
 
-def run_evaluation(protocol_path: Path, out: Path, workers: int = 2, executor: str = "local",
-                   address: str | None = None, progress: bool = True) -> Path:
-    """Run every trial of the protocol and write results.json, tables.md, figures."""
-    if executor not in EXECUTORS:
-        raise EvaluationError(f"unknown executor '{executor}' (choose from {', '.join(EXECUTORS)})")
-    if workers < 1:
-        raise EvaluationError(f"workers must be at least 1, got {workers}")
-    protocol = load_protocol(protocol_path)
-    out.mkdir(parents=True, exist_ok=True)
-    cells = expand(protocol)
-    jobs = unique_jobs(cells)
+def _run_jobs(protocol: Protocol, jobs: list[TrialJob], out: Path, workers: int, executor: str,
+              address: str | None, progress: bool, what: str) -> list[TrialOutcome]:
     for job in jobs:  # a bad reference fails here, before any trial runs
         job_config_data(protocol, job, "check")
-    start = time.perf_counter()
-    bar = tqdm(total=len(jobs), desc=f"{protocol.name} ({executor}, {workers} workers)",
+    if not jobs:
+        return []
+    bar = tqdm(total=len(jobs), desc=f"{protocol.name} {what} ({executor}, {workers} workers)",
                unit="trial", disable=not progress)
 
     def on_done(outcome: TrialOutcome) -> None:
@@ -209,33 +206,181 @@ def run_evaluation(protocol_path: Path, out: Path, workers: int = 2, executor: s
 
     try:
         if executor == "local":
-            outcomes = run_local(protocol, jobs, str(out), workers, on_done)
-        else:
-            outcomes = run_ray(protocol, jobs, str(out), workers, address, on_done)
+            return run_local(protocol, jobs, str(out), workers, on_done)
+        return run_ray(protocol, jobs, str(out), workers, address, on_done)
     finally:
         bar.close()
+
+
+def choose_epsilon(sweep: EpsilonSweep, cells: list[dict[str, Any]]) -> dict[str, Any]:
+    """Apply the protocol's criterion to the sweep's cells (one per epsilon x controller).
+
+    Returns ``{"epsilon", "criterion_met", "per_epsilon": [{"epsilon", "eligible", "reasons"}]}``.
+    Only completion and torque saturation enter; tracking RMSE does not."""
+    per: list[dict[str, Any]] = []
+    for eps in sweep.values:
+        mine = [c for c in cells if c["epsilon"] == eps]
+        reasons = []
+        for c in mine:
+            if sweep.require_complete and c["n_complete"] < c["trials"]:
+                reasons.append(f"{c['controller']}: {c['n_complete']} of {c['trials']} trials complete "
+                               f"({c['falls']} falls)")
+            sat = c.get("stance_saturation_max")
+            if sat is None or not math.isfinite(sat):
+                reasons.append(f"{c['controller']}: no scored stance ticks")
+            elif sat > sweep.max_stance_saturation:
+                reasons.append(f"{c['controller']}: knee torque at its limit in {100 * sat:.2f} % of stance "
+                               f"ticks (limit {100 * sweep.max_stance_saturation:g} %)")
+        per.append({"epsilon": eps, "eligible": not reasons and bool(mine), "reasons": reasons})
+    eligible = [p["epsilon"] for p in per if p["eligible"]]
+    chosen = min(eligible) if eligible else max(sweep.values)
+    return {"epsilon": chosen, "criterion_met": bool(eligible), "per_epsilon": per}
+
+
+def sweep_markdown(protocol: Protocol, sweep: EpsilonSweep, cells: list[dict[str, Any]],
+                   choice: dict[str, Any]) -> str:
+    eps = sweep.values
+    head = ["epsilon"] + [f"{e:g}" for e in eps]
+    lines = [f"### Epsilon sweep ({protocol.label(sweep.terrain)}, {protocol.label(sweep.subject)})", "",
+             "Knee tracking RMSE (rad) stance / swing over complete trials (k/n when fewer than seeds), "
+             "and the largest share of scored stance ticks with the knee torque at its limit.", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    index = {(c["controller"], c["epsilon"]): c for c in cells}
+    for ctrl in sweep.controllers:
+        row = [protocol.label(ctrl)]
+        for e in eps:
+            c = index.get((ctrl, e))
+            if c is None:
+                row.append("")
+                continue
+            sat = c.get("stance_saturation_max")
+            sat_text = "n/a" if sat is None else f"{100 * sat:.1f} %"
+            row.append(f"{_fmt(c, 'stance_rmse_rad')} / {_fmt(c, 'swing_rmse_rad')}; sat {sat_text}")
+        lines.append("| " + " | ".join(row) + " |")
+    why = "; ".join(f"{p['epsilon']:g}: " + ("eligible" if p["eligible"] else ", ".join(p["reasons"]))
+                    for p in choice["per_epsilon"])
+    met = "" if choice["criterion_met"] else " No value met the criterion: the softest is used."
+    lines += ["", f"Headline epsilon by the protocol's criterion (stiffest value with every trial "
+              f"complete{'' if sweep.require_complete else ' (not required)'} and at most "
+              f"{100 * sweep.max_stance_saturation:g} % of stance ticks at the torque limit): "
+              f"**{choice['epsilon']:g}**.{met} Per value: {why}.", ""]
+    return "\n".join(lines)
+
+
+def sweep_figure(protocol: Protocol, sweep: EpsilonSweep, cells: list[dict[str, Any]], chosen: float,
+                 path: Path) -> Path:
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), squeeze=False)
+    for ax, part, title in ((axes[0][0], "stance_rmse_rad", "stance"), (axes[0][1], "swing_rmse_rad", "swing")):
+        for j, ctrl in enumerate(sweep.controllers):
+            pts = sorted((c["epsilon"], c[part]["mean"], c[part]["std"] or 0.0, c["n_complete"], c["trials"])
+                         for c in cells if c["controller"] == ctrl and c[part]["mean"] is not None)
+            if not pts:
+                continue
+            x, y, e = (np.array([p[i] for p in pts]) for i in range(3))
+            ax.errorbar(x, y, yerr=e, color=f"C{j}", marker="o", capsize=3, label=protocol.label(ctrl))
+            for xi, yi, k, n in ((p[0], p[1], p[3], p[4]) for p in pts):
+                if k < n:
+                    ax.annotate(f"{k}/{n}", (xi, yi), fontsize=7, textcoords="offset points", xytext=(3, 3))
+        ax.axvline(chosen, color="0.5", ls="--", lw=1)
+        ax.set_xscale("log")
+        ax.set_xticks(sweep.values, [f"{v:g}" for v in sweep.values])
+        ax.set_xlabel("epsilon (smaller: stiffer output dynamics)")
+        ax.set_ylabel(f"{title} knee RMSE [rad]")
+    axes[0][0].legend(fontsize=7)
+    axes[0][0].set_title("complete trials only; dashed: headline epsilon")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def run_evaluation(protocol_path: Path, out: Path, workers: int = 2, executor: str = "local",
+                   address: str | None = None, progress: bool = True) -> Path:
+    """Run every trial of the protocol and write results.json, tables.md, figures (and with
+    an epsilon sweep sweep.json, its table and figure; the sweep runs first and its
+    criterion sets the headline epsilon)."""
+    if executor not in EXECUTORS:
+        raise EvaluationError(f"unknown executor '{executor}' (choose from {', '.join(EXECUTORS)})")
+    if workers < 1:
+        raise EvaluationError(f"workers must be at least 1, got {workers}")
+    protocol = load_protocol(protocol_path)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    scored = protocol.trial.scored_cycles
+    sweep = protocol.epsilon_sweep
+    sweep_outcomes: list[TrialOutcome] = []
+    sweep_md = ""
+    sweep_fig: Path | None = None
+    if sweep is not None:
+        by_eps = sweep_jobs(protocol)
+        jobs = [j for per in by_eps.values() for js in per.values() for j in js]
+        expand(protocol)  # table references are checked before the sweep runs
+        sweep_outcomes = _run_jobs(protocol, jobs, out, workers, executor, address, progress, "sweep")
+        by_key = {o.key: o for o in sweep_outcomes}
+        sweep_cells = []
+        for eps, per in by_eps.items():
+            for ctrl, js in per.items():
+                key = CellKey("sweep", sweep.terrain, sweep.subject, ctrl, None, (("epsilon", eps),))
+                cell = cell_result(key, [by_key[j.key] for j in js], scored)
+                cell["epsilon"] = eps
+                cell.pop("gains", None)
+                sweep_cells.append(cell)
+        choice = choose_epsilon(sweep, sweep_cells)
+        (out / "sweep.json").write_text(json.dumps({"criterion": sweep.model_dump(), "choice": choice,
+                                                    "cells": sweep_cells}, indent=2))
+        sweep_md = sweep_markdown(protocol, sweep, sweep_cells, choice)
+        sweep_fig = sweep_figure(protocol, sweep, sweep_cells, choice["epsilon"], out / "figure_sweep.png")
+        protocol = protocol.model_copy(update={"shared_gains": {**protocol.shared_gains,
+                                                                "epsilon": choice["epsilon"]}})
+    cells = expand(protocol)
+    jobs = unique_jobs(cells)
+    reused = _reuse_sweep(protocol, jobs, sweep_outcomes)
+    fresh = _run_jobs(protocol, [j for j in jobs if j.key not in reused], out, workers, executor, address,
+                      progress, "tables")
+    outcomes = fresh + list(reused.values())
     by_key = {o.key: o for o in outcomes}
     by_cell = {key: [by_key[j.key] for j in cell_jobs] for key, cell_jobs in cells.items()}
-    scored = protocol.trial.scored_cycles
     results = {"cells": [cell_result(key, v, scored) for key, v in by_cell.items()]}
     results_path = out / "results.json"
     results_path.write_text(json.dumps(results, indent=2))
     figures = [table_figure(protocol, t, by_cell, out / f"figure_{t.name}.png") for t in protocol.tables]
     markdown = [f"# {protocol.name}: tracking RMSE in simulation", "", protocol.description, ""]
     markdown += [table_markdown(protocol, t, results["cells"]) for t in protocol.tables]
-    markdown += [f"![{f.stem}]({f.name})" for f in figures]
+    if sweep_md:
+        markdown.append(sweep_md)
+    markdown += [f"![{f.stem}]({f.name})" for f in [*figures, *([sweep_fig] if sweep_fig else [])]]
     (out / "tables.md").write_text("\n".join(markdown) + "\n")
-    failed = {o.key: o.error for o in outcomes if o.error}
+    every = sorted({o.key: o for o in [*sweep_outcomes, *fresh]}.values(), key=lambda o: o.key)
+    failed = {o.key: o.error for o in every if o.error}
     run: dict[str, Any] = {"protocol": str(protocol_path), "executor": executor, "workers": workers,
-           "trials": len(jobs), "wall_s": time.perf_counter() - start,
+           "trials": len(every), "wall_s": time.perf_counter() - start,
+           "headline_epsilon": protocol.shared_gains.get("epsilon"),
            "trials_detail": {o.key: {"stance_rmse_rad": o.stance_rmse_rad, "swing_rmse_rad": o.swing_rmse_rad,
                                      "cycles_scored": o.cycles_scored, "steps": o.steps, "falls": o.falls,
                                      "epsilon": o.epsilon, "stance_saturation": o.stance_saturation,
                                      "safety_events": o.safety_events,
                                      "stop_reason": o.stop_reason, "wall_s": o.wall_s, "trial_dir": o.trial_dir}
-                             for o in sorted(outcomes, key=lambda o: o.key)},
+                             for o in every},
            "failed": failed}
     (out / "run.json").write_text(json.dumps(run, indent=2))
     if failed:
-        log.warning("%d of %d trials failed: see %s", len(failed), len(jobs), out / "run.json")
+        log.warning("%d of %d trials failed: see %s", len(failed), len(every), out / "run.json")
     return results_path
+
+
+def _reuse_sweep(protocol: Protocol, jobs: list[TrialJob], sweep_outcomes: list[TrialOutcome]
+                 ) -> dict[str, TrialOutcome]:
+    """Table trials identical to a sweep trial (same terrain, subject, controller, seed and
+    knee params) take the sweep's outcome instead of running again."""
+    if not sweep_outcomes:
+        return {}
+    reused: dict[str, TrialOutcome] = {}
+    for outcome in sweep_outcomes:
+        for job in jobs:
+            twin = outcome.job
+            if (job.terrain, job.subject, job.controller, job.seed, job.speed_m_s) != (
+                    twin.terrain, twin.subject, twin.controller, twin.seed, twin.speed_m_s):
+                continue
+            if knee_params(protocol, job) == knee_params(protocol, twin):
+                reused[job.key] = dataclasses.replace(outcome, key=job.key, job=job)
+    return reused

@@ -58,6 +58,34 @@ class TableSpec(StrictModel):
         return self
 
 
+class EpsilonSweep(StrictModel):
+    """The output-dynamics sweep and the criterion that picks the headline epsilon.
+
+    The criterion is data in the protocol file, written before the run: the headline
+    epsilon is the stiffest (smallest) swept value at which every trial of every swept
+    controller completes its scored cycles without a fall (if ``require_complete``) and
+    commands the knee torque at its limit in at most ``max_stance_saturation`` of its
+    scored stance ticks. If none qualifies, the softest (largest) value is used and the
+    tables say so. The controllers' RMSE plays no part in the choice."""
+
+    values: list[float] = Field(min_length=1, description="epsilon values (each in (0, 1))")
+    terrain: str = "rubber_floor"
+    subject: str = "subject1"
+    controllers: list[str] = Field(min_length=1)
+    max_stance_saturation: float = Field(0.01, ge=0.0, le=1.0,
+                                         description="share of scored stance ticks at the torque limit")
+    require_complete: bool = Field(True, description="every trial must complete without a fall")
+
+    @model_validator(mode="after")
+    def _values_valid(self) -> EpsilonSweep:
+        bad = [v for v in self.values if not 0.0 < v < 1.0]
+        if bad:
+            raise ValueError(f"epsilon values must lie in (0, 1), got {bad}")
+        if len(set(self.values)) != len(self.values):
+            raise ValueError(f"epsilon values repeat: {self.values}")
+        return self
+
+
 class Protocol(StrictModel):
     name: str
     description: str = ""
@@ -71,6 +99,9 @@ class Protocol(StrictModel):
     tables: list[TableSpec] = Field(min_length=1)
     labels: dict[str, str] = Field(default_factory=dict, description="name -> label in tables.md")
     record: bool = Field(False, description="also write each trial's MCAP record under OUT/trials")
+    epsilon_sweep: EpsilonSweep | None = Field(
+        None, description="run the epsilon sweep first; the headline tables use the epsilon its "
+        "criterion picks (overrides shared_gains.epsilon)")
     source_file: str = ""
 
     @model_validator(mode="after")
@@ -80,6 +111,11 @@ class Protocol(StrictModel):
             if unknown:
                 raise ValueError(f"table '{table.name}' names controllers {unknown} not defined "
                                  f"under 'controllers' ({sorted(self.controllers)})")
+        if self.epsilon_sweep is not None:
+            unknown = [c for c in self.epsilon_sweep.controllers if c not in self.controllers]
+            if unknown:
+                raise ValueError(f"epsilon_sweep names controllers {unknown} not defined under "
+                                 f"'controllers' ({sorted(self.controllers)})")
         return self
 
     def label(self, name: str) -> str:
@@ -141,6 +177,15 @@ def expand(protocol: Protocol) -> dict[CellKey, list[TrialJob]]:
             cells[key] = [TrialJob(terrain, subject, controller, seed, speed, gains)
                           for seed in protocol.seeds]
     return cells
+
+
+def sweep_jobs(protocol: Protocol) -> dict[float, dict[str, list[TrialJob]]]:
+    """epsilon -> controller -> the sweep's trials (one per seed)."""
+    sweep = protocol.epsilon_sweep
+    if sweep is None:
+        return {}
+    return {eps: {c: [TrialJob(sweep.terrain, sweep.subject, c, seed, None, (("epsilon", eps),))
+                      for seed in protocol.seeds] for c in sweep.controllers} for eps in sweep.values}
 
 
 def unique_jobs(cells: dict[CellKey, list[TrialJob]]) -> list[TrialJob]:

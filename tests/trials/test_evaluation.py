@@ -15,6 +15,26 @@ from framework.trial.executors import EvaluationError
 from framework.trial.protocol import expand, load_protocol, unique_jobs
 from tests.trials.synthetic import REPO
 
+SWEEP = """\
+name: tiny_sweep
+base:
+  device: ampro3
+  hal: {mode: sim}
+  gait: normative
+  controllers:
+    ankle: {type: ankle_setpoint_pd}
+seeds: [0]
+trial: {steps: 4, steps_per_cycle: 1, warmup_cycles: 1, scored_cycles: 2, margin_s: 1.0}
+shared_gains: {epsilon: 0.1}
+controllers:
+  id_clf_qp: {type: id_clf_qp}
+  pd: {type: pd, params: {gain_source: epsilon}}
+  pd_tuned: {type: pd}
+epsilon_sweep: {values: [0.05, 0.034], controllers: [id_clf_qp, pd], max_stance_saturation: 1.0}
+tables:
+  - {name: controllers, terrains: [rubber_floor], subjects: [subject1],
+     controllers: [id_clf_qp, pd, pd_tuned], rows: controller, columns: subject}
+"""
 TINY = """\
 name: tiny
 description: two controllers, one subject, two seeds
@@ -53,11 +73,44 @@ def test_paper_protocol_expands_to_both_tables_with_shared_trials() -> None:
     tables = {k.table for k in cells}
     assert tables == {"terrains", "controllers"}
     assert len([k for k in cells if k.table == "terrains"]) == 8
-    assert len([k for k in cells if k.table == "controllers"]) == 8
+    assert len([k for k in cells if k.table == "controllers"]) == 10
     # rubber floor / subject 1 / two ID-CLF-QPs are in both tables but run once per seed
-    assert len(unique_jobs(cells)) == (16 - 2) * len(protocol.seeds)
+    assert len(unique_jobs(cells)) == (18 - 2) * len(protocol.seeds)
+    assert len(protocol.seeds) == 5
     assert protocol.trial.cycles >= 30
-    assert protocol.shared_gains["epsilon"] == 0.1
+    sweep = protocol.epsilon_sweep
+    assert sweep is not None and sweep.values == [0.1, 0.05, 0.034, 0.025]
+    assert sweep.max_stance_saturation == 0.01 and sweep.require_complete
+    assert set(sweep.controllers) == {"id_clf_qp", "id_clf_qp_no_sensor", "id_clf_qp_force_estimate", "pd"}
+    # the matched PD reports the shared epsilon, the tuned PD none
+    from framework.trial.executors import job_epsilon
+    from framework.trial.protocol import TrialJob
+    assert job_epsilon(protocol, TrialJob("rubber_floor", "subject1", "pd", 0)) == 0.1
+    assert job_epsilon(protocol, TrialJob("rubber_floor", "subject1", "pd_tuned", 0)) is None
+
+
+def test_epsilon_criterion_picks_the_stiffest_admissible_value_whatever_the_ranking() -> None:
+    from framework.trial.evaluation import choose_epsilon
+    from framework.trial.protocol import EpsilonSweep
+
+    sweep = EpsilonSweep(values=[0.1, 0.05, 0.034, 0.025], controllers=["a", "b"])
+
+    def cell(ctrl: str, eps: float, sat: float, complete: int = 5, rmse: float = 0.05) -> dict[str, object]:
+        return {"controller": ctrl, "epsilon": eps, "stance_saturation_max": sat, "n_complete": complete,
+                "trials": 5, "falls": 5 - complete, "stance_rmse_rad": {"mean": rmse, "std": 0.0}}
+
+    cells = [cell("a", 0.1, 0.0, complete=4), cell("b", 0.1, 0.0),          # a fell once at 0.1
+             cell("a", 0.05, 0.002), cell("b", 0.05, 0.0, rmse=0.2),
+             cell("a", 0.034, 0.009), cell("b", 0.034, 0.0, rmse=0.01),      # best RMSE ...
+             cell("a", 0.025, 0.02), cell("b", 0.025, 0.0, rmse=0.001)]      # ... and a saturates here
+    choice = choose_epsilon(sweep, cells)
+    assert choice["epsilon"] == 0.034 and choice["criterion_met"]
+    per = {p["epsilon"]: p for p in choice["per_epsilon"]}
+    assert not per[0.1]["eligible"] and "4 of 5" in per[0.1]["reasons"][0]
+    assert not per[0.025]["eligible"] and "2.00 %" in per[0.025]["reasons"][0]
+    # nothing qualifies: the softest value, flagged
+    worst = [{**c, "n_complete": 0} for c in cells]
+    assert choose_epsilon(sweep, worst) == {**choose_epsilon(sweep, worst), "epsilon": 0.1, "criterion_met": False}
 
 
 def test_tables_say_when_a_cell_rests_on_fewer_trials_than_seeds(tiny: Path) -> None:
@@ -112,3 +165,26 @@ def test_tiny_evaluation_local_then_ray_gives_identical_results(tiny: Path, tmp_
     assert (tmp_path / "local" / "figure_controllers.png").stat().st_size > 10_000
     ray_results = evaluate_main(tiny, tmp_path / "ray", 2, "ray", None)
     assert json.loads(ray_results.read_text()) == results
+
+
+@pytest.mark.slow
+def test_sweep_runs_first_and_its_criterion_sets_the_headline_epsilon(tmp_path: Path) -> None:
+    path = tmp_path / "sweep.yaml"
+    path.write_text(SWEEP)
+    results = json.loads(run_evaluation(path, tmp_path / "out", workers=2, progress=False).read_text())
+    sweep = json.loads((tmp_path / "out" / "sweep.json").read_text())
+    assert {(c["controller"], c["epsilon"]) for c in sweep["cells"]} == {
+        (c, e) for c in ("id_clf_qp", "pd") for e in (0.05, 0.034)}
+    chosen = sweep["choice"]["epsilon"]
+    eligible = [p["epsilon"] for p in sweep["choice"]["per_epsilon"] if p["eligible"]]
+    assert chosen == (min(eligible) if eligible else 0.05)
+    by_ctrl = {c["controller"]: c for c in results["cells"]}
+    assert by_ctrl["id_clf_qp"]["epsilon"] == chosen and by_ctrl["pd"]["epsilon"] == chosen
+    assert by_ctrl["pd_tuned"]["epsilon"] is None
+    # the table's id_clf_qp trial is the sweep's trial at the chosen epsilon (run once)
+    twin = next(c for c in sweep["cells"] if c["controller"] == "id_clf_qp" and c["epsilon"] == chosen)
+    assert by_ctrl["id_clf_qp"]["stance_rmse_rad"] == twin["stance_rmse_rad"]
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["trials"] == 5 and run["headline_epsilon"] == chosen  # 4 sweep + the tuned PD
+    assert (tmp_path / "out" / "figure_sweep.png").stat().st_size > 10_000
+    assert "Headline epsilon" in (tmp_path / "out" / "tables.md").read_text()
