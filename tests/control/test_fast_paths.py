@@ -129,7 +129,7 @@ def _inputs(state: EstimatedState, ankle: float) -> ControlInputs:
 
 def _term_by_term(ctrl: IdClfQp, state: EstimatedState, u_ankle: float) -> dict[str, np.ndarray]:
     """The QP of the module docstring written out term by term (no stacking, no buffers)."""
-    p = ctrl.params
+    p = ctrl.config
     m = DeviceModel(device=ctrl.model.device, include_armature=p.include_armature)  # type: ignore[union-attr]
     m.compute(state.q, state.qd)
     stance = bool(state.in_contact)
