@@ -83,6 +83,9 @@ class FallConfig(StrictModel):
 
     socket_drop_m: float = Field(0.15, gt=0.0, description="socket below its nominal standing height by")
     knee_collapse_rad: float = Field(1.0, gt=0.0, description="knee flexion in stance beyond this")
+    collapse_s: float = Field(0.25, ge=0.0, description="a drop or knee collapse is a fall once it lasts this "
+                              "long: longer than a recovered stumble (corrective responses 0.1-0.2 s, "
+                              "docs/decisions/sim.md) [verify]")
     contact_lost_s: float = Field(0.15, gt=0.0, description="no ground force in mid-stance for this long")
     contact_lost_n: float = Field(20.0, ge=0.0)
 

@@ -46,6 +46,38 @@ from hal.sim.human import (
 GRID = 1001
 
 
+class AdaptationConfig(StrictModel):
+    """How the person responds to what the knee does (issue 12 item 3). The human sees only
+    the knee angle and the load it feels, never which controller runs. Sources: the
+    numbers are estimates from the cited biomechanics, marked [verify]."""
+
+    enabled: bool = True
+    #: Excess stance knee flexion over the plan (the normative knee at this phase) that a
+    #: person tolerates before reacting: ~2 sd of the stance knee angle across strides
+    #: (sd 3-5 deg, Winter 1991) [verify].
+    knee_tolerance_rad: float = Field(0.12, ge=0.0)
+    #: Reaction: voluntary corrective responses come 100-200 ms after a perturbation (Tang &
+    #: Woollacott 1998; Eng et al. 1994); a first-order lag of this time constant [verify].
+    reaction_s: float = Field(0.12, gt=0.0)
+    #: Unloading: body-weight share taken off the prosthesis per rad of excess flexion
+    #: (all of the allowed share at ~0.25 rad over the tolerance) [verify].
+    unload_per_rad: float = Field(4.0, ge=0.0)
+    #: Most of the share a person can shift to the other leg: in double support almost all
+    #: of it, in single support only by shortening the step (other foot not yet down) [verify].
+    max_unload_double: float = Field(0.8, ge=0.0, le=1.0)
+    max_unload_single: float = Field(0.4, ge=0.0, le=1.0)
+    #: Hip-moment feedback: transfemoral amputees stabilise a flexing knee with a hip
+    #: extension moment, peaks ~0.6-1.0 N m/kg in early stance (Seroussi et al. 1996) [verify].
+    hip_nm_per_rad: float = Field(400.0, ge=0.0)
+    hip_max_nm_per_kg: float = Field(1.0, ge=0.0)
+    #: Stumble (contact in mid-swing): elevating strategy, the swing foot is lifted higher
+    #: for the rest of the swing (Eng et al. 1994; hip hiking for an amputee) [verify].
+    stumble_lift_m: float = Field(0.03, ge=0.0, le=0.1)
+    #: A touchdown after the human's own heel strike (within late_contact_window) moves the
+    #: human's clock to it: it waits for its foot before taking the weight.
+    rephase_late_contact: bool = True
+
+
 class ScriptedConfig(StrictModel):
     interface: InterfaceParams = Field(default_factory=InterfaceParams)
     stance_fraction: float = Field(0.6, ge=0.5, le=0.7)
@@ -72,6 +104,7 @@ class ScriptedConfig(StrictModel):
         0.025, ge=0.0, le=0.08,
         description="hip hiking in swing (a common amputee compensation) for toe clearance")
     rephase_on_contact: bool = Field(True, description="a touchdown in late swing starts the human's stance")
+    adaptation: AdaptationConfig = Field(default_factory=lambda: AdaptationConfig())
     variability: bool = True
     speed_scaling: bool = True
     hip_to_socket_m: float | None = Field(None, gt=0.0, description="None: 0.245 H - socket link")
@@ -148,6 +181,14 @@ class ScriptedHuman(Human):
         self.t_anchor = -1.0e9
         self.table = self._build_table()
         self._row = np.zeros(6)
+        # adaptation state (AdaptationConfig)
+        self._excess = 0.0        # lagged excess knee flexion [rad]
+        self._t_prev: float | None = None
+        self._t_stumble = -1.0e9  # last mid-swing contact
+        self._stumble_stride = -1
+        self._contact_stride = -1
+        self.unload_fraction = 0.0   # last applied (diagnostics, tests)
+        self.hip_moment_nm = 0.0
 
     # -- set-up ---------------------------------------------------------
     def _series(self, drive: FloatArray) -> FloatArray:
@@ -206,6 +247,7 @@ class ScriptedHuman(Human):
         pitch = self.leg.angles(s, thigh_offset, self.alpha)[0]
         socket_x = hip_x + self.anchor - np.sin(pitch) * self.leg.l_upper
         socket_z = hip_z - np.cos(pitch) * self.leg.l_upper - self.sink_m
+        self.knee_plan = np.asarray(self.leg.angles(s, thigh_offset, self.alpha)[1], dtype=float)
         table = np.empty((s.size, 6))
         table[:, 0], table[:, 1], table[:, 2] = socket_x, socket_z, pitch
         for i in range(3):
@@ -246,8 +288,21 @@ class ScriptedHuman(Human):
         strike; a scuff in swing or a bounce in stance moves nothing."""
         s = self.phase(t)
         late_swing = s > 1.0 - self.config.anchor_window
+        adapt = self.config.adaptation
+        if adapt.enabled and self.s_to + 0.06 < s <= 1.0 - self.config.anchor_window:
+            # a toe caught the ground in mid-swing: elevating strategy for the rest of it
+            self._t_stumble = t
+            self._stumble_stride = self.stride
+            return
         if not (late_swing or s < self.config.late_contact_window):
             return
+        first_contact = self._contact_stride != self.stride
+        if (adapt.enabled and adapt.rephase_late_contact and not late_swing and first_contact
+                and s > 0.0):
+            # The clock said stance began s cycles ago but the foot is only down now: the
+            # person waits for its foot (weight acceptance follows the contact, not the clock).
+            self.t_start = t - 1e-9
+            s = self.phase(t)
         if late_swing and self.config.rephase_on_contact:
             # The foot is down before the clock said so: this stride ends now and stance
             # (weight share, stance posture) starts at the real contact. Without this the
@@ -273,6 +328,7 @@ class ScriptedHuman(Human):
         self.x_offset_from = current
         self.x_offset_to = correction
         self.t_anchor = t
+        self._contact_stride = self.stride
 
     # -- targets and wrench ---------------------------------------------
     def target(self, t: float) -> FloatArray:
@@ -289,6 +345,9 @@ class ScriptedHuman(Human):
         # from its own path (a correction kept through swing held a foot off the ground for
         # the rest of the walk after one bad touchdown).
         row[1] += self._z_offset(t) * max(0.0, 1.0 - s / self.s_to)
+        if self._stumble_stride == self.stride and s > self.s_to:
+            lift = self.config.adaptation.stumble_lift_m
+            row[1] += lift * _smoothstep_scalar((t - self._t_stumble) / 0.1) * _smoothstep_scalar((1.0 - s) / 0.08)
         return row
 
     def stance_weight(self, s: float) -> float:
@@ -329,7 +388,39 @@ class ScriptedHuman(Human):
         if s < self.s_to:
             share = self.body_weight_n * vertical_grf_shape(s / self.s_to) - self.ctx.prosthesis_mass_kg * GRAVITY
             gate = min(1.0, max(0.0, ground_fz_n / self.config.weight_gate_n))
-            out[1] -= max(0.0, share) * gate
+            unload = self._adapt(t, s, q, d, out)
+            out[1] -= max(0.0, share) * gate * (1.0 - unload)
+        else:
+            self._adapt(t, s, q, d, None)
+
+    def _adapt(self, t: float, s: float, q: FloatArray, double: float, out: FloatArray | None) -> float:
+        """The person's response to a knee that flexes more than planned in stance: lagged
+        by the reaction time, it takes weight off the prosthesis (gated acceptance and
+        unloading) and pushes the knee back with a hip extension moment (+my: the socket
+        pitches so the thigh extends, docs/conventions.md). Returns the unloaded fraction."""
+        a = self.config.adaptation
+        dt = 0.0 if self._t_prev is None else max(0.0, t - self._t_prev)
+        self._t_prev = t
+        if not a.enabled:
+            return 0.0
+        if out is None:  # swing: nothing to respond to, the response decays
+            excess = 0.0
+        else:
+            pos = s * (GRID - 1)
+            i = min(int(pos), GRID - 2)
+            w = pos - i
+            plan = self.knee_plan[i] * (1.0 - w) + self.knee_plan[i + 1] * w
+            excess = max(0.0, float(q[3]) - plan - a.knee_tolerance_rad)
+        self._excess += (excess - self._excess) * min(1.0, dt / a.reaction_s)
+        if out is None:
+            self.unload_fraction = self.hip_moment_nm = 0.0
+            return 0.0
+        cap = double * a.max_unload_double + (1.0 - double) * a.max_unload_single
+        unload = min(cap, a.unload_per_rad * self._excess)
+        hip = min(a.hip_nm_per_rad * self._excess, a.hip_max_nm_per_kg * self.ctx.subject.mass_kg)
+        out[2] += hip
+        self.unload_fraction, self.hip_moment_nm = unload, hip
+        return unload
 
     def initial_state(self) -> tuple[FloatArray, FloatArray]:
         t0 = 0.0

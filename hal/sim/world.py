@@ -69,6 +69,7 @@ class SimWorld:
         self.foot_strikes = 0
         self.fallen = False
         self._no_contact_s = 0.0
+        self._collapse_s = 0.0
         self._socket_nominal_z = self.human.nominal_socket_height_m()
         self.plant.contact.compute(*self._foot_kinematics())
         self._record(0.0)
@@ -188,16 +189,25 @@ class SimWorld:
             self._events.append(("lift_off", f"t={self.t:.3f} s"))
 
     def _check_fall(self, span: float) -> None:
+        """A fall is a *sustained* collapse or a loss of support (issue 12 item 3): the socket
+        more than ``socket_drop_m`` below its standing height, or the knee beyond
+        ``knee_collapse_rad`` while loaded in the human's stance, for ``collapse_s``; or no
+        ground force in mid-stance for ``contact_lost_s``. A toe scuff that flexes the knee
+        for an instant and is recovered is not a fall."""
         cfg = self.sim.fall
         q = self.plant.q
         reason = ""
         drop = self._socket_nominal_z - float(q[1]) + self.ground.nominal_height(float(q[0]))
         stance = self.human.in_stance(self.t)
         knee = float(q[JOINT_INDEX["knee"]])
+        collapse = ""
         if drop > cfg.socket_drop_m:
-            reason = f"socket drop: {drop:.3f} m below its standing height (limit {cfg.socket_drop_m} m)"
+            collapse = f"socket drop: {drop:.3f} m below its standing height (limit {cfg.socket_drop_m} m)"
         elif 0.0 <= stance <= 0.85 and self._loaded and knee > cfg.knee_collapse_rad:
-            reason = f"knee collapse in stance: {knee:.2f} rad (limit {cfg.knee_collapse_rad} rad)"
+            collapse = f"knee collapse in stance: {knee:.2f} rad (limit {cfg.knee_collapse_rad} rad)"
+        self._collapse_s = self._collapse_s + span if collapse else 0.0
+        if collapse and self._collapse_s >= cfg.collapse_s:
+            reason = f"{collapse}, for {self._collapse_s:.2f} s"
         elif 0.25 <= stance <= 0.75 and self.plant.contact.fz < cfg.contact_lost_n:
             self._no_contact_s += span
             if self._no_contact_s > cfg.contact_lost_s:

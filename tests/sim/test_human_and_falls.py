@@ -29,7 +29,7 @@ def test_normative_key_points() -> None:
 
 
 def test_unknown_human_named_in_error(device: DeviceSpec, subject: SubjectSpec) -> None:
-    with pytest.raises(HumanConfigError, match=r"no human model named 'zombie'.*scripted"):
+    with pytest.raises(HumanConfigError, match=r"no plugin named 'zombie' in prosthesis.sim_humans.*scripted"):
         make_world(device, subject, human={"type": "zombie"})
     with pytest.raises(HumanConfigError, match="stance_fraction"):
         make_world(device, subject, human={"type": "scripted", "params": {"stance_fraction": 2.0}})
@@ -81,7 +81,9 @@ def test_knee_driven_into_flexion_in_stance_is_a_fall(device: DeviceSpec, subjec
             break
     falls = [detail for kind, detail in events if kind == "fall"]
     assert len(falls) == 1
-    assert "knee collapse" in falls[0] or "socket drop" in falls[0]
+    # sustained (collapse_s): by then the person has unloaded the buckling knee, and the
+    # fall may show as the lost support that follows
+    assert any(w in falls[0] for w in ("knee collapse", "socket drop", "lost ground contact"))
 
 
 def test_lost_contact_in_stance_is_a_fall(device: DeviceSpec, subject: SubjectSpec) -> None:
@@ -99,3 +101,49 @@ def test_lost_contact_in_stance_is_a_fall(device: DeviceSpec, subject: SubjectSp
     kinds = [kind for kind, _ in events]
     assert "fall" in kinds
     assert any("lost ground contact" in d for k, d in events if k == "fall")
+
+
+def _human_response(world: SimWorld, excess_rad: float, s: float = 0.1) -> tuple[float, float, float]:
+    """Socket wrench (fz, my) the human applies after 0.3 s of stance from phase ``s`` with the
+    knee ``excess_rad`` above its plan and the foot fully loaded; and the unloaded fraction."""
+    human = world.human
+    assert isinstance(human, ScriptedHuman)
+    t0 = human.t_start + s * human.durations[0]
+    grid = np.arange(len(human.knee_plan))
+    q = world.plant.q.copy()
+    out = np.zeros(3)
+    for k in range(61):
+        t = t0 + k * 0.005
+        phase = human.phase(t)
+        q[3] = float(np.interp(phase * (len(grid) - 1), grid, human.knee_plan)) + excess_rad
+        human.wrench(t, q, np.zeros(5), 500.0, out)
+    return float(out[1]), float(out[2]), human.unload_fraction
+
+
+def test_human_unloads_and_extends_the_hip_when_the_knee_flexes_beyond_its_plan(
+        device: DeviceSpec, subject: SubjectSpec) -> None:
+    world = make_world(device, subject, terrain="rubber_floor")
+    fz_ok, my_ok, unload_ok = _human_response(world, 0.05)  # within the tolerance: no response
+    world = make_world(device, subject, terrain="rubber_floor")
+    fz_bad, my_bad, unload_bad = _human_response(world, 0.35)
+    assert unload_ok == 0.0 and unload_bad > 0.3
+    assert fz_bad > fz_ok + 100.0  # less body weight pushed down on the prosthesis
+    assert my_bad > my_ok + 50.0   # hip extension moment pushes the knee back
+    off = make_world(device, subject, terrain="rubber_floor", human={"type": "scripted",
+                                                                      "params": {"adaptation": {"enabled": False}}})
+    fz_off, my_off, unload_off = _human_response(off, 0.35)
+    assert unload_off == 0.0 and fz_off == pytest.approx(fz_ok, abs=60.0)
+
+
+def test_a_brief_knee_buckle_is_not_a_fall_a_sustained_one_is(device: DeviceSpec, subject: SubjectSpec) -> None:
+    for hold_s, fell in ((0.1, False), (0.6, True)):
+        world = make_world(device, subject, terrain="rubber_floor", fall={"knee_collapse_rad": 0.2,
+                                                                           "collapse_s": 0.25})
+        t, events = 0.0, []
+        for _ in range(int(1.2 / DT)):
+            flex = t < hold_s
+            world.set_joint_torque("knee", 300.0 * ((0.5 if flex else 0.1) - world.plant.q[3]))
+            t += DT
+            world.advance(t)
+            events += world.drain_events()
+        assert any(kind == "fall" for kind, _ in events) == fell, (hold_s, events)
