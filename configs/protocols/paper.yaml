@@ -14,7 +14,12 @@ base:
   gait: normative
   controllers:
     ankle: {type: ankle_setpoint_pd}   # the paper's varying set-point PD on the ankle
-  sim: {model_perturbation: 0.03}
+  sim:
+    model_perturbation: 0.03
+    # The load cell is polled over CAN once per loop: its sample reaches the controller one
+    # period later (the emulated HAL measures about one period, docs/decisions/hal.md).
+    # Insole (200 Hz UDP scans, 5 ms, paper) and IMU (750 Hz) keep their defaults.
+    sensors: {load_cell: {delay_s: 0.006}}
 seeds: [0, 1, 2, 3, 4]   # five seeds (issue 12 item 8)
 trial:
   steps: 30            # prosthesis steps walked per trial (>= 30, as in the paper)

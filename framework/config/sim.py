@@ -71,6 +71,8 @@ class PlantConfig(StrictModel):
     """Numerics and physics switches of the plant."""
 
     joint_friction: bool = True
+    load_dependent_friction: bool = Field(True, description="gear losses (1 - efficiency) |tau| as Coulomb "
+                                          "friction; the drive limit is then the motor peak through the gear")
     coulomb_velocity_scale_rad_s: float = Field(0.01, gt=0.0, description="tanh smoothing of Coulomb friction")
     stop_stiffness_nm_rad: float = Field(5000.0, ge=0.0, description="joint stops (spring part)")
     stop_damping_nm_s_rad: float = Field(40.0, ge=0.0)

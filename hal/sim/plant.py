@@ -67,6 +67,8 @@ class JointPhysics:
     reflected_kgm2: float
     q_min: float
     q_max: float
+    #: Coulomb friction per N m of transmitted torque: (1 - efficiency), 0 when off
+    load_friction: float = 0.0
 
 
 #: Layout of :attr:`Plant.state` (one contiguous buffer, so a history row is one copy).
@@ -111,10 +113,16 @@ class Plant:
     def _joint_physics(self, name: str) -> JointPhysics:
         spec = getattr(self.device.joints, name)
         friction = self.config.joint_friction
-        return JointPhysics(JOINT_INDEX[name], spec.torque_limit_nm,
+        loaded = friction and self.config.load_dependent_friction
+        # With load-dependent losses the drive's torque limit is the motor's peak through the
+        # gear (its losses are the friction term); without, the efficiency-scaled limit stands
+        # in for them (the controllers' spec.torque_limit_nm either way).
+        limit = spec.motor_peak_torque_nm * spec.gear_ratio if loaded else spec.torque_limit_nm
+        return JointPhysics(JOINT_INDEX[name], limit,
                             spec.coulomb_friction_nm if friction else 0.0,
                             spec.viscous_friction_nm_s_rad if friction else 0.0,
-                            spec.reflected_inertia_kgm2, spec.position_min_rad, spec.position_max_rad)
+                            spec.reflected_inertia_kgm2, spec.position_min_rad, spec.position_max_rad,
+                            (1.0 - spec.efficiency) if loaded else 0.0)
 
     def _init_chain(self) -> None:
         """Link lengths of the planar chain and plain-float copies of the
@@ -133,7 +141,8 @@ class Plant:
         if (knee.index, ankle.index) != (KNEE_INDEX, ANKLE_INDEX) or ANKLE_INDEX != KNEE_INDEX + 1:
             raise ValueError("the plant expects q = (x, z, pitch, knee, ankle)")
         self._knee, self._ankle = (
-            (j.torque_limit_nm, j.coulomb_nm, j.viscous_nm_s_rad, j.q_min, j.q_max) for j in (knee, ankle))
+            (j.torque_limit_nm, j.coulomb_nm, j.viscous_nm_s_rad, j.q_min, j.q_max, j.load_friction)
+            for j in (knee, ankle))
         self._reflected = (knee.reflected_kgm2, ankle.reflected_kgm2)
 
     # ------------------------------------------------------------------
@@ -210,10 +219,15 @@ class Plant:
         return k_applied + k_passive, a_applied + a_passive
 
     def _drive(self, command: float, q: float, qd: float, dt: float,
-               joint: tuple[float, float, float, float, float]) -> tuple[float, float, float]:
-        """(applied motor torque, friction + stop torque, d(-torque)/d(qd) incl. dt x stiffness)."""
-        limit, coulomb, viscous, q_min, q_max = joint
+               joint: tuple[float, float, float, float, float, float]) -> tuple[float, float, float]:
+        """(applied motor torque, friction + stop torque, d(-torque)/d(qd) incl. dt x stiffness).
+
+        Gear losses grow with the transmitted torque: Coulomb friction (1 - efficiency) |tau|
+        on top of the back-drive (no-load) Coulomb and viscous friction, opposing the motion
+        in either power direction (harmonic drives, efficiency from the device file)."""
+        limit, coulomb, viscous, q_min, q_max, load_friction = joint
         applied = min(max(command, -limit), limit)
+        coulomb += load_friction * abs(applied)
         torque = 0.0
         damping = 0.0
         if coulomb > 0.0 or viscous > 0.0:
