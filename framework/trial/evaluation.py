@@ -73,6 +73,8 @@ def cell_result(key: CellKey, outcomes: list[TrialOutcome], scored_cycles: int) 
         "stance_saturation_max": _worst([o.stance_saturation for o in outcomes]),
         "safety_events": sum(o.safety_events for o in outcomes),
     }
+    if key.variant:
+        cell["variant"] = key.variant
     if key.speed_m_s is not None:
         cell["speed_m_s"] = key.speed_m_s
     if key.gains:
@@ -98,14 +100,16 @@ def _value(cell: dict[str, Any], table: TableSpec, dim: str) -> str:
     return str(cell[dim])
 
 
-def table_markdown(protocol: Protocol, table: TableSpec, cells: list[dict[str, Any]]) -> str:
+def table_markdown(protocol: Protocol, table: TableSpec, cells: list[dict[str, Any]], variant: str = "") -> str:
     """One table in the paper's layout: rows x (stance | swing) x columns."""
     rows = getattr(table, f"{table.rows}s")
     cols = getattr(table, f"{table.columns}s")
-    mine = [c for c in cells if c["table"] == table.name and "speed_m_s" not in c and "gains" not in c]
+    mine = [c for c in cells if c["table"] == table.name and "speed_m_s" not in c and "gains" not in c
+            and c.get("variant", "") == variant]
     index = {(_value(c, table, table.rows), _value(c, table, table.columns)): c for c in mine}
     head = [""] + [f"Stance {protocol.label(c)}" for c in cols] + [f"Swing {protocol.label(c)}" for c in cols]
-    lines = [f"### {table.title or table.name}", "",
+    title = (table.title or table.name) + (f" (variant {variant})" if variant else "")
+    lines = [f"### {title}", "",
              "Knee tracking RMSE (rad), mean ± std over the complete trials of seeds "
              + str(protocol.seeds) + " (k/n: only k of n trials complete)", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -160,7 +164,7 @@ def table_figure(protocol: Protocol, table: TableSpec, by_cell: dict[CellKey, li
         torque_ax, track_ax = axes[i]
         desired_drawn = False
         for j, c in enumerate(cols):
-            outcomes = [o for k, v in by_cell.items() if k.table == table.name and not k.gains
+            outcomes = [o for k, v in by_cell.items() if k.table == table.name and not k.gains and not k.variant
                         and k.speed_m_s is None and getattr(k, table.rows) == r
                         and getattr(k, table.columns) == c for o in v]
             if not outcomes:
@@ -346,6 +350,7 @@ def run_evaluation(protocol_path: Path, out: Path, workers: int = 2, executor: s
     figures = [table_figure(protocol, t, by_cell, out / f"figure_{t.name}.png") for t in protocol.tables]
     markdown = [f"# {protocol.name}: tracking RMSE in simulation", "", protocol.description, ""]
     markdown += [table_markdown(protocol, t, results["cells"]) for t in protocol.tables]
+    markdown += [table_markdown(protocol, t, results["cells"], v) for v in protocol.variants for t in protocol.tables]
     if sweep_md:
         markdown.append(sweep_md)
     markdown += [f"![{f.stem}]({f.name})" for f in [*figures, *([sweep_fig] if sweep_fig else [])]]
@@ -378,8 +383,8 @@ def _reuse_sweep(protocol: Protocol, jobs: list[TrialJob], sweep_outcomes: list[
     for outcome in sweep_outcomes:
         for job in jobs:
             twin = outcome.job
-            if (job.terrain, job.subject, job.controller, job.seed, job.speed_m_s) != (
-                    twin.terrain, twin.subject, twin.controller, twin.seed, twin.speed_m_s):
+            if (job.terrain, job.subject, job.controller, job.seed, job.speed_m_s, job.variant) != (
+                    twin.terrain, twin.subject, twin.controller, twin.seed, twin.speed_m_s, twin.variant):
                 continue
             if knee_params(protocol, job) == knee_params(protocol, twin):
                 reused[job.key] = dataclasses.replace(outcome, key=job.key, job=job)

@@ -121,9 +121,19 @@ def job_config_data(protocol: Protocol, job: TrialJob, telemetry_name: str) -> d
     subject = yaml.safe_load(Path(_resolve("subjects", job.subject, base_dir)).read_text())
     if job.speed_m_s is not None:
         subject["walking_speed_m_s"] = job.speed_m_s
+    variant = protocol.variants.get(job.variant) if job.variant else None
+    if job.variant and variant is None:
+        raise EvaluationError(f"protocol: job names variant '{job.variant}' not under 'variants'")
+    if variant is not None:
+        for name, factor in variant.subject_scale.items():
+            if not isinstance(subject.get(name), (int, float)):
+                raise EvaluationError(f"variant '{job.variant}': subject has no number '{name}'")
+            subject[name] = float(subject[name]) * factor
     data["subject"] = subject
     sim = dict(data.get("sim", {}))
     terrain = _find("terrains", job.terrain, base_dir)
+    if variant is not None and variant.terrain_scale:
+        terrain = _scaled_terrain(terrain, job.terrain, variant.terrain_scale, job.variant)
     sim["terrain"] = str(terrain) if terrain is not None else job.terrain
     sim["seed"] = job.seed
     data["sim"] = sim
@@ -143,7 +153,46 @@ def job_config_data(protocol: Protocol, job: TrialJob, telemetry_name: str) -> d
                          "capacity": int(min(1 << 22, max(1024, 2 ** np.ceil(np.log2(duration * rate + 64)))))}
     data["dashboard"] = {**data.get("dashboard", {}), "enabled": False}
     data["recording"] = {**data.get("recording", {}), "enabled": False}
+    if variant is not None:
+        for path, value in variant.set.items():
+            _set_path(data, path, value, job.variant)
     return data
+
+
+def _set_path(data: dict[str, Any], path: str, value: Any, variant: str) -> None:
+    node = data
+    parts = path.split(".")
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise EvaluationError(f"variant '{variant}': '{path}' passes through a non-mapping at '{part}'")
+        node = child
+    node[parts[-1]] = value
+
+
+def _scaled_terrain(path: Path | None, name: str, scale: dict[str, float], variant: str) -> Path:
+    """A copy of the terrain file with fields scaled, in a content-addressed temporary file
+    (identical for every job of the variant, so runs stay reproducible from OUT/configs)."""
+    import hashlib
+    import tempfile
+
+    if path is None:
+        raise EvaluationError(f"variant '{variant}': terrain '{name}' has no file to scale")
+    spec = yaml.safe_load(Path(path).read_text())
+    for field_name, factor in scale.items():
+        try:  # PyYAML reads "2.0e8" (no exponent sign) as a string; the terrain loader coerces it
+            value = float(spec[field_name])
+        except (KeyError, TypeError, ValueError):
+            raise EvaluationError(f"variant '{variant}': terrain '{name}' has no number '{field_name}'") from None
+        spec[field_name] = value * factor
+    spec["name"] = f"{spec.get('name', name)}-{variant}"
+    text = yaml.safe_dump(spec, sort_keys=True)
+    folder = Path(tempfile.gettempdir()) / "prosthesis-variants"
+    folder.mkdir(exist_ok=True)
+    out = folder / f"{name}-{hashlib.sha1(text.encode()).hexdigest()[:12]}.yaml"
+    if not out.exists():
+        out.write_text(text)
+    return out
 
 
 def _read_all(name: str) -> tuple[np.ndarray, list[dict[str, Any]]]:

@@ -86,6 +86,15 @@ class EpsilonSweep(StrictModel):
         return self
 
 
+class VariantSpec(StrictModel):
+    """A robustness variant of every trial: scale terrain or subject numbers, or set
+    config fields (dotted paths into the run config, e.g. ``sim.sensors.imu.gyro_noise_deg_s_rthz``)."""
+
+    terrain_scale: dict[str, float] = Field(default_factory=dict, description="terrain field -> factor")
+    subject_scale: dict[str, float] = Field(default_factory=dict, description="subject field -> factor")
+    set: dict[str, Any] = Field(default_factory=dict, description="dotted config path -> value")
+
+
 class Protocol(StrictModel):
     name: str
     description: str = ""
@@ -99,6 +108,9 @@ class Protocol(StrictModel):
     tables: list[TableSpec] = Field(min_length=1)
     labels: dict[str, str] = Field(default_factory=dict, description="name -> label in tables.md")
     record: bool = Field(False, description="also write each trial's MCAP record under OUT/trials")
+    variants: dict[str, VariantSpec] = Field(
+        default_factory=dict, description="robustness variants: every table cell runs once per variant "
+        "besides the nominal one; cells carry a 'variant' key")
     epsilon_sweep: EpsilonSweep | None = Field(
         None, description="run the epsilon sweep first; the headline tables use the epsilon its "
         "criterion picks (overrides shared_gains.epsilon)")
@@ -139,6 +151,7 @@ class TrialJob:
     seed: int
     speed_m_s: float | None = None
     gains: tuple[tuple[str, Any], ...] = ()
+    variant: str = ""
 
     @property
     def key(self) -> str:
@@ -146,6 +159,8 @@ class TrialJob:
         if self.speed_m_s is not None:
             parts.append(f"v{self.speed_m_s:g}")
         parts += [f"{k}={v}" for k, v in self.gains]
+        if self.variant:
+            parts.append(self.variant)
         return "-".join(parts)
 
 
@@ -157,6 +172,7 @@ class CellKey:
     controller: str
     speed_m_s: float | None
     gains: tuple[tuple[str, Any], ...]
+    variant: str = ""
 
 
 def _grid(grid: dict[str, list[Any]]) -> list[tuple[tuple[str, Any], ...]]:
@@ -169,12 +185,13 @@ def _grid(grid: dict[str, list[Any]]) -> list[tuple[tuple[str, Any], ...]]:
 def expand(protocol: Protocol) -> dict[CellKey, list[TrialJob]]:
     """Every table cell and the trials (one per seed) that fill it."""
     cells: dict[CellKey, list[TrialJob]] = {}
+    variants = ["", *protocol.variants]
     for table in protocol.tables:
-        for terrain, subject, controller, speed, gains in itertools.product(
-                table.terrains, table.subjects, table.controllers, table.speeds_m_s,
+        for variant, terrain, subject, controller, speed, gains in itertools.product(
+                variants, table.terrains, table.subjects, table.controllers, table.speeds_m_s,
                 _grid(table.gain_grid)):
-            key = CellKey(table.name, terrain, subject, controller, speed, gains)
-            cells[key] = [TrialJob(terrain, subject, controller, seed, speed, gains)
+            key = CellKey(table.name, terrain, subject, controller, speed, gains, variant)
+            cells[key] = [TrialJob(terrain, subject, controller, seed, speed, gains, variant)
                           for seed in protocol.seeds]
     return cells
 

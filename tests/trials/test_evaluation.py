@@ -188,3 +188,27 @@ def test_sweep_runs_first_and_its_criterion_sets_the_headline_epsilon(tmp_path: 
     assert run["trials"] == 5 and run["headline_epsilon"] == chosen  # 4 sweep + the tuned PD
     assert (tmp_path / "out" / "figure_sweep.png").stat().st_size > 10_000
     assert "Headline epsilon" in (tmp_path / "out" / "tables.md").read_text()
+
+
+def test_sensitivity_protocol_varies_one_thing_at_a_time() -> None:
+    from framework.config.loader import load_config  # noqa: F401 - the job configs must validate
+    from framework.trial.executors import job_config_data
+    from framework.trial.protocol import TrialJob
+
+    protocol = load_protocol(REPO / "configs/protocols/sensitivity.yaml")
+    cells = expand(protocol)
+    assert len(protocol.variants) == 9
+    assert len(unique_jobs(cells)) == 10 * 8 * 3  # (nominal + 9 variants) x 8 cells x 3 seeds
+    assert {k.variant for k in cells} == {"", *protocol.variants}
+    nominal = job_config_data(protocol, TrialJob("grass", "subject1", "id_clf_qp", 0), "x")
+    soft = job_config_data(protocol, TrialJob("grass", "subject1", "id_clf_qp", 0, variant="stiffness_x0.5"), "x")
+    heavy = job_config_data(protocol, TrialJob("grass", "subject1", "id_clf_qp", 0, variant="mass_+15pct"), "x")
+    noisy = job_config_data(protocol, TrialJob("grass", "subject1", "id_clf_qp", 0, variant="noise_x2"), "x")
+    import yaml
+    k0 = yaml.safe_load(Path(nominal["sim"]["terrain"]).read_text())["stiffness"]
+    k1 = yaml.safe_load(Path(soft["sim"]["terrain"]).read_text())["stiffness"]
+    assert k1 == pytest.approx(0.5 * float(k0))
+    assert heavy["subject"]["mass_kg"] == pytest.approx(1.15 * nominal["subject"]["mass_kg"])
+    assert noisy["sim"]["sensors"]["imu"]["accel_bias_mg"] == 40.0
+    assert noisy["sim"]["sensors"]["load_cell"]["delay_s"] == 0.006  # the rest of the base stays
+    assert TrialJob("grass", "subject1", "id_clf_qp", 0, variant="noise_x2").key.endswith("-noise_x2")
