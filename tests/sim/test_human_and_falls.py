@@ -133,6 +133,7 @@ def test_human_unloads_and_extends_the_hip_when_the_knee_flexes_beyond_its_plan(
                                                                       "params": {"adaptation": {"enabled": False}}})
     fz_off, my_off, unload_off = _human_response(off, 0.35)
     assert unload_off == 0.0 and fz_off == pytest.approx(fz_ok, abs=60.0)
+    assert my_off < my_bad - 50.0  # no hip feedback either
 
 
 def test_a_brief_knee_buckle_is_not_a_fall_a_sustained_one_is(device: DeviceSpec, subject: SubjectSpec) -> None:
