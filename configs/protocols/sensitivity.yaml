@@ -27,7 +27,7 @@ trial:
   warmup_cycles: 2
   scored_cycles: 11
 shared_gains:
-  epsilon: 0.034        # headline epsilon of paper.yaml's run (docs/results/sweep.json)
+  epsilon: 0.025        # headline epsilon of paper.yaml's run (docs/results/sweep.json)
   q_diag: [1.0, 1.0]
   rho: 1.0
   sigma: 1.0e-9

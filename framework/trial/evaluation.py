@@ -287,6 +287,7 @@ def sweep_figure(protocol: Protocol, sweep: EpsilonSweep, cells: list[dict[str, 
                     ax.annotate(f"{k}/{n}", (xi, yi), fontsize=7, textcoords="offset points", xytext=(3, 3))
         ax.axvline(chosen, color="0.5", ls="--", lw=1)
         ax.set_xscale("log")
+        ax.minorticks_off()  # log minor labels overlap the swept values
         ax.set_xticks(sweep.values, [f"{v:g}" for v in sweep.values])
         ax.set_xlabel("epsilon (smaller: stiffer output dynamics)")
         ax.set_ylabel(f"{title} knee RMSE [rad]")

@@ -25,7 +25,7 @@ def test_normal_walking_triggers_no_safety_action(terrain: str) -> None:
     config = load_config(CONFIGS / f"sim_{terrain}.yaml", [
         "duration_s=15", "scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false",
         f"telemetry.name=test_limits_{terrain}", "telemetry.capacity=4096",
-        "controllers.knee.params.epsilon=0.034"])
+        "controllers.knee.params.epsilon=0.025"])
     _, events, _ = simulate(config)
     assert not [e for e in events if e["kind"] == "fall"], "the walk itself must succeed"
     actions = collections.Counter(e["kind"] for e in events if e["kind"] in SAFETY_KINDS)
