@@ -35,6 +35,22 @@ from hal.transports.serial_port import open_serial
 log = logging.getLogger(__name__)
 _WRAP_US = 1 << 32
 _READ_WAIT_S = 0.05  # the receiver thread checks for stop this often
+#: Beyond the 3-Space's largest ranges (2000 deg/s = 34.9 rad/s, 24 g = 235 m/s^2) with
+#: margin; the tared quaternion is unit to f32 rounding, far from it it is not an attitude.
+_MAX_GYRO_RAD_S = 40.0
+_MAX_ACCEL_M_S2 = 300.0
+_QUAT_NORM_TOL = 0.05
+#: Larger forward steps of the device timestamp are followed after _JUMP_RUN packets.
+_MAX_STEP_US = 1_000_000
+_JUMP_RUN = 5
+
+
+def _plausible(raw: yost.StreamSample) -> bool:
+    q = raw.quat_wxyz
+    norm = float(np.sqrt(sum(v * v for v in q)))
+    return (abs(norm - 1.0) <= _QUAT_NORM_TOL
+            and max(abs(v) for v in raw.gyro_rad_s) <= _MAX_GYRO_RAD_S
+            and max(abs(v) for v in raw.accel_m_s2) <= _MAX_ACCEL_M_S2)
 
 
 class YostImuConfig(DriverConfig):
@@ -62,6 +78,7 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
         self._seq = 0
         self._last_stamp_us: int | None = None
         self._unwrapped_us = 0
+        self._jump: tuple[int, int] | None = None  # (stamp, run) of a forward jump not yet followed
         self.reopens = 0
         #: what the sensor reported at start: firmware, hardware family, serial number
         self.identity: dict[str, str] = {}
@@ -206,7 +223,7 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
 
     def _accept(self, raw: yost.StreamSample, t_rx_s: float) -> ImuSample | None:
         values = (*raw.quat_wxyz, *raw.gyro_rad_s, *raw.accel_m_s2)
-        if not all(np.isfinite(values)):
+        if not all(np.isfinite(values)) or not _plausible(raw):
             self.stats.errors += 1
             return None
         stamp = self._unwrap(raw.timestamp_us)
@@ -234,5 +251,16 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
         if step == 0 or step > _WRAP_US // 2:
             self._last_stamp_us = last  # keep the newest good stamp
             return None
+        if step > _MAX_STEP_US:
+            # One packet whose stamp passed the 8-bit checksum corrupted (1 in 256) would
+            # otherwise make every genuine packet "older" for up to 35 min: follow a jump
+            # only once _JUMP_RUN packets continue from it.
+            jump = self._jump
+            run = jump[1] + 1 if jump is not None and 0 < (stamp_us - jump[0]) % _WRAP_US <= _MAX_STEP_US else 1
+            self._jump = (stamp_us, run)
+            if run < _JUMP_RUN:
+                self._last_stamp_us = last
+                return None
+        self._jump = None
         self._unwrapped_us += step
         return self._unwrapped_us
