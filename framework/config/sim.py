@@ -71,6 +71,8 @@ class PlantConfig(StrictModel):
     """Numerics and physics switches of the plant."""
 
     joint_friction: bool = True
+    load_dependent_friction: bool = Field(True, description="gear losses (1 - efficiency) |tau| as Coulomb "
+                                          "friction; the drive limit is then the motor peak through the gear")
     coulomb_velocity_scale_rad_s: float = Field(0.01, gt=0.0, description="tanh smoothing of Coulomb friction")
     stop_stiffness_nm_rad: float = Field(5000.0, ge=0.0, description="joint stops (spring part)")
     stop_damping_nm_s_rad: float = Field(40.0, ge=0.0)
@@ -83,6 +85,9 @@ class FallConfig(StrictModel):
 
     socket_drop_m: float = Field(0.15, gt=0.0, description="socket below its nominal standing height by")
     knee_collapse_rad: float = Field(1.0, gt=0.0, description="knee flexion in stance beyond this")
+    collapse_s: float = Field(0.25, ge=0.0, description="a drop or knee collapse is a fall once it lasts this "
+                              "long: longer than a recovered stumble (corrective responses 0.1-0.2 s, "
+                              "docs/decisions/sim.md) [verify]")
     contact_lost_s: float = Field(0.15, gt=0.0, description="no ground force in mid-stance for this long")
     contact_lost_n: float = Field(20.0, ge=0.0)
 
