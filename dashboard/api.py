@@ -41,7 +41,7 @@ from dashboard.schemas import (
     WhoAmI,
 )
 from dashboard.server import Dashboard
-from dashboard.state import active_controllers, state_dict
+from dashboard.state import active_controllers, blinded_slot, state_dict
 from dashboard.stream import StreamEncoder, StreamError, parse_fields
 
 _bearer = HTTPBearer(auto_error=False, description="token from dashboard.users or the environment")
@@ -187,10 +187,12 @@ def create_app(dash: Dashboard) -> FastAPI:
         """Each slot's active controller and the controllers configured for it, with gains."""
         active = active_controllers(dash.source.frame, dash.config)
         out = []
+        hidden = blinded_slot(dash.config)
         for slot in dash.commands.slots():
-            cands = [CandidateModel(type=c.type, params=c.params,
-                                    tunables=[TunableInfo(**vars(t)) for t in c.tunables])
-                     for c in dash.commands.candidates(slot)]
+            cands = [] if slot == hidden else [  # a blinded block's controller is neither named nor changed
+                CandidateModel(type=c.type, params=c.params,
+                               tunables=[TunableInfo(**vars(t)) for t in c.tunables])
+                for c in dash.commands.candidates(slot)]
             out.append(SlotInfo(slot=slot, active=active[slot]["type"],
                                 fallback_active=active[slot]["fallback_active"], candidates=cands))
         return out
@@ -221,6 +223,7 @@ def create_app(dash: Dashboard) -> FastAPI:
     async def swap(who: Operator, slot: str, body: SwapRequest,
                    wait_s: WaitQuery = 0.0) -> CommandStatus:
         """Swap the slot's controller to one configured for it; applied at the next safe point."""
+        _refuse_blinded(dash, slot)
         dash.commands.validate_swap(slot, body.type)
         return await send(who, "swap", wait_s, slot=slot, type=body.type)
 
@@ -229,6 +232,7 @@ def create_app(dash: Dashboard) -> FastAPI:
     async def set_params(who: Operator, slot: str, body: ParamsRequest,
                          wait_s: WaitQuery = 0.0) -> CommandStatus:
         """Change gains of the slot's active controller within its Config's bounds."""
+        _refuse_blinded(dash, slot)
         dash.commands.validate_swap(slot, slot_type := _active_type(dash, slot))
         params = dash.commands.validate_params(slot, slot_type, dict(body.params))
         return await send(who, "set_params", wait_s, track={"type": slot_type},
@@ -325,6 +329,12 @@ def parse_hz(text: str) -> float | None:
     if not (HZ_MIN <= value <= HZ_MAX):  # also false for NaN
         raise StreamError(f"hz must be between {HZ_MIN} and {HZ_MAX:g}, got {text[:40]!r}")
     return value
+
+
+def _refuse_blinded(dash: Dashboard, slot: str) -> None:
+    if slot == blinded_slot(dash.config):
+        raise HTTPException(409, f"blinded study block (code {dash.config.trial.study_code}): the {slot} "
+                                 f"controller is hidden and fixed until the block ends")
 
 
 def _active_type(dash: Dashboard, slot: str) -> str:

@@ -223,6 +223,12 @@ class TelemetrySource:
         self._last_new = time.monotonic()
         self._lost = 0
         self._alerts: dict[str, str] = {}
+        self._blind_code = self.config.trial.study_code
+        self._secret_names: list[str] = []
+        if self._blind_code:
+            from framework.clinic.blinding import secret_names
+
+            self._secret_names = secret_names(self.config)
         self._metadata: dict[str, Any] = {}
         self._run = RunMetadata()
 
@@ -242,6 +248,10 @@ class TelemetrySource:
         self._reader = reader
         self._ever_attached = True
         self._metadata = reader.metadata
+        if self._blind_code:  # a blinded study block: the loop's names never reach a view
+            from framework.clinic.blinding import blind_ring
+
+            self._metadata = blind_ring(self._metadata, self._blind_code)
         self._run = RunMetadata.from_dict(self._metadata)
         rate = float(self._run.rate_hz or self.config.scheduler.rate_hz)
         backlog = int(min(reader.ticks.capacity, self._plot_window_s * rate))
@@ -292,6 +302,10 @@ class TelemetrySource:
         self._next_event = events.next_seq
         for rec in events.records:
             decoded = decode_event(rec)
+            if self._blind_code:
+                from framework.clinic.blinding import blind_event
+
+                decoded = blind_event(decoded, self._secret_names, self._blind_code)
             self._events.append(decoded)
             new_events.append(decoded)
             if decoded["kind"] in ALERT_KINDS:

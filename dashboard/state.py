@@ -45,7 +45,7 @@ def active_controllers(frame: Frame, config: RunConfig) -> dict[str, dict[str, A
         out[slot] = {"type": spec.type, "fallback_active": False, "known": False}
     tick = frame.tick
     if tick is None:
-        return out
+        return blind_controllers(out, config)
     for i, slot in enumerate(slot_names(frame.metadata)[: len(tick["active_controller"])]):
         if slot not in out:
             continue
@@ -54,6 +54,24 @@ def active_controllers(frame: Frame, config: RunConfig) -> dict[str, dict[str, A
         if index < len(names):
             out[slot] = {"type": names[index], "fallback_active": bool(tick["fallback_active"][i]),
                          "known": True}
+    return blind_controllers(out, config)
+
+
+def blinded_slot(config: RunConfig) -> str | None:
+    """The slot whose controller a blinded study block hides, or None."""
+    from framework.clinic.blinding import BLINDED_SLOT
+
+    return BLINDED_SLOT if config.trial.study_code else None
+
+
+def blind_controllers(out: dict[str, dict[str, Any]], config: RunConfig) -> dict[str, dict[str, Any]]:
+    """In a blinded study block, the hidden slot shows only its code (whether or not the
+    loop has told its names yet: the config's own names must never show)."""
+    slot = blinded_slot(config)
+    if slot is not None and slot in out:
+        from framework.clinic.blinding import blinded_name
+
+        out[slot] = {**out[slot], "type": blinded_name(config.trial.study_code)}
     return out
 
 

@@ -518,8 +518,9 @@ def run_block(directory: Path, block_number: int, config_path: Path, overrides: 
     as its child) with the block's controller taken from the sealed allocation; the record
     and the database get only the code. Returns the block (codes only).
 
-    The dashboard stays off for a blinded block: its controller panel names the active
-    controller."""
+    The dashboard runs if the config enables it: in a blinded block it shows the hidden
+    slot only by its code (metadata, events, controller panel) and refuses swaps and gain
+    changes there."""
     from framework.run import run
 
     state = read_study(directory)
@@ -539,7 +540,7 @@ def run_block(directory: Path, block_number: int, config_path: Path, overrides: 
         f"controllers.{slot}.type={controller.type}",
         f"controllers.{slot}.params={json.dumps(controller.params)}",
         f"controllers.{slot}.alternatives=[]",
-        "dashboard.enabled=false", "recording.enabled=true",
+        "recording.enabled=true",
         f"trial.subject_id={state['subject']}", f"trial.study_id={state['study_id']}",
         f"trial.study_block={block_number}", f"trial.study_code={block['code']}",
     ]
