@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -41,6 +43,16 @@ def _open(db: str, directory: Path) -> TrialDatabase:
         raise AssertionError("unreachable") from exc
 
 
+@contextlib.contextmanager
+def _database(db: str, directory: Path) -> Iterator[TrialDatabase]:
+    """The trial database for one command, closed however the command ends."""
+    database = _open(db, directory)
+    try:
+        yield database
+    finally:
+        database.close()
+
+
 def _num(value: float | None, digits: int = 4) -> str:
     return "–" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
@@ -56,15 +68,13 @@ def subjects_add(subject_id: Annotated[str, typer.Argument(help="pseudonymous id
     """Add a subject."""
     if side not in ("left", "right"):
         _fail(f"--side must be left or right, got {side!r}")
-    database = _open(db, directory)
-    try:
-        row = database.add_subject(subject_id, side=side, height_m=height, mass_kg=mass,
-                                   notes=notes)
-    except DatabaseError as exc:
-        _fail(str(exc))
-        return
-    finally:
-        database.close()
+    with _database(db, directory) as database:
+        try:
+            row = database.add_subject(subject_id, side=side, height_m=height, mass_kg=mass,
+                                       notes=notes)
+        except DatabaseError as exc:
+            _fail(str(exc))
+            return
     typer.echo(f"added subject {row.id} ({row.side} prosthesis)")
 
 
@@ -72,12 +82,9 @@ def subjects_add(subject_id: Annotated[str, typer.Argument(help="pseudonymous id
 def subjects_list(db: DbOption = "", directory: DirOption = Path("trials"),
                   as_json: JsonOption = False) -> None:
     """List subjects with their number of trials."""
-    database = _open(db, directory)
-    try:
+    with _database(db, directory) as database:
         rows = [{**s.as_dict(), "trials": len(database.trials(subject=s.id))}
                 for s in database.subjects()]
-    finally:
-        database.close()
     if as_json:
         typer.echo(json.dumps(rows))
         return
@@ -90,8 +97,7 @@ def subjects_list(db: DbOption = "", directory: DirOption = Path("trials"),
 def subjects_show(subject_id: str, db: DbOption = "", directory: DirOption = Path("trials"),
                   as_json: JsonOption = False) -> None:
     """A subject, the sessions and the trials."""
-    database = _open(db, directory)
-    try:
+    with _database(db, directory) as database:
         subject = database.get_subject(subject_id)
         if subject is None:
             _fail(f"no subject '{subject_id}' in the trial database")
@@ -99,8 +105,6 @@ def subjects_show(subject_id: str, db: DbOption = "", directory: DirOption = Pat
         out: dict[str, Any] = {**subject.as_dict(),
                                "sessions": [v.as_dict() for v in database.sessions_of(subject_id)],
                                "trials": [t.as_dict() for t in database.trials(subject=subject_id)]}
-    finally:
-        database.close()
     if as_json:
         typer.echo(json.dumps(out))
         return
@@ -130,12 +134,9 @@ def trials_list(subject: Annotated[str | None, typer.Option(help="only this subj
                 db: DbOption = "", directory: DirOption = Path("trials"),
                 as_json: JsonOption = False) -> None:
     """List trials (newest last)."""
-    database = _open(db, directory)
-    try:
+    with _database(db, directory) as database:
         rows = [t.as_dict() for t in database.trials(subject=subject, controller=controller,
                                                      study=study)]
-    finally:
-        database.close()
     if as_json:
         typer.echo(json.dumps(rows))
         return
@@ -149,15 +150,12 @@ def trials_list(subject: Annotated[str | None, typer.Option(help="only this subj
 def trials_show(trial_id: str, db: DbOption = "", directory: DirOption = Path("trials"),
                 as_json: JsonOption = False) -> None:
     """One trial with its events."""
-    database = _open(db, directory)
-    try:
+    with _database(db, directory) as database:
         row = database.get_trial(trial_id)
         if row is None:
             _fail(f"no trial '{trial_id}' in the trial database")
             return
         out = row.as_dict(events=True)
-    finally:
-        database.close()
     if as_json:
         typer.echo(json.dumps(out))
         return
@@ -178,15 +176,13 @@ def trials_compare(trial_ids: Annotated[list[str], typer.Argument(help="two or m
     """Knee tracking and torque over phase, RMSE bars and a table (HTML and PNG)."""
     from framework.clinic.compare import CompareError, compare_trials
 
-    database = _open(db, directory)
-    try:
-        rows = [database.require_trial(t) for t in trial_ids]
-        page = compare_trials(rows, out)
-    except (DatabaseError, CompareError) as exc:
-        _fail(str(exc))
-        return
-    finally:
-        database.close()
+    with _database(db, directory) as database:
+        try:
+            rows = [database.require_trial(t) for t in trial_ids]
+            page = compare_trials(rows, out)
+        except (DatabaseError, CompareError) as exc:
+            _fail(str(exc))
+            return
     typer.echo(f"comparison: {page}")
 
 
@@ -199,26 +195,21 @@ def trials_export(trial_id: str,
     """Export a trial's record as CSV or C3D (analog channels and angle points)."""
     from framework.clinic.export import ExportError, export_trial
 
-    database = _open(db, directory)
-    try:
-        row = database.require_trial(trial_id)
-        path = export_trial(Path(row.record_path), fmt, out)
-    except (DatabaseError, ExportError) as exc:
-        _fail(str(exc))
-        return
-    finally:
-        database.close()
+    with _database(db, directory) as database:
+        try:
+            row = database.require_trial(trial_id)
+            path = export_trial(Path(row.record_path), fmt, out)
+        except (DatabaseError, ExportError) as exc:
+            _fail(str(exc))
+            return
     typer.echo(f"exported: {path}")
 
 
 @trials_app.command("repair")
 def trials_repair(db: DbOption = "", directory: DirOption = Path("trials")) -> None:
     """Complete rows left running by killed recorders on this host, from their records."""
-    database = _open(db, directory)
-    try:
+    with _database(db, directory) as database:
         repaired = database.repair_stale()
-    finally:
-        database.close()
     typer.echo(f"repaired {len(repaired)} trial(s){': ' + ', '.join(repaired) if repaired else ''}")
 
 

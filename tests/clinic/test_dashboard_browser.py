@@ -18,13 +18,13 @@ from typing import Any
 import httpx
 import pytest
 import yaml
-from playwright.sync_api import Browser, Page, sync_playwright
+from playwright.sync_api import Browser, Page
 
 from framework.clinic.db import TrialDatabase
 from tests.clinic.test_cli import cli
 from tests.dashboard.conftest import OPERATOR_TOKEN, VIEWER_TOKEN, free_port, wait_for, write_config
 from tests.dashboard.synthetic import SyntheticLoop
-from tests.dashboard.test_browser import CHROMIUM, CHROMIUM_ARGS, _process
+from tests.dashboard.test_browser import _process, chromium_browser
 from tests.trials.synthetic import REPO
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -34,13 +34,8 @@ SECRET = ("id_clf_qp", "pd")
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Browser]:
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is required for browser tests (Debian package chromium)")
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    with sync_playwright() as pw:
-        chromium = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    with chromium_browser(ARTIFACTS) as chromium:
         yield chromium
-        chromium.close()
 
 
 @pytest.fixture(scope="module")

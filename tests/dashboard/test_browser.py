@@ -55,15 +55,22 @@ def _no_csp_violations() -> Iterator[None]:
     assert CSP_VIOLATIONS == [], CSP_VIOLATIONS
 
 
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
+@contextlib.contextmanager
+def chromium_browser(artifacts: Path) -> Iterator[Browser]:
+    """Debian's chromium through playwright (no browser download); screenshots go to ``artifacts``."""
     if not Path(CHROMIUM).exists():
         pytest.fail(f"{CHROMIUM} is required for browser tests (Debian package chromium)")
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    artifacts.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as pw:
         chromium = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         yield chromium
         chromium.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    with chromium_browser(ARTIFACTS) as chromium:
+        yield chromium
 
 
 def _wait_http(url: str, token: str, timeout_s: float = 2 * DEFAULT_TIMEOUT_S) -> dict[str, Any]:
