@@ -25,6 +25,13 @@ flat), then holds that angle: the spring's angle of zero moment, so the ankle
 sits at theta_0 + M / K under the moment M the walk puts on it.
 ``stance_law: bandwidth`` (the default) keeps the foot-inertia gains on the
 gait's angle.
+
+The swing curve's first part is the human's pre-swing push-off (plantarflexion to
+-0.23 rad, done with the toe on the ground, rolling over the MTP joint). The rigid
+plate foot has left the ground at the detected lift-off; plantarflexing it in the air
+turns its toe into the ground. ``swing_setpoint: rigid_foot`` holds the angle the
+foot left the ground at until the curve, past its minimum, dorsiflexes back up to it
+(walking.md, "Consistent limits, fifth pass"); ``gait`` follows the curve throughout.
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ from framework.config.device import DeviceSpec
 from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.gait import Gait
 from framework.model import ANKLE_INDEX
-from framework.signals import ControllerOutput, Domain
+from framework.signals import ControllerOutput, Domain, EstimatedState
 from plugins.trajectory_pd import gait_from_context
 
 #: Human ankle stance stiffness and damping per kg of body mass, the largest means measured by
@@ -61,6 +68,10 @@ class AnkleSetpointPDConfig(StrictModel):
                                                 description="quasi_stiffness: stance stiffness per kg body mass")
     stance_damping_nm_s_rad_kg: float = bounded(HUMAN_ANKLE_DAMPING_NM_S_RAD_KG, ge=0.0, le=1.0,
                                                 description="quasi_stiffness: stance damping per kg body mass")
+    swing_setpoint: Literal["rigid_foot", "gait"] = Field(
+        "gait", description="rigid_foot: after lift-off hold the angle the foot left the ground at "
+        "until the swing curve, past its minimum, dorsiflexes back to it (no pre-swing plantarflexion "
+        "in the air); gait: the swing curve throughout")
     bandwidth_stance_rad_s: float = bounded(25.0, ge=1.0, le=200.0,
                                             description="bandwidth law: stance gains critically damped at this rate")
     bandwidth_swing_rad_s: float = bounded(20.0, ge=1.0, le=200.0,
@@ -100,6 +111,14 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         self.hold_rad = 0.0
         self.peak_tau = 1.0
         self.peak_rad = 0.0
+        #: rigid_foot swing: the swing curve sampled from its minimum on (the pre-swing
+        #: plantarflexion ends there), its peak after it, and the hold of the current swing
+        self._rejoin_taus = np.zeros(0)
+        self._rejoin_values = np.zeros(0)
+        self.swing_peak_rad = math.inf
+        self.swing_hold_rad = -math.inf
+        self.swing_rejoin_tau = -math.inf
+        self._last_domain: Domain | None = None
 
     def commanded_joints(self) -> tuple[str, ...]:
         return ("ankle",)
@@ -120,13 +139,40 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
             self.gains_stance = _gains(j, p.bandwidth_stance_rad_s, p.kp_stance_nm_rad, p.kd_stance_nm_s_rad)
             self.hold_from_tau = math.inf
         self.gains_swing = _gains(j, p.bandwidth_swing_rad_s, p.kp_swing_nm_rad, p.kd_swing_nm_s_rad)
+        swing = self.gait.curve(Domain.NON_STANCE, "ankle")
+        taus = np.linspace(0.0, 1.0, 2001)
+        values = np.array([swing.value(float(t)) for t in taus])
+        i_min = int(np.argmin(values))
+        self._rejoin_taus, self._rejoin_values = taus[i_min:], values[i_min:]
+        self.swing_peak_rad = float(values[i_min:].max())
+        self._release_swing_hold()
+
+    def activate(self, state: EstimatedState) -> None:
+        # taking over mid-swing: no lift-off seen, so no angle to hold
+        self._release_swing_hold()
+        self._last_domain = state.domain
+
+    def _release_swing_hold(self) -> None:
+        self.swing_hold_rad, self.swing_rejoin_tau = -math.inf, -math.inf
+
+    def lift_off(self, ankle_rad: float) -> None:
+        """The foot left the ground at ``ankle_rad``: hold it (no more dorsiflexed than the
+        swing curve's peak after its minimum, so the curve is always rejoined) until the curve,
+        past its minimum, dorsiflexes back up to it."""
+        hold = min(ankle_rad, self.swing_peak_rad)
+        reached = np.nonzero(self._rejoin_values >= hold)[0]
+        self.swing_hold_rad = hold
+        self.swing_rejoin_tau = float(self._rejoin_taus[reached[0]]) if len(reached) else -math.inf
 
     def setpoint(self, domain: Domain, tau: float) -> float:
         assert self.gait is not None
         p = self.config
         curve = self.gait.curve(domain, "ankle")
         if domain != Domain.STANCE:
-            return curve.value(tau) + p.offset_swing_rad
+            value = curve.value(tau)
+            if tau < self.swing_rejoin_tau:
+                value = max(value, self.swing_hold_rad)
+            return value + p.offset_swing_rad
         if tau < self.hold_from_tau:
             return curve.value(tau) + p.offset_stance_rad
         if tau < self.peak_tau:  # controlled dorsiflexion: the spring's angle of zero moment
@@ -141,6 +187,12 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         if self.gait is None or not st.valid:
             return ControllerOutput({"ankle": math.nan}, ok=False,
                                     reason="not configured" if self.gait is None else st.reason)
+        if (st.domain != Domain.STANCE and self._last_domain == Domain.STANCE
+                and self.config.swing_setpoint == "rigid_foot"):
+            self.lift_off(float(st.q[ANKLE_INDEX]))
+        elif st.domain == Domain.STANCE:
+            self._release_swing_hold()
+        self._last_domain = st.domain
         kp, kd = self.gains_stance if st.domain == Domain.STANCE else self.gains_swing
         target = self.setpoint(st.domain, st.phase)
         # damping on the joint velocity, not the set-point's rate: following the swing curve's

@@ -13,6 +13,7 @@ rising edge of "its position is past the soft limit (range minus margin)".
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -33,7 +34,7 @@ def _edges(mask: np.ndarray) -> int:
 def events(terrain: str, duration: float, overrides: list[str]) -> dict[str, object]:
     config = load_config(CONFIGS / f"sim_{terrain}.yaml", [
         f"duration_s={duration}", "scheduler.realtime=false", "dashboard.enabled=false",
-        "recording.enabled=false", f"telemetry.name=ankle_events_{terrain}",
+        "recording.enabled=false", f"telemetry.name=ankle_events_{terrain}_{os.getpid()}",
         f"telemetry.capacity={int(duration * 200) + 100}", *overrides])
     ticks, evs, summary = simulate(config)
     dt = 1.0 / config.scheduler.rate_hz

@@ -30,6 +30,7 @@ limits agree. The tests below it check the pieces of the second pass on their ow
 from __future__ import annotations
 
 import collections
+import math
 from pathlib import Path
 
 import numpy as np
@@ -232,3 +233,63 @@ def test_a_setting_of_the_law_not_in_use_is_refused(params: dict[str, object], w
         AnkleSetpointPD.from_params(params, "ankle")
     both = {"stance_law": "quasi_stiffness", "stance_stiffness_nm_rad_kg": 6.0}
     assert AnkleSetpointPD.from_params(both, "ankle").config.stance_stiffness_nm_rad_kg == 6.0
+
+
+def _swing_tick(pd: AnkleSetpointPD, domain: Domain, ankle: float, tau: float) -> tuple[float, float]:
+    q = np.array([0.0, 0.0, 0.0, 0.5, ankle])
+    st = EstimatedState(0.0, q, np.zeros(5), domain, tau, np.zeros(3), np.zeros(3), True)
+    out = pd.update(ControlInputs(0.0, 1.0 / 166.0, st, SensorFrame(0.0, {}, None, None, None), {}))
+    return out.desired_rad["ankle"], out.torque_nm["ankle"]
+
+
+def test_rigid_foot_swing_holds_the_lift_off_angle(device: DeviceSpec, subject: SubjectSpec) -> None:
+    """walking.md, fifth pass: after lift-off the set-point does not plantarflex below the angle
+    the foot left the ground at until the swing curve, past its minimum (-0.23 rad, the
+    human's pre-swing push-off), comes back up to it; then it follows the curve to heel strike."""
+    pd = _ankle(device, subject, stance_law="quasi_stiffness", swing_setpoint="rigid_foot")
+    assert pd.gait is not None
+    curve = pd.gait.curve(Domain.NON_STANCE, "ankle")
+    taus = np.linspace(0.0, 1.0, 1001)
+    values = np.array([curve.value(float(t)) for t in taus])
+    i_min = int(np.argmin(values))
+    assert values[i_min] < -0.2 and 0.1 < taus[i_min] < 0.3  # the pre-swing plantarflexion
+    peak = float(values[i_min:].max())
+    assert pd.swing_peak_rad == pytest.approx(peak, abs=1e-5)
+    for lift_off in (0.0, 0.04, 0.16, 0.31):
+        _swing_tick(pd, Domain.STANCE, lift_off, 0.95)
+        first, torque = _swing_tick(pd, Domain.NON_STANCE, lift_off, 0.0)
+        hold = min(lift_off, peak)
+        assert pd.swing_hold_rad == pytest.approx(hold)
+        # the first swing tick asks nothing of a foot at rest where it left the ground
+        # (or pulls a foot beyond the curve's peak back towards it)
+        assert first == pytest.approx(max(hold, values[0]))
+        assert torque == pytest.approx(pd.gains_swing[0] * (first - lift_off))
+        sp = np.array([pd.setpoint(Domain.NON_STANCE, float(t)) for t in taus])
+        rejoin = pd.swing_rejoin_tau
+        assert taus[i_min] < rejoin <= taus[i_min:][np.argmax(values[i_min:])] + 1e-3
+        before = taus < rejoin
+        assert np.all(sp[before] >= hold - 1e-12)  # never plantarflexed below the hold
+        assert np.allclose(sp[before], np.maximum(values[before], hold))
+        assert np.allclose(sp[~before], values[~before])
+        assert np.max(np.abs(np.diff(sp))) < 0.01  # continuous: no step where the curve is rejoined
+        assert sp[-1] == pytest.approx(pd.gait.curve(Domain.STANCE, "ankle").value(0.0), abs=1e-6)
+    # a later stance releases the hold; the swing after it holds its own lift-off angle
+    _swing_tick(pd, Domain.STANCE, 0.1, 0.5)
+    assert pd.swing_hold_rad == -math.inf
+    assert pd.setpoint(Domain.NON_STANCE, 0.2) == pytest.approx(curve.value(0.2))
+
+
+def test_rigid_foot_swing_without_a_lift_off_follows_the_curve(device: DeviceSpec, subject: SubjectSpec) -> None:
+    """Taking over mid-swing (a fallback) or starting in swing: no lift-off was seen, so there
+    is no angle to hold. ``swing_setpoint: gait`` never holds."""
+    pd = _ankle(device, subject, swing_setpoint="rigid_foot")
+    assert pd.gait is not None
+    curve = pd.gait.curve(Domain.NON_STANCE, "ankle")
+    assert _swing_tick(pd, Domain.NON_STANCE, 0.2, 0.2)[0] == pytest.approx(curve.value(0.2))
+    _swing_tick(pd, Domain.STANCE, 0.2, 0.95)
+    q = np.array([0.0, 0.0, 0.0, 0.5, 0.2])
+    pd.activate(EstimatedState(0.0, q, np.zeros(5), Domain.NON_STANCE, 0.1, np.zeros(3), np.zeros(3), True))
+    assert _swing_tick(pd, Domain.NON_STANCE, 0.2, 0.2)[0] == pytest.approx(curve.value(0.2))
+    plain = _ankle(device, subject, swing_setpoint="gait")
+    _swing_tick(plain, Domain.STANCE, 0.2, 0.95)
+    assert _swing_tick(plain, Domain.NON_STANCE, 0.2, 0.2)[0] == pytest.approx(curve.value(0.2))
