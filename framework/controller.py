@@ -16,6 +16,7 @@ within the same tick. Controllers keep no global state.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Generic, TypeVar
 
@@ -23,6 +24,7 @@ from framework.config.base import StrictModel
 from framework.config.device import DeviceSpec
 from framework.config.estimation import EstimationConfig
 from framework.config.subject import SubjectSpec
+from framework.limits import JointLimits
 from framework.signals import ControllerOutput, EstimatedState, SensorFrame
 
 #: Input names a controller may declare in ``needs``.
@@ -48,18 +50,24 @@ class ControllerContext:
     base_dir: str = ""
     #: the run's estimator settings (window lengths the controller should match)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
+    #: per joint, the limits the safety layer enforces (framework/limits.py): plan within them
+    #: (torque box, slew from ``ControlInputs.applied_nm``) and the safety layer never acts
+    limits: Mapping[str, JointLimits] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
 class ControlInputs:
     """Per-tick inputs. ``known_torques_nm`` holds torques already decided this
-    tick by slots earlier in the order (the ankle's torque, for the knee QP)."""
+    tick by slots earlier in the order (the ankle's torque, for the knee QP);
+    ``applied_nm`` the torques the safety layer wrote last tick (read only; empty when
+    unknown), from which the slew window of ``ControllerContext.limits`` is measured."""
 
     t_s: float
     dt_s: float
     state: EstimatedState
     sensors: SensorFrame
     known_torques_nm: dict[str, float]
+    applied_nm: Mapping[str, float] = field(default_factory=dict)
 
 
 class Controller(ABC, Generic[ConfigT]):

@@ -282,7 +282,7 @@ class ControlLoop:
             # the common tick: every input usable, no set built
             unusable = (inputs_status.unusable | unusable_extra
                         if inputs_status.stale or inputs_status.faulted or unusable_extra else _NO_INPUTS)
-            decision = self.manager.update(ControlInputs(t, self.dt, state, frame, {}), unusable)
+            decision = self.manager.update(ControlInputs(t, self.dt, state, frame, {}, self.safety.previous), unusable)
         except Exception as exc:  # the manager guards each controller; this is the manager itself
             failed.append(self._stage_failed(t, "control", exc))
             decision = TickDecision(dict.fromkeys(self.joint_names, 0.0), {}, set(), set(self.manager.order))

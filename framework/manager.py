@@ -19,6 +19,7 @@ from typing import Any
 from framework.config.base import PluginSpec
 from framework.config.models import RunConfig
 from framework.controller import ControlInputs, Controller, ControllerContext
+from framework.limits import joint_limits
 from framework.registry import CONTROLLERS, Registry
 from framework.safety import SafetyEvent
 from framework.signals import ControllerOutput, EstimatedState, QpStatus
@@ -93,10 +94,12 @@ class ControllerManager:
         self._partner_flags: dict[str, tuple[bool, bool]] = {}  # this tick: standby slots' (fallback, failed)
         self._lock = threading.Lock()
         self._has_pending = False  # set under the lock with a slot's pending; read per tick without it
+        # the safety layer's limits for both joints (a controller may command either)
+        limits = joint_limits(config.safety, config.device, ("knee", "ankle"), config.scheduler.rate_hz)
         self._context = {
             slot: ControllerContext(slot=slot, rate_hz=config.scheduler.rate_hz, device=config.device,
                                     subject=config.subject, gait_file=config.gait, base_dir=config.base_dir,
-                                    estimation=config.estimation)
+                                    estimation=config.estimation, limits=limits)
             for slot in config.controllers.slots
         }
         for slot_name, slot in config.controllers.slots.items():
@@ -249,7 +252,7 @@ class ControllerManager:
                 self.slots[slot_name].standing_by = True
                 continue
             slot = self.slots[slot_name]
-            inputs = ControlInputs(base.t_s, base.dt_s, base.state, base.sensors, dict(torques))
+            inputs = ControlInputs(base.t_s, base.dt_s, base.state, base.sensors, dict(torques), base.applied_nm)
             self._partner_flags = {}
             output, used_fallback, failed = self._run_slot(slot, inputs, unusable, standby)
             for partner, (used, bad) in self._partner_flags.items():  # standby slots that stepped in
@@ -311,7 +314,7 @@ class ControllerManager:
         result: tuple[ControllerOutput, bool, bool] | None = None
         for name in self.order:
             if name == slot.name:
-                sub = ControlInputs(inputs.t_s, inputs.dt_s, inputs.state, inputs.sensors, dict(known))
+                sub = ControlInputs(inputs.t_s, inputs.dt_s, inputs.state, inputs.sensors, dict(known), inputs.applied_nm)
                 result = self._fallback_output(slot, sub, reason, tuple(j for j in joints if j in own), failed)
                 out, ran = result[0], own
             elif name in standby and name in joints and name not in own:
@@ -319,7 +322,7 @@ class ControllerManager:
                 if partner.standing_by:  # steps in: start from the measured state (bumpless)
                     partner.active.activate(inputs.state)
                     partner.standing_by = False
-                sub = ControlInputs(inputs.t_s, inputs.dt_s, inputs.state, inputs.sensors, dict(known))
+                sub = ControlInputs(inputs.t_s, inputs.dt_s, inputs.state, inputs.sensors, dict(known), inputs.applied_nm)
                 out, used, bad = self._run_slot(partner, sub, unusable)
                 self._partner_flags[name] = (used, bad)
                 ran = set(partner.active.commanded_joints())

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 from framework.config.device import DeviceSpec
 from framework.config.models import HalConfig, SafetyConfig
+from framework.limits import ACTION_TOLERANCE_NM, joint_limits
 from framework.signals import Health, SampleMeta, SensorFrame, _fast_init
 
 
@@ -46,6 +47,7 @@ _NON_FINITE = int(SafetyFlag.NON_FINITE)
 _FAULTED_INPUT = int(SafetyFlag.FAULTED_INPUT)
 
 _OK = Health.OK
+_TOL = ACTION_TOLERANCE_NM
 #: SafetyFlag by value, built once per value seen (SafetyFlag(v) constructs through the
 #: enum machinery, ~1 us; IntFlag caches its members, so this is the same object)
 _FLAGS: dict[int, SafetyFlag] = {}
@@ -107,13 +109,13 @@ class SafetyLayer:
         self.stale_after = dict(hal.stale_after_s)
         self.joint_names = joint_names
         self.dt = 1.0 / rate_hz
-        specs = {"knee": device.joints.knee, "ankle": device.joints.ankle}
-        self.torque_limit = {j: specs[j].torque_limit_nm * config.torque_limit_scale for j in joint_names}
-        self.position_min = {j: specs[j].position_min_rad + config.joint_limit_margin_rad for j in joint_names}
-        self.position_max = {j: specs[j].position_max_rad - config.joint_limit_margin_rad for j in joint_names}
+        #: the limits this layer enforces, the same objects the controllers plan with (framework/limits.py)
+        self.limits = joint_limits(config, device, joint_names, rate_hz)
+        self.torque_limit = {j: lim.torque_nm for j, lim in self.limits.items()}
+        self.position_min = {j: lim.position_min_rad for j, lim in self.limits.items()}
+        self.position_max = {j: lim.position_max_rad for j, lim in self.limits.items()}
         # slew limit: configured, or peak torque over the rise time (binds: 96 N m / 50 ms)
-        self.rate_limit = {j: config.torque_rate_limit_nm_s or self.torque_limit[j] / config.torque_rise_time_s
-                           for j in joint_names}
+        self.rate_limit = {j: lim.rate_nm_s for j, lim in self.limits.items()}
         # after an e-stop reset, a fallback switch or drives coming back, torque moves at
         # most at peak / restart_ramp_s until the ramp time has passed
         self.gentle_rate = {j: self.torque_limit[j] / config.restart_ramp_s if config.restart_ramp_s > 0
@@ -128,7 +130,7 @@ class SafetyLayer:
         # per joint, what apply needs, looked up once: the rate steps are the same products
         # ``rate * dt`` of the same rates (min of the two when the ramp is on) apply made per tick
         self._joint_consts = tuple(
-            (j, self.torque_limit[j], self.rate_limit[j] * self.dt,
+            (j, self.torque_limit[j], self.limits[j].step_nm,
              min(self.rate_limit[j], self.gentle_rate[j]) * self.dt, self.position_min[j], self.position_max[j])
             for j in joint_names)
         self._stiffness = config.joint_limit_stiffness_nm_rad
@@ -253,14 +255,18 @@ class SafetyLayer:
                 elif q < q_min:
                     tau = max(tau, 0.0) + self._stiffness * (q_min - q)
                     flags |= _JOINT_LIMIT
+            # clamp on any excess (the same bits as always); flag only an excess beyond the
+            # tolerance: a solver's last digits on a bound it planned to is not an action
             if abs(tau) > limit:
+                if abs(tau) > limit + _TOL:
+                    flags |= _TORQUE_SATURATED
                 tau = copysign(limit, tau)
-                flags |= _TORQUE_SATURATED
             step = step_gentle if gentle else step_normal
             before = previous[joint]
             if not estopped and abs(tau - before) > step:
+                if abs(tau - before) > step + _TOL:
+                    flags |= _RATE_LIMITED
                 tau = before + copysign(step, tau - before)
-                flags |= _RATE_LIMITED
             if drives_lost:
                 tau = 0.0
             if not isfinite(tau):  # checked last: nothing above may pass a NaN to a drive

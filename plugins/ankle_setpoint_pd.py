@@ -39,6 +39,7 @@ from framework.config.base import StrictModel, bounded
 from framework.config.device import DeviceSpec
 from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.gait import Gait
+from framework.limits import JointLimits
 from framework.model import ANKLE_INDEX
 from framework.signals import ControllerOutput, Domain
 from plugins.trajectory_pd import gait_from_context
@@ -73,6 +74,9 @@ class AnkleSetpointPDConfig(StrictModel):
     kd_swing_nm_s_rad: float | None = Field(None, ge=0.0, le=200.0, description="None: 2 J w")
     offset_stance_rad: float = bounded(0.0, ge=-0.3, le=0.3)
     offset_swing_rad: float = bounded(0.0, ge=-0.3, le=0.3)
+    plan_within_limits: bool = Field(True, description=(
+        "saturate the command to this tick's window of the safety layer's limits (peak, and the slew "
+        "from the torque written last tick; framework/limits.py), as an actuator-limited PD does"))
 
     @model_validator(mode="after")
     def _law_fields_match_the_law(self) -> AnkleSetpointPDConfig:
@@ -100,12 +104,14 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         self.hold_rad = 0.0
         self.peak_tau = 1.0
         self.peak_rad = 0.0
+        self.limits: JointLimits | None = None
 
     def commanded_joints(self) -> tuple[str, ...]:
         return ("ankle",)
 
     def configure(self, context: ControllerContext) -> None:
         self.gait = gait_from_context(context, "ankle_setpoint_pd")
+        self.limits = context.limits.get("ankle") if self.config.plan_within_limits else None
         j = ankle_inertia(context.device)
         p = self.config
         if p.stance_law == "quasi_stiffness":
@@ -146,6 +152,8 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         # damping on the joint velocity, not the set-point's rate: following the swing curve's
         # rate (-3 rad/s after lift-off) plantarflexed the foot into toe scuffs (walking.md)
         tau = kp * (target - float(st.q[ANKLE_INDEX])) - kd * float(st.qd[ANKLE_INDEX])
+        if self.limits is not None:
+            tau = self.limits.shape(tau, inputs.applied_nm.get("ankle"))
         return ControllerOutput({"ankle": tau}, desired_rad={"ankle": target},
                                 desired_vel_rad_s={"ankle": 0.0})
 

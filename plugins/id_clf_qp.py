@@ -41,6 +41,7 @@ from framework.gait import (
     load_gait,
     resolve_gait_path,
 )
+from framework.limits import JointLimits
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins._kernels import assemble_small
@@ -85,6 +86,10 @@ class IdClfQpConfig(StrictModel):
         f"this time (framework.gait.SwitchBlend; {SWITCH_BLEND_S} s is the written-down choice). Off "
         "by default: with switch_blend_accel it removes the phase-clip steps (15 s events 156 -> 136) but "
         "raised the 40 s events at epsilon 0.1 (docs/decisions/walking.md, fourth pass)"))
+    plan_within_limits: bool = Field(True, description=(
+        "the QP's torque box is this tick's window of the safety layer's limits: the peak and the "
+        "slew from the torque written last tick (framework/limits.py), so the safety layer passes "
+        "the command unchanged; false: the peak only (the safety layer slew-limits it)"))
     switch_blend_accel: bool = Field(True, description=(
         "with switch_blend_s > 0: keep the output's acceleration continuous too (the blend's "
         "c''(0) takes the jump of the reference acceleration); false: y and y' only, the blend "
@@ -122,6 +127,8 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self.gait: Gait | None = None
         self.model: DeviceModel | None = None
         self.u_max = 0.0
+        self.limits: JointLimits | None = None  # the knee's, from the context (plan_within_limits)
+        self.window_retries = 0  # windowed QPs the solver refused, solved again on the full box
         self.force_estimator: SocketWrenchObserver | None = None
         self._u_prev = np.zeros(2)
         self._dt = 0.006
@@ -207,6 +214,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self.model.write_terms_into(d=self._a_eq_d, j_h=self._jyc[1:4])
         self._jh_stacked = self.model.J_h
         self.u_max = context.device.joints.knee.torque_limit_nm * self.config.torque_limit_scale
+        self.limits = context.limits.get("knee") if self.config.plan_within_limits else None
         self._dt = 1.0 / context.rate_hz
         window = self.config.force_window
         if window is None:
@@ -417,6 +425,19 @@ class IdClfQp(Controller[IdClfQpConfig]):
             np.multiply(jy, lg, self._a_in_q)
             self._b_in[0] = -self._rate * v - lf - lg * by
 
+    def _window(self, inputs: ControlInputs) -> tuple[float, float] | None:
+        """Narrow the torque box to what the safety layer passes this tick (None: not planning
+        within the limits, or no torque written yet)."""
+        limits = self.limits
+        if limits is None:
+            return None
+        applied = inputs.applied_nm.get("knee")
+        if applied is None:
+            return None
+        window = limits.torque_window(applied, self.u_max)
+        self._lb[U], self._ub[U] = window
+        return window
+
     # ------------------------------------------------------------------ tick
 
     def update(self, inputs: ControlInputs) -> ControllerOutput:
@@ -439,13 +460,24 @@ class IdClfQp(Controller[IdClfQpConfig]):
         clf = self.scalar.terms(y, ydot)
         u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
         self._assemble(model, jc, jdc, jy, by, nu, u_ankle, clf)
+        window = self._window(inputs)
         res = self.backend.solve_buffers(self._h, self._f, self.x_prev)
+        if res.x is None and window is not None:
+            # the window is feasible (qdd is free) but an active-set solver may refuse a narrow
+            # box: solve on the full box, then clamp u (a scalar convex problem: the clamp is the
+            # windowed optimum's torque)
+            self.window_retries += 1
+            self._lb[U], self._ub[U] = -self.u_max, self.u_max
+            res = self.backend.solve_buffers(self._h, self._f, self.x_prev)
         v, lf, lg = clf
         bound = -self._rate * v
         if res.x is None:
             return self._fail(res.status, f"QP {res.status.name.lower()} ({self.backend.name})",
                               clf_v=v, clf_bound=bound, solve_time_s=res.solve_time_s)
         x = res.x
+        if window is not None:  # the solver's tolerance on the bound, removed
+            low, high = window
+            x[U] = low if x[U] < low else high if x[U] > high else x[U]
         self.x_prev[:] = x
         self.last_x = x
         xs = x.tolist()

@@ -33,13 +33,14 @@ from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import model_validator
 
 from framework.clf import ResClf
 from framework.config.base import StrictModel, bounded
 from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.gait import Gait, StancePhase, SwitchBlend, load_gait, resolve_gait_path
 from framework.insole import insole_layout
+from framework.limits import JointLimits
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins.id_clf_qp import IdClfQpConfig
@@ -50,7 +51,6 @@ U = slice(NQ, NQ + 2)
 LAM = slice(NQ + 2, NQ + 5)  # ground wrench (fx, fz, my) at the active contact point, world axes
 DELTA = NQ + 5
 N_VAR = NQ + 6
-SLEW_MARGIN_NM = 0.5
 JOINTS = ("knee", "ankle")
 _IDX = (KNEE_INDEX, ANKLE_INDEX)
 
@@ -181,10 +181,6 @@ class KneeAnkleIdClfQpConfig(IdClfQpConfig):
     region_off_n: float = bounded(10.0, ge=0.0, le=1000.0, description="a region is unloaded below this force")
     min_contact_dwell_s: float = bounded(0.03, ge=0.0, le=0.5, description="minimum time in a sub-domain")
     min_flat_s: float = bounded(0.1, ge=0.0, le=0.5, description="shortest flat foot before a toe roll")
-    torque_rise_time_s: float | None = Field(None, gt=0.0, le=1.0, description=(
-        "None: off. Else each tick's torque box is what the drives can reach from their measured torque "
-        "at the safety layer's slew (peak over this rise time, less 0.5 N m): set it to the run's "
-        "safety.torque_rise_time_s"))
 
     @model_validator(mode="after")
     def _ordered(self) -> KneeAnkleIdClfQpConfig:
@@ -233,7 +229,8 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         self.model: DeviceModel | None = None
         self.gait: Gait | None = None
         self.u_max = np.zeros(N_OUT)
-        self._slew_step: FloatArray | None = None
+        #: per joint (knee, ankle), the safety layer's limits (plan_within_limits) or None
+        self._limits: tuple[JointLimits, JointLimits] | None = None
         #: ticks whose slew-windowed QP daqp could not solve (solved again on the full box)
         self.slew_retries = 0
         self.x_prev = np.zeros(N_VAR)
@@ -253,11 +250,9 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         joints = context.device.joints
         scale = self.config.torque_limit_scale
         self.u_max = np.array([joints.knee.torque_limit_nm, joints.ankle.torque_limit_nm]) * scale
-        rise = self.config.torque_rise_time_s
-        # torque the drives can move in one tick at the safety layer's slew, less a margin over
-        # the measured-torque error (0.18 N m at most against the command, rubber-floor record)
-        self._slew_step = (None if rise is None else
-                           np.maximum(self.u_max / rise / context.rate_hz - SLEW_MARGIN_NM, 0.0))
+        limits = context.limits
+        self._limits = ((limits["knee"], limits["ankle"])
+                        if self.config.plan_within_limits and "knee" in limits and "ankle" in limits else None)
         foot = context.device.foot
         sole = foot.toe_x_m - foot.heel_x_m
         self._heel_x, self._toe_x, self._sole_length = foot.heel_x_m, foot.toe_x_m, sole
@@ -370,17 +365,17 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         return float(xi @ self._pe @ xi), float(xi @ self._lf_m @ xi), np.asarray(xi @ self._lg_m)
 
     def _slew_window(self, inputs: ControlInputs, lb: FloatArray, ub: FloatArray) -> bool:
-        """Narrow the torque boxes to what the drives reach this tick; False if no torque is measured."""
-        step = self._slew_step
-        assert step is not None
+        """Narrow the torque boxes to what the safety layer passes this tick (the peak and the
+        slew from the torques written last tick); False if none was written yet."""
+        limits = self._limits
+        assert limits is not None
         done = False
         for i, name in enumerate(JOINTS):
-            js = inputs.sensors.joints.get(name)
-            if js is None or not math.isfinite(js.torque_nm):
+            applied = inputs.applied_nm.get(name)
+            if applied is None:
                 continue
             u = NQ + i
-            lb[u] = min(max(-self.u_max[i], js.torque_nm - step[i]), self.u_max[i])
-            ub[u] = max(min(self.u_max[i], js.torque_nm + step[i]), -self.u_max[i])
+            lb[u], ub[u] = limits[i].torque_window(applied, float(self.u_max[i]))
             done = True
         return done
 
@@ -458,7 +453,8 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
             buf.a_eq[:, LAM] = 0.0
             buf.lb[LAM] = buf.ub[LAM] = 0.0
         buf.lb[U], buf.ub[U] = -self.u_max, self.u_max
-        windowed = self._slew_step is not None and self._slew_window(inputs, buf.lb, buf.ub)
+        windowed = self._limits is not None and self._slew_window(inputs, buf.lb, buf.ub)
+        window = (buf.lb[U].copy(), buf.ub[U].copy()) if windowed else None
         buf.lb[DELTA], buf.ub[DELTA] = 0.0, INF
         # CLF: LfV + LgV (J_y qdd + b_y) <= -gamma/eps V + delta
         buf.a_in[0, :] = 0.0
@@ -476,6 +472,10 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         if res.x is None:
             return self._fail(res.status, f"QP {res.status.name.lower()} ({self.backend.name})", res.solve_time_s)
         x = res.x
+        if window is not None:
+            # within the window: the solver's tolerance on a bound it planned to, or, after a
+            # re-solve on the full box, what the safety layer would have made of it anyway
+            np.clip(x[U], window[0], window[1], out=x[U])
         self.x_prev[:] = x
         self.last_x = x
         u = x[U]

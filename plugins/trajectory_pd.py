@@ -28,6 +28,7 @@ from framework.config.base import StrictModel, bounded
 from framework.config.device import DeviceSpec
 from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.gait import Gait, load_gait, resolve_gait_path
+from framework.limits import JointLimits
 from framework.signals import SUBSYSTEM_COORDINATES, ControllerOutput, Domain, EstimatedState
 
 
@@ -66,6 +67,9 @@ class TrajectoryPDConfig(StrictModel):
     kp_swing_nm_rad: float = bounded(60.0, ge=0.0, le=3000.0)
     kd_swing_nm_s_rad: float = bounded(2.0, ge=0.0, le=200.0)
     use_desired_velocity: bool = True
+    plan_within_limits: bool = Field(True, description=(
+        "saturate the command to this tick's window of the safety layer's limits (peak, and the slew "
+        "from the torque written last tick; framework/limits.py), as an actuator-limited PD does"))
     gain_source: Literal["explicit", "epsilon"] = Field(
         "explicit", description="explicit: the four gains above; epsilon: matched to the ID-CLF-QPs' "
         "output dynamics through the effective knee inertia per domain")
@@ -117,6 +121,7 @@ class TrajectoryPD(Controller[TrajectoryPDConfig]):
         self.index = SUBSYSTEM_COORDINATES.index(self.joint)
         self.gait: Gait | None = None
         self.phase_rate = PhaseRate()
+        self.limits: JointLimits | None = None
         self._gains = {Domain.STANCE: (config.kp_stance_nm_rad, config.kd_stance_nm_s_rad),
                        Domain.NON_STANCE: (config.kp_swing_nm_rad, config.kd_swing_nm_s_rad)}
 
@@ -131,6 +136,7 @@ class TrajectoryPD(Controller[TrajectoryPDConfig]):
     def configure(self, context: ControllerContext) -> None:
         self.gait = gait_from_context(context, "pd")
         p = self.config
+        self.limits = context.limits.get(self.joint) if p.plan_within_limits else None
         if p.gain_source == "epsilon" and self.joint == "knee":
             self._gains = matched_gains(context.device, self.gait, p.epsilon, p.q_diag)
         elif p.gain_source == "epsilon":
@@ -154,5 +160,7 @@ class TrajectoryPD(Controller[TrajectoryPDConfig]):
         kp, kd = self.gains(st.domain)
         q, qd = float(st.q[self.index]), float(st.qd[self.index])
         tau = kp * (yd - q) + kd * (yd_dot - qd)
+        if self.limits is not None:
+            tau = self.limits.shape(tau, inputs.applied_nm.get(self.joint))
         return ControllerOutput({self.joint: tau}, desired_rad={self.joint: yd},
                                 desired_vel_rad_s={self.joint: yd_dot})

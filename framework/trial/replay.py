@@ -167,14 +167,16 @@ def run_replay(config: RunConfig, ticks: np.ndarray, device_names: list[str],
     q = np.zeros((len(ticks), 5))
     status: list[int] = []
     fallback_ticks = 0
+    applied: dict[str, float] = {}  # the replayed controller's last torques: its own slew window
     for i, rec in enumerate(ticks):
         frame = frame_from_tick(rec, device_names)
         state = estimator.update(frame)
         if i == 0:
             manager.activate(state)
-        decision = manager.update(ControlInputs(frame.t_s, dt, state, frame, {}),
+        decision = manager.update(ControlInputs(frame.t_s, dt, state, frame, {}, applied),
                                   safety.check_inputs(frame).unusable)
         torques[i] = [decision.torques.get(j, 0.0) for j in JOINT_NAMES]
+        applied = dict(decision.torques)
         q[i] = state.q
         knee = decision.outputs.get(KNEE_SLOT)
         status.append(int(knee.qp_status) if knee is not None else int(QpStatus.NOT_APPLICABLE))

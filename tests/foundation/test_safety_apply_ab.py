@@ -15,6 +15,7 @@ import pytest
 
 from framework.config import load_config
 from framework.config.models import HalConfig, SafetyConfig
+from framework.limits import ACTION_TOLERANCE_NM
 from framework.safety import (
     _DRIVES_LOST,
     _ESTOP,
@@ -36,7 +37,9 @@ DEVICE = load_config(CONFIGS / "bench_stand.yaml").device
 
 
 class ReferenceSafety(SafetyLayer):
-    """The apply of main before this change, verbatim."""
+    """The apply of main before the fast version, verbatim but for one later, deliberate change:
+    the saturation and slew flags fire only on an excess beyond ``ACTION_TOLERANCE_NM`` (the
+    clamp itself is unchanged; framework/limits.py)."""
 
     def apply(self, t: float, requested: dict[str, float], frame: SensorFrame,  # type: ignore[override]
               inputs: InputStatus, extra_flags: SafetyFlag | int = 0) -> tuple[dict[str, float], bool, SafetyFlag]:
@@ -72,14 +75,16 @@ class ReferenceSafety(SafetyLayer):
                     flags |= _JOINT_LIMIT
             limit = self.torque_limit[joint]
             if abs(tau) > limit:
+                if abs(tau) > limit + ACTION_TOLERANCE_NM:
+                    flags |= _TORQUE_SATURATED
                 tau = math.copysign(limit, tau)
-                flags |= _TORQUE_SATURATED
             rate = min(self.rate_limit[joint], self.gentle_rate[joint]) if gentle else self.rate_limit[joint]
             step = rate * self.dt
             previous = self.previous[joint]
             if not estopped and abs(tau - previous) > step:
+                if abs(tau - previous) > step + ACTION_TOLERANCE_NM:
+                    flags |= _RATE_LIMITED
                 tau = previous + math.copysign(step, tau - previous)
-                flags |= _RATE_LIMITED
             if drives_lost:
                 tau = 0.0
             if not math.isfinite(tau):

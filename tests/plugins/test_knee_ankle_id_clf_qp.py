@@ -14,10 +14,12 @@ import pytest
 from framework.config.device import DeviceSpec
 from framework.config.errors import ConfigError
 from framework.config.loader import load_config, load_data_file
+from framework.config.models import SafetyConfig
 from framework.config.subject import SubjectSpec
 from framework.controller import ControlInputs, ControllerContext
 from framework.gait import Gait, load_gait
 from framework.insole import insole_layout
+from framework.limits import joint_limits
 from framework.manager import ControllerLoadError, ControllerManager
 from framework.registry import default_registry
 from framework.signals import Domain, EstimatedState, InsoleFrame, QpStatus, SampleMeta, SensorFrame
@@ -386,34 +388,38 @@ def test_line_contact_moment_stays_on_the_sole(device: DeviceSpec, gait: Gait) -
         assert device.foot.heel_x_m - 1e-9 <= cop <= device.foot.toe_x_m + 1e-9
 
 
-def test_torque_window_keeps_each_tick_within_the_slew_of_the_measured_torque(device: DeviceSpec,
-                                                                              gait: Gait) -> None:
-    """torque_rise_time_s (off by default): the QP's torques stay within what the drives reach
-    from their measured torque at the safety layer's slew (peak / rise time, less 0.5 N m)."""
-    from framework.signals import JointState
+def _with_limits(device: DeviceSpec, **params: object) -> KneeAnkleIdClfQp:
+    """The controller configured with the safety layer's default limits at 166 Hz."""
+    ctrl = KneeAnkleIdClfQp(KneeAnkleIdClfQpConfig.model_validate({"epsilon": 0.025, **params}), "knee")
+    subject = load_data_file("subjects", "subject1", SubjectSpec, CONFIGS)
+    limits = joint_limits(SafetyConfig(), device, ("knee", "ankle"), 166.0)
+    ctrl.configure(ControllerContext("knee", 166.0, device, subject, GAIT, limits=limits))
+    return ctrl
 
+
+def test_torque_window_keeps_each_tick_within_the_slew_of_the_written_torque(device: DeviceSpec,
+                                                                             gait: Gait) -> None:
+    """plan_within_limits (default): the QP's torques stay within what the safety layer passes
+    this tick: the peak and the slew (peak / 50 ms) from the torques written last tick. Without
+    the limits in the context (or with it off) the box is the peak alone."""
     rng = np.random.default_rng(9)
-    ctrl = make(device, torque_rise_time_s=0.05)
-    free = make(device)
-    assert ctrl.model is not None and ctrl._slew_step is not None
-    step = ctrl.u_max / 0.05 / 166.0 - 0.5
-    np.testing.assert_allclose(ctrl._slew_step, step)
+    ctrl = _with_limits(device)
+    free = _with_limits(device, plan_within_limits=False)
+    assert ctrl.model is not None
+    step = ctrl.u_max / 0.05 / 166.0
     bound = 0
     for tau in np.linspace(0.1, 0.9, 9):
         state = stance_state(ctrl.model, gait, float(tau), rng, noise=0.05)
         base = _inputs(state, device, F)
-        measured = {"knee": float(rng.uniform(-60, 60)), "ankle": float(rng.uniform(-100, 100))}
-        joints = {j: JointState(j, float(state.q[i]), float(state.qd[i]), measured[j], SampleMeta(0.0, 0.0, 0))
-                  for j, i in (("knee", 3), ("ankle", 4))}
-        inputs = ControlInputs(base.t_s, base.dt_s, state, SensorFrame(state.t_s, joints, None, base.sensors.insole,
-                                                                       None), {})
+        applied = {"knee": float(rng.uniform(-60, 60)), "ankle": float(rng.uniform(-100, 100))}
+        inputs = ControlInputs(base.t_s, base.dt_s, state, base.sensors, {}, applied)
         ctrl.guard.reset()
         free.guard.reset()
         out, unbounded = ctrl.update(inputs), free.update(inputs)
         assert out.ok and unbounded.ok
-        gap = [abs(out.torque_nm[j] - measured[j]) for j in ("knee", "ankle")]
-        wanted = [abs(unbounded.torque_nm[j] - measured[j]) for j in ("knee", "ankle")]
-        assert gap[0] <= step[0] + 1e-6 and gap[1] <= step[1] + 1e-6
+        gap = [abs(out.torque_nm[j] - applied[j]) for j in ("knee", "ankle")]
+        wanted = [abs(unbounded.torque_nm[j] - applied[j]) for j in ("knee", "ankle")]
+        assert gap[0] <= step[0] * (1 + 1e-12) and gap[1] <= step[1] * (1 + 1e-12)
         if max(w - s for w, s in zip(wanted, step, strict=True)) > 1e-6:
             # the full-box QP wanted more than the drives reach: the window binds on a joint
             bound += 1
@@ -423,17 +429,13 @@ def test_torque_window_keeps_each_tick_within_the_slew_of_the_measured_torque(de
 
 def test_torque_window_the_solver_refuses_is_solved_again_on_the_full_box(device: DeviceSpec, gait: Gait) -> None:
     """daqp reports some narrow-box problems infeasible (the problem is feasible: qdd is free):
-    the window is a preference, so the tick is solved on the full box instead of failing."""
-    from framework.signals import JointState
-
-    ctrl = make(device, torque_rise_time_s=0.05)
+    the tick is solved again on the full box and its torques clamped into the window (what the
+    safety layer would make of them), instead of failing."""
+    ctrl = _with_limits(device)
     assert ctrl.model is not None
     state = stance_state(ctrl.model, gait, 0.4, np.random.default_rng(3), noise=0.02)
     base = _inputs(state, device, F)
-    joints = {j: JointState(j, float(state.q[i]), float(state.qd[i]), 0.0, SampleMeta(0.0, 0.0, 0))
-              for j, i in (("knee", 3), ("ankle", 4))}
-    inputs = ControlInputs(base.t_s, base.dt_s, state, SensorFrame(state.t_s, joints, None, base.sensors.insole,
-                                                                   None), {})
+    inputs = ControlInputs(base.t_s, base.dt_s, state, base.sensors, {}, {"knee": 0.0, "ankle": 0.0})
     real = ctrl.backend.solve_buffers
     boxes: list[tuple[float, float]] = []
 
@@ -448,8 +450,9 @@ def test_torque_window_the_solver_refuses_is_solved_again_on_the_full_box(device
     ctrl.backend.solve_buffers = narrow_refused  # type: ignore[method-assign]
     out = ctrl.update(inputs)
     assert out.ok and ctrl.slew_retries == 1
-    step = float(ctrl.u_max[1] / 0.05 / 166.0 - 0.5)
+    step = float(ctrl.u_max[1] / 0.05 / 166.0)
     assert boxes == [(pytest.approx(-step), pytest.approx(step)), (-ctrl.u_max[1], ctrl.u_max[1])]
+    assert abs(out.torque_nm["ankle"]) <= step * (1 + 1e-12)
 
 
 # ------------------------------------------------------------------ manager: claim and fallback pair
