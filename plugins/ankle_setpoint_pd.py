@@ -32,6 +32,9 @@ plate foot has left the ground at the detected lift-off; plantarflexing it in th
 turns its toe into the ground. ``swing_setpoint: rigid_foot`` holds the angle the
 foot left the ground at until the curve, past its minimum, dorsiflexes back up to it
 (walking.md, "Consistent limits, fifth pass"); ``gait`` follows the curve throughout.
+``ground_bound`` keeps the stance torque to what the measured ground load can react
+with the foot in equilibrium (the load's normal force at the sole's heel or toe
+edge): no push-off moment against a foot the load has left.
 """
 
 from __future__ import annotations
@@ -73,6 +76,9 @@ class AnkleSetpointPDConfig(StrictModel):
         "gait", description="rigid_foot: after lift-off hold the angle the foot left the ground at "
         "until the swing curve, past its minimum, dorsiflexes back to it (no pre-swing plantarflexion "
         "in the air); gait: the swing curve throughout")
+    ground_bound: bool = Field(
+        False, description="stance torque within [-Fz toe_x, -Fz heel_x] (the measured insole normal force "
+        "at the sole's toe / heel contact point, device file): the moment the ground can react")
     bandwidth_stance_rad_s: float = bounded(25.0, ge=1.0, le=200.0,
                                             description="bandwidth law: stance gains critically damped at this rate")
     bandwidth_swing_rad_s: float = bounded(20.0, ge=1.0, le=200.0,
@@ -124,6 +130,7 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         self.swing_rejoin_tau = -math.inf
         self._last_domain: Domain | None = None
         self.limits: JointLimits | None = None
+        self.heel_x_m, self.toe_x_m = 0.0, 0.0
 
     def commanded_joints(self) -> tuple[str, ...]:
         return ("ankle",)
@@ -145,6 +152,7 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
             self.gains_stance = _gains(j, p.bandwidth_stance_rad_s, p.kp_stance_nm_rad, p.kd_stance_nm_s_rad)
             self.hold_from_tau = math.inf
         self.gains_swing = _gains(j, p.bandwidth_swing_rad_s, p.kp_swing_nm_rad, p.kd_swing_nm_s_rad)
+        self.heel_x_m, self.toe_x_m = context.device.foot.heel_x_m, context.device.foot.toe_x_m
         swing = self.gait.curve(Domain.NON_STANCE, "ankle")
         taus = np.linspace(0.0, 1.0, 2001)
         values = np.array([swing.value(float(t)) for t in taus])
@@ -204,10 +212,22 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         # damping on the joint velocity, not the set-point's rate: following the swing curve's
         # rate (-3 rad/s after lift-off) plantarflexed the foot into toe scuffs (walking.md)
         tau = kp * (target - float(st.q[ANKLE_INDEX])) - kd * float(st.qd[ANKLE_INDEX])
+        if self.config.ground_bound and st.domain == Domain.STANCE:
+            tau = self.ground_reaction_bound(tau, float(st.ground[1]))
         if self.limits is not None:
             tau = self.limits.shape(tau, inputs.applied_nm.get("ankle"))
         return ControllerOutput({"ankle": tau}, desired_rad={"ankle": target},
                                 desired_vel_rad_s={"ankle": 0.0})
+
+
+    def ground_reaction_bound(self, tau: float, fz: float) -> float:
+        """``tau`` kept to the ankle moments the ground load ``fz`` can react, the foot in
+        equilibrium with the load's centre of pressure between heel and toe: -fz x_cop for x_cop
+        in [heel_x, toe_x]. Not finite (no insole): unbounded."""
+        if not math.isfinite(fz):
+            return tau
+        load = max(fz, 0.0)
+        return min(max(tau, -load * self.toe_x_m), -load * self.heel_x_m)
 
 
 def ankle_inertia(device: DeviceSpec) -> float:
