@@ -82,7 +82,7 @@ def scuffs(terrain: str, overrides: list[str]) -> dict[str, object]:
 
 if __name__ == "__main__":
     mode, terrain = sys.argv[1], sys.argv[2]
-    if mode == "events":
-        print(json.dumps(events(terrain, float(sys.argv[3]), sys.argv[4:])))
+    if mode in ("events", "phases"):
+        print(json.dumps(events(terrain, float(sys.argv[3]), sys.argv[4:], phases=mode == "phases")))
     else:
         print(json.dumps(scuffs(terrain, sys.argv[3:])))

@@ -293,3 +293,32 @@ def test_rigid_foot_swing_without_a_lift_off_follows_the_curve(device: DeviceSpe
     plain = _ankle(device, subject, swing_setpoint="gait")
     _swing_tick(plain, Domain.STANCE, 0.2, 0.95)
     assert _swing_tick(plain, Domain.NON_STANCE, 0.2, 0.2)[0] == pytest.approx(curve.value(0.2))
+
+
+def test_ground_bound_keeps_the_stance_torque_to_what_the_load_can_react(device: DeviceSpec,
+                                                                          subject: SubjectSpec) -> None:
+    """walking.md, fifth pass addendum: with the load's centre of pressure between the sole's
+    heel (-0.06 m) and toe (+0.19 m) contact points the ground reacts ankle moments in
+    [-Fz toe_x, -Fz heel_x]; the stance command stays inside, and with the load gone it is 0
+    (no push-off moment spinning an unloaded foot). No insole force (NaN): no bound."""
+    pd = _ankle(device, subject, stance_law="quasi_stiffness", ground_bound=True)
+    assert (pd.heel_x_m, pd.toe_x_m) == (device.foot.heel_x_m, device.foot.toe_x_m) == (-0.06, 0.19)
+    assert pd.ground_reaction_bound(-200.0, 500.0) == pytest.approx(-95.0)
+    assert pd.ground_reaction_bound(50.0, 500.0) == pytest.approx(30.0)
+    assert pd.ground_reaction_bound(-20.0, 500.0) == -20.0
+    assert pd.ground_reaction_bound(-20.0, -5.0) == 0.0
+    assert pd.ground_reaction_bound(-20.0, math.nan) == -20.0
+
+    def stance_torque(ankle: float, fz: float) -> float:
+        q = np.array([0.0, 0.0, 0.0, 0.2, ankle])
+        st = EstimatedState(0.0, q, np.zeros(5), Domain.STANCE, 0.5, np.zeros(3), np.array([math.nan, fz, 0.0]),
+                            True)
+        return pd.update(ControlInputs(0.0, 1.0 / 166.0, st, SensorFrame(0.0, {}, None, None, None),
+                                       {})).torque_nm["ankle"]
+
+    # the spring's -0.2 rad x 336.7 N m/rad = -67 N m: all of it under 600 N, 7.6 N m under 40 N
+    wound = pd.hold_rad + 0.2
+    assert stance_torque(wound, 600.0) == pytest.approx(-pd.gains_stance[0] * 0.2)
+    assert stance_torque(wound, 40.0) == pytest.approx(-40.0 * 0.19)
+    off = _ankle(device, subject, stance_law="quasi_stiffness")
+    assert off.config.ground_bound is False  # opt-in unless the criterion says otherwise
