@@ -3,6 +3,9 @@ of one simulated walk, or the toe scuffs of tests/sim/test_walking.py's 15-strid
 
 Usage: python tests/sim/ankle_events.py events TERRAIN DURATION [OVERRIDE...]
        python tests/sim/ankle_events.py scuffs TERRAIN [OVERRIDE...]
+       python tests/sim/ankle_events.py phases TERRAIN DURATION [OVERRIDE...]
+(phases: the events, plus per domain and phase decile after 3 s the knee error (measured -
+desired, mean and rms), the ankle angle, the foot's true world pitch and both written torques)
 Prints one JSON object. docs/decisions/walking.md, "Consistent limits, fifth pass".
 
 A joint's rate event is a rising edge of "its written torque moved by the slew step" (the
@@ -31,7 +34,7 @@ def _edges(mask: np.ndarray) -> int:
     return int(np.sum(m[1:] & ~m[:-1]) + (1 if len(m) and m[0] else 0))
 
 
-def events(terrain: str, duration: float, overrides: list[str]) -> dict[str, object]:
+def events(terrain: str, duration: float, overrides: list[str], phases: bool = False) -> dict[str, object]:
     config = load_config(CONFIGS / f"sim_{terrain}.yaml", [
         f"duration_s={duration}", "scheduler.realtime=false", "dashboard.enabled=false",
         "recording.enabled=false", f"telemetry.name=ankle_events_{terrain}_{os.getpid()}",
@@ -53,7 +56,15 @@ def events(terrain: str, duration: float, overrides: list[str]) -> dict[str, obj
         peak = spec.torque_limit_nm * config.safety.torque_limit_scale
         step = (config.safety.torque_rate_limit_nm_s or peak / config.safety.torque_rise_time_s) * dt
         du = np.abs(np.diff(cmd[:, k], prepend=0.0))
-        out[f"{joint}_rate"] = _edges(np.abs(du - step) < 1e-6)
+        limited = np.abs(du - step) < 1e-6
+        out[f"{joint}_rate"] = _edges(limited)
+        if phases:  # where each rising edge is: domain, phase, ticks since the domain switched, step asked
+            switch = np.maximum.accumulate(np.where(np.diff(dom, prepend=dom[0]) != 0, np.arange(len(dom)), 0))
+            rise = np.nonzero(limited & ~np.r_[False, limited[:-1]])[0]
+            ctrl = ticks["torque_ctrl_nm"][:, k]
+            prev = np.r_[0.0, cmd[:-1, k]]
+            out[f"{joint}_rate_where"] = [[int(dom[i]), round(float(ticks["phase"][i]), 3), int(i - switch[i]),
+                                           round(float(ctrl[i] - prev[i]), 1)] for i in rise]
         lo = spec.position_min_rad + config.safety.joint_limit_margin_rad
         hi = spec.position_max_rad - config.safety.joint_limit_margin_rad
         out[f"{joint}_joint"] = _edges((pos[:, k] > hi) | (pos[:, k] < lo))
@@ -67,7 +78,28 @@ def events(terrain: str, duration: float, overrides: list[str]) -> dict[str, obj
     rmse = walking.get("knee_rmse_rad") or {}
     out["knee_rmse_stance"] = round(float(rmse.get("stance", float("nan"))), 4)
     out["knee_rmse_swing"] = round(float(rmse.get("swing", float("nan"))), 4)
+    if phases:
+        out["phases"] = _phases(ticks, int(3.0 / dt))
     return out
+
+
+def _phases(ticks: np.ndarray, start: int) -> dict[str, list[list[float]]]:
+    t = ticks[start:]
+    dom, tau = t["domain"].astype(int), t["phase"]
+    err = t["joint_pos_rad"][:, 0] - t["desired_rad"][:, 0]
+    foot = t["true_q"][:, 2] + t["true_q"][:, 3] + t["true_q"][:, 4]
+    cols = (err, t["joint_pos_rad"][:, 1], foot, t["torque_cmd_nm"][:, 0], t["torque_cmd_nm"][:, 1])
+    table: dict[str, list[list[float]]] = {}
+    for d, name in ((0, "stance"), (1, "swing")):
+        rows = []
+        for k in range(10):
+            m = (dom == d) & (tau >= k / 10) & ((tau < (k + 1) / 10) if k < 9 else (tau <= 1.0))
+            if not m.any():
+                continue
+            rows.append([k / 10, int(m.sum()), round(float(np.sqrt(np.mean(err[m] ** 2))), 4),
+                         *(round(float(np.mean(c[m])), 4) for c in cols)])
+        table[name] = rows  # tau0, ticks, knee err rms, err mean, ankle, foot pitch, knee u, ankle u
+    return table
 
 
 def scuffs(terrain: str, overrides: list[str]) -> dict[str, object]:
