@@ -13,6 +13,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from types import MappingProxyType
 from typing import Any, Protocol
 
 import numpy as np
@@ -154,6 +155,9 @@ class ControlLoop:
         present = frozenset(["joints"] + [name for name, dev in (("load_cell", hal.load_cell), ("insole", hal.insole),
                                                                   ("imu", hal.imu)) if dev is not None])
         self.safety = SafetyLayer(config.safety, config.hal, config.device, self.joint_names, self.rate_hz, present)
+        # the torques written last tick, for the controllers' slew window: a live read-only view
+        # of the safety layer's own record, so no plugin can move the reference it slews from
+        self._applied = MappingProxyType(self.safety.previous)
         self.scheduler = Scheduler(self.rate_hz, config.paced_realtime, config.scheduler.spin_us,
                                    config.scheduler.overrun_policy, config.scheduler.max_consecutive_overruns,
                                    n_stages=len(STAGES))
@@ -282,7 +286,7 @@ class ControlLoop:
             # the common tick: every input usable, no set built
             unusable = (inputs_status.unusable | unusable_extra
                         if inputs_status.stale or inputs_status.faulted or unusable_extra else _NO_INPUTS)
-            decision = self.manager.update(ControlInputs(t, self.dt, state, frame, {}, self.safety.previous), unusable)
+            decision = self.manager.update(ControlInputs(t, self.dt, state, frame, {}, self._applied), unusable)
         except Exception as exc:  # the manager guards each controller; this is the manager itself
             failed.append(self._stage_failed(t, "control", exc))
             decision = TickDecision(dict.fromkeys(self.joint_names, 0.0), {}, set(), set(self.manager.order))
