@@ -35,6 +35,13 @@ foot left the ground at until the curve, past its minimum, dorsiflexes back up t
 ``ground_bound`` keeps the stance torque to what the measured ground load can react
 with the foot in equilibrium (the load's normal force at the sole's heel or toe
 edge): no push-off moment against a foot the load has left.
+
+All three (quasi_stiffness, rigid_foot, ground_bound) are opt-in: together they remove
+the ankle's joint-limit events and the early-swing scuffs and leave the safety layer
+nothing to do in the 15 s walks, but by the criterion written before the runs they are
+not the default (the ankle still asks for more than the slew on the lift-off and
+touchdown ticks, and the sidewalk walk bounces 6 times in 15 strides; walking.md,
+"What the fifth pass gave").
 """
 
 from __future__ import annotations

@@ -24,6 +24,16 @@ rubber floor 45 / 11, track 37 / 11, grass 31 / 11, sidewalk 43 / 11.
   43 / 38 / 20 / 35) but half of its acceleration offset lands on the next tick (12-18 N m),
   and the touchdown's feedforward step is the contact model change.
 
+Fifth pass (walking.md, after the lead's "one set of limits": the controllers saturate to the
+slew window, so safety rate events are gone, 0 / 11 per terrain with the default configs):
+``swing_setpoint: rigid_foot`` (hold the lift-off angle until the swing curve, past its
+pre-swing minimum, comes back up) removes the quasi-stiffness ankle's early-swing scuffs, and
+``ground_bound`` (stance torque within what the insole's normal force can react at the sole's
+heel / toe) its wound-spring step at lift-off. Quasi-stiffness + rigid_foot + ground_bound:
+0 safety actions on the four terrains, but the ankle still asks more than the slew on the
+lift-off and touchdown ticks (17-20 per 15 s) and the sidewalk walk bounces, so by its
+criterion it stays opt-in.
+
 The walking test is a strict xfail: it measures the count and fails loudly the day the
 limits agree. The tests below it check the pieces of the second pass on their own."""
 
@@ -322,3 +332,27 @@ def test_ground_bound_keeps_the_stance_torque_to_what_the_load_can_react(device:
     assert stance_torque(wound, 40.0) == pytest.approx(-40.0 * 0.19)
     off = _ankle(device, subject, stance_law="quasi_stiffness")
     assert off.config.ground_bound is False  # opt-in unless the criterion says otherwise
+
+
+@pytest.mark.slow
+def test_opt_in_ankle_leaves_the_safety_layer_nothing_to_do() -> None:
+    """walking.md, fifth pass: quasi-stiffness stance, rigid-foot swing and the ground bound,
+    15 s on the rubber floor at epsilon 0.025: no fall, no safety action (the default configs:
+    11 ankle joint-limit events), the ankle's peak below the soft limit (default 0.36 rad, the
+    plant's stop) and the foot leaving the ground less dorsiflexed (default 0.30 rad)."""
+    config = load_config(CONFIGS / "sim_rubber_floor.yaml", [
+        "duration_s=15", "scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false",
+        "telemetry.name=test_limits_opt_in_ankle", "telemetry.capacity=4096",
+        "controllers.knee.params.epsilon=0.025", "controllers.ankle.params.stance_law=quasi_stiffness",
+        "controllers.ankle.params.swing_setpoint=rigid_foot", "controllers.ankle.params.ground_bound=true"])
+    ticks, events, _ = simulate(config)
+    assert not [e for e in events if e["kind"] == "fall"]
+    actions = collections.Counter(e["kind"] for e in events if e["kind"] in SAFETY_KINDS)
+    assert not actions, dict(actions)
+    ankle = ticks["joint_pos_rad"][:, 1]
+    soft_max = config.device.joints.ankle.position_max_rad - config.safety.joint_limit_margin_rad
+    assert ankle.max() < soft_max - 0.02  # measured 0.275 against 0.32
+    domain = ticks["domain"].astype(int)
+    lift_off = np.nonzero((domain[1:] == int(Domain.NON_STANCE)) & (domain[:-1] == int(Domain.STANCE)))[0] + 1
+    assert len(lift_off) >= 8
+    assert float(np.median(ankle[lift_off])) < 0.25  # measured 0.18
