@@ -58,13 +58,17 @@ def events(terrain: str, duration: float, overrides: list[str], phases: bool = F
         du = np.abs(np.diff(cmd[:, k], prepend=0.0))
         limited = np.abs(du - step) < 1e-6
         out[f"{joint}_rate"] = _edges(limited)
-        if phases:  # where each rising edge is: domain, phase, ticks since the domain switched, step asked
+        if phases:  # where each rising edge is: domain, phase, ticks since the domain switched, step
+            # asked, torque written last tick, position, velocity, insole Fz this and last tick
             switch = np.maximum.accumulate(np.where(np.diff(dom, prepend=dom[0]) != 0, np.arange(len(dom)), 0))
             rise = np.nonzero(limited & ~np.r_[False, limited[:-1]])[0]
             ctrl = ticks["torque_ctrl_nm"][:, k]
             prev = np.r_[0.0, cmd[:-1, k]]
             out[f"{joint}_rate_where"] = [[int(dom[i]), round(float(ticks["phase"][i]), 3), int(i - switch[i]),
-                                           round(float(ctrl[i] - prev[i]), 1)] for i in rise]
+                                           round(float(ctrl[i] - prev[i]), 1), round(float(prev[i]), 1),
+                                           round(float(pos[i, k]), 3), round(float(ticks["joint_vel_rad_s"][i, k]), 2),
+                                           round(float(ticks["est_ground"][i, 1]), 0),
+                                           round(float(ticks["est_ground"][i - 1, 1]), 0)] for i in rise]
         lo = spec.position_min_rad + config.safety.joint_limit_margin_rad
         hi = spec.position_max_rad - config.safety.joint_limit_margin_rad
         out[f"{joint}_joint"] = _edges((pos[:, k] > hi) | (pos[:, k] < lo))
@@ -104,10 +108,15 @@ def _phases(ticks: np.ndarray, start: int) -> dict[str, list[list[float]]]:
 
 def scuffs(terrain: str, overrides: list[str]) -> dict[str, object]:
     sys.path.insert(0, str(ROOT))
-    from tests.sim.test_walking import STRIDES, walk
+    from tests.sim.test_walking import STRIDES, check_walk, walk
 
     trial = walk(terrain, STRIDES, overrides)
-    return {"terrain": terrain, "overrides": overrides, "strides": trial.strides, "scuffs": trial.scuffs,
+    try:
+        check_walk(trial)
+        verdict = "passes"
+    except AssertionError as e:
+        verdict = f"fails: {e}"
+    return {"check_walk": verdict, "terrain": terrain, "overrides": overrides, "strides": trial.strides, "scuffs": trial.scuffs,
             "bounces": trial.bounces, "falls": trial.falls,
             "knee_rmse": {str(k): round(v, 4) for k, v in trial.knee_rmse_rad.items()}}
 
