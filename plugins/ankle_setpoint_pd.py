@@ -86,9 +86,6 @@ class AnkleSetpointPDConfig(StrictModel):
     ground_bound: bool = Field(
         False, description="stance torque within [-Fz toe_x, -Fz heel_x] (the measured insole normal force "
         "at the sole's toe / heel contact point, device file): the moment the ground can react")
-    ground_bound_heel: bool = Field(
-        True, description="ground_bound: bound the dorsiflexor side too (Fz x heel_x); false: the "
-        "plantarflexor side only, so the ankle can brake a foot slapping down at loading")
     bandwidth_stance_rad_s: float = bounded(25.0, ge=1.0, le=200.0,
                                             description="bandwidth law: stance gains critically damped at this rate")
     bandwidth_swing_rad_s: float = bounded(20.0, ge=1.0, le=200.0,
@@ -237,10 +234,7 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         if not math.isfinite(fz):
             return tau
         load = max(fz, 0.0)
-        tau = max(tau, -load * self.toe_x_m)
-        # the heel side neglects the foot's inertia: a dorsiflexor torque beyond it brakes a foot
-        # rotating toe-down at loading rather than tipping a resting one (walking.md, fifth pass)
-        return min(tau, -load * self.heel_x_m) if self.config.ground_bound_heel else tau
+        return min(max(tau, -load * self.toe_x_m), -load * self.heel_x_m)
 
 
 def ankle_inertia(device: DeviceSpec) -> float:

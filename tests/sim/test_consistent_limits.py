@@ -330,11 +330,6 @@ def test_ground_bound_keeps_the_stance_torque_to_what_the_load_can_react(device:
     wound = pd.hold_rad + 0.2
     assert stance_torque(wound, 600.0) == pytest.approx(-pd.gains_stance[0] * 0.2)
     assert stance_torque(wound, 40.0) == pytest.approx(-40.0 * 0.19)
-    # the plantarflexor side only: the ankle may brake a foot slapping down at loading
-    toe_only = _ankle(device, subject, stance_law="quasi_stiffness", ground_bound=True, ground_bound_heel=False)
-    assert toe_only.ground_reaction_bound(50.0, 500.0) == 50.0
-    assert toe_only.ground_reaction_bound(-200.0, 500.0) == pytest.approx(-95.0)
-    assert toe_only.ground_reaction_bound(-20.0, 0.0) == 0.0
     off = _ankle(device, subject, stance_law="quasi_stiffness")
     assert off.config.ground_bound is False  # opt-in unless the criterion says otherwise
 
