@@ -715,6 +715,7 @@ class BipedHuman(Human):
         self.domain = "ps"
         self.t_domain = 0.0
         self.strides = 0
+        self.stride_t: list[float] = []   # when each stride ended (human stance -> prosthesis stance)
         self.human_strikes = 0
         self._human_loaded = False
         self.fallen_reason = ""
@@ -964,6 +965,7 @@ class BipedHuman(Human):
             self.domain, self.t_domain, self._s = "ps", t, 0.0
             self._d_offset = None if self.config.controller.normalise_step else 0.0
             self.strides += 1
+            self.stride_t.append(t)
 
     def _check_fall(self, t: float) -> None:
         if self.fallen_reason:

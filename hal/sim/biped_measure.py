@@ -66,6 +66,7 @@ def measure(seconds: float, overrides: list[str] | None = None) -> dict[str, Any
         "human": config.sim.human.type, "seconds_asked": seconds, "reached_s": round(world.t, 3),
         "fall": fall, "prosthesis_foot_strikes": world.foot_strikes, "human_strides": human.steps(),
         "human_foot_strikes": getattr(human, "human_strikes", None),
+        "last_stride_s": round(human.stride_t[-1], 3) if getattr(human, "stride_t", None) else None,
         "distance_m": round(float(world.plant.q[0]) - x0, 3),
         "knee_rmse_rad": rmse,
         "safety_events": {k: v for k, v in sorted(kinds.items()) if k in REPORTED_KINDS},

@@ -1,0 +1,119 @@
+"""The biped human's variant comparison (docs/decisions/biped.md, "Third step: the variants
+on the fixed contact"): every switch of :class:`hal.sim.biped_human.BipedControllerConfig`
+that an earlier step measured, at the value its reason fixes, run on seeds 1-3 and ranked by
+the criterion written in biped.md before the runs.
+
+``python -m hal.sim.biped_variants [seconds] [--only name,...] [--workers N]`` prints one JSON
+object per run (as :func:`hal.sim.biped_measure.measure`, plus ``variant``, ``seed`` and the
+criterion's ``walking_s``) and then the ranking. Nothing is tuned here: it measures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+#: One gait stride of the optimised gait [s] (both domains; biped.md).
+GAIT_STRIDE_S = 1.43
+#: Sums of walking time closer than this are a tie (then strides, then distance decide).
+TIE_S = 0.3
+
+_C = "sim.human.params.controller."
+#: The first step's controller: joint PDs, the gait's foot placement, no waiting.
+_PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait"]
+
+#: name -> overrides. "default" is the shipped one (QP + capture point + waiting).
+VARIANTS: dict[str, list[str]] = {
+    "default": [],
+    "pd": _PD,
+    "pd+normalise_step": [*_PD, f"{_C}normalise_step=true"],
+    "pd+phase_time": [*_PD, f"{_C}phase=time"],
+    "pd+min_domain_0.9": [*_PD, f"{_C}min_domain_fraction=0.9"],
+    "pd+c_d_0": [*_PD, f"{_C}c_d=0.0"],
+    "pd+clearance_0": [*_PD, f"{_C}swing_clearance_m=0.0"],
+    "pd+clearance_feedback": [*_PD, f"{_C}clearance_feedback=true"],
+    "pd+push_off_hold": [*_PD, f"{_C}push_off_hold=true"],
+    "pd+no_stance_ankle_tracking": [*_PD, f"{_C}stance_ankle_tracking=false"],
+    "pd+feedforward_0": [*_PD, f"{_C}feedforward=0.0"],
+    "pd+swing_ik": [*_PD, f"{_C}swing_ik=true"],
+    "pd+swing_ik+vaulting": [*_PD, f"{_C}swing_ik=true", f"{_C}vaulting_m=0.02"],
+    "pd+vaulting": [*_PD, f"{_C}vaulting_m=0.02"],
+    "pd+capture": [*_PD, f"{_C}foot_placement=capture"],
+    "pd+hip_extension": [*_PD, f"{_C}hip_extension_nm_per_rad=400"],
+    "pd+wait": [*_PD, f"{_C}wait_for_knee=true"],
+    "pd+wait+capture": [*_PD, f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture"],
+    "pd+all_three": [*_PD, f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture",
+                     f"{_C}hip_extension_nm_per_rad=400"],
+    "qp": [f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait"],
+    "qp+capture": [f"{_C}wait_for_knee=false"],
+    "qp+wait": [f"{_C}foot_placement=gait"],
+    "default+wait_behind_foot_only": [f"{_C}wait_behind_foot_only=true"],
+}
+
+
+def walking_s(run: dict[str, Any]) -> float:
+    """The criterion's walking time of a run: the time reached (the fall, or the run's end),
+    but no later than one gait stride after its last completed human stride (a body that
+    stands is credited only while it strides)."""
+    last = run["last_stride_s"] or 0.0
+    return float(min(run["reached_s"], last + GAIT_STRIDE_S))
+
+
+def _one(job: tuple[str, int, float, list[str]]) -> dict[str, Any]:
+    from hal.sim.biped_measure import measure
+
+    name, seed, seconds, extra = job
+    run = measure(seconds, [f"sim.seed={seed}", *VARIANTS[name], *extra])
+    run = {"variant": name, "seed": seed, **run}
+    run["walking_s"] = round(walking_s(run), 3)
+    return run
+
+
+def _nice() -> None:
+    os.nice(10)
+
+
+def rank(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per variant: sum of walking time, strides, distance, falls over its seeds, best first
+    (sums within ``TIE_S`` of each other ordered by strides, then distance)."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in runs:
+        by.setdefault(r["variant"], []).append(r)
+    rows = [{"variant": k, "walking_s": round(sum(r["walking_s"] for r in v), 3),
+             "strides": sum(r["human_strides"] for r in v),
+             "distance_m": round(sum(r["distance_m"] for r in v), 3),
+             "falls": sum(bool(r["fall"]) for r in v),
+             "reached_s": round(sum(r["reached_s"] for r in v), 3)} for k, v in by.items()]
+    rows.sort(key=lambda r: (-r["walking_s"], -r["strides"], -r["distance_m"]))
+    # ties: re-order neighbours whose walking time is within TIE_S of the best of their group
+    out: list[dict[str, Any]] = []
+    while rows:
+        head = rows[0]["walking_s"]
+        group = [r for r in rows if head - r["walking_s"] <= TIE_S]
+        group.sort(key=lambda r: (-r["strides"], -r["distance_m"]))
+        out.extend(group)
+        rows = [r for r in rows if r not in group]
+    return out
+
+
+def main(argv: list[str]) -> None:
+    seconds = float(argv[0]) if argv and not argv[0].startswith("-") else 10.0
+    names = list(VARIANTS)
+    if "--only" in argv:
+        names = argv[argv.index("--only") + 1].split(",")
+    workers = int(argv[argv.index("--workers") + 1]) if "--workers" in argv else 2
+    extra = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    jobs = [(n, seed, seconds, extra) for n in names for seed in (1, 2, 3)]
+    runs = []
+    with ProcessPoolExecutor(workers, initializer=_nice) as pool:
+        for run in pool.map(_one, jobs):
+            print(json.dumps(run), flush=True)
+            runs.append(run)
+    print(json.dumps({"ranking": rank(runs)}))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
