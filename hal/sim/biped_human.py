@@ -191,8 +191,9 @@ class BipedControllerConfig(StrictModel):
     #: c_d 0.5 rad/m, c_v 0.2 rad/(m/s)) [verify], on the error from the gait's values.
     c_d: float = Field(0.5, ge=0.0, le=3.0)
     c_v: float = Field(0.2, ge=0.0, le=3.0)
-    #: The gait report's joint torques as feedforward (0: PD only).
-    feedforward: float = Field(1.0, ge=0.0, le=1.0)
+    #: The gait report's joint torques as feedforward (0: PD only; the default since biped3's
+    #: re-comparison on the fixed contact, biped.md "Third step").
+    feedforward: float = Field(0.0, ge=0.0, le=1.0)
     #: Torque limits: the gait report's (its options' N m/kg) times this factor; healthy
     #: isometric strength is about twice the walking demand (biped.md) [verify].
     torque_limit_factor: float = Field(2.0, ge=0.5, le=5.0)
@@ -225,7 +226,7 @@ class BipedControllerConfig(StrictModel):
     #: the gait's landing offset plus the error of the extrapolated centre of mass
     #: x + v / omega (Hof et al. 2005; Pratt et al. 2006, capture point; omega = sqrt(g / z)),
     #: ramped in over the swing; it replaces the SIMBICON thigh feedback (c_d, c_v unused).
-    foot_placement: Literal["gait", "capture"] = "capture"
+    foot_placement: Literal["gait", "capture"] = "gait"
     #: Gain on the extrapolated-CoM error (1: the capture point itself).
     capture_gain: float = Field(1.0, ge=0.0, le=2.0)
     #: Hip-extension moment on the residual hip in prosthesis stance when the prosthesis knee
@@ -240,7 +241,7 @@ class BipedControllerConfig(StrictModel):
     #: tolerance, the human's phase is held (its stance targets stop; the step is longer in
     #: time, the weight stays on the intact leg), as the scripted human waits for its foot
     #: (hal.sim.walker AdaptationConfig.rephase_late_contact).
-    wait_for_knee: bool = True
+    wait_for_knee: bool = False
     #: Wait only while the hip is still behind the stance ankle: past it the body cannot be
     #: braked (the centre of pressure would have to be ahead of the foot), biped.md.
     wait_behind_foot_only: bool = False
@@ -248,7 +249,8 @@ class BipedControllerConfig(StrictModel):
     #: biped.md, "Whole-body QP"): torso pitch, hip height and forward speed to the gait's
     #: (speed 0 while ``wait_for_knee`` holds the phase), sole held, friction cone, torque
     #: limits; the residual hip keeps its PD (swinging prosthesis) or the gait's torque.
-    wbc: bool = True
+    #: Off since biped3 (the re-comparison on the fixed contact, biped.md "Third step").
+    wbc: bool = False
 
 
 class BipedConfig(StrictModel):

@@ -22,12 +22,16 @@ GAIT_STRIDE_S = 1.43
 TIE_S = 0.3
 
 _C = "sim.human.params.controller."
-#: The first step's controller: joint PDs, the gait's foot placement, no waiting.
-_PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait"]
+#: The first step's controller: joint PDs, the gait's foot placement, no waiting, the gait's
+#: torques as feedforward.
+_PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait", f"{_C}feedforward=1.0"]
+#: The second step's default: the stance QP, capture-point placement, waiting for the knee.
+_QP = [f"{_C}wbc=true", f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture", f"{_C}feedforward=1.0"]
 
-#: name -> overrides. "default" is the shipped one (QP + capture point + waiting).
+#: name -> overrides, each complete over the switches above (the runs do not depend on the
+#: shipped default). "default" is the second step's default, the one shipped before biped3.
 VARIANTS: dict[str, list[str]] = {
-    "default": [],
+    "default": _QP,
     "pd": _PD,
     "pd+normalise_step": [*_PD, f"{_C}normalise_step=true"],
     "pd+phase_time": [*_PD, f"{_C}phase=time"],
@@ -47,10 +51,10 @@ VARIANTS: dict[str, list[str]] = {
     "pd+wait+capture": [*_PD, f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture"],
     "pd+all_three": [*_PD, f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture",
                      f"{_C}hip_extension_nm_per_rad=400"],
-    "qp": [f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait"],
-    "qp+capture": [f"{_C}wait_for_knee=false"],
-    "qp+wait": [f"{_C}foot_placement=gait"],
-    "default+wait_behind_foot_only": [f"{_C}wait_behind_foot_only=true"],
+    "qp": [*_QP, f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait"],
+    "qp+capture": [*_QP, f"{_C}wait_for_knee=false"],
+    "qp+wait": [*_QP, f"{_C}foot_placement=gait"],
+    "default+wait_behind_foot_only": [*_QP, f"{_C}wait_behind_foot_only=true"],
 }
 
 
