@@ -251,6 +251,20 @@ class BipedControllerConfig(StrictModel):
     #: limits; the residual hip keeps its PD (swinging prosthesis) or the gait's torque.
     #: Off since biped3 (the re-comparison on the fixed contact, biped.md "Third step").
     wbc: bool = False
+    #: The SIMBICON torso law (stance hip = torso moment - swing hip) only while the support
+    #: leg carries load; an unloaded stance hip keeps its own PD (biped.md, "Causes of the
+    #: falls": on an unloaded leg the law scissored the legs).
+    torso_needs_load: bool = False
+    #: Weight transfer before toe-off: in prosthesis stance, while the intact foot is loaded and
+    #: the prosthesis carries less than this share of the body's weight, the intact leg keeps
+    #: its stance gains and the joint angles it had at the switch (0: off) [verify]. The
+    #: default since biped3's second re-comparison (biped.md, "Results of the re-comparison").
+    weight_transfer_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
+    #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
+    #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
+    #: the planted foot (Pratt et al. 2001, virtual model control).
+    stance_speed_feedback: bool = False
 
 
 class BipedConfig(StrictModel):
@@ -400,6 +414,7 @@ class BipedController:
         self.toe_length = body.tree.foot_toe_x["human"]
         self.domains = domains
         self.subject_mass_kg = subject_mass_kg
+        self.total_mass = body.mass_kg + ctx.prosthesis_mass_kg
         # the linear inverted pendulum's rate at the gait's mean hip height (capture point)
         hip_z = float(np.mean(np.concatenate([d.q[1] for d in domains.values()])))
         self.omega = math.sqrt(GRAVITY / hip_z)
@@ -413,6 +428,7 @@ class BipedController:
         self.gains = self._gains()
         self.implicit_damping = np.zeros(NH - 3)
         self.held = False             # the human's phase is held (wait_for_knee): targets stop
+        self.transfer_q = np.zeros(3)  # intact leg's angles at the switch (weight transfer)
         self._hold_q: FloatArray | None = None
 
     def _gains(self) -> dict[str, tuple[FloatArray, FloatArray]]:
@@ -469,12 +485,14 @@ class BipedController:
         return out
 
     def torques(self, key: str, s: float, loaded: dict[str, bool], ankles: dict[str, tuple[float, float]],
-                dt_step: float, prosthesis_knee: float = 0.0) -> FloatArray:
+                dt_step: float, prosthesis_knee: float = 0.0, transferring: bool = False) -> FloatArray:
         """Joint torques (hip, knee, ankle, residual hip) in domain ``key`` at phase ``s``.
 
         ``loaded``: whether each leg ("human", "prosthesis") carries load now; ``ankles``:
         (x, xd) of each ankle (the intact one from the body; the prosthesis one as the person
-        sees it and feels it through the socket). The leg that holds the torso is the
+        sees it and feels it through the socket); ``transferring``: the weight is still
+        going onto the prosthesis (``weight_transfer_fraction``), the intact leg held at
+        :attr:`transfer_q`. The leg that holds the torso is the
         domain's stance leg when it is loaded, else the other one if that is loaded (a foot
         that bounced off, or a late strike); its joints use the stance gains only when it is
         the domain's stance leg and loaded."""
@@ -517,7 +535,15 @@ class BipedController:
             qr[_KNEE] = dom.q[_KNEE, 0]
             qdr = qdr.copy()
             qdr[_KNEE] = 0.0
-        if dom.stance_foot == "prosthesis" and c.swing_clearance_m > 0.0:
+        transfer = transferring and dom.stance_foot == "prosthesis" and loaded["human"]
+        if transfer:
+            # weight acceptance before toe-off: the trailing intact leg stays a stance leg at
+            # the angles it had at the switch until the prosthesis has taken the weight
+            qr = qr.copy()
+            qr[_HIP:_ANKLE + 1] = self.transfer_q
+            qdr = qdr.copy()
+            qdr[_HIP:_ANKLE + 1] = 0.0
+        if dom.stance_foot == "prosthesis" and c.swing_clearance_m > 0.0 and not transfer:
             # swing foot lifted by about swing_clearance_m at mid-swing, knee and ankle each
             # half of it (biped.md: the body walks lower than the gait, whose toe clearance is
             # the optimisation's bound)
@@ -538,7 +564,7 @@ class BipedController:
         shift = c.capture_gain * ((d - d_ref) + (vel - v_ref) / self.omega) * min(max(s, 0.0), 1.0) \
             if capture else 0.0
         place = c.swing_ik or capture
-        swing_ik = dom.stance_foot == "prosthesis" and place and not loaded["human"]
+        swing_ik = dom.stance_foot == "prosthesis" and place and not loaded["human"] and not transfer
         prosthesis_ik = dom.stance_foot == "human" and place and not loaded["prosthesis"]
         if prosthesis_ik:
             qr = qr.copy()
@@ -561,11 +587,15 @@ class BipedController:
         err[swing - 3] = q[2] - thigh_ref - q[swing]      # hip target = torso - thigh target
         derr[swing - 3] = v[2] - thigh_dot_ref - v[swing]
         u += kp * err + kd * derr
+        if c.stance_speed_feedback and dom.stance_foot == "human" and loaded["human"] and not loaded["prosthesis"]:
+            u[:3] += self.speed_torques(v_ref - vel)
         # Torso pitch in the world frame by the stance hip: the torso feels +u of each hip
         # (both turn about -y), so stance hip = torso torque - swing hip (Yin et al. 2007).
+        torso_law = loaded[support] or not c.torso_needs_load
         kt, dt = self.gains["torso"]
         tau_torso = float(kt[0] * (qr[2] - q[2]) + dt[0] * (qdr[2] - v[2]))
-        u[stance - 3] = tau_torso + c.feedforward * (tau_r[0] + tau_r[3]) - u[swing - 3]
+        if torso_law:
+            u[stance - 3] = tau_torso + c.feedforward * (tau_r[0] + tau_r[3]) - u[swing - 3]
         if c.hip_extension_nm_per_rad > 0.0 and dom.stance_foot == "prosthesis" and loaded["prosthesis"]:
             # a flexing prosthesis knee under load: the residual hip extends (pushes the thigh
             # back, which with the foot planted extends the knee); a positive hip angle is
@@ -577,8 +607,18 @@ class BipedController:
         # d(-u)/d(v) of each joint's own PD for the linearly implicit step (0 for the stance
         # hip, whose torque is the torso's and not its own); the limits are applied in the step
         self.implicit_damping[:] = kd + kp * dt_step
-        self.implicit_damping[stance - 3] = 0.0
+        if torso_law:
+            self.implicit_damping[stance - 3] = 0.0
         return np.asarray(u)
+
+    def speed_torques(self, dv: float) -> FloatArray:
+        """(hip, knee, ankle) torques pushing the hip forward with m w dv, the foot planted:
+        tau = T_x^T F, T = d(base)/d(joints) with the sole fixed (virtual model control)."""
+        body = self.body
+        jac = body.jacobian(body.sole_frame)
+        t = -np.linalg.solve(jac[:, :3], jac[:, 3:])
+        force = self.total_mass * 2.0 * math.pi * self.config.bandwidth_hz * dv
+        return np.asarray(t[0, :3] * force)
 
     def hold(self, dt_step: float) -> FloatArray:
         """Joint torques holding the pose of the first call (``hold_pose``)."""
@@ -723,6 +763,8 @@ class BipedHuman(Human):
         self.fallen_reason = ""
         self._hip_ref = float(np.mean(np.concatenate([d.q[1] for d in self.domains.values()])))
         self._socket_nominal = 0.0
+        self._weight_n = (self.body.mass_kg + ctx.prosthesis_mass_kg) * GRAVITY
+        self._transferring = False   # prosthesis stance begun, the weight not yet on it
         self._prosthesis_fz = 0.0
         self._prosthesis_ankle = (0.0, 0.0)
         self._prosthesis_knee = 0.0
@@ -916,7 +958,11 @@ class BipedHuman(Human):
         loaded = {"human": self.body.fz > CONTACT_OFF_N, "prosthesis": self._prosthesis_fz > CONTACT_OFF_N}
         ankles = {"human": self.body.ankle_x(), "prosthesis": self._prosthesis_ankle}
         s = self.phase(t)
-        u = self.controller.torques(self.domain, s, loaded, ankles, dt, self._prosthesis_knee)
+        share = self.config.controller.weight_transfer_fraction
+        if self._transferring and (not loaded["human"] or self._prosthesis_fz >= share * self._weight_n):
+            self._transferring = False   # the weight is on the prosthesis, or the foot is off
+        u = self.controller.torques(self.domain, s, loaded, ankles, dt, self._prosthesis_knee,
+                                    self._transferring)
         if self.wbc is not None and loaded["human"]:
             u = self._wbc_torques(s, u, loaded["prosthesis"])
         return u
@@ -964,6 +1010,8 @@ class BipedHuman(Human):
         elif self._human_loaded and fz < CONTACT_OFF_N:
             self._human_loaded = False
         if self.domain == "hs" and s >= min_s and self._prosthesis_fz > CONTACT_ON_N:
+            self.controller.transfer_q[:] = self.body.q[_HIP:_ANKLE + 1]
+            self._transferring = self.config.controller.weight_transfer_fraction > 0.0
             self.domain, self.t_domain, self._s = "ps", t, 0.0
             self._d_offset = None if self.config.controller.normalise_step else 0.0
             self.strides += 1

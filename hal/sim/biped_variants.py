@@ -24,9 +24,11 @@ TIE_S = 0.3
 _C = "sim.human.params.controller."
 #: The first step's controller: joint PDs, the gait's foot placement, no waiting, the gait's
 #: torques as feedforward.
-_PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait", f"{_C}feedforward=1.0"]
+_PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait", f"{_C}feedforward=1.0",
+       f"{_C}weight_transfer_fraction=0.0"]
 #: The second step's default: the stance QP, capture-point placement, waiting for the knee.
-_QP = [f"{_C}wbc=true", f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture", f"{_C}feedforward=1.0"]
+_QP = [f"{_C}wbc=true", f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture", f"{_C}feedforward=1.0",
+       f"{_C}weight_transfer_fraction=0.0"]
 
 #: name -> overrides, each complete over the switches above (the runs do not depend on the
 #: shipped default). "default" is the second step's default, the one shipped before biped3.
@@ -55,6 +57,18 @@ VARIANTS: dict[str, list[str]] = {
     "qp+capture": [*_QP, f"{_C}wait_for_knee=false"],
     "qp+wait": [*_QP, f"{_C}foot_placement=gait"],
     "default+wait_behind_foot_only": [*_QP, f"{_C}wait_behind_foot_only=true"],
+    # biped3's first adoption (the first of the ranking above on main 7ce1337) and its fixes;
+    # "adopted+weight_transfer" is the default since the second run (after merging 0e08bed)
+    "adopted": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.0"],
+    "adopted+torso_needs_load": [*_PD, f"{_C}feedforward=0.0", f"{_C}torso_needs_load=true",
+                                 f"{_C}weight_transfer_fraction=0.0"],
+    "adopted+weight_transfer": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5"],
+    "adopted+speed": [*_PD, f"{_C}feedforward=0.0", f"{_C}stance_speed_feedback=true",
+                      f"{_C}weight_transfer_fraction=0.0"],
+    "adopted+weight_transfer+speed": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                      f"{_C}stance_speed_feedback=true"],
+    "adopted+both": [*_PD, f"{_C}feedforward=0.0", f"{_C}torso_needs_load=true",
+                     f"{_C}weight_transfer_fraction=0.5"],
 }
 
 

@@ -291,7 +291,7 @@ def test_stance_qp_holds_the_body_on_its_foot_within_the_friction_cone(speed_err
     no socket load: its ground forces carry the body's weight and the bias of its motion,
     within the friction cone; asked for more forward speed it pushes forward (toward the
     task's a_x = w dv, w = 2 pi 2 Hz), asked for none it does not accelerate the hip."""
-    world = _world()
+    world = _world(["sim.human.params.controller.wbc=true"])   # off by default since biped3
     human = world.human
     assert isinstance(human, BipedHuman) and human.wbc is not None
     qp, body = human.wbc, human.body
@@ -424,14 +424,14 @@ def test_protocol_row_selects_the_biped_human(tmp_path: Path) -> None:
 
 def test_evaluation_runs_the_biped_row_and_records_its_fall(tmp_path: Path) -> None:
     """Table C's biped job through the evaluation's own runner: it runs, and the fall is
-    recorded as a fall (docs/decisions/biped.md, after the foot-friction fix: the job's seed 1
-    falls at 3.66 s, before a cycle is scored; seed 0 stands to the trial's end, too slow here)."""
+    recorded as a fall (docs/decisions/biped.md, "Third step": the job's seed 1 falls at
+    1.39 s, hip down; seeds 0 and 2 at 1.57 s)."""
     protocol = load_protocol(REPO / "configs/protocols/future_work.yaml")
     outcome = run_job(protocol, TrialJob("rubber_floor", "subject1", "id_clf_qp_biped", 1), str(tmp_path))
     assert outcome.error == ""
     assert outcome.falls == 1 and outcome.stop_reason.startswith("fall: ")
     assert "biped human hip" in outcome.stop_reason
-    assert 1.0 < outcome.sim_s < 10.0
+    assert 1.0 < outcome.sim_s < 3.0
 
 
 #: Measured (docs/decisions/biped.md): the biped human walks this far on the rubber floor with
@@ -444,15 +444,16 @@ def test_biped_walk_what_it_achieves() -> None:
     human = world.human
     assert isinstance(human, BipedHuman)
     t_end = world.t
-    # what it does today (docs/decisions/biped.md, "Foot friction fixed"): seed 1 takes one
-    # stride and five intact-foot strikes over ~2.8 m and falls at 3.3 s (hip down)
-    assert t_end > 2.5, (t_end, falls)
-    assert human.strides >= 1, (human.strides, t_end, falls)
-    assert human.human_strikes >= 4
-    assert human.body.q[0] > 2.0      # it went forward of where it started (x = -0.13 m)
-    # the whole-body QP has a solution nearly always (the PDs act when it has none)
-    assert human.wbc is not None
-    assert len(human.wbc_failure_t) < 50, len(human.wbc_failure_t)
+    # what it does today (docs/decisions/biped.md, "Results of the re-comparison"; the
+    # default adopted there: joint PDs, no feedforward, weight transfer before toe-off): seed 1
+    # takes five strides and 58 intact-foot strikes over ~4.8 m and falls at 8.03 s (torso)
+    assert t_end > 7.0, (t_end, falls)
+    assert human.strides >= 5, (human.strides, t_end, falls)
+    assert len(human.stride_t) == human.strides and human.stride_t == sorted(human.stride_t)
+    assert 1.0 < human.stride_t[0] < human.stride_t[-1] < t_end
+    assert human.human_strikes >= 40
+    assert human.body.q[0] > 4.0      # it went forward of where it started (x = -0.13 m)
+    assert human.wbc is None          # the stance QP is off by default (biped3)
 
 
 #: Walking, not standing (docs/decisions/biped.md): at least half the gait's speed on average
@@ -471,3 +472,121 @@ def test_biped_walks_ten_seconds_without_a_fall() -> None:
     # the hip started at x = -0.13 m
     assert float(human.body.q[0]) + 0.13 >= 0.5 * GAIT_SPEED_M_S * WALK_S
     assert human.strides >= WALK_S / (2.0 * GAIT_STRIDE_S)
+
+
+def _torques(human: BipedHuman, key: str, s: float, loaded: dict[str, bool], torso: float = 0.0,
+             transferring: bool = False) -> np.ndarray:
+    """The controller's torques at the gait's pose of domain ``key`` at phase ``s`` (at rest),
+    the torso pitched ``torso`` beyond the gait's."""
+    q, qd, _ = human.domains[key].at(s)
+    body = human.body
+    body.q[:], body.v[:] = q[:NH], qd[:NH]
+    body.update()
+    ankles = {"human": body.ankle_x(), "prosthesis": human._gait_prosthesis_ankle(q, qd)}
+    body.q[:], body.v[:] = q[:NH], 0.0
+    body.q[2] += torso
+    body.update()
+    return human.controller.torques(key, s, loaded, ankles, 5e-4, float(q[7]), transferring).copy()
+
+
+def test_torso_law_acts_only_through_a_loaded_support_leg() -> None:
+    """``torso_needs_load``: with the support leg loaded the stance hip holds the torso as
+    before (stance hip = torso PD - swing hip, Yin et al.); with neither foot loaded it is its
+    own PD (here 0: the joint at its target and at rest), not the torso's moment minus the
+    saturated swing hip that scissored the legs (biped.md, "Causes of the falls")."""
+    world = _world()
+    on = _human(world, controller={"torso_needs_load": True})
+    off = _human(world)
+    kt, _ = off.controller.gains["torso"]
+    loaded = {"human": False, "prosthesis": True}
+    np.testing.assert_allclose(_torques(on, "ps", 0.5, loaded, 0.1), _torques(off, "ps", 0.5, loaded, 0.1),
+                               atol=1e-9)
+    none = {"human": False, "prosthesis": False}
+    u_on, u_off = _torques(on, "ps", 0.5, none, 0.1), _torques(off, "ps", 0.5, none, 0.1)
+    np.testing.assert_allclose(u_on[:3], u_off[:3], atol=1e-9)
+    assert u_off[3] == pytest.approx(float(kt[0]) * -0.1 - u_off[0], abs=1e-6)
+    assert u_on[3] == pytest.approx(0.0, abs=1e-4)   # vs ~100 N m of torso moment without it
+    # the stance hip's implicit damping: 0 under the torso law, its PD's without it
+    assert off.controller.implicit_damping[3] == 0.0 and on.controller.implicit_damping[3] > 0.0
+
+
+def test_weight_transfer_holds_the_trailing_leg_until_the_prosthesis_has_the_weight() -> None:
+    """``weight_transfer_fraction``: early prosthesis stance, intact foot loaded, the weight not
+    yet on the prosthesis: the intact knee and ankle are PDs on the stance gains toward the
+    angles held at the switch (at rest); the transfer ends once the prosthesis carries the
+    share of the body's weight."""
+    world = _world()
+    human = _human(world, controller={"weight_transfer_fraction": 0.5})
+    ctrl = human.controller
+    q = human.domains["ps"].at(0.2)[0]
+    ctrl.transfer_q[:] = q[3:6] + np.array([0.0, 0.1, -0.05])
+    u = _torques(human, "ps", 0.2, {"human": True, "prosthesis": True}, transferring=True)
+    kp, _ = ctrl.gains["hs"]
+    assert u[1] == pytest.approx(float(kp[1]) * 0.1, rel=1e-9)
+    assert u[2] == pytest.approx(float(kp[2]) * -0.05, rel=1e-9)
+    u_swing = _torques(human, "ps", 0.2, {"human": True, "prosthesis": True}, transferring=False)
+    assert abs(u_swing[1] - u[1]) > 10.0     # without the transfer the knee goes to its swing
+    # the flag: cleared when the prosthesis takes half the weight
+    body = human.body
+    body.q[:], body.v[:] = q[:NH], 0.0
+    body.update()
+    body.fz = 400.0
+    human.domain, human._s, human._transferring = "ps", 0.2, True
+    human._prosthesis_fz = 0.4 * human._weight_n
+    human._control(0.0, 5e-4)
+    assert human._transferring
+    human._prosthesis_fz = 0.5 * human._weight_n
+    human._control(0.0, 5e-4)
+    assert not human._transferring
+
+
+def test_variant_criterion_credits_walking_not_standing() -> None:
+    """The re-comparison's criterion (biped.md, "Third step"): a run is credited to its fall
+    or end, but no later than one gait stride after its last stride; ranked by the sum over
+    seeds, ties within 0.3 s by strides."""
+    from hal.sim.biped_variants import GAIT_STRIDE_S, rank, walking_s
+
+    assert walking_s({"reached_s": 10.0, "last_stride_s": 4.506}) == pytest.approx(4.506 + GAIT_STRIDE_S)
+    assert walking_s({"reached_s": 3.289, "last_stride_s": 3.0}) == pytest.approx(3.289)
+    assert walking_s({"reached_s": 10.0, "last_stride_s": None}) == pytest.approx(GAIT_STRIDE_S)
+
+    def run(v: str, w: float, strides: int) -> dict[str, Any]:
+        return {"variant": v, "walking_s": w, "human_strides": strides, "distance_m": 1.0, "fall": "x",
+                "reached_s": w}
+
+    order = [r["variant"] for r in rank([run("a", 5.0, 1), run("b", 4.8, 9), run("c", 3.0, 20)])]
+    assert order == ["b", "a", "c"]
+
+
+def test_stance_speed_feedback_is_a_virtual_force_on_the_hip_over_the_planted_foot() -> None:
+    """``stance_speed_feedback``: the torques are T_x^T F, F = m w dv, with T_x the hip's
+    forward motion per joint motion while the sole stays where it is (checked by finite
+    differences of the body's kinematics: each joint moved, the body then moved rigidly to put
+    the sole back); only in human single support."""
+    world = _world()
+    human = _human(world, controller={"stance_speed_feedback": True})
+    ctrl, body = human.controller, human.body
+    q = human.domains["hs"].at(0.5)[0]
+    body.q[:], body.v[:] = q[:NH], 0.0
+    body.update()
+    dv = 0.1
+    tau = ctrl.speed_torques(dv)
+    force = ctrl.total_mass * 2.0 * math.pi * 2.0 * dv
+    sole = pin.SE3(body.data.oMf[body.sole_frame])
+    base = np.array([q[0], 0.0, q[1]])
+    eps = 1e-6
+    for j in range(3):
+        body.q[:] = q[:NH]
+        body.q[3 + j] += eps
+        body.update()
+        back = sole * body.data.oMf[body.sole_frame].inverse()   # rigid motion: sole back in place
+        dx = (back.act(base)[0] - base[0]) / eps
+        assert tau[j] == pytest.approx(dx * force, abs=1e-3 * abs(force)), j
+    # the hip joint does not move the hip over a planted foot (it turns the torso)
+    assert abs(tau[0]) < 1e-6 * abs(force)
+    body.q[:] = q[:NH]
+    body.update()
+    off = _human(world)
+    for loaded, same in (({"human": True, "prosthesis": False}, False), ({"human": True, "prosthesis": True}, True)):
+        u_on, u_off = _torques(human, "hs", 0.5, loaded), _torques(off, "hs", 0.5, loaded)
+        assert np.allclose(u_on, u_off, atol=1e-9) is same, loaded
