@@ -27,11 +27,17 @@ hip's position and velocity error over the stance foot. It knows its own body st
 terrain it sees, the socket load it feels and the prosthesis' ground load (which every human
 gets); never the prosthesis controller. Gains by the criterion in docs/decisions/biped.md.
 
-Second step (the default since; each a switch of :class:`BipedControllerConfig`): while the
+Second step (each a switch of :class:`BipedControllerConfig`, off since biped3): while the
 intact foot carries load its leg's torques come from a whole-body QP (hal/sim/biped_wbc.py:
 torso pitch, hip height and speed, sole held, friction cone, torque limits); both swing feet
 are placed at the capture point (the gait's offset plus the extrapolated-CoM error); the
 human waits (phase held, speed target 0) while the swinging prosthesis knee lags the gait's.
+
+Third step (biped3, the default now, chosen by the re-comparison of every switch on the
+fixed foot friction, docs/decisions/biped.md "Third step"): the PDs without the gait's torques
+as feedforward, and the weight transferred onto the prosthesis before the trailing intact
+leg starts its swing (``weight_transfer_fraction``). Rejected there and kept as switches:
+the torso law only through a loaded leg, a stance-leg speed feedback, a push-off.
 """
 
 from __future__ import annotations
@@ -265,6 +271,10 @@ class BipedControllerConfig(StrictModel):
     #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
     #: the planted foot (Pratt et al. 2001, virtual model control).
     stance_speed_feedback: bool = False
+    #: Push-off of the trailing intact leg (biped.md, "Push-off"; Kuo 2002): the gait's ankle
+    #: torque as feedforward on the stance ankle over the second half of human stance and,
+    #: during the weight transfer, the gait's torque at the end of human stance.
+    push_off: bool = False
 
 
 class BipedConfig(StrictModel):
@@ -415,6 +425,8 @@ class BipedController:
         self.domains = domains
         self.subject_mass_kg = subject_mass_kg
         self.total_mass = body.mass_kg + ctx.prosthesis_mass_kg
+        # the gait's intact-ankle torque at the end of human stance (push-off)
+        self.push_off_nm = float(domains["hs"].torque[_actuated_rows(report)[2], -1])
         # the linear inverted pendulum's rate at the gait's mean hip height (capture point)
         hip_z = float(np.mean(np.concatenate([d.q[1] for d in domains.values()])))
         self.omega = math.sqrt(GRAVITY / hip_z)
@@ -527,6 +539,11 @@ class BipedController:
         stance = _HIP if support == "human" else _RES
         swing = _RES if stance == _HIP else _HIP
         u = c.feedforward * tau_r
+        if c.push_off and loaded["human"] and c.feedforward < 1.0:
+            if dom.stance_foot == "human" and s >= 0.5:
+                u[_ANKLE - 3] = float(tau_r[_ANKLE - 3])
+            elif transferring and dom.stance_foot == "prosthesis":
+                u[_ANKLE - 3] = self.push_off_nm
         if dom.stance_foot == "prosthesis" and loaded["human"] and c.push_off_hold:
             # trailing leg still on the ground: the knee stays at its toe-off angle (the gait
             # flexes it at once, which with the foot planted buckled the leg under the body)

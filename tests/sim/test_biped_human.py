@@ -425,7 +425,7 @@ def test_protocol_row_selects_the_biped_human(tmp_path: Path) -> None:
 def test_evaluation_runs_the_biped_row_and_records_its_fall(tmp_path: Path) -> None:
     """Table C's biped job through the evaluation's own runner: it runs, and the fall is
     recorded as a fall (docs/decisions/biped.md, "Third step": the job's seed 1 falls at
-    1.39 s, hip down; seeds 0 and 2 at 1.57 s)."""
+    1.38 s, hip down; seeds 0 and 2 at 1.57 and 2.77 s)."""
     protocol = load_protocol(REPO / "configs/protocols/future_work.yaml")
     outcome = run_job(protocol, TrialJob("rubber_floor", "subject1", "id_clf_qp_biped", 1), str(tmp_path))
     assert outcome.error == ""
@@ -590,3 +590,25 @@ def test_stance_speed_feedback_is_a_virtual_force_on_the_hip_over_the_planted_fo
     for loaded, same in (({"human": True, "prosthesis": False}, False), ({"human": True, "prosthesis": True}, True)):
         u_on, u_off = _torques(human, "hs", 0.5, loaded), _torques(off, "hs", 0.5, loaded)
         assert np.allclose(u_on, u_off, atol=1e-9) is same, loaded
+
+
+def test_push_off_is_the_gaits_ankle_torque_late_in_stance_and_in_the_transfer() -> None:
+    """``push_off``: the stance ankle gets the gait's torque on top of its PD over the second
+    half of human stance (none before), and during the weight transfer the gait's torque at the
+    end of human stance; the other joints are unchanged."""
+    world = _world()
+    on = _human(world, controller={"push_off": True})
+    off = _human(world)
+    both = {"human": True, "prosthesis": False}
+    rows = on.controller.rows
+    for s, extra in ((0.3, 0.0), (0.7, float(on.domains["hs"].at(0.7)[2][rows][2]))):
+        u_on, u_off = _torques(on, "hs", s, both), _torques(off, "hs", s, both)
+        np.testing.assert_allclose(np.delete(u_on - u_off, 2), 0.0, atol=1e-9)
+        assert u_on[2] - u_off[2] == pytest.approx(extra, abs=1e-9), s
+    assert on.controller.push_off_nm < -50.0     # plantarflexion, the gait's -96 N m
+    for h in (on, off):
+        h.controller.transfer_q[:] = h.domains["ps"].at(0.1)[0][3:6]
+    loaded = {"human": True, "prosthesis": True}
+    u_on = _torques(on, "ps", 0.1, loaded, transferring=True)
+    u_off = _torques(off, "ps", 0.1, loaded, transferring=True)
+    assert u_on[2] - u_off[2] == pytest.approx(on.controller.push_off_nm, abs=1e-9)
