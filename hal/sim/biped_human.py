@@ -37,7 +37,8 @@ Third step (biped3, the default now, chosen by the re-comparison of every switch
 fixed foot friction, docs/decisions/biped.md "Third step"): the PDs without the gait's torques
 as feedforward, and the weight transferred onto the prosthesis before the trailing intact
 leg starts its swing (``weight_transfer_fraction``). Rejected there and kept as switches:
-the torso law only through a loaded leg, a stance-leg speed feedback, a push-off.
+the torso law only through a loaded leg, a stance-leg speed feedback, a push-off, a phase
+held while the stance foot is in the air.
 """
 
 from __future__ import annotations
@@ -275,6 +276,9 @@ class BipedControllerConfig(StrictModel):
     #: torque as feedforward on the stance ankle over the second half of human stance and,
     #: during the weight transfer, the gait's torque at the end of human stance.
     push_off: bool = False
+    #: The state phase advances only while the domain's stance foot carries load (biped.md,
+    #: "A phase only on a planted stance foot").
+    phase_needs_contact: bool = False
 
 
 class BipedConfig(StrictModel):
@@ -867,6 +871,10 @@ class BipedHuman(Human):
         if self.config.controller.phase == "time":
             return
         stance = self.domains[self.domain].stance_foot
+        if self.config.controller.phase_needs_contact:
+            load = self.body.fz if stance == "human" else self._prosthesis_fz
+            if load <= CONTACT_OFF_N:
+                return   # the stance foot is in the air: its ankle says nothing of the phase
         ankle = self.body.ankle_x()[0] if stance == "human" else self._prosthesis_ankle[0]
         d = float(self.body.q[0]) - ankle
         if self._d_offset is None:

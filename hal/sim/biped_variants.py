@@ -69,6 +69,9 @@ VARIANTS: dict[str, list[str]] = {
                                       f"{_C}stance_speed_feedback=true"],
     "adopted+weight_transfer+push_off": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
                                          f"{_C}push_off=true"],
+    "adopted+weight_transfer+phase_needs_contact": [*_PD, f"{_C}feedforward=0.0",
+                                                    f"{_C}weight_transfer_fraction=0.5",
+                                                    f"{_C}phase_needs_contact=true"],
     "adopted+both": [*_PD, f"{_C}feedforward=0.0", f"{_C}torso_needs_load=true",
                      f"{_C}weight_transfer_fraction=0.5"],
 }

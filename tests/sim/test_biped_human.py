@@ -612,3 +612,22 @@ def test_push_off_is_the_gaits_ankle_torque_late_in_stance_and_in_the_transfer()
     u_on = _torques(on, "ps", 0.1, loaded, transferring=True)
     u_off = _torques(off, "ps", 0.1, loaded, transferring=True)
     assert u_on[2] - u_off[2] == pytest.approx(on.controller.push_off_nm, abs=1e-9)
+
+
+def test_phase_needs_contact_holds_the_phase_while_the_stance_foot_is_in_the_air() -> None:
+    """``phase_needs_contact``: human stance with the intact foot unloaded (airborne), the phase
+    stays where it was; with the foot loaded it follows the hip over the ankle (~0.5 at the
+    gait's mid pose); without the switch it follows even in the air."""
+    world = _world()
+    for switch, load, advances in ((True, 0.0, False), (True, 500.0, True), (False, 0.0, True)):
+        human = _human(world, controller={"phase_needs_contact": switch})
+        q, qd, _ = human.domains["hs"].at(0.5)
+        human.body.q[:], human.body.v[:] = q[:NH], qd[:NH]
+        human.body.update()
+        human.body.fz = load
+        human.domain, human._s = "hs", 0.4
+        human._update_phase()
+        if advances:
+            assert human._s == pytest.approx(0.5, abs=0.02), (switch, load)
+        else:
+            assert human._s == 0.4
