@@ -72,6 +72,8 @@ VARIANTS: dict[str, list[str]] = {
     "adopted+weight_transfer+phase_needs_contact": [*_PD, f"{_C}feedforward=0.0",
                                                     f"{_C}weight_transfer_fraction=0.5",
                                                     f"{_C}phase_needs_contact=true"],
+    "adopted+weight_transfer+capture": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                        f"{_C}foot_placement=capture"],
     "adopted+both": [*_PD, f"{_C}feedforward=0.0", f"{_C}torso_needs_load=true",
                      f"{_C}weight_transfer_fraction=0.5"],
 }
