@@ -74,6 +74,8 @@ VARIANTS: dict[str, list[str]] = {
                                                     f"{_C}phase_needs_contact=true"],
     "adopted+weight_transfer+capture": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
                                         f"{_C}foot_placement=capture"],
+    "adopted+weight_transfer+hip_extension": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                              f"{_C}hip_extension_nm_per_rad=400"],
     "adopted+both": [*_PD, f"{_C}feedforward=0.0", f"{_C}torso_needs_load=true",
                      f"{_C}weight_transfer_fraction=0.5"],
 }
