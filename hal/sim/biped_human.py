@@ -27,11 +27,18 @@ hip's position and velocity error over the stance foot. It knows its own body st
 terrain it sees, the socket load it feels and the prosthesis' ground load (which every human
 gets); never the prosthesis controller. Gains by the criterion in docs/decisions/biped.md.
 
-Second step (the default since; each a switch of :class:`BipedControllerConfig`): while the
+Second step (each a switch of :class:`BipedControllerConfig`, off since biped3): while the
 intact foot carries load its leg's torques come from a whole-body QP (hal/sim/biped_wbc.py:
 torso pitch, hip height and speed, sole held, friction cone, torque limits); both swing feet
 are placed at the capture point (the gait's offset plus the extrapolated-CoM error); the
 human waits (phase held, speed target 0) while the swinging prosthesis knee lags the gait's.
+
+Third step (biped3, the default now, chosen by the re-comparison of every switch on the
+fixed foot friction, docs/decisions/biped.md "Third step"): the PDs without the gait's torques
+as feedforward, and the weight transferred onto the prosthesis before the trailing intact
+leg starts its swing (``weight_transfer_fraction``). Rejected there and kept as switches:
+the torso law only through a loaded leg, a stance-leg speed feedback, a push-off, a phase
+held while the stance foot is in the air.
 """
 
 from __future__ import annotations
@@ -191,8 +198,9 @@ class BipedControllerConfig(StrictModel):
     #: c_d 0.5 rad/m, c_v 0.2 rad/(m/s)) [verify], on the error from the gait's values.
     c_d: float = Field(0.5, ge=0.0, le=3.0)
     c_v: float = Field(0.2, ge=0.0, le=3.0)
-    #: The gait report's joint torques as feedforward (0: PD only).
-    feedforward: float = Field(1.0, ge=0.0, le=1.0)
+    #: The gait report's joint torques as feedforward (0: PD only; the default since biped3's
+    #: re-comparison on the fixed contact, biped.md "Third step").
+    feedforward: float = Field(0.0, ge=0.0, le=1.0)
     #: Torque limits: the gait report's (its options' N m/kg) times this factor; healthy
     #: isometric strength is about twice the walking demand (biped.md) [verify].
     torque_limit_factor: float = Field(2.0, ge=0.5, le=5.0)
@@ -225,7 +233,7 @@ class BipedControllerConfig(StrictModel):
     #: the gait's landing offset plus the error of the extrapolated centre of mass
     #: x + v / omega (Hof et al. 2005; Pratt et al. 2006, capture point; omega = sqrt(g / z)),
     #: ramped in over the swing; it replaces the SIMBICON thigh feedback (c_d, c_v unused).
-    foot_placement: Literal["gait", "capture"] = "capture"
+    foot_placement: Literal["gait", "capture"] = "gait"
     #: Gain on the extrapolated-CoM error (1: the capture point itself).
     capture_gain: float = Field(1.0, ge=0.0, le=2.0)
     #: Hip-extension moment on the residual hip in prosthesis stance when the prosthesis knee
@@ -240,7 +248,7 @@ class BipedControllerConfig(StrictModel):
     #: tolerance, the human's phase is held (its stance targets stop; the step is longer in
     #: time, the weight stays on the intact leg), as the scripted human waits for its foot
     #: (hal.sim.walker AdaptationConfig.rephase_late_contact).
-    wait_for_knee: bool = True
+    wait_for_knee: bool = False
     #: Wait only while the hip is still behind the stance ankle: past it the body cannot be
     #: braked (the centre of pressure would have to be ahead of the foot), biped.md.
     wait_behind_foot_only: bool = False
@@ -248,7 +256,29 @@ class BipedControllerConfig(StrictModel):
     #: biped.md, "Whole-body QP"): torso pitch, hip height and forward speed to the gait's
     #: (speed 0 while ``wait_for_knee`` holds the phase), sole held, friction cone, torque
     #: limits; the residual hip keeps its PD (swinging prosthesis) or the gait's torque.
-    wbc: bool = True
+    #: Off since biped3 (the re-comparison on the fixed contact, biped.md "Third step").
+    wbc: bool = False
+    #: The SIMBICON torso law (stance hip = torso moment - swing hip) only while the support
+    #: leg carries load; an unloaded stance hip keeps its own PD (biped.md, "Causes of the
+    #: falls": on an unloaded leg the law scissored the legs).
+    torso_needs_load: bool = False
+    #: Weight transfer before toe-off: in prosthesis stance, while the intact foot is loaded and
+    #: the prosthesis carries less than this share of the body's weight, the intact leg keeps
+    #: its stance gains and the joint angles it had at the switch (0: off) [verify]. The
+    #: default since biped3's second re-comparison (biped.md, "Results of the re-comparison").
+    weight_transfer_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
+    #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
+    #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
+    #: the planted foot (Pratt et al. 2001, virtual model control).
+    stance_speed_feedback: bool = False
+    #: Push-off of the trailing intact leg (biped.md, "Push-off"; Kuo 2002): the gait's ankle
+    #: torque as feedforward on the stance ankle over the second half of human stance and,
+    #: during the weight transfer, the gait's torque at the end of human stance.
+    push_off: bool = False
+    #: The state phase advances only while the domain's stance foot carries load (biped.md,
+    #: "A phase only on a planted stance foot").
+    phase_needs_contact: bool = False
 
 
 class BipedConfig(StrictModel):
@@ -398,6 +428,9 @@ class BipedController:
         self.toe_length = body.tree.foot_toe_x["human"]
         self.domains = domains
         self.subject_mass_kg = subject_mass_kg
+        self.total_mass = body.mass_kg + ctx.prosthesis_mass_kg
+        # the gait's intact-ankle torque at the end of human stance (push-off)
+        self.push_off_nm = float(domains["hs"].torque[_actuated_rows(report)[2], -1])
         # the linear inverted pendulum's rate at the gait's mean hip height (capture point)
         hip_z = float(np.mean(np.concatenate([d.q[1] for d in domains.values()])))
         self.omega = math.sqrt(GRAVITY / hip_z)
@@ -411,6 +444,7 @@ class BipedController:
         self.gains = self._gains()
         self.implicit_damping = np.zeros(NH - 3)
         self.held = False             # the human's phase is held (wait_for_knee): targets stop
+        self.transfer_q = np.zeros(3)  # intact leg's angles at the switch (weight transfer)
         self._hold_q: FloatArray | None = None
 
     def _gains(self) -> dict[str, tuple[FloatArray, FloatArray]]:
@@ -467,12 +501,14 @@ class BipedController:
         return out
 
     def torques(self, key: str, s: float, loaded: dict[str, bool], ankles: dict[str, tuple[float, float]],
-                dt_step: float, prosthesis_knee: float = 0.0) -> FloatArray:
+                dt_step: float, prosthesis_knee: float = 0.0, transferring: bool = False) -> FloatArray:
         """Joint torques (hip, knee, ankle, residual hip) in domain ``key`` at phase ``s``.
 
         ``loaded``: whether each leg ("human", "prosthesis") carries load now; ``ankles``:
         (x, xd) of each ankle (the intact one from the body; the prosthesis one as the person
-        sees it and feels it through the socket). The leg that holds the torso is the
+        sees it and feels it through the socket); ``transferring``: the weight is still
+        going onto the prosthesis (``weight_transfer_fraction``), the intact leg held at
+        :attr:`transfer_q`. The leg that holds the torso is the
         domain's stance leg when it is loaded, else the other one if that is loaded (a foot
         that bounced off, or a late strike); its joints use the stance gains only when it is
         the domain's stance leg and loaded."""
@@ -507,6 +543,11 @@ class BipedController:
         stance = _HIP if support == "human" else _RES
         swing = _RES if stance == _HIP else _HIP
         u = c.feedforward * tau_r
+        if c.push_off and loaded["human"] and c.feedforward < 1.0:
+            if dom.stance_foot == "human" and s >= 0.5:
+                u[_ANKLE - 3] = float(tau_r[_ANKLE - 3])
+            elif transferring and dom.stance_foot == "prosthesis":
+                u[_ANKLE - 3] = self.push_off_nm
         if dom.stance_foot == "prosthesis" and loaded["human"] and c.push_off_hold:
             # trailing leg still on the ground: the knee stays at its toe-off angle (the gait
             # flexes it at once, which with the foot planted buckled the leg under the body)
@@ -515,7 +556,15 @@ class BipedController:
             qr[_KNEE] = dom.q[_KNEE, 0]
             qdr = qdr.copy()
             qdr[_KNEE] = 0.0
-        if dom.stance_foot == "prosthesis" and c.swing_clearance_m > 0.0:
+        transfer = transferring and dom.stance_foot == "prosthesis" and loaded["human"]
+        if transfer:
+            # weight acceptance before toe-off: the trailing intact leg stays a stance leg at
+            # the angles it had at the switch until the prosthesis has taken the weight
+            qr = qr.copy()
+            qr[_HIP:_ANKLE + 1] = self.transfer_q
+            qdr = qdr.copy()
+            qdr[_HIP:_ANKLE + 1] = 0.0
+        if dom.stance_foot == "prosthesis" and c.swing_clearance_m > 0.0 and not transfer:
             # swing foot lifted by about swing_clearance_m at mid-swing, knee and ankle each
             # half of it (biped.md: the body walks lower than the gait, whose toe clearance is
             # the optimisation's bound)
@@ -536,7 +585,7 @@ class BipedController:
         shift = c.capture_gain * ((d - d_ref) + (vel - v_ref) / self.omega) * min(max(s, 0.0), 1.0) \
             if capture else 0.0
         place = c.swing_ik or capture
-        swing_ik = dom.stance_foot == "prosthesis" and place and not loaded["human"]
+        swing_ik = dom.stance_foot == "prosthesis" and place and not loaded["human"] and not transfer
         prosthesis_ik = dom.stance_foot == "human" and place and not loaded["prosthesis"]
         if prosthesis_ik:
             qr = qr.copy()
@@ -559,11 +608,15 @@ class BipedController:
         err[swing - 3] = q[2] - thigh_ref - q[swing]      # hip target = torso - thigh target
         derr[swing - 3] = v[2] - thigh_dot_ref - v[swing]
         u += kp * err + kd * derr
+        if c.stance_speed_feedback and dom.stance_foot == "human" and loaded["human"] and not loaded["prosthesis"]:
+            u[:3] += self.speed_torques(v_ref - vel)
         # Torso pitch in the world frame by the stance hip: the torso feels +u of each hip
         # (both turn about -y), so stance hip = torso torque - swing hip (Yin et al. 2007).
+        torso_law = loaded[support] or not c.torso_needs_load
         kt, dt = self.gains["torso"]
         tau_torso = float(kt[0] * (qr[2] - q[2]) + dt[0] * (qdr[2] - v[2]))
-        u[stance - 3] = tau_torso + c.feedforward * (tau_r[0] + tau_r[3]) - u[swing - 3]
+        if torso_law:
+            u[stance - 3] = tau_torso + c.feedforward * (tau_r[0] + tau_r[3]) - u[swing - 3]
         if c.hip_extension_nm_per_rad > 0.0 and dom.stance_foot == "prosthesis" and loaded["prosthesis"]:
             # a flexing prosthesis knee under load: the residual hip extends (pushes the thigh
             # back, which with the foot planted extends the knee); a positive hip angle is
@@ -575,8 +628,18 @@ class BipedController:
         # d(-u)/d(v) of each joint's own PD for the linearly implicit step (0 for the stance
         # hip, whose torque is the torso's and not its own); the limits are applied in the step
         self.implicit_damping[:] = kd + kp * dt_step
-        self.implicit_damping[stance - 3] = 0.0
+        if torso_law:
+            self.implicit_damping[stance - 3] = 0.0
         return np.asarray(u)
+
+    def speed_torques(self, dv: float) -> FloatArray:
+        """(hip, knee, ankle) torques pushing the hip forward with m w dv, the foot planted:
+        tau = T_x^T F, T = d(base)/d(joints) with the sole fixed (virtual model control)."""
+        body = self.body
+        jac = body.jacobian(body.sole_frame)
+        t = -np.linalg.solve(jac[:, :3], jac[:, 3:])
+        force = self.total_mass * 2.0 * math.pi * self.config.bandwidth_hz * dv
+        return np.asarray(t[0, :3] * force)
 
     def hold(self, dt_step: float) -> FloatArray:
         """Joint torques holding the pose of the first call (``hold_pose``)."""
@@ -715,11 +778,14 @@ class BipedHuman(Human):
         self.domain = "ps"
         self.t_domain = 0.0
         self.strides = 0
+        self.stride_t: list[float] = []   # when each stride ended (human stance -> prosthesis stance)
         self.human_strikes = 0
         self._human_loaded = False
         self.fallen_reason = ""
         self._hip_ref = float(np.mean(np.concatenate([d.q[1] for d in self.domains.values()])))
         self._socket_nominal = 0.0
+        self._weight_n = (self.body.mass_kg + ctx.prosthesis_mass_kg) * GRAVITY
+        self._transferring = False   # prosthesis stance begun, the weight not yet on it
         self._prosthesis_fz = 0.0
         self._prosthesis_ankle = (0.0, 0.0)
         self._prosthesis_knee = 0.0
@@ -805,6 +871,10 @@ class BipedHuman(Human):
         if self.config.controller.phase == "time":
             return
         stance = self.domains[self.domain].stance_foot
+        if self.config.controller.phase_needs_contact:
+            load = self.body.fz if stance == "human" else self._prosthesis_fz
+            if load <= CONTACT_OFF_N:
+                return   # the stance foot is in the air: its ankle says nothing of the phase
         ankle = self.body.ankle_x()[0] if stance == "human" else self._prosthesis_ankle[0]
         d = float(self.body.q[0]) - ankle
         if self._d_offset is None:
@@ -913,7 +983,11 @@ class BipedHuman(Human):
         loaded = {"human": self.body.fz > CONTACT_OFF_N, "prosthesis": self._prosthesis_fz > CONTACT_OFF_N}
         ankles = {"human": self.body.ankle_x(), "prosthesis": self._prosthesis_ankle}
         s = self.phase(t)
-        u = self.controller.torques(self.domain, s, loaded, ankles, dt, self._prosthesis_knee)
+        share = self.config.controller.weight_transfer_fraction
+        if self._transferring and (not loaded["human"] or self._prosthesis_fz >= share * self._weight_n):
+            self._transferring = False   # the weight is on the prosthesis, or the foot is off
+        u = self.controller.torques(self.domain, s, loaded, ankles, dt, self._prosthesis_knee,
+                                    self._transferring)
         if self.wbc is not None and loaded["human"]:
             u = self._wbc_torques(s, u, loaded["prosthesis"])
         return u
@@ -961,9 +1035,12 @@ class BipedHuman(Human):
         elif self._human_loaded and fz < CONTACT_OFF_N:
             self._human_loaded = False
         if self.domain == "hs" and s >= min_s and self._prosthesis_fz > CONTACT_ON_N:
+            self.controller.transfer_q[:] = self.body.q[_HIP:_ANKLE + 1]
+            self._transferring = self.config.controller.weight_transfer_fraction > 0.0
             self.domain, self.t_domain, self._s = "ps", t, 0.0
             self._d_offset = None if self.config.controller.normalise_step else 0.0
             self.strides += 1
+            self.stride_t.append(t)
 
     def _check_fall(self, t: float) -> None:
         if self.fallen_reason:
