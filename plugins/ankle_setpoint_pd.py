@@ -15,33 +15,29 @@ In stance the foot is on the ground and the ankle carries the body, so the
 foot's inertia says nothing about the stance gains, and a set-point equal to the
 gait's angle cannot produce the late-stance plantarflexor moment at that angle
 (the load pushed the ankle 0.12 rad past it, into the joint limit, every
-stride). The stance law ``quasi_stiffness`` (opt-in: it removed the joint-limit
-events but its push-off leaves the foot dorsiflexed at lift-off and the toe
-scuffs in early swing, walking.md) is the human ankle's own impedance (docs/decisions/walking.md, "Consistent limits, second pass"):
-stiffness and damping are published per-kg human ankle values times the
-subject's mass, and the set-point follows the gait until the onset of
-controlled dorsiflexion (the stance curve's minimum after heel strike, foot
-flat), then holds that angle: the spring's angle of zero moment, so the ankle
-sits at theta_0 + M / K under the moment M the walk puts on it.
-``stance_law: bandwidth`` (the default) keeps the foot-inertia gains on the
-gait's angle.
+stride). The default stance law ``quasi_stiffness`` is the human ankle's own
+impedance where it was measured (docs/decisions/walking.md, "Consistent limits",
+second and sixth pass): from foot flat (the onset of controlled dorsiflexion, the
+stance curve's minimum after heel strike) the published per-kg human stiffness and
+damping times the subject's mass about that angle, the spring's angle of zero
+moment, so the ankle sits at theta_0 + M / K under the moment M the walk puts on
+it; from heel strike to foot flat (loading response, where the published values
+were not measured) the bandwidth gains on the gait's angle (``loading_gains``).
+``stance_law: bandwidth`` keeps the previous law: the foot-inertia gains on the
+gait's angle throughout stance.
 
 The swing curve's first part is the human's pre-swing push-off (plantarflexion to
 -0.23 rad, done with the toe on the ground, rolling over the MTP joint). The rigid
 plate foot has left the ground at the detected lift-off; plantarflexing it in the air
-turns its toe into the ground. ``swing_setpoint: rigid_foot`` holds the angle the
-foot left the ground at until the curve, past its minimum, dorsiflexes back up to it
+turns its toe into the ground. ``swing_setpoint: rigid_foot`` (default) holds the angle
+the foot left the ground at until the curve, past its minimum, dorsiflexes back up to it
 (walking.md, "Consistent limits, fifth pass"); ``gait`` follows the curve throughout.
-``ground_bound`` keeps the stance torque to what the measured ground load can react
-with the foot in equilibrium (the load's normal force at the sole's heel or toe
-edge): no push-off moment against a foot the load has left.
+``ground_bound`` (default on) keeps the stance torque to what the measured ground load
+can react with the foot in equilibrium (the load's normal force at the sole's heel or
+toe edge): no push-off moment against a foot the load has left.
 
-All three (quasi_stiffness, rigid_foot, ground_bound) are opt-in: together they remove
-the ankle's joint-limit events and the early-swing scuffs and leave the safety layer
-nothing to do in the 15 s walks, but by the criterion written before the runs they are
-not the default (the ankle still asks for more than the slew on the lift-off and
-touchdown ticks, and the sidewalk walk bounces 6 times in 15 strides; walking.md,
-"What the fifth pass gave").
+Together these are the defaults since the sixth pass: the ankle stays inside its soft
+limit and the safety layer takes no action in normal walking on the four terrains.
 """
 
 from __future__ import annotations
@@ -72,19 +68,24 @@ HUMAN_ANKLE_DAMPING_NM_S_RAD_KG = 0.080
 
 class AnkleSetpointPDConfig(StrictModel):
     stance_law: Literal["quasi_stiffness", "bandwidth"] = Field(
-        "bandwidth", description="stance gains and set-point: human ankle impedance about the angle at "
+        "quasi_stiffness", description="stance gains and set-point: human ankle impedance about the angle at "
         "the onset of controlled dorsiflexion (quasi_stiffness), or the gait's angle with foot-inertia "
         "bandwidth gains (bandwidth, the previous law)")
     stance_stiffness_nm_rad_kg: float = bounded(HUMAN_ANKLE_STIFFNESS_NM_RAD_KG, ge=0.0, le=20.0,
                                                 description="quasi_stiffness: stance stiffness per kg body mass")
     stance_damping_nm_s_rad_kg: float = bounded(HUMAN_ANKLE_DAMPING_NM_S_RAD_KG, ge=0.0, le=1.0,
                                                 description="quasi_stiffness: stance damping per kg body mass")
+    loading_gains: Literal["bandwidth", "stance_law"] = Field(
+        "bandwidth", description="quasi_stiffness: gains from heel strike to foot flat (the onset of "
+        "controlled dorsiflexion). bandwidth: the bandwidth law's (the published impedance was measured "
+        "in controlled dorsiflexion, not in loading response); stance_law: the quasi-stiffness gains "
+        "from heel strike on")
     swing_setpoint: Literal["rigid_foot", "gait"] = Field(
-        "gait", description="rigid_foot: after lift-off hold the angle the foot left the ground at "
+        "rigid_foot", description="rigid_foot: after lift-off hold the angle the foot left the ground at "
         "until the swing curve, past its minimum, dorsiflexes back to it (no pre-swing plantarflexion "
         "in the air); gait: the swing curve throughout")
     ground_bound: bool = Field(
-        False, description="stance torque within [-Fz toe_x, -Fz heel_x] (the measured insole normal force "
+        True, description="stance torque within [-Fz toe_x, -Fz heel_x] (the measured insole normal force "
         "at the sole's toe / heel contact point, device file): the moment the ground can react")
     bandwidth_stance_rad_s: float = bounded(25.0, ge=1.0, le=200.0,
                                             description="bandwidth law: stance gains critically damped at this rate")
@@ -105,8 +106,9 @@ class AnkleSetpointPDConfig(StrictModel):
     @model_validator(mode="after")
     def _law_fields_match_the_law(self) -> AnkleSetpointPDConfig:
         # a setting of the law not in use would be silently ignored: say so instead
-        other = ({"bandwidth_stance_rad_s"} if self.stance_law == "quasi_stiffness" else
-                 {"stance_stiffness_nm_rad_kg", "stance_damping_nm_s_rad_kg"})
+        other = (({"bandwidth_stance_rad_s"} if self.loading_gains == "stance_law" else set())
+                 if self.stance_law == "quasi_stiffness" else
+                 {"stance_stiffness_nm_rad_kg", "stance_damping_nm_s_rad_kg", "loading_gains"})
         ignored = sorted(other & self.model_fields_set)
         if ignored:
             raise ValueError(f"{', '.join(ignored)} has no effect with stance_law '{self.stance_law}'")
@@ -121,6 +123,8 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         super().__init__(config, slot)
         self.gait: Gait | None = None
         self.gains_stance = (0.0, 0.0)
+        #: gains from heel strike to ``hold_from_tau`` (the stance gains unless loading_gains: bandwidth)
+        self.gains_loading = (0.0, 0.0)
         self.gains_swing = (0.0, 0.0)
         #: quasi_stiffness: the stance set-point is held at ``hold_rad`` from ``hold_from_tau``
         #: (onset of controlled dorsiflexion) to ``peak_tau`` (peak dorsiflexion, ``peak_rad``)
@@ -158,6 +162,9 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         else:
             self.gains_stance = _gains(j, p.bandwidth_stance_rad_s, p.kp_stance_nm_rad, p.kd_stance_nm_s_rad)
             self.hold_from_tau = math.inf
+        self.gains_loading = (_gains(j, p.bandwidth_stance_rad_s, None, None)
+                              if p.stance_law == "quasi_stiffness" and p.loading_gains == "bandwidth"
+                              else self.gains_stance)
         self.gains_swing = _gains(j, p.bandwidth_swing_rad_s, p.kp_swing_nm_rad, p.kd_swing_nm_s_rad)
         self.heel_x_m, self.toe_x_m = context.device.foot.heel_x_m, context.device.foot.toe_x_m
         swing = self.gait.curve(Domain.NON_STANCE, "ankle")
@@ -214,7 +221,10 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
         elif st.domain == Domain.STANCE:
             self._release_swing_hold()
         self._last_domain = st.domain
-        kp, kd = self.gains_stance if st.domain == Domain.STANCE else self.gains_swing
+        if st.domain != Domain.STANCE:
+            kp, kd = self.gains_swing
+        else:
+            kp, kd = self.gains_loading if st.phase < self.hold_from_tau else self.gains_stance
         target = self.setpoint(st.domain, st.phase)
         # damping on the joint velocity, not the set-point's rate: following the swing curve's
         # rate (-3 rad/s after lift-off) plantarflexed the foot into toe scuffs (walking.md)

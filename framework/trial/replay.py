@@ -167,7 +167,9 @@ def run_replay(config: RunConfig, ticks: np.ndarray, device_names: list[str],
     q = np.zeros((len(ticks), 5))
     status: list[int] = []
     fallback_ticks = 0
-    applied: dict[str, float] = {}  # the replayed controller's last torques: its own slew window
+    # the slew window is measured from what the trial wrote last tick (the loop's applied_nm):
+    # replay is open loop on the recorded frames, so that is what the recorded drives had
+    applied: dict[str, float] = dict.fromkeys(joints, 0.0)  # the safety layer's start: nothing written
     for i, rec in enumerate(ticks):
         frame = frame_from_tick(rec, device_names)
         state = estimator.update(frame)
@@ -176,7 +178,7 @@ def run_replay(config: RunConfig, ticks: np.ndarray, device_names: list[str],
         decision = manager.update(ControlInputs(frame.t_s, dt, state, frame, {}, applied),
                                   safety.check_inputs(frame).unusable)
         torques[i] = [decision.torques.get(j, 0.0) for j in JOINT_NAMES]
-        applied = dict(decision.torques)
+        applied = {j: float(rec["torque_cmd_nm"][k]) for k, j in enumerate(JOINT_NAMES) if j in joints}
         q[i] = state.q
         knee = decision.outputs.get(KNEE_SLOT)
         status.append(int(knee.qp_status) if knee is not None else int(QpStatus.NOT_APPLICABLE))

@@ -1,41 +1,23 @@
-"""Consistent limits (issue 12 item 6): walking normally on each terrain should trigger no
-safety action. It does not hold yet (docs/decisions/walking.md, "Consistent limits" and its
-second pass). Seed 1, 15 s, epsilon 0.025, default configs (rate_limited / joint_limit events):
-rubber floor 45 / 11, track 37 / 11, grass 31 / 11, sidewalk 43 / 11.
+"""Consistent limits (issue 12 item 6): walking normally on each terrain triggers no safety
+action (docs/decisions/walking.md, "Consistent limits" and its passes). Seed 1, 15 s, epsilon
+0.025, default configs: 0 safety events on the rubber floor, track, grass and sidewalk. Before
+(rate_limited / joint_limit events): 45 / 11, 37 / 11, 31 / 11, 43 / 11.
 
-- joint_limit, every stride: the ankle's stance dorsiflexion under the late-stance load
-  (0.36 rad at tau 0.7-0.8; the gait asks 0.235) passes the 0.35 rad stop minus the 0.03 rad
-  margin. The opt-in ``stance_law: quasi_stiffness`` (published human ankle stiffness and
-  damping per kg, set-point at the onset of controlled dorsiflexion) removes it (ankle peak
-  0.21-0.22 rad, 0 ankle joint-limit events on the four terrains) and the ankle's damping step
-  at forefoot contact with it, but its push-off leaves the foot dorsiflexed at lift-off and the
-  toe scuffs in early swing (6-10 scuffs in 15 strides against 1), so it is not the default.
-- rate_limited, knee: steps at the phase's clip at 1 before lift-off, at touchdown, at
-  lift-off and in stance ringing of the stiff (epsilon 0.025) QP. Detecting contact on the raw
-  insole sum (opt-in ``estimation.contact_signal: raw``) moves the switch a scan earlier but
-  changed these counts by at most 2 per trial, and raised them in 40 s walks at epsilon 0.1,
-  so it is not the default. The ankle adds its forefoot-contact damping step (3-11 per trial).
-  What remains are the knee reference's velocity jumps at touchdown, lift-off and the stance
-  phase's clip at 1 (walking.md, "What is left"). The pre-swing guard (on by default) ignores
-  the trailing toe's load before the normative toe-off; it changes none of these counts.
-  Decomposed (walking.md, fourth pass): on the phase-clip switches the step is the output PD's
-  (40-43 N m) plus the reference acceleration's feedforward (2-16 N m); the opt-in
-  ``switch_blend_s`` with ``switch_blend_accel`` removes both on the switch tick (rate events
-  43 / 38 / 20 / 35) but half of its acceleration offset lands on the next tick (12-18 N m),
-  and the touchdown's feedforward step is the contact model change.
+- rate_limited, knee and ankle: the controllers now get the safety layer's limits and plan
+  within them ("one set of limits", framework/limits.py): the QP's torque box and the PDs'
+  saturation are this tick's slew window, so the steps at touchdown, lift-off and the phase
+  clips are taken over two or three ticks by the controller itself, not clipped by the safety
+  layer (walking.md, fourth pass, for the steps' decomposition).
+- joint_limit, every stride: with the previous ankle law (``stance_law: bandwidth``) the late-
+  stance load pushed the ankle to 0.36 rad, past the 0.35 rad stop minus the 0.03 margin (the
+  gait asks 0.235). The default ankle is now the human impedance where it was measured
+  (quasi-stiffness from foot flat, bandwidth gains in loading response: sixth pass), with a
+  swing set-point a rigid foot can follow (``rigid_foot``: no pre-swing plantarflexion in the
+  air, fifth pass) and the stance torque bounded by what the ground load can react
+  (``ground_bound``): ankle peak 0.22-0.28 rad, no joint-limit event, no extra toe scuffs.
 
-Fifth pass (walking.md, after the lead's "one set of limits": the controllers saturate to the
-slew window, so safety rate events are gone, 0 / 11 per terrain with the default configs):
-``swing_setpoint: rigid_foot`` (hold the lift-off angle until the swing curve, past its
-pre-swing minimum, comes back up) removes the quasi-stiffness ankle's early-swing scuffs, and
-``ground_bound`` (stance torque within what the insole's normal force can react at the sole's
-heel / toe) its wound-spring step at lift-off. Quasi-stiffness + rigid_foot + ground_bound:
-0 safety actions on the four terrains, but the ankle still asks more than the slew on the
-lift-off and touchdown ticks (17-20 per 15 s) and the sidewalk walk bounces, so by its
-criterion it stays opt-in.
-
-The walking test is a strict xfail: it measures the count and fails loudly the day the
-limits agree. The tests below it check the pieces of the second pass on their own."""
+The contrast test at the end runs the previous ankle law and sees its joint-limit events, so
+the walking test is known to be able to fail."""
 
 from __future__ import annotations
 
@@ -73,8 +55,6 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="ankle passes its soft limit under load and knee torque steps at the "
-                   "phase clip and contact changes are rate-limited in normal walking (issue 12 item 6, open)")
 @pytest.mark.parametrize("terrain", ["rubber_floor", "track", "grass", "sidewalk"])
 def test_normal_walking_triggers_no_safety_action(terrain: str) -> None:
     config = load_config(CONFIGS / f"sim_{terrain}.yaml", [
@@ -110,7 +90,7 @@ def test_quasi_stiffness_ankle_gains_and_set_point(device: DeviceSpec, subject: 
     subject's mass; the set-point follows the gait to its minimum after heel strike (onset of
     controlled dorsiflexion), holds that angle to peak dorsiflexion, and returns to the gait's
     angle at the end of stance (the swing curve's first angle: no step at lift-off)."""
-    pd = _ankle(device, subject, stance_law="quasi_stiffness")
+    pd = _ankle(device, subject, stance_law="quasi_stiffness", ground_bound=False)
     assert pd.gains_stance == pytest.approx((5.43 * 62.0, 0.080 * 62.0))
     assert pd.gait is not None
     curve = pd.gait.curve(Domain.STANCE, "ankle")
@@ -132,10 +112,12 @@ def test_quasi_stiffness_ankle_gains_and_set_point(device: DeviceSpec, subject: 
     assert out == pytest.approx(-90.0, abs=1e-9)
 
 
-def test_bandwidth_law_is_the_default_and_unchanged(device: DeviceSpec, subject: SubjectSpec) -> None:
-    pd = _ankle(device, subject)
+def test_bandwidth_law_is_unchanged(device: DeviceSpec, subject: SubjectSpec) -> None:
+    default = _ankle(device, subject).config
+    assert (default.stance_law, default.loading_gains, default.swing_setpoint, default.ground_bound) == (
+        "quasi_stiffness", "bandwidth", "rigid_foot", True)  # the defaults of the sixth pass
+    pd = _ankle(device, subject, stance_law="bandwidth")
     j = ankle_inertia(device)
-    assert pd.config.stance_law == "bandwidth"
     assert pd.gains_stance == pytest.approx((j * 25.0**2, 2.0 * j * 25.0))
     assert pd.setpoint(Domain.STANCE, 0.5) == pytest.approx(pd.gait.curve(Domain.STANCE, "ankle").value(0.5))  # type: ignore[union-attr]
 
@@ -234,8 +216,9 @@ def test_pre_swing_guard_never_swallows_a_stance(device: DeviceSpec) -> None:
 
 
 @pytest.mark.parametrize(("params", "words"), [
-    ({"stance_stiffness_nm_rad_kg": 6.0}, "stance_stiffness_nm_rad_kg has no effect with stance_law 'bandwidth'"),
-    ({"stance_law": "quasi_stiffness", "bandwidth_stance_rad_s": 30.0},
+    ({"stance_law": "bandwidth", "stance_stiffness_nm_rad_kg": 6.0},
+     "stance_stiffness_nm_rad_kg has no effect with stance_law 'bandwidth'"),
+    ({"stance_law": "quasi_stiffness", "loading_gains": "stance_law", "bandwidth_stance_rad_s": 30.0},
      "bandwidth_stance_rad_s has no effect with stance_law 'quasi_stiffness'"),
 ])
 def test_a_setting_of_the_law_not_in_use_is_refused(params: dict[str, object], words: str) -> None:
@@ -330,29 +313,67 @@ def test_ground_bound_keeps_the_stance_torque_to_what_the_load_can_react(device:
     wound = pd.hold_rad + 0.2
     assert stance_torque(wound, 600.0) == pytest.approx(-pd.gains_stance[0] * 0.2)
     assert stance_torque(wound, 40.0) == pytest.approx(-40.0 * 0.19)
-    off = _ankle(device, subject, stance_law="quasi_stiffness")
-    assert off.config.ground_bound is False  # opt-in unless the criterion says otherwise
+    off = _ankle(device, subject, ground_bound=False)
+    assert stance_torque(wound, 40.0) == pytest.approx(-40.0 * 0.19)  # pd is the bounded one
+    assert off.update(ControlInputs(0.0, 1.0 / 166.0, EstimatedState(
+        0.0, np.array([0.0, 0.0, 0.0, 0.2, wound]), np.zeros(5), Domain.STANCE, 0.5, np.zeros(3),
+        np.array([math.nan, 40.0, 0.0]), True), SensorFrame(0.0, {}, None, None, None), {})
+    ).torque_nm["ankle"] == pytest.approx(-pd.gains_stance[0] * 0.2)  # unbounded without it
+    assert _ankle(device, subject).config.ground_bound is True  # the default (sixth pass)
 
 
 @pytest.mark.slow
-def test_opt_in_ankle_leaves_the_safety_layer_nothing_to_do() -> None:
-    """walking.md, fifth pass: quasi-stiffness stance, rigid-foot swing and the ground bound,
-    15 s on the rubber floor at epsilon 0.025: no fall, no safety action (the default configs:
-    11 ankle joint-limit events), the ankle's peak below the soft limit (default 0.36 rad, the
-    plant's stop) and the foot leaving the ground less dorsiflexed (default 0.30 rad)."""
-    config = load_config(CONFIGS / "sim_rubber_floor.yaml", [
-        "duration_s=15", "scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false",
-        "telemetry.name=test_limits_opt_in_ankle", "telemetry.capacity=4096",
-        "controllers.knee.params.epsilon=0.025", "controllers.ankle.params.stance_law=quasi_stiffness",
-        "controllers.ankle.params.swing_setpoint=rigid_foot", "controllers.ankle.params.ground_bound=true"])
-    ticks, events, _ = simulate(config)
-    assert not [e for e in events if e["kind"] == "fall"]
-    actions = collections.Counter(e["kind"] for e in events if e["kind"] in SAFETY_KINDS)
-    assert not actions, dict(actions)
-    ankle = ticks["joint_pos_rad"][:, 1]
+def test_the_previous_ankle_law_passes_its_soft_limit() -> None:
+    """The contrast to the walking test: the previous ankle (``stance_law: bandwidth``, the
+    swing curve throughout, no ground bound), 15 s on the rubber floor at epsilon 0.025: the
+    late-stance load pushes the ankle past its soft limit every stride (measured: 11 joint-limit
+    events, peak 0.36 rad, foot leaving the ground at 0.30 rad), where the default ankle stays
+    below it (peak 0.275 rad, lift-off at 0.19 rad, no event)."""
+    runs = {}
+    for name, ankle in (("previous", ["controllers.ankle.params.stance_law=bandwidth",
+                                      "controllers.ankle.params.swing_setpoint=gait",
+                                      "controllers.ankle.params.ground_bound=false"]),
+                        ("default", [])):
+        config = load_config(CONFIGS / "sim_rubber_floor.yaml", [
+            "duration_s=15", "scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false",
+            f"telemetry.name=test_limits_ankle_{name}", "telemetry.capacity=4096",
+            "controllers.knee.params.epsilon=0.025", *ankle])
+        ticks, events, _ = simulate(config)
+        assert not [e for e in events if e["kind"] == "fall"]
+        ankle_q = ticks["joint_pos_rad"][:, 1]
+        domain = ticks["domain"].astype(int)
+        lift_off = np.nonzero((domain[1:] == int(Domain.NON_STANCE)) & (domain[:-1] == int(Domain.STANCE)))[0] + 1
+        assert len(lift_off) >= 8
+        kinds = collections.Counter(e["kind"] for e in events if e["kind"] in SAFETY_KINDS)
+        runs[name] = (kinds, float(ankle_q.max()), float(np.median(ankle_q[lift_off])))
     soft_max = config.device.joints.ankle.position_max_rad - config.safety.joint_limit_margin_rad
-    assert ankle.max() < soft_max - 0.02  # measured 0.275 against 0.32
-    domain = ticks["domain"].astype(int)
-    lift_off = np.nonzero((domain[1:] == int(Domain.NON_STANCE)) & (domain[:-1] == int(Domain.STANCE)))[0] + 1
-    assert len(lift_off) >= 8
-    assert float(np.median(ankle[lift_off])) < 0.25  # measured 0.18
+    previous, default = runs["previous"], runs["default"]
+    assert previous[0]["joint_limit"] >= 8 and previous[1] > soft_max, previous
+    assert not default[0] and default[1] < soft_max - 0.02, default
+    assert default[2] < previous[2] - 0.05  # the foot leaves the ground less dorsiflexed
+
+
+def test_loading_gains_apply_the_published_impedance_from_foot_flat_only(device: DeviceSpec,
+                                                                         subject: SubjectSpec) -> None:
+    """walking.md, sixth pass: with ``loading_gains: bandwidth`` the quasi-stiffness ankle uses
+    the bandwidth law's gains from heel strike to the onset of controlled dorsiflexion (foot
+    flat) and the published human impedance after it; ``stance_law`` (the fifth pass) uses the
+    human impedance from heel strike on. The set-point is the same either way."""
+    split = _ankle(device, subject, stance_law="quasi_stiffness", loading_gains="bandwidth", ground_bound=False)
+    whole = _ankle(device, subject, stance_law="quasi_stiffness", loading_gains="stance_law", ground_bound=False)
+    j = ankle_inertia(device)
+    bandwidth = (j * 25.0**2, 2.0 * j * 25.0)
+    assert split.gains_loading == pytest.approx(bandwidth)
+    assert split.gains_stance == whole.gains_stance == whole.gains_loading == pytest.approx((5.43 * 62.0, 0.080 * 62.0))
+    # one state in loading response, one in controlled dorsiflexion: 0.05 rad off the set-point, moving at 1 rad/s
+    for tau, gains in ((0.5 * split.hold_from_tau, split.gains_loading), (0.5, split.gains_stance)):
+        target = split.setpoint(Domain.STANCE, tau)
+        assert target == pytest.approx(whole.setpoint(Domain.STANCE, tau))
+        out = split.update(_stance_state(target - 0.05, tau, velocity=1.0)).torque_nm["ankle"]
+        kp, kd = gains
+        assert out == pytest.approx(kp * 0.05 - kd * 1.0, rel=1e-9)
+    with pytest.raises(ValueError, match="loading_gains has no effect with stance_law 'bandwidth'"):
+        AnkleSetpointPD.from_params({"stance_law": "bandwidth", "loading_gains": "bandwidth"}, "ankle")
+    # the bandwidth rate is a setting of the loading-response gains now, not refused
+    assert AnkleSetpointPD.from_params({"stance_law": "quasi_stiffness", "loading_gains": "bandwidth",
+                                        "bandwidth_stance_rad_s": 30.0}, "ankle").config.bandwidth_stance_rad_s == 30.0
