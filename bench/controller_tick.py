@@ -27,6 +27,7 @@ import gc
 import json
 import math
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -215,6 +216,15 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
     gc.freeze()
     n = len(frames)
     full, flo, t_est, t_solve, t_terms, t_rest = (np.zeros(n) for _ in range(6))
+    again = np.zeros(n)
+    collections = [0, 0, 0]
+
+    def count_gc(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            collections[info["generation"]] += 1
+
+    gc.callbacks.append(count_gc)
+    ru0 = resource.getrusage(resource.RUSAGE_THREAD)
     est.reset()
     ctrl.activate(est.update(frames[0]))
     pc = time.perf_counter
@@ -234,9 +244,48 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
         full[i], flo[i], t_est[i], t_terms[i] = t2 - t0, t4 - t3, t1 - t0, t5 - t4
         t_solve[i] = out.solve_time_s
         t_rest[i] = (t2 - t1) - out.solve_time_s - (t5 - t4)
+    ru1 = resource.getrusage(resource.RUSAGE_THREAD)
+    # a second pass over the same states: a tick slow in both is slow by its own work (a
+    # code path), one slow in one pass only was hit by something outside it
+    est.reset()
+    ctrl.activate(est.update(frames[0]))
+    for i, frame in enumerate(frames):
+        t0 = pc()
+        state = est.update(frame)
+        ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known))
+        again[i] = pc() - t0
+    gc.callbacks.remove(count_gc)
+    counters = {"gc_collections": collections,
+                "minor_page_faults": ru1.ru_minflt - ru0.ru_minflt,
+                "major_page_faults": ru1.ru_majflt - ru0.ru_majflt,
+                "voluntary_switches": ru1.ru_nvcsw - ru0.ru_nvcsw,
+                "involuntary_switches": ru1.ru_nivcsw - ru0.ru_nivcsw}
     return {"full": full, "floor": flo, "estimator": t_est, "model_terms": t_terms,
             "solve": t_solve, "assembly_and_overhead": t_rest, "failures": failures,
-            "generic": generic}
+            "generic": generic, "again": again, "counters": counters}
+
+
+def stall_probe(seconds: float = 0.5, gap_s: float = 20e-6) -> dict[str, float]:
+    """The machine's own stalls in the same run, priority and CPU: a loop that only reads the
+    clock (one read ~0.2 us) and counts the gaps >= ``gap_s`` between reads. Gaps that come
+    as a Poisson stream of rate ``rate`` hit a tick of length d with probability
+    1 - exp(-rate d): the share of ticks a p99 cannot avoid on this machine whatever the code."""
+    pc = time.perf_counter
+    gaps: list[float] = [0.0] * 100_000
+    k = 0
+    t_end = pc() + seconds
+    prev = t0 = pc()
+    while prev < t_end:
+        t = pc()
+        if t - prev >= gap_s and k < len(gaps):
+            gaps[k] = t - prev
+            k += 1
+        prev = t
+    span = prev - t0
+    g = np.asarray(gaps[:k]) * 1e6
+    return {"gaps_per_s": round(k / span, 1), "stalled_fraction": round(float(g.sum()) * 1e-6 / span, 4),
+            "gap_p50_us": round(float(np.percentile(g, 50)), 1) if k else 0.0,
+            "gap_max_us": round(float(g.max()), 1) if k else 0.0}
 
 
 def profile(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, rate: float,
@@ -303,6 +352,7 @@ def main() -> None:
         priority=args.priority, cpu_affinity=None if args.cpu is None else [args.cpu]))
     try:
         r = measure(frames, est, ctrl, floor, terms, args.rate)
+        stalls = stall_probe()
     finally:
         if args.priority is not None:  # back to normal before the (slow) backend comparison
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -318,6 +368,15 @@ def main() -> None:
         "ratio_p50": round(ratio_p50, 2),
         "breakdown_us": {k: pct(r[k]) for k in ("estimator", "model_terms", "assembly_and_overhead",
                                                  "solve")},
+        "p99_diagnosis": {
+            **r["counters"],
+            "update_second_pass_us": pct(r["again"]),
+            # the per-tick minimum of the two passes: what the code itself costs at p99
+            "update_min_of_two_passes_us": pct(np.minimum(r["full"], r["again"])),
+            "machine_stalls_ge_20us": stalls,
+            "share_of_updates_a_stall_hits": round(
+                1.0 - math.exp(-stalls["gaps_per_s"] * full_p["p50"] * 1e-6), 4),
+        },
         "backends": backends,
         "reference": "quadprog",
         "ticks": len(frames),
