@@ -15,12 +15,14 @@ controller's views and C-contiguous buffers alike.
 
 from __future__ import annotations
 
-from numba import float64, njit, void
+import numpy as np
+from numba import float64, int32, njit, void
 
 from framework.model import ANKLE_INDEX, NQ
 
 _A2 = float64[:, :]
 _A1 = float64[:]
+_SENSE = int32[:]
 
 
 @njit(void(_A1, _A2, _A1, _A1, _A1, _A2, _A2, _A1, _A1, _A1, _A1,
@@ -61,3 +63,158 @@ def assemble_small(jy: object, r: object, rv: object, x_prev: object, jdc: objec
     b_eq[ANKLE_INDEX] += u_ankle  # type: ignore[index]
     lb[NQ] = -u_max  # type: ignore[index]
     ub[NQ] = u_max  # type: ignore[index]
+
+
+# --------------------------------------------------------------------------- the whole QP tick
+# ``qp_tick``'s workspace: one float64 array the controller owns. The header holds the
+# constants written at configure; J_y / J_h, x_prev, H and f are views the rest of the
+# controller (and the numpy path) uses as its ordinary arrays.
+K_AT_PIVOT, K_SENSED, K_PINNED, K_HEEL_X, K_TOE_X, K_FLAT = 0, 1, 2, 3, 4, 5
+K_NEG_SQRT_2SIGMA, K_RATE, K_CLF_COST, K_W_CLF, K_SW_SENSED, K_SW_CONTACT = 6, 7, 8, 9, 10, 13
+K_S_SIGMA, K_S_RHO, K_C_OUT, K_PIVOT_RX = 16, 17, 18, 19
+_HEADER = 24
+N_VAR = NQ + 1 + 3 + 1
+WS_JYC = _HEADER                      # (4, NQ): row 0 J_y, rows 1-3 J_h (the model writes them)
+WS_XPREV = WS_JYC + 4 * NQ            # (N_VAR,)
+WS_H = WS_XPREV + N_VAR               # (N_VAR, N_VAR)
+WS_F = WS_H + N_VAR * N_VAR           # (N_VAR,)
+WS_SIZE = WS_F + N_VAR
+_INF = 1e30  # daqp's infinity (plugins/qp_backends.INF)
+
+
+@njit(void(_A1, _A2, _A1, _A1, _SENSE, _A1, _A1, _A1, _A1,
+           float64, float64, float64, float64, float64, float64, float64, float64, float64,
+           float64, float64, float64, float64, float64),
+      cache=True, nogil=True)
+def qp_tick(ws: object, a: object, bu: object, bl: object, sense: object, h_model: object,
+            jdh: object, q: object, qd: object, stance: float, by: float, nu: float, u_ankle: float,
+            f0: float, f1: float, f2: float, g1: float, g2: float, u_lo: float, u_hi: float,
+            v: float, lf: float, lg: float) -> None:
+    """``IdClfQp`` from the model terms and J_y to the solver's input, in one call: the
+    stance contact at the pivot (``_contact``), the lambda bounds and contact-row weights
+    (``_forces``), the cost ``H = R^T R``, ``f = R^T r`` (``_assemble``; R is never built:
+    its rows are the weighted output and contact rows, sqrt(2 sigma) I and sqrt(2 rho) on
+    delta), the dynamics rows, the torque box ``[u_lo, u_hi]`` (the caller's, per tick), the
+    CLF row or cost term, and what ``DaqpNative.solve_buffers`` adds before the C call (b_eq
+    mirrored into the lower bounds, fixed variables as equalities).
+
+    ``a``, ``bu``, ``bl``, ``sense`` are native daqp's arrays (bounds, then the NQ equality
+    rows, then the CLF row). The sums are left to right over R's rows, not OpenBLAS's
+    order: H and f differ from the numpy path in the last bits (criterion in
+    docs/decisions/performance.md, "Controller, compiled").
+    """
+    n = N_VAR
+    jyc = ws[WS_JYC:WS_JYC + 4 * NQ]  # type: ignore[index]
+    s_sig = ws[K_S_SIGMA]  # type: ignore[index]
+    sensed = ws[K_SENSED] != 0.0  # type: ignore[index]
+    st = stance != 0.0
+    # ---- the contact Jacobian J_c (3, NQ) and Jdot_c qd
+    jc = np.empty((3, NQ))
+    jdc = np.empty(3)
+    rx = 0.0
+    if not st and not sensed and ws[K_PINNED] != 0.0:  # type: ignore[index]
+        for k in range(3):  # J_f = [I3 0] (the controller checked jf_constant), Jdot_f qd = 0
+            for j in range(NQ):
+                jc[k, j] = 1.0 if j == k else 0.0
+            jdc[k] = 0.0
+    else:
+        for k in range(3):
+            for j in range(NQ):
+                jc[k, j] = jyc[(1 + k) * NQ + j]
+            jdc[k] = jdh[k]  # type: ignore[index]
+        if st and ws[K_AT_PIVOT] != 0.0:  # type: ignore[index]
+            foot = q[2] + q[3] - q[4]  # type: ignore[index]
+            px = 0.0
+            flat = ws[K_FLAT]  # type: ignore[index]
+            if foot < -flat:
+                px = ws[K_HEEL_X]  # type: ignore[index]
+            elif foot > flat:
+                px = ws[K_TOE_X]  # type: ignore[index]
+            if px != 0.0:
+                rx, rz = px * np.cos(foot), -px * np.sin(foot)
+                w = 0.0
+                for j in range(NQ):
+                    w += jc[2, j] * qd[j]  # type: ignore[index]
+                for j in range(NQ):
+                    jc[0, j] += rz * jc[2, j]
+                    jc[1, j] -= rx * jc[2, j]
+                d0, d1, d2 = jdc[0], jdc[1], jdc[2]
+                jdc[0] = d0 + rz * d2 - w * w * rx
+                jdc[1] = d1 - rx * d2 - w * w * rz
+    ws[K_PIVOT_RX] = rx  # type: ignore[index]
+    # ---- lambda bounds and the contact rows' weights
+    if sensed:
+        # lambda_x free in stance (held by the soft x contact row), measured Fz, My fixed
+        if st:
+            bl[NQ + 1], bu[NQ + 1] = -_INF, _INF  # type: ignore[index]
+            s0, s1, s2 = ws[K_SW_SENSED], ws[K_SW_SENSED + 1], ws[K_SW_SENSED + 2]  # type: ignore[index]
+        else:
+            bl[NQ + 1], bu[NQ + 1] = 0.0, 0.0  # type: ignore[index]
+            s0, s1, s2 = 0.0, 0.0, 0.0
+        m = g2 + rx * g1  # the measured moment (about the sole point) about the pivot
+        bl[NQ + 2] = bu[NQ + 2] = g1  # type: ignore[index]
+        bl[NQ + 3] = bu[NQ + 3] = m  # type: ignore[index]
+    else:
+        free = st or ws[K_PINNED] != 0.0  # type: ignore[index]
+        lo, hi = (-_INF, _INF) if free else (0.0, 0.0)
+        for k in range(3):
+            bl[NQ + 1 + k], bu[NQ + 1 + k] = lo, hi  # type: ignore[index]
+        if free:
+            s0, s1, s2 = ws[K_SW_CONTACT], ws[K_SW_CONTACT + 1], ws[K_SW_CONTACT + 2]  # type: ignore[index]
+        else:
+            s0, s1, s2 = 0.0, 0.0, 0.0
+    # ---- the cost: rows of R restricted to the first NQ columns, then H and f
+    c = ws[K_C_OUT]  # type: ignore[index]
+    rh = np.empty((4, NQ))
+    for j in range(NQ):
+        rh[0, j] = c * jyc[j]
+        rh[1, j] = s0 * jc[0, j]
+        rh[2, j] = s1 * jc[1, j]
+        rh[3, j] = s2 * jc[2, j]
+    rv0, rv1, rv2, rv3 = c * (by - nu), s0 * jdc[0], s1 * jdc[1], s2 * jdc[2]
+    neg = ws[K_NEG_SQRT_2SIGMA]  # type: ignore[index]
+    ss = s_sig * s_sig
+    hh = ws[WS_H:WS_H + n * n]  # type: ignore[index]
+    ff = ws[WS_F:WS_F + n]  # type: ignore[index]
+    for i in range(n):
+        for j in range(n):
+            hh[i * n + j] = 0.0
+    for i in range(NQ):
+        for j in range(NQ):
+            hh[i * n + j] = rh[0, i] * rh[0, j] + rh[1, i] * rh[1, j] + rh[2, i] * rh[2, j] + rh[3, i] * rh[3, j]
+    for i in range(n):
+        hh[i * n + i] += ss
+    s_rho = ws[K_S_RHO]  # type: ignore[index]
+    hh[(n - 1) * n + (n - 1)] += s_rho * s_rho
+    for j in range(n):
+        reg = s_sig * (ws[WS_XPREV + j] * neg)  # type: ignore[index]
+        if j < NQ:
+            ff[j] = rh[0, j] * rv0 + rh[1, j] * rv1 + rh[2, j] * rv2 + rh[3, j] * rv3 + reg
+        else:
+            ff[j] = reg
+    # ---- dynamics rows: D qdd - B_knee u - J_c^T lambda = -H + B_ankle u_ankle + (F_f, 0, 0)
+    for i in range(NQ):
+        for k in range(3):
+            a[i, NQ + 1 + k] = -jc[k, i]  # type: ignore[index]
+    bu[n + 0] = f0 - h_model[0]  # type: ignore[index]
+    bu[n + 1] = f1 - h_model[1]  # type: ignore[index]
+    bu[n + 2] = f2 - h_model[2]  # type: ignore[index]
+    for i in range(3, NQ):
+        bu[n + i] = -h_model[i]  # type: ignore[index]
+    bu[n + ANKLE_INDEX] += u_ankle  # type: ignore[index]
+    for i in range(NQ):
+        bl[n + i] = bu[n + i]  # type: ignore[index]
+    # ---- the knee's torque box, per tick from the caller
+    bl[NQ], bu[NQ] = u_lo, u_hi  # type: ignore[index]
+    # ---- the CLF: inequality row (after the NQ equality rows) or a cost term on f
+    if ws[K_CLF_COST] != 0.0:  # type: ignore[index]
+        wl = ws[K_W_CLF] * lg  # type: ignore[index]
+        for j in range(NQ):
+            ff[j] += jyc[j] * wl
+    else:
+        for j in range(NQ):
+            a[NQ, j] = jyc[j] * lg  # type: ignore[index]
+        bu[n + NQ] = -ws[K_RATE] * v - lf - lg * by  # type: ignore[index]
+    # ---- fixed variables are equalities (daqp sense 5)
+    for i in range(n):
+        sense[i] = 5 if bl[i] == bu[i] else 0  # type: ignore[index]

@@ -43,8 +43,9 @@ from framework.gait import (
 )
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
-from plugins._kernels import assemble_small
-from plugins.qp_backends import INF, make_backend
+from plugins import _kernels
+from plugins._kernels import assemble_small, qp_tick
+from plugins.qp_backends import INF, DaqpNative, make_backend
 
 N_VAR = NQ + 1 + 3 + 1
 U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
@@ -89,6 +90,11 @@ class IdClfQpConfig(StrictModel):
         "with switch_blend_s > 0: keep the output's acceleration continuous too (the blend's "
         "c''(0) takes the jump of the reference acceleration); false: y and y' only, the blend "
         "as first built (docs/decisions/walking.md, fourth pass)"))
+    kernel: bool = Field(True, description=(
+        "true: the tick from the model terms to the solver's input in one compiled call "
+        "(plugins/_kernels.qp_tick; H and f summed left to right, so they differ from numpy's "
+        "BLAS products in the last bits, within the criterion of docs/decisions/performance.md, "
+        "'Controller, compiled'); false: the numpy path of before (native daqp backend only)"))
 
 
 class IdClfQp(Controller[IdClfQpConfig]):
@@ -112,11 +118,15 @@ class IdClfQp(Controller[IdClfQpConfig]):
         assert buf is not None
         self._lb, self._ub, self._a_eq, self._b_eq, self._a_in, self._b_in = (
             buf.lb, buf.ub, buf.a_eq, buf.b_eq, buf.a_in, buf.b_in)
-        self._h = np.zeros((N_VAR, N_VAR))
-        self._f = np.zeros(N_VAR)
+        # one workspace for the compiled tick: its header holds constants, and J_y / J_h,
+        # x_prev, H and f are views into it that the numpy path uses as plain arrays
+        self._ws = np.zeros(_kernels.WS_SIZE)
+        self._h = self._ws[_kernels.WS_H:_kernels.WS_F].reshape(N_VAR, N_VAR)
+        self._f = self._ws[_kernels.WS_F:_kernels.WS_SIZE]
+        self._fused = False  # set in configure: the compiled tick applies
         self._ek = np.zeros(NQ)
         self._ek[KNEE_INDEX] = 1.0
-        self.x_prev = np.zeros(N_VAR)
+        self.x_prev = self._ws[_kernels.WS_XPREV:_kernels.WS_H]
         self.last_x: FloatArray | None = None
         self.last_ff = np.zeros(3)
         self.gait: Gait | None = None
@@ -175,7 +185,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self._tmp5 = np.zeros(NQ)
         # J_y (row 0, written by _output) stacked on J_h (rows 1-3, written by the model):
         # the four weighted cost rows are one multiply by a per-case column (c_out, sqrt(2 w_c))
-        self._jyc = np.zeros((4, NQ))
+        self._jyc = self._ws[_kernels.WS_JYC:_kernels.WS_XPREV].reshape(4, NQ)
         self._jy = self._jyc[0]
         self._r_head = self._r[0:4, :NQ]
         self._scale_cols = {w: np.array((self._c_out, *w))[:, None]
@@ -220,6 +230,32 @@ class IdClfQp(Controller[IdClfQpConfig]):
                              self.gait.curve(Domain.NON_STANCE, "knee"))
         self._a_eq[:, U] = -self.model.B[:, 0]
         self._heel_x, self._toe_x = context.device.foot.heel_x_m, context.device.foot.toe_x_m
+        self._init_fused()
+
+    def _init_fused(self) -> None:
+        """Decide whether the compiled tick applies, and write its constants. It needs native
+        daqp's C entry point on cold solves (it writes daqp's arrays and calls it straight),
+        the model bound to the QP's rows and a constant J_f (every variant on the device model)."""
+        assert self.model is not None
+        backend, p, ws = self.backend, self.config, self._ws
+        self._fused = bool(p.kernel and isinstance(backend, DaqpNative) and backend.c_solver is not None
+                           and not p.warm_start and self.model.D is self._a_eq_d and self.model.jf_constant)
+        if not self._fused:
+            return
+        assert isinstance(backend, DaqpNative)
+        self._daqp = (backend.A, backend.bu, backend.bl, backend.sense)
+        k = _kernels
+        ws[k.K_AT_PIVOT] = float(self._at_pivot)
+        ws[k.K_SENSED] = float(self._sensed)
+        ws[k.K_PINNED] = float(self._pinned_swing)
+        ws[k.K_HEEL_X], ws[k.K_TOE_X], ws[k.K_FLAT] = self._heel_x, self._toe_x, FLAT_FOOT_RAD
+        ws[k.K_NEG_SQRT_2SIGMA] = self._neg_sqrt_2sigma
+        ws[k.K_RATE] = self._rate
+        ws[k.K_CLF_COST], ws[k.K_W_CLF] = float(self._clf_cost), self._w_clf_cost
+        ws[k.K_SW_SENSED:k.K_SW_SENSED + 3] = self._sw_sensed_stance
+        ws[k.K_SW_CONTACT:k.K_SW_CONTACT + 3] = self._sw_contact
+        ws[k.K_S_SIGMA], ws[k.K_S_RHO] = math.sqrt(2.0 * p.sigma), math.sqrt(2.0 * p.rho)
+        ws[k.K_C_OUT] = self._c_out
 
     def activate(self, state: EstimatedState) -> None:
         self._blend.reset()
@@ -428,6 +464,8 @@ class IdClfQp(Controller[IdClfQpConfig]):
             return self._fail(QpStatus.NOT_APPLICABLE, f"state invalid: {state.reason}")
         model.compute(state.q, state.qd)
         stance = state.domain == _STANCE
+        if self._fused:
+            return self._update_fused(inputs, state, model, stance)
         jc, jdc = self._contact(state, model, stance)
         reason = self._forces(inputs, stance, model)
         if reason:
@@ -444,6 +482,56 @@ class IdClfQp(Controller[IdClfQpConfig]):
         bound = -self._rate * v
         if res.x is None:
             return self._fail(res.status, f"QP {res.status.name.lower()} ({self.backend.name})",
+                              clf_v=v, clf_bound=bound, solve_time_s=res.solve_time_s)
+        x = res.x
+        self.x_prev[:] = x
+        self.last_x = x
+        xs = x.tolist()
+        u = xs[U]
+        if self._estimate:
+            self._u_prev[0], self._u_prev[1] = u, u_ankle
+        ydd = float(np.dot(jy, x[:NQ])) + by  # the regulated output's acceleration
+        if self._blend_acc:
+            self._blend.achieved(ydd)
+        vdot = lf + lg * ydd
+        return ControllerOutput({"knee": u}, clf_v=v, clf_vdot=vdot, clf_bound=bound,
+                                delta=xs[DELTA], qp_status=res.status,
+                                qp_iterations=res.iterations, solve_time_s=res.solve_time_s,
+                                desired_rad={"knee": yd}, desired_vel_rad_s={"knee": yd_dot})
+
+
+    def _update_fused(self, inputs: ControlInputs, state: EstimatedState, model: DeviceModel,
+                      stance: bool) -> ControllerOutput:
+        """:meth:`update` after the model terms with the compiled tick (``_kernels.qp_tick``)
+        doing ``_contact``, ``_forces``' bounds, ``_assemble`` and the solver's preparation;
+        the same order of the Python parts (forces checked before the output's blend moves)."""
+        if self._sensed:
+            sw = state.socket_wrench
+            f0, f1, f2 = sw.tolist()
+            _, g1, g2 = state.ground.tolist()
+            isfinite = math.isfinite
+            if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
+                return self._fail(QpStatus.NOT_APPLICABLE, "measured forces missing")
+            self.last_ff[:] = sw
+        else:
+            g1 = g2 = 0.0
+            if self._estimate:
+                self.last_ff[:] = self._estimate_ff(inputs, model)
+            f0, f1, f2 = self.last_ff.tolist()
+        y, ydot, yd, yd_dot, jy, by = self._output(state, model, stance)
+        nu = -self.kp * y - self.kd * ydot
+        v, lf, lg = self.scalar.terms(y, ydot)
+        u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
+        a, bu, bl, sense = self._daqp
+        qp_tick(self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, state.q, state.qd,
+                1.0 if stance else 0.0, by, nu, u_ankle, f0, f1, f2, g1, g2,
+                -self.u_max, self.u_max, v, lf, lg)
+        backend = self.backend
+        assert isinstance(backend, DaqpNative)
+        res = backend.solve_prepared(self._h, self._f)
+        bound = -self._rate * v
+        if res.x is None:
+            return self._fail(res.status, f"QP {res.status.name.lower()} ({backend.name})",
                               clf_v=v, clf_bound=bound, solve_time_s=res.solve_time_s)
         x = res.x
         self.x_prev[:] = x

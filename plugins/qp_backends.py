@@ -226,6 +226,26 @@ class DaqpNative:
                 np.copyto(dst, src)
         return self.solve_buffers(h, f, x0)
 
+    @property
+    def c_solver(self) -> DaqpC | None:
+        """The C entry point's solver, or None when the wrapper is used (see :class:`DaqpC`)."""
+        return self._c
+
+    def solve_prepared(self, h: FloatArray, f: FloatArray) -> QpResult:
+        """Cold solve by the C entry point of a problem written straight into :attr:`A`,
+        :attr:`bu`, :attr:`bl` and :attr:`sense` (b_eq in both bounds, fixed variables with
+        sense 5: what :meth:`solve_buffers` adds); needs :attr:`c_solver`."""
+        c = self._c
+        if c is None:
+            raise RuntimeError("solve_prepared needs daqp's C entry point (c_solver is None)")
+        t0 = time.perf_counter()
+        flag, iters = c.solve(h, f)
+        dt = time.perf_counter() - t0
+        if flag in (1, 2):
+            return QpResult(c.x.copy(), QpStatus.SOLVED, iters, dt)
+        status = {-1: QpStatus.INFEASIBLE, -4: QpStatus.MAX_ITER}.get(int(flag), QpStatus.FAILED)
+        return QpResult(None, status, iters, dt)
+
     def solve_buffers(self, h: FloatArray, f: FloatArray, x0: FloatArray | None) -> QpResult:
         """Solve the problem written into :attr:`buffers`."""
         buf = self.buffers

@@ -24,7 +24,7 @@ def gait() -> Gait:
 
 
 def _make(cls: type[IdClfQp], device: DeviceSpec, kernel: bool, **params: object) -> IdClfQp:
-    ctrl = make_knee_qp(cls, device, **params)
+    ctrl = make_knee_qp(cls, device, kernel=False, **params)  # the numpy tick (qp_tick aside)
     ctrl._kernel = kernel
     return ctrl
 

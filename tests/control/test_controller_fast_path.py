@@ -73,7 +73,9 @@ def test_c_entry_point_equals_daqp_solve_bit_for_bit(device: DeviceSpec, gait: G
 @pytest.mark.parametrize("cls", [IdClfQp, IdClfQpNoSensor, IdClfQpForceEstimate])
 def test_controller_fast_path_equals_old_paths_bit_for_bit(device: DeviceSpec, gait: Gait,
                                                            cls: type[IdClfQp]) -> None:
-    new, old = make_knee_qp(cls, device, torque_limit_scale=0.3), _old_paths(make_knee_qp(cls, device, torque_limit_scale=0.3))
+    # the numpy tick (kernel=False): qp_tick's own agreement is tests/plugins/test_id_clf_qp_kernel.py
+    new = make_knee_qp(cls, device, torque_limit_scale=0.3, kernel=False)
+    old = _old_paths(make_knee_qp(cls, device, torque_limit_scale=0.3, kernel=False))
     statuses = set()
     for st in _states(device, gait, 60, 22):
         a, b = new.update(knee_inputs(st, 2.0)), old.update(knee_inputs(st, 2.0))

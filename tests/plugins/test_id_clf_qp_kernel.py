@@ -1,0 +1,241 @@
+"""The compiled QP tick (plugins/_kernels.qp_tick, ``kernel: true``) against the numpy tick
+it replaces (``kernel: false``), to the criterion of docs/decisions/performance.md,
+"Controller, compiled": knee torque within 1e-9 N m, QP status and iterations identical, on
+random ticks (stance on the heel, the sole and the toe, swing, saturated boxes) and on the
+ticks of a recorded lockstep trial. Everything but H and f is the same IEEE operations, so
+the solver's other inputs must agree bit for bit; H and f are summed left to right instead
+of in BLAS's order, so they may differ in the last bits only."""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import plugins.id_clf_qp as id_clf_qp
+from framework.config.device import DeviceSpec
+from framework.config.loader import load_config, load_data_file
+from framework.controller import ControlInputs
+from framework.gait import Gait, load_gait
+from framework.loop import ControlLoop
+from framework.model import DeviceModel
+from framework.signals import ControllerOutput, Domain, EstimatedState, SensorFrame
+from plugins import _kernels
+from plugins.id_clf_qp import IdClfQp, IdClfQpForceEstimate, IdClfQpNoSensor
+from tests.control.knee_qp import GAIT, make_knee_qp
+from tests.control.states import stance_state, swing_state
+
+ROOT = Path(__file__).resolve().parents[2]
+TORQUE_TOL_NM = 1e-9  # the written criterion
+
+CASES = [
+    (IdClfQp, {}),
+    (IdClfQp, {"contact_point": "sole"}),
+    (IdClfQp, {"torque_limit_scale": 0.1}),  # the box binds
+    (IdClfQp, {"clf_mode": "cost"}),
+    (IdClfQpNoSensor, {}),
+    (IdClfQpNoSensor, {"swing_socket": "pinned"}),
+    (IdClfQpForceEstimate, {}),
+]
+IDS = ["sensed-pivot", "sensed-sole", "saturated", "clf-cost", "no-sensor", "pinned-swing", "force-estimate"]
+
+
+@pytest.fixture(scope="module")
+def device() -> DeviceSpec:
+    return load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
+
+
+@pytest.fixture(scope="module")
+def gait() -> Gait:
+    return load_gait(GAIT)
+
+
+def _states(device: DeviceSpec, gait: Gait, n: int, seed: int) -> list[EstimatedState]:
+    """Swing and stance states; stance with the foot pitched by up to 0.15 rad either way, so
+    the contact is at the heel, the sole point or the toe (FLAT_FOOT_RAD 0.02)."""
+    rng = np.random.default_rng(seed)
+    m = DeviceModel(device)
+    out = []
+    for i in range(n):
+        if i % 3 == 0:
+            out.append(swing_state(gait, rng.uniform(0.02, 0.98), rng, 0.4))
+            continue
+        st = stance_state(m, gait, rng.uniform(0.02, 0.98), rng, noise=0.3)
+        q = st.q.copy()
+        q[2] += rng.uniform(-0.15, 0.15)
+        out.append(EstimatedState(st.t_s, q, st.qd, st.domain, st.phase, st.socket_wrench, st.ground, True))
+    return out
+
+
+def _inputs(st: EstimatedState, ankle: float) -> ControlInputs:
+    return ControlInputs(st.t_s, 1 / 166, st, SensorFrame(st.t_s, {}, None, None, None), {"ankle": ankle})
+
+
+def _solver_inputs(c: IdClfQp) -> list[bytes]:
+    b = c.backend
+    assert isinstance(b, id_clf_qp.DaqpNative)
+    return [b.A.tobytes(), b.bu.tobytes(), b.bl.tobytes(), b.sense.tobytes()]
+
+
+def _agree(a: ControllerOutput, b: ControllerOutput) -> None:
+    ua, ub = a.torque_nm["knee"], b.torque_nm["knee"]
+    assert math.isfinite(ua) == math.isfinite(ub)
+    if math.isfinite(ua):
+        assert abs(ua - ub) <= TORQUE_TOL_NM
+    assert (a.qp_status, a.qp_iterations, a.ok, a.reason) == (b.qp_status, b.qp_iterations, b.ok, b.reason)
+
+
+def _counting(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    calls = [0]
+    real = id_clf_qp.qp_tick
+
+    def counted(*args: Any) -> None:
+        calls[0] += 1
+        real(*args)
+
+    monkeypatch.setattr(id_clf_qp, "qp_tick", counted)
+    return calls
+
+
+@pytest.mark.parametrize(("cls", "params"), CASES, ids=IDS)
+def test_kernel_tick_agrees_with_numpy_tick_on_random_ticks(device: DeviceSpec, gait: Gait, cls: type[IdClfQp],
+                                                            params: dict[str, object],
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = _counting(monkeypatch)
+    new = make_knee_qp(cls, device, **params)
+    old = make_knee_qp(cls, device, kernel=False, **params)
+    assert new._fused and not old._fused
+    n, h_diff, rx_seen = 90, 0.0, set()
+    for st in _states(device, gait, n, 41):
+        a, b = new.update(_inputs(st, 2.5)), old.update(_inputs(st, 2.5))
+        _agree(a, b)
+        # the solver's inputs other than H and f: the same operations, so the same bits; the
+        # force-estimating F_f (in b_eq) uses the previous tick's torque, one solution apart
+        ni, oi = _solver_inputs(new), _solver_inputs(old)
+        if cls is IdClfQpForceEstimate:
+            assert (ni[0], ni[3]) == (oi[0], oi[3])
+            np.testing.assert_allclose(new.backend.bu, old.backend.bu, rtol=1e-9)  # type: ignore[union-attr]
+        else:
+            assert ni == oi
+        scale = max(1.0, float(np.max(np.abs(old._h))))
+        h_diff = max(h_diff, float(np.max(np.abs(new._h - old._h))) / scale)
+        np.testing.assert_allclose(new._f, old._f, rtol=1e-12, atol=1e-9)
+        rx_seen.add(np.sign(new._ws[_kernels.K_PIVOT_RX]))
+        assert new._ws[_kernels.K_PIVOT_RX] == old._pivot_rx
+    assert calls[0] == n  # the compiled tick ran on every tick
+    assert h_diff <= 1e-14  # last bits only
+    if params.get("contact_point", "pivot") == "pivot" and cls is IdClfQp:
+        assert rx_seen == {-1.0, 0.0, 1.0}  # heel, sole point and toe all exercised
+
+
+def test_the_criterion_can_fail(device: DeviceSpec, gait: Gait, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A kernel one ulp off in one input (the ankle torque) is seen by the same checks."""
+    real = id_clf_qp.qp_tick
+
+    def off(*args: Any) -> None:
+        args = list(args)
+        args[12] = float(np.nextafter(args[12], math.inf))  # u_ankle
+        real(*args)
+
+    monkeypatch.setattr(id_clf_qp, "qp_tick", off)
+    new = make_knee_qp(IdClfQp, device)
+    old = make_knee_qp(IdClfQp, device, kernel=False)
+    seen = 0
+    for st in _states(device, gait, 12, 42):
+        new.update(_inputs(st, 2.5))
+        old.update(_inputs(st, 2.5))
+        seen += _solver_inputs(new) != _solver_inputs(old)
+    assert seen >= 10  # (one ulp of u_ankle can vanish in -h + u_ankle)
+
+
+def test_torque_box_is_a_per_tick_input(device: DeviceSpec, gait: Gait) -> None:
+    """u_max changed after configure is the next tick's box, in both paths."""
+    new = make_knee_qp(IdClfQp, device)
+    old = make_knee_qp(IdClfQp, device, kernel=False)
+    st = _states(device, gait, 2, 43)[1]
+    for u_max in (80.0, 3.0):
+        new.u_max = old.u_max = u_max
+        a, b = new.update(_inputs(st, 2.5)), old.update(_inputs(st, 2.5))
+        _agree(a, b)
+        lb, ub = new.backend.buffers.lb, new.backend.buffers.ub  # type: ignore[union-attr]
+        assert (lb[id_clf_qp.U], ub[id_clf_qp.U]) == (-u_max, u_max)
+        assert abs(a.torque_nm["knee"]) <= u_max + 1e-9
+    assert abs(a.torque_nm["knee"]) == pytest.approx(3.0)  # saturated at the small box
+
+
+def test_missing_forces_fail_before_the_kernel(device: DeviceSpec, gait: Gait,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = _counting(monkeypatch)
+    new = make_knee_qp(IdClfQp, device)
+    st = _states(device, gait, 2, 44)[1]
+    bad = EstimatedState(st.t_s, st.q, st.qd, st.domain, st.phase, np.full(3, math.nan), st.ground, True)
+    out = new.update(_inputs(bad, 2.5))
+    assert not out.ok and out.reason == "measured forces missing" and calls[0] == 0
+
+
+def test_kernel_off_or_inapplicable_keeps_the_numpy_tick(device: DeviceSpec) -> None:
+    assert not make_knee_qp(IdClfQp, device, kernel=False)._fused
+    assert not make_knee_qp(IdClfQp, device, warm_start=True)._fused  # the wrapper's warm start
+    assert not make_knee_qp(IdClfQp, device, backend="quadprog")._fused
+
+
+def test_compiled_at_import_once(device: DeviceSpec, gait: Gait) -> None:
+    """The signature is explicit: compiled (or loaded from the cache) at import, never on a
+    tick; views and buffers of the controller give no second specialisation."""
+    assert len(_kernels.qp_tick.signatures) == 1
+    ctrl = make_knee_qp(IdClfQp, device)
+    for st in _states(device, gait, 4, 45):
+        ctrl.update(_inputs(st, 1.0))
+    assert len(_kernels.qp_tick.signatures) == 1
+
+
+def _record(ticks: int) -> list[ControlInputs]:
+    """The knee QP's inputs over a lockstep trial of the rubber-floor config."""
+    config = load_config(ROOT / "configs/sim_rubber_floor.yaml", [f"duration_s={ticks / 166.0 + 1.0}",
+                                                                   "scheduler.realtime=false"])
+    loop = ControlLoop.from_config(config, telemetry=False)
+    inputs: list[ControlInputs] = []
+    real_update = IdClfQp.update
+
+    def rec_update(self: IdClfQp, inp: ControlInputs) -> ControllerOutput:
+        if type(self) is IdClfQp and self.slot == "knee":
+            inputs.append(copy.deepcopy(inp))
+        return real_update(self, inp)
+
+    IdClfQp.update = rec_update  # type: ignore[method-assign]
+    loop.services.start()
+    loop.hal.start()
+    try:
+        i = 0
+        while len(inputs) < ticks and loop.tick(i, i * loop.dt, 0.0):
+            i += 1
+    finally:
+        IdClfQp.update = real_update  # type: ignore[method-assign]
+        loop.hal.stop()
+        loop.services.stop()
+    return inputs
+
+
+@pytest.fixture(scope="module")
+def recorded() -> list[ControlInputs]:
+    return _record(400)
+
+
+@pytest.mark.parametrize("cls", [IdClfQp, IdClfQpNoSensor, IdClfQpForceEstimate])
+def test_kernel_tick_agrees_on_recorded_ticks(device: DeviceSpec, recorded: list[ControlInputs],
+                                              cls: type[IdClfQp]) -> None:
+    new, old = make_knee_qp(cls, device), make_knee_qp(cls, device, kernel=False)
+    new.activate(recorded[0].state)
+    old.activate(recorded[0].state)
+    stance = solved = 0
+    for inp in recorded:
+        a, b = new.update(inp), old.update(inp)
+        _agree(a, b)
+        stance += inp.state.domain == Domain.STANCE
+        solved += a.ok
+    assert len(recorded) == 400 and 100 < stance < 350  # both domains in the replay
+    assert solved >= 390
