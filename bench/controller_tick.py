@@ -43,11 +43,12 @@ import pinocchio as pin  # noqa: E402
 from framework.config.device import DeviceSpec  # noqa: E402
 from framework.config.estimation import EstimationConfig  # noqa: E402
 from framework.config.loader import load_data_file  # noqa: E402
-from framework.config.models import RealtimeSettings  # noqa: E402
+from framework.config.models import RealtimeSettings, SafetyConfig  # noqa: E402
 from framework.config.subject import SubjectSpec  # noqa: E402
 from framework.controller import ControlInputs, ControllerContext  # noqa: E402
 from framework.estimation import Estimator  # noqa: E402
 from framework.insole import insole_layout  # noqa: E402
+from framework.limits import joint_limits  # noqa: E402
 from framework.model import NQ, PLANAR_ROWS, DeviceModel  # noqa: E402
 from framework.normative import normative_angle  # noqa: E402
 from framework.scheduler import apply_realtime_settings  # noqa: E402
@@ -154,6 +155,13 @@ class RawFloor:
             self.solve(h, f, a, bu, bl, sense, eq_reduction=1)
 
 
+def written(out: Any, applied: dict[str, float]) -> dict[str, float]:
+    """What the safety layer would have written: the update's torque (within its limits by
+    construction), or the last one held when the update failed."""
+    u = out.torque_nm.get("knee", math.nan)
+    return {"knee": u} if math.isfinite(u) else applied
+
+
 def capture_problem(ctrl: IdClfQp) -> tuple[np.ndarray, ...]:
     """The last QP in daqp's form (H, f, A, bu, bl, sense), copied."""
     lb, ub = ctrl._lb, ctrl._ub
@@ -203,9 +211,11 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
     failures = 0
     est.reset()
     ctrl.activate(est.update(frames[0]))
+    applied: dict[str, float] = {}  # the torque written last tick: the QP's slew window
     for frame in frames:
         state = est.update(frame)
-        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known))
+        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known, applied))
+        applied = written(out, applied)
         failures += not out.ok
         states.append(state)
         qps.append(capture_problem(ctrl))
@@ -228,12 +238,14 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
     est.reset()
     ctrl.activate(est.update(frames[0]))
     pc = time.perf_counter
+    applied = {}
     for i, frame in enumerate(frames):
         t0 = pc()
         state = est.update(frame)
         t1 = pc()
-        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known))
+        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known, applied))
         t2 = pc()
+        applied = written(out, applied)
         st = states[i]
         floor.prepare(qps[i])
         t3 = pc()
@@ -249,11 +261,13 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
     # code path), one slow in one pass only was hit by something outside it
     est.reset()
     ctrl.activate(est.update(frames[0]))
+    applied = {}
     for i, frame in enumerate(frames):
         t0 = pc()
         state = est.update(frame)
-        ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known))
+        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known, applied))
         again[i] = pc() - t0
+        applied = written(out, applied)
     gc.callbacks.remove(count_gc)
     counters = {"gc_collections": collections,
                 "minor_page_faults": ru1.ru_minflt - ru0.ru_minflt,
@@ -303,9 +317,11 @@ def profile(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, rate: floa
         ctrl.activate(est.update(frames[0]))
         prof = cProfile.Profile()
         prof.enable()
+        applied: dict[str, float] = {}
         for frame in frames:
             state = est.update(frame)
-            ctrl.update(ControlInputs(frame.t_s, 1.0 / rate, state, frame, known))
+            out = ctrl.update(ControlInputs(frame.t_s, 1.0 / rate, state, frame, known, applied))
+            applied = written(out, applied)
         prof.disable()
         stats: dict[Any, Any] = pstats.Stats(prof).stats  # type: ignore[attr-defined]
         for (path, line, name), (_, calls, own, cum, _) in stats.items():
@@ -343,7 +359,9 @@ def main() -> None:
     est = Estimator(device, str(GAIT), args.rate, EstimationConfig())
     ctrl = IdClfQp.from_params({}, "knee")
     assert isinstance(ctrl, IdClfQp)
-    ctrl.configure(ControllerContext("knee", args.rate, device, subject, str(GAIT)))
+    # the run's limits (the safety layer's defaults), as the loop passes them
+    limits = joint_limits(SafetyConfig(), device, ("knee", "ankle"), args.rate)
+    ctrl.configure(ControllerContext("knee", args.rate, device, subject, str(GAIT), limits=limits))
     terms = DeviceModel(device, include_armature=True)
     floor = RawFloor(terms, args.floor)
     gc.collect()

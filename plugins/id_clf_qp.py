@@ -554,18 +554,30 @@ class IdClfQp(Controller[IdClfQpConfig]):
         nu = -self.kp * y - self.kd * ydot
         v, lf, lg = self.scalar.terms(y, ydot)
         u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
+        # this tick's torque box, decided before the kernel: it also sets the box's sense
+        window = self._window(inputs)
+        u_lo, u_hi = (-self.u_max, self.u_max) if window is None else window
         a, bu, bl, sense = self._daqp
-        qp_tick(self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, state.q, state.qd,
-                1.0 if stance else 0.0, by, nu, u_ankle, f0, f1, f2, g1, g2,
-                -self.u_max, self.u_max, v, lf, lg)
+        qp = (self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, state.q, state.qd,
+              1.0 if stance else 0.0, by, nu, u_ankle, f0, f1, f2, g1, g2)
+        qp_tick(*qp, u_lo, u_hi, v, lf, lg)
         backend = self.backend
         assert isinstance(backend, DaqpNative)
         res = backend.solve_prepared(self._h, self._f)
+        if res.x is None and window is not None:
+            # as update: a refused narrow window is solved again on the full box, then clamped
+            # (the same problem written again with the full box: x_prev has not moved)
+            self.window_retries += 1
+            qp_tick(*qp, -self.u_max, self.u_max, v, lf, lg)
+            res = backend.solve_prepared(self._h, self._f)
         bound = -self._rate * v
         if res.x is None:
             return self._fail(res.status, f"QP {res.status.name.lower()} ({backend.name})",
                               clf_v=v, clf_bound=bound, solve_time_s=res.solve_time_s)
         x = res.x
+        if window is not None:  # the solver's tolerance on the bound, removed (as update)
+            low, high = window
+            x[U] = low if x[U] < low else high if x[U] > high else x[U]
         self.x_prev[:] = x
         self.last_x = x
         xs = x.tolist()

@@ -79,6 +79,7 @@ def test_a_window_the_solver_refuses_is_solved_on_the_full_box_and_clamped(devic
         return real(h, f, x0)
 
     ctrl.backend.solve_buffers = narrow_refused  # type: ignore[method-assign]
+    ctrl.backend.solve_prepared = lambda h, f: narrow_refused(h, f, ctrl.x_prev)  # type: ignore[union-attr]
     out = ctrl.update(tick(state, {"knee": 0.0}))
     step = ctrl.u_max / 0.05 / 166.0
     assert out.ok and ctrl.window_retries == 1

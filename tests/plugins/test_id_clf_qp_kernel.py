@@ -19,14 +19,16 @@ import pytest
 import plugins.id_clf_qp as id_clf_qp
 from framework.config.device import DeviceSpec
 from framework.config.loader import load_config, load_data_file
-from framework.controller import ControlInputs
+from framework.config.models import SafetyConfig
+from framework.controller import ControlInputs, ControllerContext
 from framework.gait import Gait, load_gait
+from framework.limits import joint_limits
 from framework.loop import ControlLoop
 from framework.model import DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, SensorFrame
 from plugins import _kernels
 from plugins.id_clf_qp import IdClfQp, IdClfQpForceEstimate, IdClfQpNoSensor
-from tests.control.knee_qp import GAIT, make_knee_qp
+from tests.control.knee_qp import GAIT, SUBJECT, make_knee_qp
 from tests.control.states import stance_state, swing_state
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -165,6 +167,32 @@ def test_torque_box_is_a_per_tick_input(device: DeviceSpec, gait: Gait) -> None:
         assert (lb[id_clf_qp.U], ub[id_clf_qp.U]) == (-u_max, u_max)
         assert abs(a.torque_nm["knee"]) <= u_max + 1e-9
     assert abs(a.torque_nm["knee"]) == pytest.approx(3.0)  # saturated at the small box
+
+
+def test_slew_window_is_a_per_tick_input(device: DeviceSpec, gait: Gait) -> None:
+    """With the run's limits and the torque written last tick, both paths plan in the same
+    window (framework/limits.py), to the criterion, and the window binds on some ticks."""
+    limits = joint_limits(SafetyConfig(), device, ("knee", "ankle"), 166.0)
+    ctrls = []
+    for kernel in (True, False):
+        c = IdClfQp.from_params({"epsilon": 0.025, "kernel": kernel}, "knee")
+        assert isinstance(c, IdClfQp)
+        c.configure(ControllerContext("knee", 166.0, device, SUBJECT, GAIT, limits=limits))
+        ctrls.append(c)
+    new, old = ctrls
+    assert new._fused and not old._fused and new.limits is not None
+    rng = np.random.default_rng(46)
+    bound = 0
+    for st in _states(device, gait, 60, 46):
+        applied = {"knee": float(rng.uniform(-60.0, 60.0))}
+        inp = ControlInputs(st.t_s, 1 / 166, st, SensorFrame(st.t_s, {}, None, None, None), {"ankle": 2.5}, applied)
+        a, b = new.update(inp), old.update(inp)
+        _agree(a, b)
+        low, high = new.limits.torque_window(applied["knee"], new.u_max)
+        assert low <= a.torque_nm["knee"] <= high
+        assert _solver_inputs(new)[3] == _solver_inputs(old)[3]  # senses, the box's included
+        bound += a.torque_nm["knee"] in (low, high)
+    assert bound >= 5 and new.window_retries == old.window_retries == 0
 
 
 def test_missing_forces_fail_before_the_kernel(device: DeviceSpec, gait: Gait,
