@@ -15,6 +15,8 @@ controller's views and C-contiguous buffers alike.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numba import float64, int32, njit, void
 
@@ -23,6 +25,7 @@ from framework.model import ANKLE_INDEX, NQ
 _A2 = float64[:, :]
 _A1 = float64[:]
 _SENSE = int32[:]
+_C1 = float64[::1]
 
 
 @njit(void(_A1, _A2, _A1, _A1, _A1, _A2, _A2, _A1, _A1, _A1, _A1,
@@ -67,22 +70,25 @@ def assemble_small(jy: object, r: object, rv: object, x_prev: object, jdc: objec
 
 # --------------------------------------------------------------------------- the whole QP tick
 # ``qp_tick``'s workspace: one float64 array the controller owns. The header holds the
-# constants written at configure; J_y / J_h, x_prev, H and f are views the rest of the
-# controller (and the numpy path) uses as its ordinary arrays.
+# constants written at configure; J_y / J_h, x_prev, H, f, R and r are views the rest of
+# the controller (and the numpy path) uses as its ordinary arrays.
 K_AT_PIVOT, K_SENSED, K_PINNED, K_HEEL_X, K_TOE_X, K_FLAT = 0, 1, 2, 3, 4, 5
 K_NEG_SQRT_2SIGMA, K_RATE, K_CLF_COST, K_W_CLF, K_SW_SENSED, K_SW_CONTACT = 6, 7, 8, 9, 10, 13
-K_S_SIGMA, K_S_RHO, K_C_OUT, K_PIVOT_RX = 16, 17, 18, 19
+K_C_OUT, K_PIVOT_RX = 16, 17
 _HEADER = 24
 N_VAR = NQ + 1 + 3 + 1
 WS_JYC = _HEADER                      # (4, NQ): row 0 J_y, rows 1-3 J_h (the model writes them)
 WS_XPREV = WS_JYC + 4 * NQ            # (N_VAR,)
 WS_H = WS_XPREV + N_VAR               # (N_VAR, N_VAR)
 WS_F = WS_H + N_VAR * N_VAR           # (N_VAR,)
-WS_SIZE = WS_F + N_VAR
+N_ROWS = 4 + N_VAR + 1                # R's rows: output, 3 contact, sqrt(2 sigma) I, sqrt(2 rho) delta
+WS_R = WS_F + N_VAR                   # (N_ROWS, N_VAR), the constant rows written at configure
+WS_RV = WS_R + N_ROWS * N_VAR         # (N_ROWS,)
+WS_SIZE = WS_RV + N_ROWS
 _INF = 1e30  # daqp's infinity (plugins/qp_backends.INF)
 
 
-@njit(void(_A1, _A2, _A1, _A1, _SENSE, _A1, _A1, _A1, _A1,
+@njit(void(_C1, _A2, _A1, _A1, _SENSE, _A1, _A1, _A1, _A1,
            float64, float64, float64, float64, float64, float64, float64, float64, float64,
            float64, float64, float64, float64, float64),
       cache=True, nogil=True)
@@ -92,20 +98,20 @@ def qp_tick(ws: object, a: object, bu: object, bl: object, sense: object, h_mode
             v: float, lf: float, lg: float) -> None:
     """``IdClfQp`` from the model terms and J_y to the solver's input, in one call: the
     stance contact at the pivot (``_contact``), the lambda bounds and contact-row weights
-    (``_forces``), the cost ``H = R^T R``, ``f = R^T r`` (``_assemble``; R is never built:
-    its rows are the weighted output and contact rows, sqrt(2 sigma) I and sqrt(2 rho) on
-    delta), the dynamics rows, the torque box ``[u_lo, u_hi]`` (the caller's, per tick), the
-    CLF row or cost term, and what ``DaqpNative.solve_buffers`` adds before the C call (b_eq
+    (``_forces``), the cost ``H = R^T R``, ``f = R^T r`` (``_assemble``), the dynamics rows,
+    the torque box ``[u_lo, u_hi]`` (the caller's, per tick: the slew window), the CLF row
+    or cost term, and what ``DaqpNative.solve_buffers`` adds before the C call (b_eq
     mirrored into the lower bounds, fixed variables as equalities).
 
     ``a``, ``bu``, ``bl``, ``sense`` are native daqp's arrays (bounds, then the NQ equality
-    rows, then the CLF row). The sums are left to right over R's rows, not OpenBLAS's
-    order: H and f differ from the numpy path in the last bits (criterion in
-    docs/decisions/performance.md, "Controller, compiled").
+    rows, then the CLF row). Every value is the numpy path's operation on the same operands:
+    element products and sums as there (no FMA contraction without ``fastmath``), and the
+    three sums of products (H, f, the pivot's pitch rate) through the same OpenBLAS calls,
+    so the outputs are the numpy path's bits (docs/decisions/performance.md, "Controller,
+    compiled").
     """
     n = N_VAR
     jyc = ws[WS_JYC:WS_JYC + 4 * NQ]  # type: ignore[index]
-    s_sig = ws[K_S_SIGMA]  # type: ignore[index]
     sensed = ws[K_SENSED] != 0.0  # type: ignore[index]
     st = stance != 0.0
     # ---- the contact Jacobian J_c (3, NQ) and Jdot_c qd
@@ -132,9 +138,9 @@ def qp_tick(ws: object, a: object, bu: object, bl: object, sense: object, h_mode
                 px = ws[K_TOE_X]  # type: ignore[index]
             if px != 0.0:
                 rx, rz = px * np.cos(foot), -px * np.sin(foot)
-                w = 0.0
-                for j in range(NQ):
-                    w += jc[2, j] * qd[j]  # type: ignore[index]
+                # J_h's pitch row . qd by BLAS ddot, as numpy's np.dot (contiguous operands:
+                # numba's np.dot takes BLAS only for those)
+                w = np.dot(jyc[3 * NQ:4 * NQ], np.ascontiguousarray(qd))
                 for j in range(NQ):
                     jc[0, j] += rz * jc[2, j]
                     jc[1, j] -= rx * jc[2, j]
@@ -163,35 +169,32 @@ def qp_tick(ws: object, a: object, bu: object, bl: object, sense: object, h_mode
             s0, s1, s2 = ws[K_SW_CONTACT], ws[K_SW_CONTACT + 1], ws[K_SW_CONTACT + 2]  # type: ignore[index]
         else:
             s0, s1, s2 = 0.0, 0.0, 0.0
-    # ---- the cost: rows of R restricted to the first NQ columns, then H and f
+    # ---- the cost 1/2 |R x + r|^2: R's per-tick rows and r, then H = R^T R and f = R^T r
+    # by np.dot, which numba sends to SciPy's OpenBLAS (dgemm / dgemv on the transposed view,
+    # as numpy's own np.dot does): the same bits as the numpy path's products (tested)
     c = ws[K_C_OUT]  # type: ignore[index]
-    rh = np.empty((4, NQ))
+    r = ws[WS_R:WS_R + N_ROWS * n].reshape((N_ROWS, n))  # type: ignore[index]
+    rv = ws[WS_RV:WS_RV + N_ROWS]  # type: ignore[index]
     for j in range(NQ):
-        rh[0, j] = c * jyc[j]
-        rh[1, j] = s0 * jc[0, j]
-        rh[2, j] = s1 * jc[1, j]
-        rh[3, j] = s2 * jc[2, j]
-    rv0, rv1, rv2, rv3 = c * (by - nu), s0 * jdc[0], s1 * jdc[1], s2 * jdc[2]
+        r[0, j] = c * jyc[j]
+        r[1, j] = s0 * jc[0, j]
+        r[2, j] = s1 * jc[1, j]
+        r[3, j] = s2 * jc[2, j]
+    rv[0] = c * (by - nu)
+    rv[1] = s0 * jdc[0]
+    rv[2] = s1 * jdc[1]
+    rv[3] = s2 * jdc[2]
     neg = ws[K_NEG_SQRT_2SIGMA]  # type: ignore[index]
-    ss = s_sig * s_sig
-    hh = ws[WS_H:WS_H + n * n]  # type: ignore[index]
+    for j in range(n):
+        rv[4 + j] = ws[WS_XPREV + j] * neg  # type: ignore[index]
+    rt = r.T
+    hh = np.dot(rt, r)
+    fv = np.dot(rt, rv)
     ff = ws[WS_F:WS_F + n]  # type: ignore[index]
     for i in range(n):
+        ff[i] = fv[i]
         for j in range(n):
-            hh[i * n + j] = 0.0
-    for i in range(NQ):
-        for j in range(NQ):
-            hh[i * n + j] = rh[0, i] * rh[0, j] + rh[1, i] * rh[1, j] + rh[2, i] * rh[2, j] + rh[3, i] * rh[3, j]
-    for i in range(n):
-        hh[i * n + i] += ss
-    s_rho = ws[K_S_RHO]  # type: ignore[index]
-    hh[(n - 1) * n + (n - 1)] += s_rho * s_rho
-    for j in range(n):
-        reg = s_sig * (ws[WS_XPREV + j] * neg)  # type: ignore[index]
-        if j < NQ:
-            ff[j] = rh[0, j] * rv0 + rh[1, j] * rv1 + rh[2, j] * rv2 + rh[3, j] * rv3 + reg
-        else:
-            ff[j] = reg
+            ws[WS_H + i * n + j] = hh[i, j]  # type: ignore[index]
     # ---- dynamics rows: D qdd - B_knee u - J_c^T lambda = -H + B_ankle u_ankle + (F_f, 0, 0)
     for i in range(NQ):
         for k in range(3):
@@ -218,3 +221,30 @@ def qp_tick(ws: object, a: object, bu: object, bl: object, sense: object, h_mode
     # ---- fixed variables are equalities (daqp sense 5)
     for i in range(n):
         sense[i] = 5 if bl[i] == bu[i] else 0  # type: ignore[index]
+
+
+@njit(cache=True)
+def _blas_products(r: Any, rv: Any, x: Any, y: Any) -> tuple[Any, Any, float]:
+    rt = r.T
+    return np.dot(rt, r), np.dot(rt, rv), np.dot(x, y)
+
+
+def blas_agrees(seed: int = 0, trials: int = 20) -> bool:
+    """True when numba's np.dot (SciPy's OpenBLAS) gives numpy's bits for the three products
+    ``qp_tick`` takes from BLAS (R^T R, R^T r, a 5-vector dot) on random problems of the QP's
+    sizes. Two OpenBLAS builds (numpy's and SciPy's wheels) could differ in kernels; the
+    controller uses the kernel only where this holds (checked once, at import)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(trials):
+        r = rng.normal(size=(N_ROWS, N_VAR)) * rng.uniform(1e-3, 1e3, size=(N_ROWS, 1))
+        rv = rng.normal(size=N_ROWS) * 1e2
+        x, y = rng.normal(size=NQ), rng.normal(size=NQ)
+        h, f, w = _blas_products(r, rv, x, y)
+        if not (np.array_equal(h, np.dot(r.T, r)) and np.array_equal(f, np.dot(r.T, rv))
+                and w == float(np.dot(x, y))):
+            return False
+    return True
+
+
+#: numba's BLAS products equal numpy's here (see :func:`blas_agrees`)
+BLAS_AGREES = blas_agrees()

@@ -97,9 +97,8 @@ class IdClfQpConfig(StrictModel):
         "as first built (docs/decisions/walking.md, fourth pass)"))
     kernel: bool = Field(True, description=(
         "true: the tick from the model terms to the solver's input in one compiled call "
-        "(plugins/_kernels.qp_tick; H and f summed left to right, so they differ from numpy's "
-        "BLAS products in the last bits, within the criterion of docs/decisions/performance.md, "
-        "'Controller, compiled'); false: the numpy path of before (native daqp backend only)"))
+        "(plugins/_kernels.qp_tick, native daqp's C entry point; the same bits as the numpy path, "
+        "docs/decisions/performance.md, 'Controller, compiled'); false: the numpy path"))
 
 
 class IdClfQp(Controller[IdClfQpConfig]):
@@ -127,7 +126,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
         # x_prev, H and f are views into it that the numpy path uses as plain arrays
         self._ws = np.zeros(_kernels.WS_SIZE)
         self._h = self._ws[_kernels.WS_H:_kernels.WS_F].reshape(N_VAR, N_VAR)
-        self._f = self._ws[_kernels.WS_F:_kernels.WS_SIZE]
+        self._f = self._ws[_kernels.WS_F:_kernels.WS_R]
         self._fused = False  # set in configure: the compiled tick applies
         self._ek = np.zeros(NQ)
         self._ek[KNEE_INDEX] = 1.0
@@ -180,9 +179,9 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self._sw_col = self._sw_cols[self._sw_zero]
         self._sw_f: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._ff: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        n_rows = 4 + N_VAR + 1
-        self._r = np.zeros((n_rows, N_VAR))
-        self._rv = np.zeros(n_rows)
+        n_rows = _kernels.N_ROWS
+        self._r = self._ws[_kernels.WS_R:_kernels.WS_RV].reshape(n_rows, N_VAR)
+        self._rv = self._ws[_kernels.WS_RV:_kernels.WS_SIZE]
         self._r_out, self._r_c = self._r[0, :NQ], self._r[1:4, :NQ]
         self._rv_head, self._rv_reg = self._rv[0:4], self._rv[4:4 + N_VAR]
         self._neg_sqrt_2sigma = -math.sqrt(2.0 * p.sigma)
@@ -243,10 +242,13 @@ class IdClfQp(Controller[IdClfQpConfig]):
     def _init_fused(self) -> None:
         """Decide whether the compiled tick applies, and write its constants. It needs native
         daqp's C entry point on cold solves (it writes daqp's arrays and calls it straight),
-        the model bound to the QP's rows and a constant J_f (every variant on the device model)."""
+        the model bound to the QP's rows, a constant J_f (every variant on the device model)
+        and numba's BLAS giving numpy's bits (``_kernels.BLAS_AGREES``): then it gives the
+        numpy path's bits."""
         assert self.model is not None
         backend, p, ws = self.backend, self.config, self._ws
-        self._fused = bool(p.kernel and isinstance(backend, DaqpNative) and backend.c_solver is not None
+        self._fused = bool(p.kernel and _kernels.BLAS_AGREES
+                           and isinstance(backend, DaqpNative) and backend.c_solver is not None
                            and not p.warm_start and self.model.D is self._a_eq_d and self.model.jf_constant)
         if not self._fused:
             return
@@ -262,7 +264,6 @@ class IdClfQp(Controller[IdClfQpConfig]):
         ws[k.K_CLF_COST], ws[k.K_W_CLF] = float(self._clf_cost), self._w_clf_cost
         ws[k.K_SW_SENSED:k.K_SW_SENSED + 3] = self._sw_sensed_stance
         ws[k.K_SW_CONTACT:k.K_SW_CONTACT + 3] = self._sw_contact
-        ws[k.K_S_SIGMA], ws[k.K_S_RHO] = math.sqrt(2.0 * p.sigma), math.sqrt(2.0 * p.rho)
         ws[k.K_C_OUT] = self._c_out
 
     def activate(self, state: EstimatedState) -> None:

@@ -1,10 +1,9 @@
 """The compiled QP tick (plugins/_kernels.qp_tick, ``kernel: true``) against the numpy tick
-it replaces (``kernel: false``), to the criterion of docs/decisions/performance.md,
-"Controller, compiled": knee torque within 1e-9 N m, QP status and iterations identical, on
-random ticks (stance on the heel, the sole and the toe, swing, saturated boxes) and on the
-ticks of a recorded lockstep trial. Everything but H and f is the same IEEE operations, so
-the solver's other inputs must agree bit for bit; H and f are summed left to right instead
-of in BLAS's order, so they may differ in the last bits only."""
+it replaces (``kernel: false``): the same bits in every output and in every array the solver
+reads (H, f, A, both bounds, the senses), on random ticks (stance on the heel, the sole and
+the toe, swing, saturated boxes, slew windows) and on the ticks of a recorded lockstep trial
+(docs/decisions/performance.md, "Controller, compiled"; the written criterion for changed
+bits was not needed)."""
 
 from __future__ import annotations
 
@@ -32,7 +31,6 @@ from tests.control.knee_qp import GAIT, SUBJECT, make_knee_qp
 from tests.control.states import stance_state, swing_state
 
 ROOT = Path(__file__).resolve().parents[2]
-TORQUE_TOL_NM = 1e-9  # the written criterion
 
 CASES = [
     (IdClfQp, {}),
@@ -80,15 +78,22 @@ def _inputs(st: EstimatedState, ankle: float) -> ControlInputs:
 def _solver_inputs(c: IdClfQp) -> list[bytes]:
     b = c.backend
     assert isinstance(b, id_clf_qp.DaqpNative)
-    return [b.A.tobytes(), b.bu.tobytes(), b.bl.tobytes(), b.sense.tobytes()]
+    return [c._h.tobytes(), c._f.tobytes(), b.A.tobytes(), b.bu.tobytes(), b.bl.tobytes(), b.sense.tobytes()]
+
+
+def _bits(v: object) -> object:
+    if isinstance(v, float):
+        return np.float64(v).tobytes()  # -0.0 != 0.0, NaN == NaN
+    if isinstance(v, dict):
+        return {k: _bits(x) for k, x in v.items()}
+    return v
 
 
 def _agree(a: ControllerOutput, b: ControllerOutput) -> None:
-    ua, ub = a.torque_nm["knee"], b.torque_nm["knee"]
-    assert math.isfinite(ua) == math.isfinite(ub)
-    if math.isfinite(ua):
-        assert abs(ua - ub) <= TORQUE_TOL_NM
-    assert (a.qp_status, a.qp_iterations, a.ok, a.reason) == (b.qp_status, b.qp_iterations, b.ok, b.reason)
+    """Every field bit for bit, the solve's wall time aside."""
+    for name in a.__slots__:
+        if name != "solve_time_s":
+            assert _bits(getattr(a, name)) == _bits(getattr(b, name)), name
 
 
 def _counting(monkeypatch: pytest.MonkeyPatch) -> list[int]:
@@ -111,30 +116,20 @@ def test_kernel_tick_agrees_with_numpy_tick_on_random_ticks(device: DeviceSpec, 
     new = make_knee_qp(cls, device, **params)
     old = make_knee_qp(cls, device, kernel=False, **params)
     assert new._fused and not old._fused
-    n, h_diff, rx_seen = 90, 0.0, set()
+    n, rx_seen = 90, set()
     for st in _states(device, gait, n, 41):
         a, b = new.update(_inputs(st, 2.5)), old.update(_inputs(st, 2.5))
         _agree(a, b)
-        # the solver's inputs other than H and f: the same operations, so the same bits; the
-        # force-estimating F_f (in b_eq) uses the previous tick's torque, one solution apart
-        ni, oi = _solver_inputs(new), _solver_inputs(old)
-        if cls is IdClfQpForceEstimate:
-            assert (ni[0], ni[3]) == (oi[0], oi[3])
-            np.testing.assert_allclose(new.backend.bu, old.backend.bu, rtol=1e-9)  # type: ignore[union-attr]
-        else:
-            assert ni == oi
-        scale = max(1.0, float(np.max(np.abs(old._h))))
-        h_diff = max(h_diff, float(np.max(np.abs(new._h - old._h))) / scale)
-        np.testing.assert_allclose(new._f, old._f, rtol=1e-12, atol=1e-9)
+        assert _solver_inputs(new) == _solver_inputs(old)
+        assert new.x_prev.tobytes() == old.x_prev.tobytes()
         rx_seen.add(np.sign(new._ws[_kernels.K_PIVOT_RX]))
         assert new._ws[_kernels.K_PIVOT_RX] == old._pivot_rx
     assert calls[0] == n  # the compiled tick ran on every tick
-    assert h_diff <= 1e-14  # last bits only
     if params.get("contact_point", "pivot") == "pivot" and cls is IdClfQp:
         assert rx_seen == {-1.0, 0.0, 1.0}  # heel, sole point and toe all exercised
 
 
-def test_the_criterion_can_fail(device: DeviceSpec, gait: Gait, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_one_ulp_is_seen(device: DeviceSpec, gait: Gait, monkeypatch: pytest.MonkeyPatch) -> None:
     """A kernel one ulp off in one input (the ankle torque) is seen by the same checks."""
     real = id_clf_qp.qp_tick
 
@@ -190,7 +185,7 @@ def test_slew_window_is_a_per_tick_input(device: DeviceSpec, gait: Gait) -> None
         _agree(a, b)
         low, high = new.limits.torque_window(applied["knee"], new.u_max)
         assert low <= a.torque_nm["knee"] <= high
-        assert _solver_inputs(new)[3] == _solver_inputs(old)[3]  # senses, the box's included
+        assert _solver_inputs(new) == _solver_inputs(old)
         bound += a.torque_nm["knee"] in (low, high)
     assert bound >= 5 and new.window_retries == old.window_retries == 0
 
@@ -205,10 +200,15 @@ def test_missing_forces_fail_before_the_kernel(device: DeviceSpec, gait: Gait,
     assert not out.ok and out.reason == "measured forces missing" and calls[0] == 0
 
 
-def test_kernel_off_or_inapplicable_keeps_the_numpy_tick(device: DeviceSpec) -> None:
+def test_kernel_off_or_inapplicable_keeps_the_numpy_tick(device: DeviceSpec,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    assert _kernels.blas_agrees(seed=7)  # numba's BLAS products are numpy's bits here
+    assert make_knee_qp(IdClfQp, device)._fused
     assert not make_knee_qp(IdClfQp, device, kernel=False)._fused
     assert not make_knee_qp(IdClfQp, device, warm_start=True)._fused  # the wrapper's warm start
     assert not make_knee_qp(IdClfQp, device, backend="quadprog")._fused
+    monkeypatch.setattr(_kernels, "BLAS_AGREES", False)  # another BLAS build: the numpy tick
+    assert not make_knee_qp(IdClfQp, device)._fused
 
 
 def test_compiled_at_import_once(device: DeviceSpec, gait: Gait) -> None:
