@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from framework import _estimation_kernel as _scan_kernel
 from framework.config.device import DeviceSpec
 from framework.config.estimation import EstimationConfig
 from framework.gait import ContactGuard, Gait, StancePhase, load_gait, resolve_gait_path
@@ -60,6 +61,7 @@ class InsoleSummary:
 
 
 _ZERO_SUMMARY = InsoleSummary(0.0, 0.0, 0.0, 0.0)
+_RAW_FZ, _COP_Y1 = _scan_kernel.RAW_FZ, _scan_kernel.COP_Y + 1  # the compiled scan's outputs
 #: Scans between exact recomputations of the running sums.
 _EXACT_SUM_EVERY = 1000
 
@@ -72,10 +74,12 @@ class InsoleProcessor:
     precomputed weight rows are needed (``1^T S``, ``x^T S``, ``y^T S`` scaled to
     newtons), and the moving average keeps running sums of those three numbers.
     The full smoothed map is built on demand (:meth:`smoothed_map_kpa`), for
-    display only.
+    display only. Per scan the work is one compiled call (``framework/_estimation_kernel``,
+    the same bits as the numpy code, which stays for ``compiled=False`` and wherever the
+    kernel's import-time check against numpy fails).
     """
 
-    def __init__(self, device: DeviceSpec, sigma_cells: float, window: int) -> None:
+    def __init__(self, device: DeviceSpec, sigma_cells: float, window: int, compiled: bool = True) -> None:
         layout = insole_layout(device.foot.insole)
         self.x = layout.x_m
         self.y = layout.y_m
@@ -97,6 +101,9 @@ class InsoleProcessor:
         self._n_per_kpa = 1000.0 * self.area_m2
         self._cells = np.zeros((window, layout.n_cells))  # clipped raw scans, for the map
         self._parts = np.zeros((window, 3))                # per-scan (Fz, sum x F, sum y F)
+        self.compiled = compiled and _scan_kernel.AGREES
+        self._st = np.zeros(_scan_kernel.STATE_SIZE)  # the compiled scan's sums and outputs
+        self._scan = _scan_kernel.scan
         self.reset()
 
     def reset(self) -> None:
@@ -105,6 +112,11 @@ class InsoleProcessor:
         self._s_fz = self._s_xf = self._s_yf = 0.0
         self._count = self._head = self._since_exact = 0
         self._last_seq = -1
+        st = self._st
+        st[:] = 0.0
+        st[_scan_kernel.N_PER_KPA] = self._n_per_kpa
+        st[_scan_kernel.WINDOW] = self.window
+        st[_scan_kernel.EXACT_EVERY] = _EXACT_SUM_EVERY
         self.fz_n = self.my_nm = self.cop_x_m = self.cop_y_m = 0.0
         self.raw_fz_n = 0.0  # the latest scan's plain cell sum (contact detection)
         self._summary: InsoleSummary | None = _ZERO_SUMMARY
@@ -130,6 +142,14 @@ class InsoleProcessor:
         if cells.shape != (self.n_cells,):
             raise ValueError(f"insole frame has {cells.size} cells, layout has {self.n_cells}")
         self._last_seq = seq
+        if self.compiled:
+            if not cells.flags.c_contiguous:
+                cells = np.ascontiguousarray(cells)
+            st = self._st
+            self._scan(cells, self._cells, self._parts, self.weights, st)
+            self.raw_fz_n, self.fz_n, self.my_nm, self.cop_x_m, self.cop_y_m = st[_RAW_FZ:_COP_Y1].tolist()
+            self._summary = None
+            return
         head = self._head
         row = self._cells[head]
         np.maximum(cells, 0.0, out=row)
@@ -160,9 +180,10 @@ class InsoleProcessor:
 
     def smoothed_map_kpa(self) -> FloatArray:
         """Smoothed, time-averaged pressure map (kPa per cell), for display (allocates)."""
-        if self._count == 0:
+        count = int(self._st[_scan_kernel.COUNT]) if self.compiled else self._count
+        if count == 0:
             return np.zeros(self.n_cells)
-        return np.asarray(self.smooth @ (self._cells.sum(axis=0) / self._count))
+        return np.asarray(self.smooth @ (self._cells.sum(axis=0) / count))
 
 
 class SocketForceEstimator:
