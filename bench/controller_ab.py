@@ -10,6 +10,12 @@ force-estimating variants replay the force-sensing trial's inputs). Timing field
 ``framework/{model,estimation,clf}.py`` and ``plugins/{qp_backends,id_clf_qp}.py`` loaded
 under another package name; everything else is shared.
 
+The replayed controllers get the run's joint limits, so the recorded ``applied_nm`` sets
+their slew window as in the loop. A second section, ``compiled_vs_numpy``, replays the same
+inputs into the working tree's controller with the compiled tick (``kernel: true``, the
+default) and without it (``kernel: false``), and the estimator with and without the compiled
+insole scan: the same comparison, within one tree.
+
 Usage: python bench/controller_ab.py [--base COMMIT] [--ticks 2000] [--seed N] [--quick]
 Prints one JSON object: mismatching ticks per output (0 = bit-identical), the largest
 torque difference, QP status agreement, and the per-call times of both (p50 / p99, us).
@@ -36,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 
 from framework.config.loader import load_config  # noqa: E402
 from framework.controller import ControlInputs, ControllerContext  # noqa: E402
+from framework.limits import joint_limits  # noqa: E402
 from framework.loop import ControlLoop  # noqa: E402
 from framework.signals import ControllerOutput, EstimatedState, SensorFrame  # noqa: E402
 
@@ -165,7 +172,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         old = load_base(base_commit, Path(tmp))
         device, gait, rate = config.device, config.gait, config.scheduler.rate_hz
-        context = ControllerContext("knee", rate, device, config.subject, gait, estimation=config.estimation)
+        limits = joint_limits(config.safety, device, ("knee", "ankle"), rate)
+        context = ControllerContext("knee", rate, device, config.subject, gait, estimation=config.estimation,
+                                    limits=limits)
         result: dict[str, Any] = {"bench": "controller_ab", "base": base_commit[:10], "ticks": len(inputs),
                                   "frames": len(frames), "seed": config.sim.seed}
         # the estimator
@@ -208,9 +217,51 @@ def main() -> None:
                 "old_us": pct(times[0]), "new_us": pct(times[1]),
                 "ratio_p50": round(float(np.median(times[0]) / np.median(times[1])), 3),
             }
+        result["compiled_vs_numpy"] = compiled_vs_numpy(new_est, new_qp, config, context, frames, inputs)
     result["bit_identical"] = not result["estimator"]["mismatching_ticks"] and all(
         not result[name]["mismatching_ticks"] for name in VARIANTS)
     print(json.dumps(result))
+
+
+def alternate(calls: list[Any], items: list[Any]) -> tuple[list[list[Any]], list[list[float]]]:
+    """Each item into each call, in alternating order; (outputs, times) per call."""
+    outs: list[list[Any]] = [[], []]
+    times: list[list[float]] = [[], []]
+    pc = time.perf_counter
+    for i, item in enumerate(items):
+        for k in ((0, 1) if i % 2 == 0 else (1, 0)):
+            t0 = pc()
+            out = calls[k](item)
+            times[k].append(pc() - t0)
+            outs[k].append(out)
+    return outs, times
+
+
+def compiled_vs_numpy(est_mod: Any, qp_mod: Any, config: Any, context: ControllerContext,
+                      frames: list[SensorFrame], inputs: list[ControlInputs]) -> dict[str, Any]:
+    """The working tree with its compiled parts (index 0) against the same tree without."""
+    ests = [est_mod.Estimator(context.device, context.gait_file, context.rate_hz, config.estimation)
+            for _ in range(2)]
+    ests[1].insole.compiled = False
+    outs, times = alternate([e.update for e in ests], frames)
+    result: dict[str, Any] = {"estimator": {"compiled_scan": ests[0].insole.compiled,
+                                            "mismatching_ticks": compare(outs[0], outs[1]),
+                                            "compiled_us": pct(times[0]), "numpy_us": pct(times[1])}}
+    for name in VARIANTS:
+        ctrls = []
+        for kernel in (True, False):
+            ctrl = getattr(qp_mod, name).from_params({"kernel": kernel}, "knee")
+            ctrl.configure(context)
+            ctrl.activate(inputs[0].state)
+            ctrls.append(ctrl)
+        outs, times = alternate([c.update for c in ctrls], inputs)
+        result[name] = {"compiled_tick": ctrls[0]._fused, "mismatching_ticks": compare(outs[0], outs[1]),
+                        "qp_status_equal": all(a.qp_status == b.qp_status for a, b in zip(*outs, strict=True)),
+                        "solved": sum(o.ok for o in outs[0]),
+                        "compiled_us": pct(times[0]), "numpy_us": pct(times[1]),
+                        "ratio_p50": round(float(np.median(times[1]) / np.median(times[0])), 3)}
+    result["bit_identical"] = all(not result[k]["mismatching_ticks"] for k in ("estimator", *VARIANTS))
+    return result
 
 
 if __name__ == "__main__":
