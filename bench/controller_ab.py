@@ -81,6 +81,12 @@ def load_base(commit: str, into: Path) -> dict[str, Any]:
     return mods
 
 
+def _copy_inputs(inp: ControlInputs) -> ControlInputs:
+    """A deep copy; ``applied_nm`` is the loop's read-only view (not copyable): its values."""
+    return ControlInputs(inp.t_s, inp.dt_s, copy.deepcopy(inp.state), copy.deepcopy(inp.sensors),
+                         dict(inp.known_torques_nm), dict(inp.applied_nm))
+
+
 def record(ticks: int, seed: int | None) -> tuple[Any, list[SensorFrame], list[ControlInputs]]:
     """(config, the estimator's frames, the knee QP's inputs) of a lockstep trial."""
     import plugins.id_clf_qp as qp
@@ -95,7 +101,7 @@ def record(ticks: int, seed: int | None) -> tuple[Any, list[SensorFrame], list[C
 
     def rec_update(self: Any, inp: ControlInputs) -> ControllerOutput:
         if type(self) is qp.IdClfQp and self.slot == "knee":
-            inputs.append(copy.deepcopy(inp))
+            inputs.append(_copy_inputs(inp))
         return real_update(self, inp)
 
     def rec_est(self: Any, frame: SensorFrame) -> EstimatedState:

@@ -221,6 +221,12 @@ def test_compiled_at_import_once(device: DeviceSpec, gait: Gait) -> None:
     assert len(_kernels.qp_tick.signatures) == 1
 
 
+def _copy_inputs(inp: ControlInputs) -> ControlInputs:
+    """A deep copy; ``applied_nm`` is the loop's read-only view (not copyable): its values."""
+    return ControlInputs(inp.t_s, inp.dt_s, copy.deepcopy(inp.state), copy.deepcopy(inp.sensors),
+                         dict(inp.known_torques_nm), dict(inp.applied_nm))
+
+
 def _record(ticks: int) -> list[ControlInputs]:
     """The knee QP's inputs over a lockstep trial of the rubber-floor config."""
     config = load_config(ROOT / "configs/sim_rubber_floor.yaml", [f"duration_s={ticks / 166.0 + 1.0}",
@@ -231,7 +237,7 @@ def _record(ticks: int) -> list[ControlInputs]:
 
     def rec_update(self: IdClfQp, inp: ControlInputs) -> ControllerOutput:
         if type(self) is IdClfQp and self.slot == "knee":
-            inputs.append(copy.deepcopy(inp))
+            inputs.append(_copy_inputs(inp))
         return real_update(self, inp)
 
     IdClfQp.update = rec_update  # type: ignore[method-assign]
