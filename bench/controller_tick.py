@@ -10,7 +10,9 @@ terms (``DeviceModel.compute`` timed on the same state), the QP solve (the
 controller's own ``solve_time_s``) and the rest (assembly and per-tick overhead).
 
 Usage: python bench/controller_tick.py [--strides 30] [--rate 166] [--priority N] [--cpu K] [--profile]
-       [--floor c|python]
+       [--floor c|python] [--numpy]
+``--numpy`` runs the controller and the estimator without their compiled parts (the ID-CLF-QP's
+``kernel: false``, the insole scan's ``compiled=False``; the same bits), for a same-tree A/B.
 ``--priority`` / ``--cpu`` apply the control loop's own real-time settings (SCHED_FIFO,
 affinity; ``framework.scheduler``) to the measurement, as a deployed loop runs; off by
 default, since on a shared machine they take a core from everyone else. ``--profile`` adds
@@ -347,6 +349,7 @@ def main() -> None:
     parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
     parser.add_argument("--quick", action="store_true", help="a few seconds: 3 strides")
     parser.add_argument("--profile", action="store_true", help="add a cProfile pass (top entries)")
+    parser.add_argument("--numpy", action="store_true", help="without the compiled tick and insole scan")
     parser.add_argument("--floor", choices=("c", "python"), default="c",
                         help="the floor's daqp call: the C entry point (default) or daqp.solve")
     args = parser.parse_args()
@@ -357,7 +360,11 @@ def main() -> None:
     subject = load_data_file("subjects", "subject1", SubjectSpec, ROOT / "configs")
     frames = synthetic_frames(device, subject, args.rate, args.strides)
     est = Estimator(device, str(GAIT), args.rate, EstimationConfig())
-    ctrl = IdClfQp.from_params({}, "knee")
+    params: dict[str, Any] = {}
+    if args.numpy:
+        params["kernel"] = False
+        est.insole.compiled = False
+    ctrl = IdClfQp.from_params(params, "knee")
     assert isinstance(ctrl, IdClfQp)
     # the run's limits (the safety layer's defaults), as the loop passes them
     limits = joint_limits(SafetyConfig(), device, ("knee", "ankle"), args.rate)
@@ -382,6 +389,8 @@ def main() -> None:
         "controller_update_us": full_p,
         "floor_us": floor_p,
         "floor_solver": floor.solver,
+        "compiled": {"tick": bool(getattr(ctrl, "_fused", False)),
+                     "insole_scan": bool(getattr(est.insole, "compiled", False))},
         "ratio_p99": round(ratio_p99, 2),
         "ratio_p50": round(ratio_p50, 2),
         "breakdown_us": {k: pct(r[k]) for k in ("estimator", "model_terms", "assembly_and_overhead",
