@@ -24,12 +24,23 @@ rubber floor 45 / 11, track 37 / 11, grass 31 / 11, sidewalk 43 / 11.
   43 / 38 / 20 / 35) but half of its acceleration offset lands on the next tick (12-18 N m),
   and the touchdown's feedforward step is the contact model change.
 
+Fifth pass (walking.md, after the lead's "one set of limits": the controllers saturate to the
+slew window, so safety rate events are gone, 0 / 11 per terrain with the default configs):
+``swing_setpoint: rigid_foot`` (hold the lift-off angle until the swing curve, past its
+pre-swing minimum, comes back up) removes the quasi-stiffness ankle's early-swing scuffs, and
+``ground_bound`` (stance torque within what the insole's normal force can react at the sole's
+heel / toe) its wound-spring step at lift-off. Quasi-stiffness + rigid_foot + ground_bound:
+0 safety actions on the four terrains, but the ankle still asks more than the slew on the
+lift-off and touchdown ticks (17-20 per 15 s) and the sidewalk walk bounces, so by its
+criterion it stays opt-in.
+
 The walking test is a strict xfail: it measures the count and fails loudly the day the
 limits agree. The tests below it check the pieces of the second pass on their own."""
 
 from __future__ import annotations
 
 import collections
+import math
 from pathlib import Path
 
 import numpy as np
@@ -232,3 +243,116 @@ def test_a_setting_of_the_law_not_in_use_is_refused(params: dict[str, object], w
         AnkleSetpointPD.from_params(params, "ankle")
     both = {"stance_law": "quasi_stiffness", "stance_stiffness_nm_rad_kg": 6.0}
     assert AnkleSetpointPD.from_params(both, "ankle").config.stance_stiffness_nm_rad_kg == 6.0
+
+
+def _swing_tick(pd: AnkleSetpointPD, domain: Domain, ankle: float, tau: float) -> tuple[float, float]:
+    q = np.array([0.0, 0.0, 0.0, 0.5, ankle])
+    st = EstimatedState(0.0, q, np.zeros(5), domain, tau, np.zeros(3), np.zeros(3), True)
+    out = pd.update(ControlInputs(0.0, 1.0 / 166.0, st, SensorFrame(0.0, {}, None, None, None), {}))
+    return out.desired_rad["ankle"], out.torque_nm["ankle"]
+
+
+def test_rigid_foot_swing_holds_the_lift_off_angle(device: DeviceSpec, subject: SubjectSpec) -> None:
+    """walking.md, fifth pass: after lift-off the set-point does not plantarflex below the angle
+    the foot left the ground at until the swing curve, past its minimum (-0.23 rad, the
+    human's pre-swing push-off), comes back up to it; then it follows the curve to heel strike."""
+    pd = _ankle(device, subject, stance_law="quasi_stiffness", swing_setpoint="rigid_foot")
+    assert pd.gait is not None
+    curve = pd.gait.curve(Domain.NON_STANCE, "ankle")
+    taus = np.linspace(0.0, 1.0, 1001)
+    values = np.array([curve.value(float(t)) for t in taus])
+    i_min = int(np.argmin(values))
+    assert values[i_min] < -0.2 and 0.1 < taus[i_min] < 0.3  # the pre-swing plantarflexion
+    peak = float(values[i_min:].max())
+    assert pd.swing_peak_rad == pytest.approx(peak, abs=1e-5)
+    for lift_off in (0.0, 0.04, 0.16, 0.31):
+        _swing_tick(pd, Domain.STANCE, lift_off, 0.95)
+        first, torque = _swing_tick(pd, Domain.NON_STANCE, lift_off, 0.0)
+        hold = min(lift_off, peak)
+        assert pd.swing_hold_rad == pytest.approx(hold)
+        # the first swing tick asks nothing of a foot at rest where it left the ground
+        # (or pulls a foot beyond the curve's peak back towards it)
+        assert first == pytest.approx(max(hold, values[0]))
+        assert torque == pytest.approx(pd.gains_swing[0] * (first - lift_off))
+        sp = np.array([pd.setpoint(Domain.NON_STANCE, float(t)) for t in taus])
+        rejoin = pd.swing_rejoin_tau
+        assert taus[i_min] < rejoin <= taus[i_min:][np.argmax(values[i_min:])] + 1e-3
+        before = taus < rejoin
+        assert np.all(sp[before] >= hold - 1e-12)  # never plantarflexed below the hold
+        assert np.allclose(sp[before], np.maximum(values[before], hold))
+        assert np.allclose(sp[~before], values[~before])
+        assert np.max(np.abs(np.diff(sp))) < 0.01  # continuous: no step where the curve is rejoined
+        assert sp[-1] == pytest.approx(pd.gait.curve(Domain.STANCE, "ankle").value(0.0), abs=1e-6)
+    # a later stance releases the hold; the swing after it holds its own lift-off angle
+    _swing_tick(pd, Domain.STANCE, 0.1, 0.5)
+    assert pd.swing_hold_rad == -math.inf
+    assert pd.setpoint(Domain.NON_STANCE, 0.2) == pytest.approx(curve.value(0.2))
+
+
+def test_rigid_foot_swing_without_a_lift_off_follows_the_curve(device: DeviceSpec, subject: SubjectSpec) -> None:
+    """Taking over mid-swing (a fallback) or starting in swing: no lift-off was seen, so there
+    is no angle to hold. ``swing_setpoint: gait`` never holds."""
+    pd = _ankle(device, subject, swing_setpoint="rigid_foot")
+    assert pd.gait is not None
+    curve = pd.gait.curve(Domain.NON_STANCE, "ankle")
+    assert _swing_tick(pd, Domain.NON_STANCE, 0.2, 0.2)[0] == pytest.approx(curve.value(0.2))
+    _swing_tick(pd, Domain.STANCE, 0.2, 0.95)
+    q = np.array([0.0, 0.0, 0.0, 0.5, 0.2])
+    pd.activate(EstimatedState(0.0, q, np.zeros(5), Domain.NON_STANCE, 0.1, np.zeros(3), np.zeros(3), True))
+    assert _swing_tick(pd, Domain.NON_STANCE, 0.2, 0.2)[0] == pytest.approx(curve.value(0.2))
+    plain = _ankle(device, subject, swing_setpoint="gait")
+    _swing_tick(plain, Domain.STANCE, 0.2, 0.95)
+    assert _swing_tick(plain, Domain.NON_STANCE, 0.2, 0.2)[0] == pytest.approx(curve.value(0.2))
+
+
+def test_ground_bound_keeps_the_stance_torque_to_what_the_load_can_react(device: DeviceSpec,
+                                                                          subject: SubjectSpec) -> None:
+    """walking.md, fifth pass addendum: with the load's centre of pressure between the sole's
+    heel (-0.06 m) and toe (+0.19 m) contact points the ground reacts ankle moments in
+    [-Fz toe_x, -Fz heel_x]; the stance command stays inside, and with the load gone it is 0
+    (no push-off moment spinning an unloaded foot). No insole force (NaN): no bound."""
+    pd = _ankle(device, subject, stance_law="quasi_stiffness", ground_bound=True)
+    assert (pd.heel_x_m, pd.toe_x_m) == (device.foot.heel_x_m, device.foot.toe_x_m) == (-0.06, 0.19)
+    assert pd.ground_reaction_bound(-200.0, 500.0) == pytest.approx(-95.0)
+    assert pd.ground_reaction_bound(50.0, 500.0) == pytest.approx(30.0)
+    assert pd.ground_reaction_bound(-20.0, 500.0) == -20.0
+    assert pd.ground_reaction_bound(-20.0, -5.0) == 0.0
+    assert pd.ground_reaction_bound(-20.0, math.nan) == -20.0
+
+    def stance_torque(ankle: float, fz: float) -> float:
+        q = np.array([0.0, 0.0, 0.0, 0.2, ankle])
+        st = EstimatedState(0.0, q, np.zeros(5), Domain.STANCE, 0.5, np.zeros(3), np.array([math.nan, fz, 0.0]),
+                            True)
+        return pd.update(ControlInputs(0.0, 1.0 / 166.0, st, SensorFrame(0.0, {}, None, None, None),
+                                       {})).torque_nm["ankle"]
+
+    # the spring's -0.2 rad x 336.7 N m/rad = -67 N m: all of it under 600 N, 7.6 N m under 40 N
+    wound = pd.hold_rad + 0.2
+    assert stance_torque(wound, 600.0) == pytest.approx(-pd.gains_stance[0] * 0.2)
+    assert stance_torque(wound, 40.0) == pytest.approx(-40.0 * 0.19)
+    off = _ankle(device, subject, stance_law="quasi_stiffness")
+    assert off.config.ground_bound is False  # opt-in unless the criterion says otherwise
+
+
+@pytest.mark.slow
+def test_opt_in_ankle_leaves_the_safety_layer_nothing_to_do() -> None:
+    """walking.md, fifth pass: quasi-stiffness stance, rigid-foot swing and the ground bound,
+    15 s on the rubber floor at epsilon 0.025: no fall, no safety action (the default configs:
+    11 ankle joint-limit events), the ankle's peak below the soft limit (default 0.36 rad, the
+    plant's stop) and the foot leaving the ground less dorsiflexed (default 0.30 rad)."""
+    config = load_config(CONFIGS / "sim_rubber_floor.yaml", [
+        "duration_s=15", "scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false",
+        "telemetry.name=test_limits_opt_in_ankle", "telemetry.capacity=4096",
+        "controllers.knee.params.epsilon=0.025", "controllers.ankle.params.stance_law=quasi_stiffness",
+        "controllers.ankle.params.swing_setpoint=rigid_foot", "controllers.ankle.params.ground_bound=true"])
+    ticks, events, _ = simulate(config)
+    assert not [e for e in events if e["kind"] == "fall"]
+    actions = collections.Counter(e["kind"] for e in events if e["kind"] in SAFETY_KINDS)
+    assert not actions, dict(actions)
+    ankle = ticks["joint_pos_rad"][:, 1]
+    soft_max = config.device.joints.ankle.position_max_rad - config.safety.joint_limit_margin_rad
+    assert ankle.max() < soft_max - 0.02  # measured 0.275 against 0.32
+    domain = ticks["domain"].astype(int)
+    lift_off = np.nonzero((domain[1:] == int(Domain.NON_STANCE)) & (domain[:-1] == int(Domain.STANCE)))[0] + 1
+    assert len(lift_off) >= 8
+    assert float(np.median(ankle[lift_off])) < 0.25  # measured 0.18
