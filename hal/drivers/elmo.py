@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
 import time
 
@@ -57,6 +58,19 @@ from hal.transports.can_bus import (
 log = logging.getLogger(__name__)
 _STOPPED = frozenset({DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE, DriveState.QUICK_STOP_ACTIVE})
 #: States an enable request passes through on its way to operation enabled.
+#: The controlword that takes each state one step towards operation enabled.
+_ENABLE_STEP = {
+    DriveState.SWITCH_ON_DISABLED: cia402.CW_SHUTDOWN,
+    DriveState.READY_TO_SWITCH_ON: cia402.CW_SWITCH_ON,
+    DriveState.SWITCHED_ON: cia402.CW_ENABLE_OPERATION,
+    DriveState.OPERATION_ENABLED: cia402.CW_ENABLE_OPERATION,
+}
+#: The TPDO layouts of hal.codecs.cia402 (statusword u16, position i32; velocity i32, torque i16).
+_TPDO1_S, _TPDO2_S = struct.Struct("<Hi"), struct.Struct("<ih")
+_TPDO1_SIZE, _TPDO1_UNPACK = _TPDO1_S.size, _TPDO1_S.unpack
+_TPDO2_SIZE, _TPDO2_UNPACK = _TPDO2_S.size, _TPDO2_S.unpack
+#: DriveState per statusword seen (cia402.state_from_statusword tries its patterns in order).
+_STATES: dict[int, DriveState] = {}
 _ENABLING = frozenset({DriveState.SWITCH_ON_DISABLED, DriveState.READY_TO_SWITCH_ON, DriveState.SWITCHED_ON})
 
 
@@ -341,12 +355,7 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
             return self._fault_reset_edge()
         if state is DriveState.QUICK_STOP_ACTIVE:
             return cia402.CW_DISABLE_VOLTAGE  # quick stop -> switch on disabled, then re-enable
-        return {
-            DriveState.SWITCH_ON_DISABLED: cia402.CW_SHUTDOWN,
-            DriveState.READY_TO_SWITCH_ON: cia402.CW_SWITCH_ON,
-            DriveState.SWITCHED_ON: cia402.CW_ENABLE_OPERATION,
-            DriveState.OPERATION_ENABLED: cia402.CW_ENABLE_OPERATION,
-        }.get(state, cia402.CW_SHUTDOWN)
+        return _ENABLE_STEP.get(state, cia402.CW_SHUTDOWN)
 
     def _fault_reset_edge(self) -> int:
         """0 then 0x80 on successive ticks (a rising edge of bit 7), rate limited."""
@@ -359,12 +368,15 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
 
     # receive path (the bus's dispatch: notifier thread at start-up, then the loop) ----
     def _on_tpdo1(self, can_id: int, data: bytes, timestamp: float) -> None:
-        try:
-            statusword, position = cia402.decode_tpdo1(data)
-        except ValueError:
+        # = cia402.decode_tpdo1 and state_from_statusword, inline (the loop's tick): the
+        # length check, one unpack, the state from a per-statusword cache
+        if len(data) != _TPDO1_SIZE:
             self.stats.errors += 1
             return
-        state = cia402.state_from_statusword(statusword)
+        statusword, position = _TPDO1_UNPACK(data)
+        state = _STATES.get(statusword)
+        if state is None:
+            state = _STATES[statusword] = cia402.state_from_statusword(statusword)
         stopped = _STOPPED
         if state in stopped and self.drive_state not in stopped and not self.config.auto_recover:
             self._latched = True
@@ -375,11 +387,10 @@ class ElmoDrive(StreamingDevice[JointState], JointActuator):
 
     def _on_tpdo2(self, can_id: int, data: bytes, timestamp: float) -> None:
         # TPDOs carry no SYNC counter, so a sample is a TPDO1 followed by a TPDO2.
-        try:
-            velocity, torque = cia402.decode_tpdo2(data)
-        except ValueError:
+        if len(data) != _TPDO2_SIZE:  # = cia402.decode_tpdo2, inline
             self.stats.errors += 1
             return
+        velocity, torque = _TPDO2_UNPACK(data)
         first, self._tpdo1 = self._tpdo1, None
         master = self.master
         if first is None or master is None:

@@ -167,8 +167,8 @@ class SharedCanBus:
         try:
             if self._recv_frames is not None:
                 frames = self._recv_frames(limit)
-                for can_id, data, stamp in frames:
-                    self._dispatch(can_id, data, stamp)
+                if frames:
+                    self._dispatch_all(frames)
                 n = len(frames)
                 left = bool(getattr(self.bus, "rx_backlog", 0))
             else:
@@ -210,6 +210,32 @@ class SharedCanBus:
             if self.send_errors <= 5:
                 log.warning("can %s: send 0x%03X failed: %s", self.config.channel, can_id, exc)
             return False
+
+    def _dispatch_all(self, frames: list[tuple[int, bytes, float]]) -> None:
+        """:meth:`_dispatch` for a tick's standard frames, the loop inline (the loop's
+        thread: one Python call per frame less)."""
+        listeners, subs = self._listeners, self._subs
+        for can_id, data, timestamp in frames:
+            for listener, ids in listeners:
+                if ids is not None and can_id not in ids:
+                    continue
+                try:
+                    listener(can_id, data, timestamp)
+                except Exception as exc:  # as in _dispatch
+                    self.errors += 1
+                    if self.errors <= 5:
+                        log.warning("can %s: listener failed: %s", self.config.channel, exc)
+            callbacks = subs.get(can_id)
+            if not callbacks:
+                continue
+            for callback in callbacks:
+                try:
+                    callback(can_id, data, timestamp)
+                except Exception as exc:  # as in _dispatch
+                    self.errors += 1
+                    if self.errors <= 5:
+                        log.warning("can %s: handler for 0x%03X failed: %s", self.config.channel,
+                                    can_id, exc)
 
     def _dispatch(self, can_id: int, data: bytes, timestamp: float, extended: bool = False) -> None:
         for listener, ids in self._listeners:

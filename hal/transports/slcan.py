@@ -34,11 +34,20 @@ from collections import deque
 from typing import Any
 
 import can
+import numpy as np
 
 from hal.codecs import CodecError
 from hal.codecs import slcan as codec
 from hal.transports import TransportError
 from hal.transports.stream_link import SOCKET_PREFIX, parse_socket_url
+
+_scan: Any
+try:  # numba is a dependency; without it the regular expression decodes (same results)
+    from hal.transports._slcan_kernel import scan as _scan
+except ImportError:  # pragma: no cover - numba missing
+    _scan = None
+#: Bytes per frame record of the scanner's output (hal.transports._slcan_kernel.RECORD).
+_RECORD = 11
 
 log = logging.getLogger(__name__)
 #: Unsent bytes kept when the port is full; beyond this the frame is refused.
@@ -56,9 +65,65 @@ class SlcanParser(codec.SlcanStreamParser):
     def __init__(self) -> None:
         super().__init__()
         self.ignored = 0  # remote / extended frames skipped by feed_standard
+        # the scanner's output buffers, sized for the largest chunk seen (a read is 4096 B)
+        self._capacity = 0
+        self._out = np.zeros(0, dtype=np.uint8)
+        self._spans = np.zeros(0, dtype=np.int64)
+        self._grow(4096 + codec.MAX_LINE)
 
     def feed_standard(self, chunk: bytes) -> list[tuple[int, bytes]]:
         """As :meth:`feed`, for the loop: standard data frames as ``(id, data)`` without a
+        frame object each; remote and extended frames are counted in :attr:`ignored`
+        (nothing in the loop subscribes to them). Same line splitting, counters and
+        resynchronisation as :meth:`feed`."""
+        return [(can_id, data) for can_id, data, _ in self.feed_frames(chunk, 0.0)]
+
+    def feed_frames(self, chunk: bytes, stamp: float) -> list[tuple[int, bytes, float]]:
+        """:meth:`feed_standard` with each frame's receive stamp, in one compiled scan of
+        the chunk (:mod:`hal.transports._slcan_kernel`) instead of one regular-expression
+        match per line."""
+        if _scan is None:
+            return [(i, d, stamp) for i, d in self.feed_standard_reference(chunk)]
+        buffer = self._buffer
+        if buffer:  # a partial line from the last chunk: scan it with this one
+            data = bytes(buffer) + chunk
+            buffer.clear()
+        else:
+            data = chunk
+        size = len(data)
+        if size > self._capacity:
+            self._grow(size)
+        frames, consumed, bells, bell_rejects, others = _scan(
+            np.frombuffer(data, dtype=np.uint8), self._out, self._spans)
+        self.errors += bells
+        self.rejected += bell_rejects
+        if others:
+            spans = self._spans[:2 * others].tolist()
+            other: list[codec.SlcanFrame] = []
+            line = self._line
+            for k in range(0, 2 * others, 2):
+                line(data[spans[k]:spans[k + 1]], other)
+            self.ignored += len(other)
+        if consumed < size:
+            buffer += data[consumed:]
+            if len(buffer) > codec.MAX_LINE:
+                self.rejected += 1
+                buffer.clear()
+        if not frames:
+            return []
+        self.frames += frames
+        raw = self._out[:frames * _RECORD].tobytes()
+        return [((raw[k] << 8) | raw[k + 1], raw[k + 3:k + 3 + raw[k + 2]], stamp)
+                for k in range(0, frames * _RECORD, _RECORD)]
+
+    def _grow(self, size: int) -> None:
+        self._capacity = size
+        self._out = np.zeros((size // 6 + 1) * _RECORD, dtype=np.uint8)
+        self._spans = np.zeros(2 * size + 2, dtype=np.int64)
+
+    def feed_standard_reference(self, chunk: bytes) -> list[tuple[int, bytes]]:
+        """:meth:`feed_standard` without the compiled scanner (the path without numba, and
+        the reference the tests hold it to). As :meth:`feed`, for the loop: standard data frames as ``(id, data)`` without a
         frame object each (one regular-expression match per line instead of
         ``decode_line``'s checks); remote and extended frames are counted in
         :attr:`ignored` (nothing in the loop subscribes to them). Same line splitting,
@@ -272,8 +337,7 @@ class SlcanBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info}: read failed: {exc}") from exc
         if not chunk:
             raise can.CanOperationError(f"{self.channel_info}: port closed by the other side")
-        stamp = time.time()
-        return [(can_id, data, stamp) for can_id, data in self._parser.feed_standard(chunk)]
+        return self._parser.feed_frames(chunk, time.time())
 
     def _read_available(self, standard_only: bool = False, backoff: bool = True) -> None:
         try:
@@ -290,7 +354,7 @@ class SlcanBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info}: port closed by the other side")
         stamp = time.time()
         if standard_only:
-            self._rx.extend([(can_id, data, stamp) for can_id, data in self._parser.feed_standard(chunk)])
+            self._rx.extend(self._parser.feed_frames(chunk, stamp))
             return
         for frame in self._parser.feed(chunk):
             self._rx.append(can.Message(timestamp=stamp, arbitration_id=frame.can_id,

@@ -219,16 +219,44 @@ def test_fast_slcan_decode_agrees_with_the_codec() -> None:
     stream = b"".join(pieces)
     cuts = sorted(rng.sample(range(1, len(stream)), 300))
     chunks = [stream[a:b] for a, b in itertools.pairwise([0, *cuts, len(stream)])]
-    slow, fast = codec.SlcanStreamParser(), SlcanParser()
+    slow, fast, regex = codec.SlcanStreamParser(), SlcanParser(), SlcanParser()
     expected: list[tuple[int, bytes]] = []
     got: list[tuple[int, bytes]] = []
+    got_regex: list[tuple[int, bytes]] = []
     for chunk in chunks:
         expected += [(f.can_id, f.data) for f in slow.feed(chunk) if not (f.extended or f.remote)]
-        got += fast.feed_standard(chunk)
-    assert got == expected and len(got) > 150
-    assert (fast.frames, fast.acks, fast.errors, fast.rejected) == (
-        slow.frames, slow.acks, slow.errors, slow.rejected)
-    assert fast.ignored == slow.frames - len(expected) > 0
+        got += fast.feed_standard(chunk)  # the compiled scanner
+        got_regex += regex.feed_standard_reference(chunk)
+        assert bytes(fast._buffer) == bytes(regex._buffer)  # the same partial line kept
+    assert got == expected == got_regex and len(got) > 150
+    for parser in (fast, regex):
+        assert (parser.frames, parser.acks, parser.errors, parser.rejected) == (
+            slow.frames, slow.acks, slow.errors, slow.rejected)
+        assert parser.ignored == slow.frames - len(expected) > 0
+
+
+def test_compiled_slcan_scan_on_hostile_lines() -> None:
+    """Each line kind the scanner must refuse or take, alone and in one chunk: lower-case
+    hex, the largest identifier and DLC, DLC / length mismatches, a non-hex digit in the
+    data, an identifier digit above 7, bells inside and after lines, a line over
+    MAX_LINE, an unterminated tail kept for the next chunk."""
+    lines = [b"t7FF811223344556677aa\r", b"t0000\r", b"t1232abcd\r", b"t1232abc\r",
+             b"t1232abcde\r", b"t12320bcg\r", b"t8000\r", b"t12391122334455667788\r",
+             b"T123456781AA\r", b"r1232\r", b"\x07", b"t12\x07", b"z\r", b"\r",
+             b"x" * 40 + b"\r", b"t1231", b"10\r"]
+    for chunking in ([b"".join(lines)], lines):
+        fast, regex = SlcanParser(), SlcanParser()
+        got = [f for chunk in chunking for f in fast.feed_standard(chunk)]
+        want = [f for chunk in chunking for f in regex.feed_standard_reference(chunk)]
+        assert got == want == [(0x7FF, bytes.fromhex("11223344556677aa")), (0x000, b""),
+                               (0x123, b"\xab\xcd"), (0x123, b"\x10")]
+        assert (fast.frames, fast.acks, fast.errors, fast.rejected, fast.ignored) == (
+            regex.frames, regex.acks, regex.errors, regex.rejected, regex.ignored)
+        assert (fast.errors, fast.acks, fast.ignored) == (2, 2, 2)
+    tail = SlcanParser()
+    assert tail.feed_standard(b"t12") == [] and tail.feed_standard(b"31FF\r") == [(0x123, b"\xff")]
+    long = SlcanParser()
+    assert long.feed_standard(b"t" * 40) == [] and long.rejected == 1 and not long._buffer
 
 
 def test_fast_yost_decode_agrees_with_the_codec() -> None:
