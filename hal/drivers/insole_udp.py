@@ -28,7 +28,10 @@ from __future__ import annotations
 import ipaddress
 import math
 import socket
+import struct
+import sys
 import time
+import zlib
 from collections import Counter
 
 import numpy as np
@@ -98,6 +101,15 @@ class InsoleUdpConfig(DriverConfig):
         if self.hmac_key_file and self.hmac_key_env:
             raise ValueError("give hmac_key_file or hmac_key_env, not both")
         return self
+
+
+#: The INSL layout of hal.codecs.insole_udp, for the driver's decode of the usual frame.
+_HEADER = struct.Struct("<4sBBHIQQHH").unpack_from
+_SUMMARY = struct.Struct("<4f").unpack_from
+_CRC = struct.Struct("<I").unpack_from
+_BODY = codec.HEADER_LENGTH + 16  # the cells start after the header and the summary
+_BOTH = codec.TYPE_CELLS | codec.TYPE_SUMMARY
+_LITTLE = sys.byteorder == "little"  # the raw counts are read as native u16 for their maximum
 
 
 class InsoleUdpDriver(StreamingDevice[InsoleFrame], Insole):
@@ -221,17 +233,22 @@ class InsoleUdpDriver(StreamingDevice[InsoleFrame], Insole):
             except CodecError:
                 self._reject("auth")
                 return None
-        try:
-            packet = codec.decode(datagram)
-        except CodecError:
-            self.stats.errors += 1
-            self._reject("codec")
-            return None
+        decoded = self._decode_expected(datagram)
+        if decoded is not None:
+            packet, cells_max = decoded
+        else:  # anything but the layout's usual frame: the codec decides (and names the error)
+            try:
+                packet = codec.decode(datagram)
+            except CodecError:
+                self.stats.errors += 1
+                self._reject("codec")
+                return None
+            cells_max = None
         transit_s = (t_rx_ns - packet.t_send_ns) * 1e-9
         if not self._times_ok(packet, transit_s):
             self._reject("time")
             return None
-        if not self._content_ok(packet):
+        if not self._content_ok(packet, cells_max):
             self._reject("content")
             return None
         if not self._accept_seq(packet.seq):
@@ -272,14 +289,40 @@ class InsoleUdpDriver(StreamingDevice[InsoleFrame], Insole):
             return True
         return False
 
-    def _content_ok(self, packet: codec.InsolePacket) -> bool:
+    def _decode_expected(self, datagram: bytes) -> tuple[codec.InsolePacket, float] | None:
+        """:func:`hal.codecs.insole_udp.decode` for the one frame the loop gets every
+        time (summary and this layout's cells, the right length, the CRC good), with the
+        cells' maximum (kPa) from the raw counts; None for anything else (the codec
+        decodes it). The same packet as the codec's (tests); fewer numpy calls in the
+        loop's tick (each is cold after the loop's sleep)."""
+        n = self.n_cells
+        end = _BODY + 2 * n
+        if len(datagram) != end + 4 or not _LITTLE:
+            return None
+        magic, version, type_bits, hdr_len, seq, t_sample, t_send, n_cells, flags = _HEADER(datagram)
+        if (magic != codec.MAGIC or version != codec.VERSION or hdr_len != codec.HEADER_LENGTH
+                or type_bits != _BOTH or n_cells != n):
+            return None
+        view = memoryview(datagram)
+        if _CRC(datagram, end)[0] != zlib.crc32(view[:end]):
+            return None
+        fz, my, cop_x, cop_y = _SUMMARY(datagram, codec.HEADER_LENGTH)
+        cells = np.frombuffer(datagram, dtype="<u2", count=n, offset=_BODY) * codec.CELL_UNIT_KPA
+        # max(raw) * unit = max(raw * unit): rounding is monotonic (cells.max() of the codec path)
+        cells_max = max(view[_BODY:end].cast("H")) * codec.CELL_UNIT_KPA if n else 0.0
+        return codec.InsolePacket(seq, t_sample, t_send, flags, cells, fz, my, cop_x, cop_y), cells_max
+
+    def _content_ok(self, packet: codec.InsolePacket, cells_max: float | None = None) -> bool:
         cells = packet.cells_kpa
         if cells is None or cells.shape != (self.n_cells,):
             return False
-        if float(cells.max(initial=0.0)) > self.max_cell_kpa:
+        if cells_max is None:
+            cells_max = float(cells.max(initial=0.0))
+        if cells_max > self.max_cell_kpa:
             return False
         fz, my, cop_x, cop_y = packet.fz_n, packet.my_nm, packet.cop_x_m, packet.cop_y_m
-        if not all(math.isfinite(v) for v in (fz, my, cop_x, cop_y)):
+        isfinite = math.isfinite
+        if not (isfinite(fz) and isfinite(my) and isfinite(cop_x) and isfinite(cop_y)):
             return False
         tolerance = 1e-3 * self.max_fz_n  # f32 rounding of a zero-load summary
         return (-tolerance <= fz <= self.max_fz_n + tolerance

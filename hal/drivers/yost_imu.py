@@ -79,6 +79,31 @@ class _StreamParser(yost.StreamParser):
         if self._fast and self.packet_len != _DEFAULT_PACKET.size:
             self._fast = False
 
+    def feed(self, chunk: bytes) -> list[yost.StreamSample]:
+        """The codec's :meth:`~hal.codecs.yost.StreamParser.feed` for the default stream
+        with no acknowledgement expected (the loop's case), the packet checked and
+        unpacked in place in the buffer: same samples, resynchronisation and counters."""
+        if not self._fast or self._acks_expected > 0:
+            return super().feed(chunk)
+        buf = self._buffer
+        buf += chunk
+        out: list[yost.StreamSample] = []
+        size, data_len, unpack = self.packet_len, self.data_len, _DEFAULT_PACKET.unpack_from
+        echo_ok, g, sample = yost.STREAM_ECHO, yost.STANDARD_GRAVITY, yost.StreamSample
+        while len(buf) >= size:
+            (status, stamp, echo, check, length, x, y, z, w, gx, gy, gz, ax, ay, az) = unpack(buf)
+            if echo == echo_ok and length == data_len and check == sum(buf[8:size]) & 0xFF:
+                self._synced = True
+                out.append(sample(stamp, status == 0, (w, x, y, z), (gx, gy, gz), (ax * g, ay * g, az * g)))
+                del buf[:size]
+                continue
+            del buf[0]
+            self.skipped_bytes += 1
+            if self._synced:
+                self.resyncs += 1
+                self._synced = False
+        return out
+
     def _try_decode(self, raw: bytes) -> yost.StreamSample | None:
         if not self._fast:
             return super()._try_decode(raw)
@@ -342,9 +367,11 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
         return out
 
     def _accept(self, raw: yost.StreamSample, t_rx_s: float) -> ImuSample | None:
-        isfinite = math.isfinite
-        if not (all(isfinite(v) for v in raw.quat_wxyz) and all(isfinite(v) for v in raw.gyro_rad_s)
-                and all(isfinite(v) for v in raw.accel_m_s2)) or not _plausible(raw):
+        q, gyro, accel = raw.quat_wxyz, raw.gyro_rad_s, raw.accel_m_s2
+        # All ten finite iff their sum is: they are float32 values (<= 3.4e38, x g for the
+        # accel) as doubles, so a sum of ten cannot overflow; inf or NaN makes it non-finite.
+        if not math.isfinite(q[0] + q[1] + q[2] + q[3] + gyro[0] + gyro[1] + gyro[2]
+                             + accel[0] + accel[1] + accel[2]) or not _plausible(raw):
             self.stats.errors += 1
             return None
         stamp = self._unwrap(raw.timestamp_us)
@@ -357,8 +384,7 @@ class YostImuDriver(StreamingDevice[ImuSample], Imu):
         self._seq += 1
         health = Health.OK if raw.success else Health.FAULT
         reason = "" if raw.success else "IMU header reports failure"
-        sample = ImuSample(np.array(raw.quat_wxyz), np.array(raw.gyro_rad_s),
-                           np.array(raw.accel_m_s2), SampleMeta(t_sample, t_rx_s, self._seq, health, reason))
+        sample = ImuSample(np.array(q), np.array(gyro), np.array(accel), SampleMeta(t_sample, t_rx_s, self._seq, health, reason))
         self._publish(sample, t_rx_s, t_sample)
         return sample
 

@@ -413,3 +413,75 @@ def test_cli_insole_sender_signs_with_the_key_file_and_names_a_missing_one(tmp_p
     assert missing.exit_code == 2 and "nope.key" in missing.output
     with pytest.raises(InsoleSenderError, match="at least 16"):
         InsoleSender(("127.0.0.1", 9), SyntheticGaitSource(LAYOUT), LAYOUT, key=b"short")
+
+
+class _CodecOnly(InsoleUdpDriver):
+    """The driver with every datagram decoded by the codec (the reference path)."""
+
+    def _decode_expected(self, datagram: bytes) -> None:
+        return None
+
+
+def test_usual_frame_decode_agrees_with_the_codec() -> None:
+    """The driver's decode of the usual frame vs the codec, on 3000 seeded datagrams:
+    good ones (cells 0 .. 0xFFFF counts, flags, non-finite summaries), then corrupted,
+    truncated, extended, other cell counts, other type bits and versions. Where it
+    decodes, the same packet (cells bitwise) and the codec's maximum; a driver that
+    always takes the codec publishes the same frames with the same counters."""
+    rng = np.random.default_rng(20)
+    fast = InsoleUdpDriver.from_config("insole", {"port": 0}, DeviceContext())
+    slow = _CodecOnly.from_config("insole", {"port": 0}, DeviceContext())
+    taken = refused = 0
+    t0 = 1_000_000_000
+    for seq in range(1, 3001):
+        n = 101 if rng.random() < 0.85 else int(rng.choice([0, 3, 100, 102]))
+        cells = rng.integers(0, 0x10000, n) * insl.CELL_UNIT_KPA
+        if rng.random() < 0.8:
+            cells = np.minimum(cells, 60.0)  # most frames within full scale
+        summary = (float(rng.uniform(0.0, 800.0)), float(rng.uniform(-20.0, 20.0)),
+                   float(rng.uniform(-0.1, 0.1)), float(rng.uniform(-0.05, 0.05)))
+        if rng.random() < 0.05:
+            summary = (float(rng.choice([np.nan, np.inf, -np.inf])), *summary[1:])
+        t_ns = t0 + seq * 5_000_000
+        dgram = bytearray(_packet(seq, t_ns, cells=cells, flags=int(rng.integers(0, 16)), summary=summary))
+        kind = rng.random()
+        if kind < 0.05:
+            dgram[int(rng.integers(len(dgram)))] ^= 1 << int(rng.integers(8))
+        elif kind < 0.07:
+            del dgram[-int(rng.integers(1, 6)):]
+        elif kind < 0.09:
+            dgram += b"\0\0"
+        elif kind < 0.10:
+            dgram[5] = insl.TYPE_CELLS  # type bits say no summary
+        elif kind < 0.11:
+            dgram[4] = 2  # version
+        data = bytes(dgram)
+        decoded = fast._decode_expected(data)
+        if decoded is not None:
+            taken += 1
+            packet, cells_max = decoded
+            ref = insl.decode(data)
+            assert ref.cells_kpa is not None and packet.cells_kpa is not None
+            assert (packet.seq, packet.t_sample_ns, packet.t_send_ns, packet.flags) == (
+                ref.seq, ref.t_sample_ns, ref.t_send_ns, ref.flags)
+            assert np.array_equal([packet.fz_n, packet.my_nm, packet.cop_x_m, packet.cop_y_m],
+                                  [ref.fz_n, ref.my_nm, ref.cop_x_m, ref.cop_y_m], equal_nan=True)
+            assert packet.cells_kpa.dtype == ref.cells_kpa.dtype == np.float64
+            assert packet.cells_kpa.tobytes() == ref.cells_kpa.tobytes()
+            assert cells_max == float(ref.cells_kpa.max(initial=0.0))
+        else:
+            refused += 1
+        a = fast.handle_datagram(data, t_ns, t_ns * 1e-9, "127.0.0.1")
+        b = slow.handle_datagram(data, t_ns, t_ns * 1e-9, "127.0.0.1")
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            assert a.cells_kpa.tobytes() == b.cells_kpa.tobytes() and a.meta == b.meta
+            assert (a.fz_n, a.my_nm, a.cop_x_m, a.cop_y_m, a.saturated) == (
+                b.fz_n, b.my_nm, b.cop_x_m, b.cop_y_m, b.saturated)
+    assert taken > 2000 and refused > 400
+    assert fast.rejected == slow.rejected and fast.rejected["codec"] > 100 and fast.rejected["content"] > 100
+    assert (fast.stats.received, fast.stats.lost, fast.stats.errors, fast.stats.dropped) == (
+        slow.stats.received, slow.stats.lost, slow.stats.errors, slow.stats.dropped)
+    assert fast.stats.received > 800, (fast.rejected, fast.stats.received)
+    fast.stop()
+    slow.stop()

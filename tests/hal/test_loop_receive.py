@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import fcntl
 import itertools
+import math
 import os
 import random
 import socket
@@ -369,3 +370,30 @@ def test_emulated_hal_receives_without_threads_once_started() -> None:
         layer.stop()
         services.stop()
         restore_realtime_state(saved)
+
+
+def test_imu_refuses_a_non_finite_value_in_any_of_the_ten_places() -> None:
+    """The IMU's one-sum finiteness check: NaN, +inf or -inf in any quaternion, gyro or
+    accel component is a counted error and no sample; the largest float32 values are
+    finite (and implausible: an error too); a plausible sample is published."""
+    from hal.codecs import yost
+    from hal.drivers.base import DeviceContext
+    from hal.drivers.yost_imu import YostImuDriver
+
+    driver = YostImuDriver.from_config("imu", {"port": "loop://"}, DeviceContext())
+    good = [1.0, 0.0, 0.0, 0.0, 0.1, -0.2, 0.3, 0.0, 0.0, 9.8]
+    stamp = 1000
+    errors = 0
+    for bad in (math.nan, math.inf, -math.inf, 3.4e38):
+        for place in range(10):
+            values = list(good)
+            values[place] = bad
+            stamp += 1000
+            raw = yost.StreamSample(stamp, True, tuple(values[:4]), tuple(values[4:7]), tuple(values[7:]))
+            assert driver._accept(raw, 1.0) is None
+            errors += 1
+            assert driver.stats.errors == errors and driver.stats.received == 0
+    raw = yost.StreamSample(stamp + 1000, True, tuple(good[:4]), tuple(good[4:7]), tuple(good[7:]))
+    sample = driver._accept(raw, 1.0)
+    assert sample is not None and driver.stats.received == 1 and driver.stats.errors == errors
+    assert sample.gyro_rad_s.tolist() == good[4:7] and sample.quat_wxyz.tolist() == good[:4]
