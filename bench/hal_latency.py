@@ -301,6 +301,88 @@ def emulated_mode(duration_s: float, rate_hz: float | None = None) -> dict[str, 
             "stop_requests": [s.kind for s in stops]}
 
 
+def decode_ab(duration_s: float, rate_hz: float | None = None) -> dict[str, Any]:
+    """In place A/B of the loop's decoders in the emulated mode (``hal.open``, ticked as
+    :func:`emulated_mode` does): each call of a decoder alternates between this code's
+    path and the reference it replaced, and is timed where the loop makes it (``cold``:
+    the tick's first run of that code after the loop's sleep) and again at once on a copy
+    of the decoder's state with the same bytes (``warm``). SLCAN: the compiled scan vs the
+    regular expression per line; IMU: the default stream's in-buffer parse vs the codec's
+    parser; insole: the driver's decode of the usual frame vs the codec's decode and
+    ``cells.max``. Both paths return the same (tests/hal); this measures only time."""
+    import copy
+
+    import hal
+    from framework.config.loader import load_config
+    from framework.services import ServiceSet
+    from hal.codecs import yost
+    from hal.drivers import yost_imu
+    from hal.transports.slcan import SlcanParser
+
+    times: dict[str, list[float]] = {}
+    clock = time.perf_counter
+    flips = {"slcan": 0, "imu": 0, "insole": 0}
+
+    def timed(kind: str, new: Callable[[Any], Any], old: Callable[[Any], Any], state: Any) -> Any:
+        flips[kind] ^= 1
+        path, run = ("new", new) if flips[kind] else ("reference", old)
+        twin = copy.deepcopy(state)
+        a = clock()
+        result = run(state)
+        b = clock()
+        run(twin)
+        c = clock()
+        times.setdefault(f"{kind}.{path}.cold", []).append(b - a)
+        times.setdefault(f"{kind}.{path}.warm", []).append(c - b)
+        return result
+
+    slcan_new = SlcanParser.feed_frames
+
+    def feed_frames(self: SlcanParser, chunk: bytes, stamp: float) -> list[tuple[int, bytes, float]]:
+        return timed("slcan", lambda p: slcan_new(p, chunk, stamp),
+                     lambda p: [(i, d, stamp) for i, d in p.feed_standard_reference(chunk)], self)
+
+    imu_new = yost_imu._StreamParser.feed
+
+    def imu_feed(self: yost_imu._StreamParser, chunk: bytes) -> list[yost.StreamSample]:
+        return timed("imu", lambda p: imu_new(p, chunk),
+                     lambda p: yost.StreamParser.feed(p, chunk), self)
+
+    overrides = [f"scheduler.rate_hz={rate_hz}"] if rate_hz else []
+    config = load_config(ROOT / "configs/emulated_rubber_floor.yaml", overrides)
+    services = ServiceSet()
+    layer = hal.open(config, services)
+    services.start()
+    layer.start()
+    insole = layer.insole
+    assert isinstance(insole, InsoleUdpDriver)
+    insole_new = insole._decode_expected
+
+    def insole_reference(datagram: bytes) -> tuple[insl.InsolePacket, float] | None:
+        packet = insl.decode(datagram)
+        assert packet.cells_kpa is not None
+        return packet, float(packet.cells_kpa.max(initial=0.0))
+
+    def insole_decode(datagram: bytes) -> tuple[insl.InsolePacket, float] | None:
+        return timed("insole", lambda d: insole_new(d), lambda d: insole_reference(d),
+                     datagram)
+
+    setattr(SlcanParser, "feed_frames", feed_frames)  # noqa: B010 - patched for the bench only
+    setattr(yost_imu._StreamParser, "feed", imu_feed)  # noqa: B010
+    insole._decode_expected = insole_decode  # type: ignore[method-assign]
+    n = int(duration_s * config.scheduler.rate_hz)
+    try:
+        times.clear()
+        _layer_io(layer, services, config.scheduler.rate_hz, n)
+    finally:
+        setattr(SlcanParser, "feed_frames", slcan_new)  # noqa: B010
+        setattr(yost_imu._StreamParser, "feed", imu_new)  # noqa: B010
+        layer.stop()
+        services.stop()
+    return {"ticks": n, "rate_hz": config.scheduler.rate_hz,
+            "decoders_us": {key: _pcts(values) for key, values in sorted(times.items())}}
+
+
 def run(rig: Rig, duration_s: float = DURATION_S, rate_hz: float = RATE_HZ) -> dict[str, Any]:
     devices, sends = rig.devices, rig.sends
     for label in sends:  # latency pairs count from here: drop set-up traffic
@@ -383,6 +465,8 @@ def main() -> None:
                              "for the emulated mode)")
     parser.add_argument("--trial-s", type=float, default=None,
                         help="seconds of the emulated-mode run (default 6, quick 2; 0 = skip)")
+    parser.add_argument("--decode-ab", action="store_true",
+                        help="only the in-place A/B of the decoders in the emulated mode (decode_ab)")
     args = parser.parse_args()
     duration_s = 1.5 if args.quick else DURATION_S
     trial_s = args.trial_s if args.trial_s is not None else (2.0 if args.quick else DURATION_S)
@@ -393,6 +477,11 @@ def main() -> None:
             scheduling = f"SCHED_FIFO {args.priority}"
         except OSError as exc:
             scheduling = f"SCHED_FIFO refused: {exc}"
+    if args.decode_ab:
+        print(json.dumps({"bench": "hal_latency.decode_ab", "scheduling": scheduling,
+                          "load_average_1min": round(os.getloadavg()[0], 2),
+                          **decode_ab(trial_s, args.rate)}))
+        return
     rig = Rig()
     rig.build()
     try:
