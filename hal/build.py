@@ -8,9 +8,9 @@ with ``cls.from_config(name, params, context)``.
 ``emulated`` (:func:`open_emulated`): hardware mode with generated device
 specs. The same registered drivers over real transports talk to emulators that
 the simulated world drives in a child process (:mod:`hal.emulators.process`):
-drives and load cell over SLCAN, the Yost stream over a serial link (both TCP
-on 127.0.0.1 by default, see ``EMULATED_LINK``), the insole over UDP on
-127.0.0.1. The child is the run's ``emulators`` service (added to the
+drives and load cell over SLCAN (a Unix-domain socket by default, see
+``EMULATED_CAN_LINK``), the Yost stream over a serial link (TCP on 127.0.0.1 by
+default, see ``EMULATED_LINK``), the insole over UDP on 127.0.0.1. The child is the run's ``emulators`` service (added to the
 :class:`~framework.services.ServiceSet`); its layout is the typed
 :class:`~hal.emulators.layout.EmulatorLayout`.
 
@@ -43,6 +43,11 @@ log = logging.getLogger(__name__)
 #: "tcp" (127.0.0.1) or "pty". A pty's data waits on a normal-priority kernel
 #: workqueue: on a loaded machine deliveries stalled 20-190 ms (drives seen as lost).
 EMULATED_LINK = "tcp"
+#: How the emulated SLCAN adapters reach the drivers: "unix" (a Unix-domain stream socket),
+#: "tcp" or "pty". The loop writes to the drives' and the load cell's adapters every tick; a
+#: write over TCP loopback cost ~18 us, over a Unix socket ~9 us (same run; both delivered in
+#: the writer's system call, no workqueue). The Yost link stays EMULATED_LINK (pyserial).
+EMULATED_CAN_LINK = "unix"
 
 
 class HalBuildConfigError(HalConfigError):
@@ -295,7 +300,7 @@ def open_emulated(config: RunConfig, services: ServiceSet) -> HardwareLayer:
         c = cell_cls.parse_config("load_cell", dict(specs["load_cell"].params))
         drives = {name: int(specs[name].params["node_id"]) for name in ("knee", "ankle")}
         layout = EmulatorLayout(
-            drives=drives, insole_port=insole_port, link=EMULATED_LINK,
+            drives=drives, insole_port=insole_port, link=EMULATED_LINK, can_link=EMULATED_CAN_LINK,
             load_cell=LoadCellLayout(layout=c.layout, request_id=c.request_id, data_id=c.data_id,
                                      request=c.request, stream_start=c.stream_start,
                                      stream_stop=c.stream_stop),

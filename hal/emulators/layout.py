@@ -34,7 +34,9 @@ class EmulatorLayout(_Strict):
 
     drives: dict[str, int] = Field(description="joint -> CANopen node id")
     insole_port: int = Field(ge=1, le=65535, description="UDP port the insole driver listens on")
-    link: Literal["pty", "tcp"] = "tcp"
+    link: Literal["pty", "tcp"] = Field("tcp", description="the Yost serial link (pyserial: pty or TCP)")
+    can_link: Literal["pty", "tcp", "unix"] = Field(
+        "tcp", description="the SLCAN adapters' link (our SLCAN bus also opens unix:// sockets)")
     load_cell: LoadCellLayout
     # Where the insole sender finds the HMAC key the driver checks (never the key itself:
     # the layout is passed as JSON on the child's command pipe). Both None: unsigned frames.
@@ -43,7 +45,7 @@ class EmulatorLayout(_Strict):
 
 
 class EmulatorPorts(_Strict):
-    """Addresses the child's transports listen on (tty paths or socket:// URLs)."""
+    """Addresses the child's transports listen on (tty paths, socket:// or unix:// URLs)."""
 
     drives: str
     load_cell: str

@@ -113,7 +113,7 @@ def _child(conn: Connection, config_json: str, layout_json: str) -> None:
     drive_can = CanBusConfig(interface="slcan_gateway", channel="drives")
     cell_can = CanBusConfig(interface="slcan_gateway", channel="load_cell")
     link = layout.link
-    gateways = [SlcanGateway(drive_can, link), SlcanGateway(cell_can, link)]
+    gateways = [SlcanGateway(drive_can, layout.can_link), SlcanGateway(cell_can, layout.can_link)]
     emulators: list[Any] = []
     for joint, node_id in layout.drives.items():
         spec = getattr(config.device.joints, joint)

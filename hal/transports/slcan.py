@@ -14,7 +14,8 @@ non-blocking read) and decodes standard data frames straight to ``(id, data)``.
 Use it with ``CanBusConfig(interface="slcan_chunked", channel="/dev/ttyACM0")``
 (:func:`hal.transports.can_bus.open_bus`); ``channel="socket://host:port"``
 speaks the same protocol over TCP (an SLCAN adapter behind a network bridge,
-and the emulated mode: see :mod:`hal.transports.stream_link`).
+and the emulated mode: see :mod:`hal.transports.stream_link`); ``channel="unix://<path>"``
+over a Unix-domain stream socket (the emulated mode's adapters).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import numpy as np
 from hal.codecs import CodecError
 from hal.codecs import slcan as codec
 from hal.transports import TransportError
-from hal.transports.stream_link import SOCKET_PREFIX, parse_socket_url
+from hal.transports.stream_link import SOCKET_PREFIX, UNIX_PREFIX, parse_socket_url, parse_unix_url
 
 _scan: Any
 try:  # numba is a dependency; without it the regular expression decodes (same results)
@@ -210,8 +211,18 @@ class SlcanBus(can.BusABC):
                 self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 self._sock.setblocking(False)
                 return self._sock.fileno()
+            if channel.startswith(UNIX_PREFIX):
+                path = parse_unix_url(channel)
+                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                self._sock.settimeout(2.0)
+                self._sock.connect(path)
+                self._sock.setblocking(False)
+                return self._sock.fileno()
             fd = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except (OSError, TransportError) as exc:
+            if self._sock is not None:
+                self._sock.close()
+                self._sock = None
             raise can.CanInitializationError(f"slcan_chunked: cannot open {channel}: {exc}") from exc
         with contextlib.suppress(termios.error):
             tty.setraw(fd)  # binary-safe: no echo, no CR translation

@@ -1,5 +1,5 @@
 """The device end of a byte stream: a pseudo-terminal master, or a TCP listener
-on 127.0.0.1 that serves one client at a time.
+on 127.0.0.1 (or a Unix-domain stream socket) that serves one client at a time.
 
 A driver opens :attr:`ServerLink.address` exactly as it opens real hardware: a
 tty path (the pty's slave), or ``socket://127.0.0.1:<port>`` (pyserial's URL
@@ -9,6 +9,12 @@ kernel workqueue that runs at normal priority, so on a loaded machine a pty
 delivery can wait tens of milliseconds even between real-time threads
 (measured: pty round trip p99 2.6-4.8 ms, max 9-25 ms; TCP loopback p99
 0.55 ms, max 3.8 ms, same run, load 8 on 2 cores).
+
+A Unix-domain stream socket (``unix://<path>``, in a private directory) carries the same
+bytes without the TCP stack: a write of a tick's SLCAN frames costs ~9 us against ~18 us
+over TCP loopback (docs/decisions/performance.md, "Emulated HAL, compiled decode"), and it
+is delivered in the writer's system call as TCP's is (no workqueue as with a pty).
+:class:`hal.transports.slcan.SlcanBus` opens it; pyserial (the IMU) does not.
 """
 
 from __future__ import annotations
@@ -17,13 +23,24 @@ import contextlib
 import os
 import select
 import socket
+import tempfile
+from pathlib import Path
 from typing import Literal
 
 from hal.transports import TransportError
 from hal.transports.serial_port import PtyPair, open_pty_pair
 
-LinkKind = Literal["pty", "tcp"]
+LinkKind = Literal["pty", "tcp", "unix"]
 SOCKET_PREFIX = "socket://"
+UNIX_PREFIX = "unix://"
+
+
+def parse_unix_url(url: str) -> str:
+    """``unix://<absolute path>`` -> the path; raises :class:`TransportError`."""
+    path = url[len(UNIX_PREFIX):] if url.startswith(UNIX_PREFIX) else ""
+    if not path.startswith("/"):
+        raise TransportError(f"{url!r}: expected unix://<absolute path>")
+    return path
 
 
 def parse_socket_url(url: str) -> tuple[str, int]:
@@ -46,6 +63,7 @@ class ServerLink:
         self.pty: PtyPair | None = None
         self._listener: socket.socket | None = None
         self._client: socket.socket | None = None
+        self._unix_dir: str | None = None
         if kind == "pty":
             self.pty = open_pty_pair()
         elif kind == "tcp":
@@ -53,8 +71,14 @@ class ServerLink:
             self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._listener.bind((host, 0))
             self._listener.listen(1)
+        elif kind == "unix":
+            # a directory only this user can enter (mode 0700): no one else can connect
+            self._unix_dir = tempfile.mkdtemp(prefix="prosthesis-link-")
+            self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            self._listener.bind(str(Path(self._unix_dir) / "link.sock"))
+            self._listener.listen(1)
         else:
-            raise TransportError(f"stream link: unknown kind {kind!r} (pty or tcp)")
+            raise TransportError(f"stream link: unknown kind {kind!r} (pty, tcp or unix)")
         self.clients = 0
 
     @property
@@ -62,6 +86,8 @@ class ServerLink:
         if self.pty is not None:
             return self.pty.slave_path
         assert self._listener is not None
+        if self.kind == "unix":
+            return f"{UNIX_PREFIX}{self._listener.getsockname()}"
         host, port = self._listener.getsockname()[:2]
         return f"{SOCKET_PREFIX}{host}:{port}"
 
@@ -82,7 +108,8 @@ class ServerLink:
             return False
         if self._client is None and self._listener is not None:
             client, _ = self._listener.accept()
-            client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # frames go out now
+            if self.kind == "tcp":
+                client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # frames go out now
             self._client = client
             self.clients += 1
             return False
@@ -129,3 +156,8 @@ class ServerLink:
             with contextlib.suppress(OSError):
                 self._listener.close()
             self._listener = None
+        if self._unix_dir is not None:
+            with contextlib.suppress(OSError):
+                (Path(self._unix_dir) / "link.sock").unlink(missing_ok=True)
+                os.rmdir(self._unix_dir)
+            self._unix_dir = None

@@ -17,7 +17,7 @@ from hal.transports.slcan import SlcanBus
 from tests.hal.conftest import wait_until
 
 
-@pytest.fixture(params=["pty", "tcp"])
+@pytest.fixture(params=["pty", "tcp", "unix"])
 def gateway(request: pytest.FixtureRequest) -> Iterator[SlcanGateway]:
     gw = SlcanGateway(link=request.param)
     gw.start()
@@ -51,7 +51,8 @@ def test_frames_cross_both_ways_in_order(gateway: SlcanGateway) -> None:
         assert bus.recv(0.02) is None
         assert bus.parser.rejected == 0 and bus.parser.frames == 200
         assert gateway.frames_in == 50 and gateway.parser.rejected == 3  # C, S8, O
-        assert gateway.port.startswith("socket://127.0.0.1:" if gateway.link.kind == "tcp" else "/dev/")
+        assert gateway.port.startswith({"tcp": "socket://127.0.0.1:", "unix": "unix:///",
+                                        "pty": "/dev/"}[gateway.link.kind])
     finally:
         bus.shutdown()
 
@@ -62,7 +63,7 @@ def test_shared_bus_notifier_dispatches_by_id(gateway: SlcanGateway) -> None:
     try:
         shared.subscribe(0x181, lambda can_id, data, _t: seen.append((can_id, data)))
         # over TCP the gateway drops what it sends before it has accepted the bus's connection
-        assert wait_until(lambda: gateway.link.kind != "tcp" or gateway.link.clients > 0)
+        assert wait_until(lambda: gateway.link.kind == "pty" or gateway.link.clients > 0)
         for i in range(30):
             gateway.bus.send(0x181 if i % 3 else 0x182, bytes([i]))
         assert wait_until(lambda: len(seen) == 20)
@@ -135,3 +136,24 @@ def test_tcp_adapter_serves_a_new_client_after_the_first_leaves() -> None:
         assert wait_until(lambda: gateway.link.clients == 2)
     finally:
         gateway.stop()
+
+
+def test_unix_link_lives_in_a_private_directory_and_is_removed() -> None:
+    """The emulated adapters' Unix socket: in a directory only this user can enter, the
+    bus refuses a path that is not absolute or not there, and closing removes both."""
+    import os
+    import stat
+
+    from hal.transports import TransportError
+    from hal.transports.stream_link import ServerLink, parse_unix_url
+
+    link = ServerLink("unix")
+    path = parse_unix_url(link.address)
+    folder = os.path.dirname(path)
+    assert stat.S_IMODE(os.stat(folder).st_mode) == 0o700 and stat.S_ISSOCK(os.stat(path).st_mode)
+    with pytest.raises(TransportError, match="absolute path"):
+        parse_unix_url("unix://relative.sock")
+    link.close()
+    assert not os.path.exists(path) and not os.path.exists(folder)
+    with pytest.raises(can.CanInitializationError, match="cannot open unix://"):
+        SlcanBus(f"unix://{path}")
