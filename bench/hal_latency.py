@@ -309,7 +309,8 @@ def decode_ab(duration_s: float, rate_hz: float | None = None) -> dict[str, Any]
     of the decoder's state with the same bytes (``warm``). SLCAN: the compiled scan vs the
     regular expression per line; IMU: the default stream's in-buffer parse vs the codec's
     parser; insole: the driver's decode of the usual frame vs the codec's decode and
-    ``cells.max``. Both paths return the same (tests/hal); this measures only time."""
+    ``cells.max``. Both paths return the same (tests/hal); this measures only time. Then
+    the same ticks with every device's poll a no-op (``read_write_us_without_receive``)."""
     import copy
 
     import hal
@@ -373,14 +374,23 @@ def decode_ab(duration_s: float, rate_hz: float | None = None) -> dict[str, Any]
     n = int(duration_s * config.scheduler.rate_hz)
     try:
         times.clear()
-        _layer_io(layer, services, config.scheduler.rate_hz, n)
+        with_receive = _layer_io(layer, services, config.scheduler.rate_hz, n)
+        # The same layer with every device's poll a no-op: read + write without any receive
+        # work (what a receiver process could at best take out of the tick; the devices go
+        # stale, so health takes its longer stale path: an upper bound of that floor).
+        for device in layer.devices():
+            device.poll = lambda now_s: None  # type: ignore[method-assign]
+        without_receive = _layer_io(layer, services, config.scheduler.rate_hz, n)
     finally:
         setattr(SlcanParser, "feed_frames", slcan_new)  # noqa: B010
         setattr(yost_imu._StreamParser, "feed", imu_new)  # noqa: B010
         layer.stop()
         services.stop()
     return {"ticks": n, "rate_hz": config.scheduler.rate_hz,
-            "decoders_us": {key: _pcts(values) for key, values in sorted(times.items())}}
+            "decoders_us": {key: _pcts(values) for key, values in sorted(times.items())},
+            "read_write_us": with_receive["read_write_us"],
+            "read_write_us_without_receive": without_receive["read_write_us"],
+            "write_us_without_receive": without_receive["write_us"]}
 
 
 def run(rig: Rig, duration_s: float = DURATION_S, rate_hz: float = RATE_HZ) -> dict[str, Any]:

@@ -40,7 +40,13 @@ import numpy as np
 from hal.codecs import CodecError
 from hal.codecs import slcan as codec
 from hal.transports import TransportError
-from hal.transports.stream_link import SOCKET_PREFIX, UNIX_PREFIX, parse_socket_url, parse_unix_url
+from hal.transports.stream_link import (
+    SOCKET_PREFIX,
+    UNIX_PREFIX,
+    parse_socket_url,
+    parse_unix_url,
+    unix_stream_socket,
+)
 
 _scan: Any
 try:  # numba is a dependency; without it the regular expression decodes (same results)
@@ -213,7 +219,7 @@ class SlcanBus(can.BusABC):
                 return self._sock.fileno()
             if channel.startswith(UNIX_PREFIX):
                 path = parse_unix_url(channel)
-                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                self._sock = unix_stream_socket()
                 self._sock.settimeout(2.0)
                 self._sock.connect(path)
                 self._sock.setblocking(False)

@@ -35,6 +35,22 @@ SOCKET_PREFIX = "socket://"
 UNIX_PREFIX = "unix://"
 
 
+#: Send buffer asked for on both ends of a Unix link (the kernel caps it at
+#: net.core.wmem_max). A Unix stream socket counts each write's whole buffer (~0.75 kB for a
+#: 60 B tick) against the default 208 kB: 278 writes, a quarter of a second of the loop's
+#: frames (or ~55 ms of the emulator's, one write per frame) before the writer is refused or
+#: blocks, where TCP loopback holds 65 000. 4 MB brings that to seconds, as TCP has.
+UNIX_SNDBUF = 1 << 22
+
+
+def unix_stream_socket() -> socket.socket:
+    """An AF_UNIX stream socket with :data:`UNIX_SNDBUF` asked for."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, UNIX_SNDBUF)
+    return sock
+
+
 def parse_unix_url(url: str) -> str:
     """``unix://<absolute path>`` -> the path; raises :class:`TransportError`."""
     path = url[len(UNIX_PREFIX):] if url.startswith(UNIX_PREFIX) else ""
@@ -74,7 +90,7 @@ class ServerLink:
         elif kind == "unix":
             # a directory only this user can enter (mode 0700): no one else can connect
             self._unix_dir = tempfile.mkdtemp(prefix="prosthesis-link-")
-            self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            self._listener = unix_stream_socket()
             self._listener.bind(str(Path(self._unix_dir) / "link.sock"))
             self._listener.listen(1)
         else:
@@ -110,6 +126,9 @@ class ServerLink:
             client, _ = self._listener.accept()
             if self.kind == "tcp":
                 client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # frames go out now
+            else:
+                with contextlib.suppress(OSError):
+                    client.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, UNIX_SNDBUF)
             self._client = client
             self.clients += 1
             return False

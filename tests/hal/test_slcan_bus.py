@@ -153,6 +153,20 @@ def test_unix_link_lives_in_a_private_directory_and_is_removed() -> None:
     assert stat.S_IMODE(os.stat(folder).st_mode) == 0o700 and stat.S_ISSOCK(os.stat(path).st_mode)
     with pytest.raises(TransportError, match="absolute path"):
         parse_unix_url("unix://relative.sock")
+    # both ends ask for a send buffer of seconds of frames (as TCP loopback holds), within
+    # what this kernel allows
+    import socket
+    from pathlib import Path
+
+    from hal.transports.stream_link import UNIX_SNDBUF
+
+    wmem_max = int(Path("/proc/sys/net/core/wmem_max").read_text())
+    bus = SlcanBus(link.address)
+    assert wait_until(lambda: (link.wait(0.01) or True) and link.clients == 1)
+    want = 2 * min(UNIX_SNDBUF, wmem_max)  # Linux doubles the value asked for
+    assert bus._sock is not None and bus._sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) == want
+    assert link._client is not None and link._client.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) == want
+    bus.shutdown()
     link.close()
     assert not os.path.exists(path) and not os.path.exists(folder)
     with pytest.raises(can.CanInitializationError, match="cannot open unix://"):
