@@ -310,7 +310,8 @@ def decode_ab(duration_s: float, rate_hz: float | None = None) -> dict[str, Any]
     regular expression per line; IMU: the default stream's in-buffer parse vs the codec's
     parser; insole: the driver's decode of the usual frame vs the codec's decode and
     ``cells.max``. Both paths return the same (tests/hal); this measures only time. Then
-    the same ticks with every device's poll a no-op (``read_write_us_without_receive``)."""
+    the same ticks with every device's poll a no-op (``read_write_us_without_receive``);
+    ``read_write_us`` of the A/B ticks includes the A/B's copies and second calls."""
     import copy
 
     import hal
