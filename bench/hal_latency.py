@@ -199,9 +199,11 @@ def _thread_cpu_s() -> dict[str, float]:
     return out
 
 
-def _layer_io(layer: Any, services: Any, rate_hz: float, n: int, spin: bool = True) -> dict[str, Any]:
+def _layer_io(layer: Any, services: Any, rate_hz: float, n: int, spin: bool = False) -> dict[str, Any]:
     """Tick ``layer`` on the wall clock at ``rate_hz``: per tick the time of the whole
-    device set's read (``layer.read``) and write (``layer.write``), and the lateness."""
+    device set's read (``layer.read``) and write (``layer.write``), and the lateness.
+    ``spin``: busy-wait the whole period instead of sleeping most of it (nothing else runs
+    on this CPU between ticks: the caches stay the loop's, as on an isolated CPU)."""
     from framework.signals import JointCommand
 
     period = 1.0 / rate_hz
@@ -215,7 +217,7 @@ def _layer_io(layer: Any, services: Any, rate_hz: float, n: int, spin: bool = Tr
     for k in range(n):
         deadline = t0 + k * period
         ahead = deadline - clock()  # read once: a preemption between two reads made it negative
-        if ahead > 0.0003:
+        if ahead > 0.0003 and not spin:
             time.sleep(ahead - 0.0002)
         while clock() < deadline:  # spin the rest, as the scheduler does
             pass
@@ -263,7 +265,7 @@ def standin_floor(rate_hz: float, n: int) -> dict[str, Any]:
     return {k: v for k, v in result.items() if k.endswith("_us")}
 
 
-def emulated_mode(duration_s: float, rate_hz: float | None = None) -> dict[str, Any]:
+def emulated_mode(duration_s: float, rate_hz: float | None = None, spin: bool = False) -> dict[str, Any]:
     """The emulated HAL through hal.open, ticked on the wall clock as the scheduler does:
     the whole device set's read + write per tick (``read_write_us``), and the
     bench-stand HAL ticked the same way beside it (``floor_standin``)."""
@@ -282,6 +284,7 @@ def emulated_mode(duration_s: float, rate_hz: float | None = None) -> dict[str, 
     n = int(duration_s * config.scheduler.rate_hz)
     try:
         io = _layer_io(layer, services, config.scheduler.rate_hz, n)
+        spun = _layer_io(layer, services, config.scheduler.rate_hz, n, spin=True) if spin else None
         _events, stops = services.drain()
         report = layer.latency_report()
     finally:
@@ -298,6 +301,7 @@ def emulated_mode(duration_s: float, rate_hz: float | None = None) -> dict[str, 
             "read_write_us": io["read_write_us"], "read_us": io["read_us"], "write_us": io["write_us"],
             "threads_cpu_ms": io["threads_cpu_ms"], "threads_wall_s": io["threads_wall_s"],
             "floor_standin": floor, "target_read_write_us_p99": 150.0,
+            **({"spin": {k: v for k, v in spun.items() if k.endswith("_us")}} if spun else {}),
             "stop_requests": [s.kind for s in stops]}
 
 
@@ -476,6 +480,9 @@ def main() -> None:
                              "for the emulated mode)")
     parser.add_argument("--trial-s", type=float, default=None,
                         help="seconds of the emulated-mode run (default 6, quick 2; 0 = skip)")
+    parser.add_argument("--spin", action="store_true",
+                        help="emulated mode: then the same ticks again busy-waiting the whole period "
+                             "(caches kept, as on an isolated CPU); burns a CPU for --trial-s")
     parser.add_argument("--decode-ab", action="store_true",
                         help="only the in-place A/B of the decoders in the emulated mode (decode_ab)")
     args = parser.parse_args()
@@ -499,7 +506,7 @@ def main() -> None:
         result = run(rig, duration_s, args.rate or RATE_HZ)
     finally:
         health = rig.stop()
-    emulated = emulated_mode(trial_s, args.rate) if trial_s > 0 else None
+    emulated = emulated_mode(trial_s, args.rate, args.spin) if trial_s > 0 else None
     print(json.dumps({
         "bench": "hal_latency", "quick": args.quick, "rate_hz": args.rate or RATE_HZ, "duration_s": duration_s,
         "scheduling": scheduling, "load_average_1min": round(os.getloadavg()[0], 2), **result,
