@@ -46,7 +46,7 @@ from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins import _kernels
 from plugins._kernels import assemble_small, qp_tick
-from plugins.qp_backends import INF, DaqpNative, make_backend
+from plugins.qp_backends import INF, DaqpNative, QpResult, make_backend
 
 N_VAR = NQ + 1 + 3 + 1
 U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
@@ -509,6 +509,11 @@ class IdClfQp(Controller[IdClfQpConfig]):
             self._lb[U], self._ub[U] = -self.u_max, self.u_max
             res = self.backend.solve_buffers(self._h, self._f, self.x_prev)
         v, lf, lg = clf
+        return self._result(res, window, v, lf, lg, jy, by, u_ankle, yd, yd_dot)
+
+    def _result(self, res: QpResult, window: tuple[float, float] | None, v: float, lf: float, lg: float,
+                jy: FloatArray, by: float, u_ankle: float, yd: float, yd_dot: float) -> ControllerOutput:
+        """The tick's output from the solver's result (both update paths)."""
         bound = -self._rate * v
         if res.x is None:
             return self._fail(res.status, f"QP {res.status.name.lower()} ({self.backend.name})",
@@ -531,7 +536,6 @@ class IdClfQp(Controller[IdClfQpConfig]):
                                 delta=xs[DELTA], qp_status=res.status,
                                 qp_iterations=res.iterations, solve_time_s=res.solve_time_s,
                                 desired_rad={"knee": yd}, desired_vel_rad_s={"knee": yd_dot})
-
 
     def _update_fused(self, inputs: ControlInputs, state: EstimatedState, model: DeviceModel,
                       stance: bool) -> ControllerOutput:
@@ -571,28 +575,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
             self.window_retries += 1
             qp_tick(*qp, -self.u_max, self.u_max, v, lf, lg)
             res = backend.solve_prepared(self._h, self._f)
-        bound = -self._rate * v
-        if res.x is None:
-            return self._fail(res.status, f"QP {res.status.name.lower()} ({backend.name})",
-                              clf_v=v, clf_bound=bound, solve_time_s=res.solve_time_s)
-        x = res.x
-        if window is not None:  # the solver's tolerance on the bound, removed (as update)
-            low, high = window
-            x[U] = low if x[U] < low else high if x[U] > high else x[U]
-        self.x_prev[:] = x
-        self.last_x = x
-        xs = x.tolist()
-        u = xs[U]
-        if self._estimate:
-            self._u_prev[0], self._u_prev[1] = u, u_ankle
-        ydd = float(np.dot(jy, x[:NQ])) + by  # the regulated output's acceleration
-        if self._blend_acc:
-            self._blend.achieved(ydd)
-        vdot = lf + lg * ydd
-        return ControllerOutput({"knee": u}, clf_v=v, clf_vdot=vdot, clf_bound=bound,
-                                delta=xs[DELTA], qp_status=res.status,
-                                qp_iterations=res.iterations, solve_time_s=res.solve_time_s,
-                                desired_rad={"knee": yd}, desired_vel_rad_s={"knee": yd_dot})
+        return self._result(res, window, v, lf, lg, jy, by, u_ankle, yd, yd_dot)
 
 
 class IdClfQpNoSensor(IdClfQp):
