@@ -177,7 +177,9 @@ def gait_optimize(subject: Annotated[str, typer.Argument(help="subject file or n
                   intervals: Annotated[int, typer.Option(min=2, max=80, help="collocation intervals per domain")] = 20,
                   cache_dir: Annotated[Path | None, typer.Option(help="cache directory")] = None,
                   no_cache: Annotated[bool, typer.Option("--no-cache", help="always solve")] = False,
-                  verbose: Annotated[bool, typer.Option("--verbose", help="IPOPT iteration log")] = False) -> None:
+                  verbose: Annotated[bool, typer.Option("--verbose", help="IPOPT iteration log")] = False,
+                  warm_start: Annotated[Path | None, typer.Option(
+                      help="start from this report's trajectory, not the normative guess")] = None) -> None:
     """HZD gait optimisation of the amputee-prosthesis biped (paper section IV)."""
     from framework.gaitopt.command import GaitOptError, optimize
     from framework.gaitopt.nlp import GaitOptOptions
@@ -185,7 +187,8 @@ def gait_optimize(subject: Annotated[str, typer.Argument(help="subject file or n
     try:
         result = optimize(subject, out, device=device,
                           options=GaitOptOptions(terrain=terrain, intervals=intervals),
-                          cache_dir=cache_dir, use_cache=not no_cache, print_level=5 if verbose else 0)
+                          cache_dir=cache_dir, use_cache=not no_cache, print_level=5 if verbose else 0,
+                          warm_start=warm_start)
     except ConfigError as exc:
         _fail_config(exc)
         return

@@ -62,6 +62,9 @@ class TreeJoint:
     parent: int                    # index into PlanarTree.joints + 1 (0 = base)
     axis_sign: float               # +1: about +y, -1: about -y
     origin_m: tuple[float, float]  # (x, z) in the parent's frame
+    #: Reflected rotor inertia (rotor x ratio^2) on this joint's coordinate: a geared motor
+    #: turns ratio times faster than the joint, so it adds to D's diagonal (0: no motor).
+    armature_kgm2: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -109,8 +112,11 @@ def _segment(name: str, mass_kg: float, length: float, com_frac: float, k_frac: 
     return Body(name, mass_kg, (0.0, direction * com_frac * length), mass_kg * (k_frac * length) ** 2)
 
 
-def biped_segments(subject: SubjectSpec, device: DeviceSpec) -> Segments:
-    """The biped of ``subject`` wearing ``device`` (section IV of the paper)."""
+def biped_segments(subject: SubjectSpec, device: DeviceSpec, armature: bool = True) -> Segments:
+    """The biped of ``subject`` wearing ``device`` (section IV of the paper). ``armature``: the
+    prosthesis knee and ankle carry their motors' reflected inertia (the device file's rotor
+    x ratio^2, as the simulated plant and the knee QP's model have it); False: rigid links only
+    (the gaits of the first and second passes, docs/decisions/gaitopt.md)."""
     h, m = subject.height_m, subject.mass_kg
     l_torso = (SHOULDER_H - HIP_H) * h
     l_thigh = (HIP_H - KNEE_H) * h
@@ -129,6 +135,8 @@ def biped_segments(subject: SubjectSpec, device: DeviceSpec) -> Segments:
     # The residual thigh is a thigh cut at the socket: mass in proportion to its length.
     res_mass = WINTER_THIGH[0] * m * min(1.0, l_res / l_thigh)
     links = device.links
+    jk, ja = device.joints.knee, device.joints.ankle
+    arm_knee, arm_ankle = (jk.reflected_inertia_kgm2, ja.reflected_inertia_kgm2) if armature else (0.0, 0.0)
 
     def dev(name: str, spec_name: str) -> Body:
         s = getattr(links, spec_name)
@@ -139,8 +147,8 @@ def biped_segments(subject: SubjectSpec, device: DeviceSpec) -> Segments:
         TreeJoint("human_knee", 1, 1.0, (0.0, -l_thigh)),
         TreeJoint("human_ankle", 2, -1.0, (0.0, -l_shank)),
         TreeJoint("residual_hip", 0, -1.0, (0.0, 0.0)),
-        TreeJoint("prosthesis_knee", 4, 1.0, (0.0, -l_res - links.socket.length_m)),
-        TreeJoint("prosthesis_ankle", 5, -1.0, (0.0, -links.shank.length_m)),
+        TreeJoint("prosthesis_knee", 4, 1.0, (0.0, -l_res - links.socket.length_m), arm_knee),
+        TreeJoint("prosthesis_ankle", 5, -1.0, (0.0, -links.shank.length_m), arm_ankle),
     )
     sock = links.socket
     bodies = (

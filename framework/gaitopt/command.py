@@ -36,6 +36,7 @@ from framework.gaitopt.nlp import (
     domain_phase,
     fitted_alpha,
     make_problem,
+    solution_from_trajectory,
     solve,
 )
 from framework.gaitopt.nlp import hip_phase as nlp_hip_phase
@@ -101,9 +102,9 @@ def code_version() -> str:
     return h.hexdigest()[:16]
 
 
-def cache_key(inputs: Inputs, options: GaitOptOptions) -> str:
+def cache_key(inputs: Inputs, options: GaitOptOptions, warm_start: Path | None = None) -> str:
     h = hashlib.sha256()
-    for path in (inputs.subject_path, inputs.device_path, inputs.terrain_path):
+    for path in (inputs.subject_path, inputs.device_path, inputs.terrain_path, *([warm_start] if warm_start else [])):
         h.update(path.read_bytes())
     h.update(json.dumps(options.model_dump(), sort_keys=True).encode())
     h.update(code_version().encode())
@@ -275,14 +276,37 @@ def _header(report: dict[str, Any]) -> str:
             f"{worst:.4f} rad.\nReport: {report['gait']}.report.json")
 
 
+def load_warm_start(path: Path, options: GaitOptOptions) -> tuple[Solution, dict[str, Any]]:
+    """The trajectory of a stored report to start from, and what the report says about it.
+    It must have this problem's collocation layout (intervals, coordinates)."""
+    try:
+        report = json.loads(Path(path).read_text())
+        traj = report["trajectory"]
+        n = len(traj["domains"]["ps"]["t_s"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise GaitOptError(f"warm start {path}: not a gait optimisation report with a trajectory ({exc})") from exc
+    if n != 2 * options.intervals + 1:
+        raise GaitOptError(f"warm start {path}: {n} points per domain, this problem has "
+                           f"{2 * options.intervals + 1} ({options.intervals} intervals)")
+    try:
+        sol = solution_from_trajectory(traj)
+    except ValueError as exc:
+        raise GaitOptError(f"warm start {path}: {exc}") from exc
+    return sol, {"report": str(path), "code_version": report.get("code_version"),
+                 "options": report.get("options"), "cost_terms": report.get("cost_terms")}
+
+
 def optimize(subject: str | Path, out: str | Path, device: str = "ampro3",
              options: GaitOptOptions | None = None, cache_dir: Path | None = None,
-             use_cache: bool = True, print_level: int = 0) -> OptimizeResult:
-    """Run (or fetch from the cache) the optimisation and write the gait file and report."""
+             use_cache: bool = True, print_level: int = 0, warm_start: Path | None = None) -> OptimizeResult:
+    """Run (or fetch from the cache) the optimisation and write the gait file and report.
+    ``warm_start``: a report whose trajectory is the initial point instead of the normative
+    guess (recorded in the report under ``warm_start``)."""
     opts = options or GaitOptOptions()
     out_path = Path(out)
     inputs = load_inputs(subject, device, opts.terrain)
-    key = cache_key(inputs, opts)
+    warm = load_warm_start(warm_start, opts) if warm_start is not None else None
+    key = cache_key(inputs, opts, warm_start)
     cdir = cache_dir or default_cache_dir()
     cached_gait, cached_report = cdir / f"{key}.yaml", cdir / f"{key}.report.json"
     if use_cache and cached_gait.is_file() and cached_report.is_file():
@@ -294,8 +318,9 @@ def optimize(subject: str | Path, out: str | Path, device: str = "ampro3",
         return OptimizeResult(gait, report, cache_hit=True)
     t0 = time.perf_counter()
     problem = make_problem(inputs.subject, inputs.device, inputs.friction, opts)
-    sol = solve(problem, print_level=print_level)
+    sol = solve(problem, print_level=print_level, warm=None if warm is None else warm[0])
     gait, report = build_outputs(problem, sol, inputs, out_path.stem, key, time.perf_counter() - t0)
+    report["warm_start"] = None if warm is None else warm[1]
     if not all(math.isfinite(c) for d in ("stance", "non_stance") for j in gait[d].values() for c in j):
         raise GaitOptError(f"IPOPT ended with {sol.status} and non-finite coefficients: nothing written")
     out_path.parent.mkdir(parents=True, exist_ok=True)

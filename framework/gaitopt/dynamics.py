@@ -73,6 +73,9 @@ def build_dynamics(tree: PlanarTree, gravity: float = GRAVITY_M_S2) -> BipedDyna
         mass += body.mass_kg
         com += body.mass_kg * c
     d = 0.5 * (d + d.T)
+    for i, joint in enumerate(tree.joints):
+        if joint.armature_kgm2:
+            d[3 + i, 3 + i] += joint.armature_kgm2
     t = 0.5 * ca.dot(qd, d @ qd)
     h = ca.jacobian(d @ qd, q) @ qd - ca.gradient(t, q) + ca.gradient(v, q)
     contact: dict[str, ca.Function] = {}
@@ -124,6 +127,10 @@ def pinocchio_tree(tree: PlanarTree, name: str, gravity: float = GRAVITY_M_S2) -
             pin.JointModelRevoluteUnaligned(np.array([0.0, -1.0, 0.0]))
         placement = pin.SE3(np.eye(3), np.array([joint.origin_m[0], 0.0, joint.origin_m[1]]))
         ids.append(model.addJoint(ids[joint.parent], axis, placement, joint.name))
+    armature = np.zeros(model.nv)
+    for k, joint in enumerate(tree.joints):
+        armature[model.joints[ids[k + 1]].idx_v] = joint.armature_kgm2
+    model.armature = armature  # crba and rnea add it to D's diagonal
     for j, body in tree.bodies:
         i = body.inertia_kgm2
         inertia = pin.Inertia(body.mass_kg, np.array([body.com_m[0], 0.0, body.com_m[1]]), np.diag([i, i, i]))

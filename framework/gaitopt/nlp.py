@@ -30,7 +30,7 @@ from framework.gaitfit import (
     subject_thigh_scale,
     thigh_angle,
 )
-from framework.gaitopt.body import IDX, NQ, Segments, biped_segments
+from framework.gaitopt.body import COORDINATES, IDX, NQ, Segments, biped_segments
 from framework.gaitopt.dynamics import BipedDynamics, actuation_matrix, build_dynamics
 from framework.model import GRAVITY_M_S2
 from framework.normative import normative_angle
@@ -78,6 +78,10 @@ class GaitOptOptions(StrictModel):
     #: Smoothness: per (jerk / 1000 rad/s^3)^2 of the prosthesis knee and ankle, stride mean
     #: (finite differences of the collocated accelerations within a domain). 0: off.
     weight_jerk: float = Field(0.0, ge=0.0)
+    #: The prosthesis knee and ankle motors' reflected inertia (rotor x ratio^2 from the device
+    #: file: 0.17 / 0.37 kg m^2 for AMPRO3) on D's diagonal, as in the plant and the knee QP's
+    #: model (third pass, docs/decisions/gaitopt.md). False: rigid links only (passes 1-2).
+    armature: bool = True
     tol: float = Field(1e-6, gt=0.0)
     constraint_tol: float = Field(1e-6, gt=0.0)
     max_iter: int = Field(1500, ge=1)
@@ -115,7 +119,7 @@ class Problem:
 
 def make_problem(subject: SubjectSpec, device: DeviceSpec, friction: float,
                  options: GaitOptOptions) -> Problem:
-    seg = biped_segments(subject, device)
+    seg = biped_segments(subject, device, options.armature)
     return Problem(subject, device, friction, options, seg, build_dynamics(seg.tree))
 
 
@@ -578,15 +582,16 @@ def _solver(nlp: dict[str, Any], o: GaitOptOptions, print_level: int, budget_s: 
     return ca.nlpsol("gait", "ipopt", nlp, opts)
 
 
-def solve(problem: Problem, print_level: int = 0) -> Solution:
+def solve(problem: Problem, print_level: int = 0, warm: Solution | None = None) -> Solution:
     """Solve from the normative guess; with ``virtual_constraints`` and a ``continuation``, the
     post-hoc problem first, then the penalty stages and the equality, each warm started from the
-    one before (every stage in ``Solution.stages``)."""
+    one before (every stage in ``Solution.stages``). ``warm``: start from this trajectory instead
+    (a stored optimum of a neighbouring problem, :func:`solution_from_trajectory`; no continuation)."""
     t0 = time.perf_counter()
     o = problem.options
     stages: list[dict[str, Any]] = []
-    base: Solution | None = None
-    if o.virtual_constraints and o.continuation:
+    base: Solution | None = warm
+    if warm is None and o.virtual_constraints and o.continuation:
         base = solve(Problem(problem.subject, problem.device, problem.friction,
                              o.model_copy(update={"virtual_constraints": False, "continuation": []}),
                              problem.segments, problem.dyn), print_level)
@@ -597,7 +602,7 @@ def solve(problem: Problem, print_level: int = 0) -> Solution:
     nlp, extra, lay, g = build_nlp(problem)
     x_start = None if base is None else _warm_start(problem, lay, base)
     solver = _solver(nlp, o, print_level, max(o.max_cpu_s - (time.perf_counter() - t0), 1.0))
-    build = time.perf_counter() - t_build + (0.0 if base is None else base.build_time_s)
+    build = time.perf_counter() - t_build + (0.0 if base is None or warm is not None else base.build_time_s)
     x0 = extra["x0"] if x_start is None else x_start
     lbg, ubg = extra["lbg"], extra["ubg"]
     free_lbg, free_ubg = lbg.copy(), ubg.copy()
@@ -605,7 +610,9 @@ def solve(problem: Problem, print_level: int = 0) -> Solution:
         if group == "outputs":
             free_lbg[start:start + size], free_ubg[start:start + size] = -np.inf, np.inf
     plan: list[float | None] = [None]
-    if o.virtual_constraints:
+    if o.virtual_constraints and warm is not None:
+        plan = [0.0]  # the equality straight from the stored trajectory
+    elif o.virtual_constraints:
         plan = [*o.continuation, 0.0] if o.final_equality or not o.continuation else list(o.continuation)
     out_rows = np.concatenate([np.arange(start, start + size) for group, start, size in g.groups
                                if group == "outputs"] or [np.zeros(0, dtype=int)])
@@ -626,6 +633,27 @@ def solve(problem: Problem, print_level: int = 0) -> Solution:
             break  # a failed stage ends the chain (reported)
     assert run is not None
     return _solution(problem, lay, g, extra, run, used, stages, build, time.perf_counter() - t0 - build)
+
+
+def solution_from_trajectory(trajectory: dict[str, Any]) -> Solution:
+    """A report's ``trajectory`` (command.build_outputs) as a :class:`Solution` to warm start
+    from; its layout must be this problem's (same coordinates and points per domain)."""
+    if list(trajectory.get("coordinates", [])) != list(COORDINATES):
+        raise ValueError(f"trajectory coordinates {trajectory.get('coordinates')} are not {list(COORDINATES)}")
+    doms = trajectory["domains"]
+    imp = trajectory["impacts"]
+    after = {v["after"]: v for v in imp.values()}
+
+    def arr(d: str, k: str) -> FloatArray:
+        return np.asarray(doms[d][k], dtype=np.float64)
+
+    return Solution(status="stored", success=True, iterations=0, solve_time_s=0.0, build_time_s=0.0,
+                    cost_terms={}, residuals={}, times={d: arr(d, "t_s") for d in DOMAINS},
+                    q={d: arr(d, "q") for d in DOMAINS}, qd={d: arr(d, "qd") for d in DOMAINS},
+                    qdd={d: arr(d, "qdd") for d in DOMAINS}, u={d: arr(d, "torque_nm") for d in DOMAINS},
+                    wrench={d: arr(d, "ground_wrench") for d in DOMAINS},
+                    impulse={d: np.asarray(after[d]["impulse"], dtype=np.float64) for d in DOMAINS},
+                    post_impact_qd={d: np.asarray(after[d]["qd_plus"], dtype=np.float64) for d in DOMAINS})
 
 
 def _warm_start(problem: Problem, lay: _Layout, base: Solution) -> FloatArray:

@@ -8,8 +8,8 @@ import pinocchio as pin
 from framework.config.device import DeviceSpec
 from framework.config.subject import SubjectSpec
 from framework.gaitfit import NormativeLeg
-from framework.gaitopt.body import NQ, Segments
-from framework.gaitopt.dynamics import SIDES, BipedDynamics, build_pinocchio_biped
+from framework.gaitopt.body import IDX, NQ, Segments, biped_segments
+from framework.gaitopt.dynamics import SIDES, BipedDynamics, build_dynamics, build_pinocchio_biped
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -61,3 +61,22 @@ def test_segments_follow_winter_and_the_simulator(subject1: SubjectSpec, ampro3:
     assert masses["prosthesis_shank"] == ampro3.links.shank.mass_kg
     # whole body: the person minus the missing shank and foot and part of the thigh, plus the device
     assert 60.0 < segments.tree.total_mass_kg < 65.0
+
+
+def test_prosthesis_motors_reflected_inertia_is_on_the_diagonal(subject1: SubjectSpec, ampro3: DeviceSpec,
+                                                                 dynamics: BipedDynamics) -> None:
+    """The device's rotor x ratio^2 (0.1728 / 0.3675 kg m^2) is in D on the prosthesis knee and
+    ankle and nowhere else; the human joints have no motor."""
+    rigid = build_dynamics(biped_segments(subject1, ampro3, armature=False).tree)
+    expected = np.zeros(NQ)
+    expected[IDX["prosthesis_knee"]] = ampro3.joints.knee.rotor_inertia_kgm2 * ampro3.joints.knee.gear_ratio**2
+    expected[IDX["prosthesis_ankle"]] = ampro3.joints.ankle.rotor_inertia_kgm2 * ampro3.joints.ankle.gear_ratio**2
+    assert abs(expected[IDX["prosthesis_knee"]] - 0.1728) < 1e-9
+    assert abs(expected[IDX["prosthesis_ankle"]] - 0.3675) < 1e-9
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q, qd = rng.uniform(-1.5, 1.5, NQ), rng.uniform(-4.0, 4.0, NQ)
+        diff = np.array(dynamics.mass_matrix(q)) - np.array(rigid.mass_matrix(q))
+        assert np.abs(diff - np.diag(expected)).max() < 1e-12
+        # a constant inertia adds no Coriolis or gravity terms
+        assert np.abs(np.array(dynamics.bias(q, qd)) - np.array(rigid.bias(q, qd))).max() < 1e-9
