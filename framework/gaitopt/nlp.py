@@ -22,6 +22,7 @@ from pydantic import Field
 
 from framework.config.base import StrictModel
 from framework.config.device import DeviceSpec
+from framework.config.models import SafetyConfig
 from framework.config.subject import SubjectSpec
 from framework.gait import bernstein_basis, bernstein_derivative_rows
 from framework.gaitfit import (
@@ -82,6 +83,12 @@ class GaitOptOptions(StrictModel):
     #: file: 0.17 / 0.37 kg m^2 for AMPRO3) on D's diagonal, as in the plant and the knee QP's
     #: model (third pass, docs/decisions/gaitopt.md). False: rigid links only (passes 1-2).
     armature: bool = True
+    #: The prosthesis joints' range is the device's less the safety layer's soft-limit margin
+    #: (``safety.joint_limit_margin_rad``, its default): inside the margin the loop's joint-limit
+    #: guard acts, so a gait planned there is a planned safety action (third pass,
+    #: docs/decisions/gaitopt.md). 0: the device's hard range (passes 1-2).
+    joint_limit_margin_rad: float = Field(SafetyConfig.model_fields["joint_limit_margin_rad"].default,
+                                          ge=0.0, le=0.2)
     tol: float = Field(1e-6, gt=0.0)
     constraint_tol: float = Field(1e-6, gt=0.0)
     max_iter: int = Field(1500, ge=1)
@@ -224,9 +231,11 @@ class Solution:
 def _bounds(problem: Problem) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Box bounds on q, qd, qdd (q: anatomical ranges of motion; prosthesis: the device's)."""
     j = problem.device.joints
-    q_lo = np.array([-np.inf, 0.3, -0.6, -0.8, -0.05, -0.7, -0.8, j.knee.position_min_rad,
-                     j.ankle.position_min_rad])
-    q_hi = np.array([np.inf, 1.5, 0.6, 1.2, 2.0, 0.6, 1.2, j.knee.position_max_rad, j.ankle.position_max_rad])
+    m = problem.options.joint_limit_margin_rad
+    q_lo = np.array([-np.inf, 0.3, -0.6, -0.8, -0.05, -0.7, -0.8, j.knee.position_min_rad + m,
+                     j.ankle.position_min_rad + m])
+    q_hi = np.array([np.inf, 1.5, 0.6, 1.2, 2.0, 0.6, 1.2, j.knee.position_max_rad - m,
+                     j.ankle.position_max_rad - m])
     v_hi = np.array([5.0, 5.0, 10.0, 15.0, 15.0, 15.0, 15.0, j.knee.velocity_max_rad_s,
                      j.ankle.velocity_max_rad_s])
     a_hi = np.full(NQ, 500.0)
@@ -670,7 +679,8 @@ def _warm_start(problem: Problem, lay: _Layout, base: Solution) -> FloatArray:
         lay.put(x0, f"{d}_lam", base.wrench[d] / wn)
         lay.put(x0, f"{d}_vplus", base.post_impact_qd[d])
         lay.put(x0, f"{d}_impulse", base.impulse[d] / wn)
-        lay.put(x0, f"{d}_alpha", fitted_alpha(problem, d, base.q[d], base.qd[d]))
+        if problem.options.virtual_constraints:
+            lay.put(x0, f"{d}_alpha", fitted_alpha(problem, d, base.q[d], base.qd[d]))
     return x0
 
 

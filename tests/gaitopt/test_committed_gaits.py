@@ -131,3 +131,20 @@ def test_committed_curves_are_the_optimal_trajectory(subject: str, ampro3: Devic
             assert abs(emax - report["bezier_fit"][key][joint]["max_rad"]) < 1e-6
             worst = max(worst, emax)
     assert worst <= FIT_MAX_RAD, f"{subject}: a committed curve misses its trajectory by {worst:.4f} rad"
+
+
+@pytest.mark.parametrize("subject", SUBJECTS)
+def test_committed_curves_stay_inside_the_range_they_were_planned_for(subject: str, ampro3: DeviceSpec) -> None:
+    """Both domains' knee and ankle curves, densely sampled, stay inside the device range less the
+    margin the report was optimised with (the safety layer's soft range from the third pass on,
+    the device's hard range before it: older reports have no margin)."""
+    _, gait, report = _files(subject)
+    margin = report["options"].get("joint_limit_margin_rad", 0.0)
+    tau = np.linspace(0.0, 1.0, 2001)
+    for joint in ("knee", "ankle"):
+        spec = getattr(ampro3.joints, joint)
+        for domain in ("stance", "non_stance"):
+            y = Bezier(gait[domain][joint]).values(tau)
+            # the curve between collocation points may pass the bound by the interpolation error
+            assert y.min() >= spec.position_min_rad + margin - 2e-3, (joint, domain, y.min())
+            assert y.max() <= spec.position_max_rad - margin + 2e-3, (joint, domain, y.max())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
+import pytest
 
 from framework.config.device import DeviceSpec
 from framework.config.subject import SubjectSpec
@@ -80,3 +81,19 @@ def test_prosthesis_motors_reflected_inertia_is_on_the_diagonal(subject1: Subjec
         assert np.abs(diff - np.diag(expected)).max() < 1e-12
         # a constant inertia adds no Coriolis or gravity terms
         assert np.abs(np.array(dynamics.bias(q, qd)) - np.array(rigid.bias(q, qd))).max() < 1e-9
+
+
+def test_prosthesis_range_is_the_safety_layers_soft_range(subject1: SubjectSpec, ampro3: DeviceSpec) -> None:
+    """The optimiser's prosthesis joint bounds are the device range less the safety layer's
+    default soft-limit margin (the range framework.limits gives the loop)."""
+    from framework.config.models import SafetyConfig
+    from framework.gaitopt.nlp import GaitOptOptions, _bounds, make_problem
+    from framework.limits import joint_limits
+
+    q, _, _ = _bounds(make_problem(subject1, ampro3, 0.9, GaitOptOptions()))
+    soft = joint_limits(SafetyConfig(), ampro3, ("knee", "ankle"), 166.0)
+    for joint, name in (("knee", "prosthesis_knee"), ("ankle", "prosthesis_ankle")):
+        assert q[0, IDX[name]] == pytest.approx(soft[joint].position_min_rad, abs=1e-12)
+        assert q[1, IDX[name]] == pytest.approx(soft[joint].position_max_rad, abs=1e-12)
+    assert soft["knee"].position_min_rad == pytest.approx(-0.02)
+    assert soft["ankle"].position_max_rad == pytest.approx(0.32)

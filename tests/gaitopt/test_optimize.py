@@ -15,15 +15,27 @@ from framework.config.device import DeviceSpec
 from framework.config.subject import SubjectSpec
 from framework.gait import bernstein_basis
 from framework.gaitopt.body import IDX, NQ, biped_segments
-from framework.gaitopt.command import OptimizeResult, cache_key, load_inputs, optimize, report_path
+from framework.gaitopt.command import (
+    GaitOptError,
+    OptimizeResult,
+    cache_key,
+    load_inputs,
+    optimize,
+    report_path,
+)
 from framework.gaitopt.dynamics import build_dynamics
 from framework.gaitopt.nlp import GaitOptOptions, impact_map
 from tests.gaitopt.conftest import CONFIGS
 
 #: Four intervals per domain, optimality tolerance 1e-4 (constraints still to 1e-6): checks the
 #: machinery of the post-hoc problem, not the optimum (the committed gaits use 20 intervals, 1e-6
-#: and the virtual constraints).
-COARSE = GaitOptOptions(intervals=4, tol=1e-4, max_iter=500, virtual_constraints=False)
+#: and the virtual constraints). The rigid, hard-range biped of passes 1-2: with the motors'
+#: armature and the safety soft range (the defaults since the third pass) this coarse post-hoc
+#: problem ended feasible but in Error_In_Step_Computation at 4 and 8 intervals and converged
+#: with 11 mm of midpoint drift at 6 (measured, docs/decisions/gaitopt.md): its bang-bang optimum
+#: is fragile on coarse grids. The default model is the committed gaits' (test_committed_gaits).
+COARSE = GaitOptOptions(intervals=4, tol=1e-4, max_iter=500, virtual_constraints=False, armature=False,
+                        joint_limit_margin_rad=0.0)
 #: The virtual-constraint problem needs more points than a degree-6 curve has coefficients
 #: (4 intervals did not converge in 500 iterations; 8 converge in about 200).
 COARSE_VC = GaitOptOptions(intervals=8, tol=1e-4, max_iter=800, virtual_constraints=True)
@@ -56,7 +68,7 @@ def test_impacts_periodicity_and_speed(coarse: tuple[OptimizeResult, Path, Path]
                                       subject1: SubjectSpec, ampro3: DeviceSpec) -> None:
     r = coarse[0].report
     traj = r["trajectory"]
-    dyn = build_dynamics(biped_segments(subject1, ampro3).tree)
+    dyn = build_dynamics(biped_segments(subject1, ampro3, r["options"]["armature"]).tree)
     doms = traj["domains"]
     for name, dom, side in (("human_strike", "ps", "human"), ("prosthesis_strike", "hs", "prosthesis")):
         q = np.array(doms[dom]["q"])[:, -1]
@@ -184,3 +196,45 @@ def test_continuation_stages_lower_the_output_error(tmp_path: Path) -> None:
     worst = max(v["max_rad"] for d in r["bezier_fit"].values() for v in d.values())
     assert abs(worst - stages[-1]["output_max_rad"]) < 1e-6
     assert r["ipopt"]["iterations"] == sum(st["iterations"] for st in stages)
+
+
+def test_warm_start_begins_at_the_stored_trajectory(coarse: tuple[OptimizeResult, Path, Path],
+                                                    tmp_path: Path) -> None:
+    """With no iteration allowed, a warm-started run returns its start: the stored trajectory
+    (IPOPT only pushes a point that sits on a bound inside it, by its bound_push 1e-2 x
+    max(1, |bound|), e.g. 0.07 rad/s off the knee's 7 rad/s); the report
+    names the start, and the start is part of the cache key. (A full warm-started run of this
+    coarse post-hoc problem left its optimum for another, cost 0.112 against 0.075: the start has
+    no multipliers; on the virtual-constraint problems of the third pass it converged in 100 and
+    878 iterations.)"""
+    first, out, _ = coarse
+    warm = optimize(CONFIGS / "subjects" / "subject1.yaml", tmp_path / "warm.yaml",
+                    options=COARSE.model_copy(update={"max_iter": 0}), use_cache=False,
+                    warm_start=report_path(out))
+    r = warm.report
+    assert r["ipopt"]["iterations"] == 0
+    assert r["warm_start"]["report"] == str(report_path(out))
+    assert r["warm_start"]["code_version"] == first.report["code_version"]
+    for d in ("ps", "hs"):
+        for key in ("q", "qd"):
+            stored = np.array(first.report["trajectory"]["domains"][d][key])
+            got = np.array(r["trajectory"]["domains"][d][key])
+            excess = np.abs(got - stored) - 1e-2 * np.maximum(1.0, np.abs(stored)) - 1e-9
+            assert excess.max() <= 0.0, (d, key, np.abs(got - stored).max())
+        # most of it unmoved: only points on a bound are pushed
+        assert np.count_nonzero(np.array(r["trajectory"]["domains"][d]["q"])
+                                != np.array(first.report["trajectory"]["domains"][d]["q"])) < 0.5 * stored.size
+    # and a normative-guess run with the same limit is somewhere else entirely
+    cold = optimize(CONFIGS / "subjects" / "subject1.yaml", tmp_path / "cold.yaml",
+                    options=COARSE.model_copy(update={"max_iter": 0}), use_cache=False)
+    q_cold = np.array(cold.report["trajectory"]["domains"]["ps"]["q"])
+    assert np.abs(q_cold - np.array(first.report["trajectory"]["domains"]["ps"]["q"])).max() > 0.05
+    assert r["cache_key"] != cold.report["cache_key"]
+
+
+def test_warm_start_with_another_layout_is_refused(coarse: tuple[OptimizeResult, Path, Path],
+                                                   tmp_path: Path) -> None:
+    _, out, _ = coarse
+    with pytest.raises(GaitOptError, match="9 points per domain, this problem has 17"):
+        optimize(CONFIGS / "subjects" / "subject1.yaml", tmp_path / "w.yaml",
+                 options=COARSE.model_copy(update={"intervals": 8}), use_cache=False, warm_start=report_path(out))
