@@ -112,11 +112,12 @@ def _segment(name: str, mass_kg: float, length: float, com_frac: float, k_frac: 
     return Body(name, mass_kg, (0.0, direction * com_frac * length), mass_kg * (k_frac * length) ** 2)
 
 
-def biped_segments(subject: SubjectSpec, device: DeviceSpec, armature: bool = True) -> Segments:
+def biped_segments(subject: SubjectSpec, device: DeviceSpec, armature: bool = False) -> Segments:
     """The biped of ``subject`` wearing ``device`` (section IV of the paper). ``armature``: the
     prosthesis knee and ankle carry their motors' reflected inertia (the device file's rotor
-    x ratio^2, as the simulated plant and the knee QP's model have it); False: rigid links only
-    (the gaits of the first and second passes, docs/decisions/gaitopt.md)."""
+    x ratio^2, as the simulated plant and the knee QP's model have it; the optimiser's default,
+    ``GaitOptOptions.armature``); False: the links only (the bodies; the biped simulated human
+    takes its human part from this tree, and the gaits of passes 1-2)."""
     h, m = subject.height_m, subject.mass_kg
     l_torso = (SHOULDER_H - HIP_H) * h
     l_thigh = (HIP_H - KNEE_H) * h

@@ -67,8 +67,13 @@ def test_segments_follow_winter_and_the_simulator(subject1: SubjectSpec, ampro3:
 def test_prosthesis_motors_reflected_inertia_is_on_the_diagonal(subject1: SubjectSpec, ampro3: DeviceSpec,
                                                                  dynamics: BipedDynamics) -> None:
     """The device's rotor x ratio^2 (0.1728 / 0.3675 kg m^2) is in D on the prosthesis knee and
-    ankle and nowhere else; the human joints have no motor."""
-    rigid = build_dynamics(biped_segments(subject1, ampro3, armature=False).tree)
+    ankle and nowhere else; the human joints have no motor; Pinocchio's twin (model.armature)
+    agrees."""
+    tree = biped_segments(subject1, ampro3, armature=True).tree
+    with_motors = build_dynamics(tree)
+    rigid = dynamics  # the fixture: biped_segments' default, the links only
+    model = build_pinocchio_biped(tree)
+    data = model.createData()
     expected = np.zeros(NQ)
     expected[IDX["prosthesis_knee"]] = ampro3.joints.knee.rotor_inertia_kgm2 * ampro3.joints.knee.gear_ratio**2
     expected[IDX["prosthesis_ankle"]] = ampro3.joints.ankle.rotor_inertia_kgm2 * ampro3.joints.ankle.gear_ratio**2
@@ -77,10 +82,12 @@ def test_prosthesis_motors_reflected_inertia_is_on_the_diagonal(subject1: Subjec
     rng = np.random.default_rng(3)
     for _ in range(5):
         q, qd = rng.uniform(-1.5, 1.5, NQ), rng.uniform(-4.0, 4.0, NQ)
-        diff = np.array(dynamics.mass_matrix(q)) - np.array(rigid.mass_matrix(q))
-        assert np.abs(diff - np.diag(expected)).max() < 1e-12
+        d = np.array(with_motors.mass_matrix(q))
+        assert np.abs(d - np.array(rigid.mass_matrix(q)) - np.diag(expected)).max() < 1e-12
+        m = pin.crba(model, data, q)
+        assert np.abs(np.triu(m) + np.triu(m, 1).T - d).max() < 1e-8
         # a constant inertia adds no Coriolis or gravity terms
-        assert np.abs(np.array(dynamics.bias(q, qd)) - np.array(rigid.bias(q, qd))).max() < 1e-9
+        assert np.abs(np.array(with_motors.bias(q, qd)) - np.array(rigid.bias(q, qd))).max() < 1e-9
 
 
 def test_prosthesis_range_is_the_safety_layers_soft_range(subject1: SubjectSpec, ampro3: DeviceSpec) -> None:
