@@ -10,7 +10,9 @@ terms (``DeviceModel.compute`` timed on the same state), the QP solve (the
 controller's own ``solve_time_s``) and the rest (assembly and per-tick overhead).
 
 Usage: python bench/controller_tick.py [--strides 30] [--rate 166] [--priority N] [--cpu K] [--profile]
-       [--floor c|python]
+       [--floor c|python] [--numpy]
+``--numpy`` runs the controller and the estimator without their compiled parts (the ID-CLF-QP's
+``kernel: false``, the insole scan's ``compiled=False``; the same bits), for a same-tree A/B.
 ``--priority`` / ``--cpu`` apply the control loop's own real-time settings (SCHED_FIFO,
 affinity; ``framework.scheduler``) to the measurement, as a deployed loop runs; off by
 default, since on a shared machine they take a core from everyone else. ``--profile`` adds
@@ -27,6 +29,7 @@ import gc
 import json
 import math
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -42,11 +45,12 @@ import pinocchio as pin  # noqa: E402
 from framework.config.device import DeviceSpec  # noqa: E402
 from framework.config.estimation import EstimationConfig  # noqa: E402
 from framework.config.loader import load_data_file  # noqa: E402
-from framework.config.models import RealtimeSettings  # noqa: E402
+from framework.config.models import RealtimeSettings, SafetyConfig  # noqa: E402
 from framework.config.subject import SubjectSpec  # noqa: E402
 from framework.controller import ControlInputs, ControllerContext  # noqa: E402
 from framework.estimation import Estimator  # noqa: E402
 from framework.insole import insole_layout  # noqa: E402
+from framework.limits import joint_limits  # noqa: E402
 from framework.model import NQ, PLANAR_ROWS, DeviceModel  # noqa: E402
 from framework.normative import normative_angle  # noqa: E402
 from framework.scheduler import apply_realtime_settings  # noqa: E402
@@ -153,6 +157,13 @@ class RawFloor:
             self.solve(h, f, a, bu, bl, sense, eq_reduction=1)
 
 
+def written(out: Any, applied: dict[str, float]) -> dict[str, float]:
+    """What the safety layer would have written: the update's torque (within its limits by
+    construction), or the last one held when the update failed."""
+    u = out.torque_nm.get("knee", math.nan)
+    return {"knee": u} if math.isfinite(u) else applied
+
+
 def capture_problem(ctrl: IdClfQp) -> tuple[np.ndarray, ...]:
     """The last QP in daqp's form (H, f, A, bu, bl, sense), copied."""
     lb, ub = ctrl._lb, ctrl._ub
@@ -202,9 +213,11 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
     failures = 0
     est.reset()
     ctrl.activate(est.update(frames[0]))
+    applied: dict[str, float] = {}  # the torque written last tick: the QP's slew window
     for frame in frames:
         state = est.update(frame)
-        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known))
+        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known, applied))
+        applied = written(out, applied)
         failures += not out.ok
         states.append(state)
         qps.append(capture_problem(ctrl))
@@ -215,15 +228,26 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
     gc.freeze()
     n = len(frames)
     full, flo, t_est, t_solve, t_terms, t_rest = (np.zeros(n) for _ in range(6))
+    again = np.zeros(n)
+    collections = [0, 0, 0]
+
+    def count_gc(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            collections[info["generation"]] += 1
+
+    gc.callbacks.append(count_gc)
+    ru0 = resource.getrusage(resource.RUSAGE_THREAD)
     est.reset()
     ctrl.activate(est.update(frames[0]))
     pc = time.perf_counter
+    applied = {}
     for i, frame in enumerate(frames):
         t0 = pc()
         state = est.update(frame)
         t1 = pc()
-        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known))
+        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known, applied))
         t2 = pc()
+        applied = written(out, applied)
         st = states[i]
         floor.prepare(qps[i])
         t3 = pc()
@@ -234,9 +258,50 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
         full[i], flo[i], t_est[i], t_terms[i] = t2 - t0, t4 - t3, t1 - t0, t5 - t4
         t_solve[i] = out.solve_time_s
         t_rest[i] = (t2 - t1) - out.solve_time_s - (t5 - t4)
+    ru1 = resource.getrusage(resource.RUSAGE_THREAD)
+    # a second pass over the same states: a tick slow in both is slow by its own work (a
+    # code path), one slow in one pass only was hit by something outside it
+    est.reset()
+    ctrl.activate(est.update(frames[0]))
+    applied = {}
+    for i, frame in enumerate(frames):
+        t0 = pc()
+        state = est.update(frame)
+        out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known, applied))
+        again[i] = pc() - t0
+        applied = written(out, applied)
+    gc.callbacks.remove(count_gc)
+    counters = {"gc_collections": collections,
+                "minor_page_faults": ru1.ru_minflt - ru0.ru_minflt,
+                "major_page_faults": ru1.ru_majflt - ru0.ru_majflt,
+                "voluntary_switches": ru1.ru_nvcsw - ru0.ru_nvcsw,
+                "involuntary_switches": ru1.ru_nivcsw - ru0.ru_nivcsw}
     return {"full": full, "floor": flo, "estimator": t_est, "model_terms": t_terms,
             "solve": t_solve, "assembly_and_overhead": t_rest, "failures": failures,
-            "generic": generic}
+            "generic": generic, "again": again, "counters": counters}
+
+
+def stall_probe(seconds: float = 0.5, gap_s: float = 20e-6) -> dict[str, float]:
+    """The machine's own stalls in the same run, priority and CPU: a loop that only reads the
+    clock (one read ~0.2 us) and counts the gaps >= ``gap_s`` between reads. Gaps that come
+    as a Poisson stream of rate ``rate`` hit a tick of length d with probability
+    1 - exp(-rate d): the share of ticks a p99 cannot avoid on this machine whatever the code."""
+    pc = time.perf_counter
+    gaps: list[float] = [0.0] * 100_000
+    k = 0
+    t_end = pc() + seconds
+    prev = t0 = pc()
+    while prev < t_end:
+        t = pc()
+        if t - prev >= gap_s and k < len(gaps):
+            gaps[k] = t - prev
+            k += 1
+        prev = t
+    span = prev - t0
+    g = np.asarray(gaps[:k]) * 1e6
+    return {"gaps_per_s": round(k / span, 1), "stalled_fraction": round(float(g.sum()) * 1e-6 / span, 4),
+            "gap_p50_us": round(float(np.percentile(g, 50)), 1) if k else 0.0,
+            "gap_max_us": round(float(g.max()), 1) if k else 0.0}
 
 
 def profile(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, rate: float,
@@ -254,9 +319,11 @@ def profile(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, rate: floa
         ctrl.activate(est.update(frames[0]))
         prof = cProfile.Profile()
         prof.enable()
+        applied: dict[str, float] = {}
         for frame in frames:
             state = est.update(frame)
-            ctrl.update(ControlInputs(frame.t_s, 1.0 / rate, state, frame, known))
+            out = ctrl.update(ControlInputs(frame.t_s, 1.0 / rate, state, frame, known, applied))
+            applied = written(out, applied)
         prof.disable()
         stats: dict[Any, Any] = pstats.Stats(prof).stats  # type: ignore[attr-defined]
         for (path, line, name), (_, calls, own, cum, _) in stats.items():
@@ -282,6 +349,7 @@ def main() -> None:
     parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
     parser.add_argument("--quick", action="store_true", help="a few seconds: 3 strides")
     parser.add_argument("--profile", action="store_true", help="add a cProfile pass (top entries)")
+    parser.add_argument("--numpy", action="store_true", help="without the compiled tick and insole scan")
     parser.add_argument("--floor", choices=("c", "python"), default="c",
                         help="the floor's daqp call: the C entry point (default) or daqp.solve")
     args = parser.parse_args()
@@ -292,9 +360,15 @@ def main() -> None:
     subject = load_data_file("subjects", "subject1", SubjectSpec, ROOT / "configs")
     frames = synthetic_frames(device, subject, args.rate, args.strides)
     est = Estimator(device, str(GAIT), args.rate, EstimationConfig())
-    ctrl = IdClfQp.from_params({}, "knee")
+    params: dict[str, Any] = {}
+    if args.numpy:
+        params["kernel"] = False
+        est.insole.compiled = False
+    ctrl = IdClfQp.from_params(params, "knee")
     assert isinstance(ctrl, IdClfQp)
-    ctrl.configure(ControllerContext("knee", args.rate, device, subject, str(GAIT)))
+    # the run's limits (the safety layer's defaults), as the loop passes them
+    limits = joint_limits(SafetyConfig(), device, ("knee", "ankle"), args.rate)
+    ctrl.configure(ControllerContext("knee", args.rate, device, subject, str(GAIT), limits=limits))
     terms = DeviceModel(device, include_armature=True)
     floor = RawFloor(terms, args.floor)
     gc.collect()
@@ -303,6 +377,7 @@ def main() -> None:
         priority=args.priority, cpu_affinity=None if args.cpu is None else [args.cpu]))
     try:
         r = measure(frames, est, ctrl, floor, terms, args.rate)
+        stalls = stall_probe()
     finally:
         if args.priority is not None:  # back to normal before the (slow) backend comparison
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -314,10 +389,21 @@ def main() -> None:
         "controller_update_us": full_p,
         "floor_us": floor_p,
         "floor_solver": floor.solver,
+        "compiled": {"tick": bool(getattr(ctrl, "_fused", False)),
+                     "insole_scan": bool(getattr(est.insole, "compiled", False))},
         "ratio_p99": round(ratio_p99, 2),
         "ratio_p50": round(ratio_p50, 2),
         "breakdown_us": {k: pct(r[k]) for k in ("estimator", "model_terms", "assembly_and_overhead",
                                                  "solve")},
+        "p99_diagnosis": {
+            **r["counters"],
+            "update_second_pass_us": pct(r["again"]),
+            # the per-tick minimum of the two passes: what the code itself costs at p99
+            "update_min_of_two_passes_us": pct(np.minimum(r["full"], r["again"])),
+            "machine_stalls_ge_20us": stalls,
+            "share_of_updates_a_stall_hits": round(
+                1.0 - math.exp(-stalls["gaps_per_s"] * full_p["p50"] * 1e-6), 4),
+        },
         "backends": backends,
         "reference": "quadprog",
         "ticks": len(frames),
