@@ -7,16 +7,19 @@
 # the same optimised gait. Result and parameters: docs/decisions/biped.md.
 device: ampro3
 subject: subject1
-gait: optimized_subject1
+# The second-pass optimum: the trajectory the biped's controller was chosen on (biped.md); on
+# the third-pass gait (motor inertia, soft range) it falls at 1.8 s, its re-selection is owed.
+gait: optimized_subject1_second_pass
 hal:
   mode: sim
 controllers:
   knee:
     type: id_clf_qp
     fallback: {type: pd}
-  ankle:
+  ankle:   # the previous ankle law: the flat-foot optimised gait has no loading response
     type: ankle_setpoint_pd
-    fallback: {type: ankle_setpoint_pd}
+    params: {stance_law: bandwidth, swing_setpoint: gait, ground_bound: false}
+    fallback: {type: ankle_setpoint_pd, params: {stance_law: bandwidth, swing_setpoint: gait, ground_bound: false}}
 scheduler:
   rate_hz: 166
 duration_s: 40.0
@@ -27,6 +30,6 @@ sim:
   model_perturbation: 0.03
   human:
     type: biped
-    params: {gait_report: optimized_subject1}
+    params: {gait_report: optimized_subject1_second_pass}
 telemetry:
   name: sim_biped_rubber_floor

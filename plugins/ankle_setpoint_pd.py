@@ -267,6 +267,13 @@ def controlled_dorsiflexion_onset(gait: Gait, search_to: float = 0.5) -> tuple[f
     if i == len(taus) - 1:
         raise ValueError(f"the gait's stance ankle curve falls over the whole first {search_to:.0%} of stance: "
                          "no onset of controlled dorsiflexion to hold the set-point at (use stance_law: bandwidth)")
+    if i == 0:
+        # a flat-foot gait (the HZD optimiser's) rises from the strike: no loading response, so
+        # the law would hold the strike angle through the whole stance (optgait: 0.25-0.37 rad
+        # stance error against 0.08-0.12 with the bandwidth law)
+        raise ValueError("the gait's stance ankle curve rises from heel strike: no loading-response "
+                         "plantarflexion, so no onset of controlled dorsiflexion to hold the set-point at "
+                         "(use stance_law: bandwidth)")
     return float(taus[i]), float(values[i])
 
 

@@ -41,13 +41,23 @@ shared_gains:   # paper.yaml's, with its headline epsilon
   w_contact: 100.0
 controllers:
   id_clf_qp: {type: id_clf_qp}   # normative gait (the base's)
-  id_clf_qp_optimized: {type: id_clf_qp, gait: optimized_subject1}
+  # The optimised gait is flat-footed (its stance ankle rises from the strike), so the default
+  # ankle law, which holds the angle at the onset of controlled dorsiflexion after a loading
+  # response, does not apply (plugins/ankle_setpoint_pd.py refuses it): these rows run the
+  # previous ankle (bandwidth law on the gait's angle, the swing curve, no ground bound).
+  id_clf_qp_optimized:
+    type: id_clf_qp
+    gait: optimized_subject1
+    ankle: &previous_ankle
+      type: ankle_setpoint_pd
+      params: {stance_law: bandwidth, swing_setpoint: gait, ground_bound: false}
   # the optimised-gait row with the bipedal human (hal/sim/biped_human.py) instead of the
   # scripted one: the socket wrench from the human body's dynamics (docs/decisions/biped.md)
   id_clf_qp_biped:
     type: id_clf_qp
-    gait: optimized_subject1
-    human: {type: biped, params: {gait_report: optimized_subject1}}
+    gait: optimized_subject1_second_pass   # the trajectory the biped's controller was chosen on
+    ankle: *previous_ankle
+    human: {type: biped, params: {gait_report: optimized_subject1_second_pass}}
   knee_ankle_id_clf_qp:
     type: knee_ankle_id_clf_qp
     claims: both

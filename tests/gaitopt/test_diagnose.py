@@ -36,7 +36,10 @@ def test_phase_coordinate_is_the_hip_over_the_models_sole(ampro3: DeviceSpec) ->
 def test_strides_of_a_closed_loop_walk_follow_the_estimators_rules() -> None:
     config = load_config(CONFIGS / "sim_rubber_floor.yaml", [
         "gait=optimized_subject1", "duration_s=10", "scheduler.realtime=false", "dashboard.enabled=false",
-        "recording.enabled=false", f"telemetry.name=test_diag{os.getpid()}", "telemetry.capacity=4096"])
+        "recording.enabled=false", f"telemetry.name=test_diag{os.getpid()}", "telemetry.capacity=4096",
+        # the flat-foot gait has no loading response: the previous ankle law (future_work.yaml)
+        "controllers.ankle.params.stance_law=bandwidth", "controllers.ankle.params.swing_setpoint=gait",
+        "controllers.ankle.params.ground_bound=false", "controllers.ankle.fallback.params.stance_law=bandwidth"])
     ticks, events, _ = simulate(config)
     assert not [e for e in events if e["kind"] == "fall"]
     gait = load_gait(CONFIGS / "gaits" / "optimized_subject1.yaml")

@@ -413,7 +413,7 @@ def test_protocol_row_selects_the_biped_human(tmp_path: Path) -> None:
     biped = TrialJob("rubber_floor", "subject1", "id_clf_qp_biped", 0)
     scripted = TrialJob("rubber_floor", "subject1", "id_clf_qp_optimized", 0)
     data = job_config_data(protocol, biped, "t")
-    assert data["sim"]["human"] == {"type": "biped", "params": {"gait_report": "optimized_subject1"}}
+    assert data["sim"]["human"] == {"type": "biped", "params": {"gait_report": "optimized_subject1_second_pass"}}
     assert "human" not in job_config_data(protocol, scripted, "t")["sim"]
     assert trial_fingerprint(protocol, biped) != trial_fingerprint(protocol, scripted)
     out = tmp_path / "job.yaml"

@@ -98,12 +98,20 @@ def run(config_file: str, overrides: list[str], knee_ankle: bool) -> dict[str, A
     return result
 
 
+#: the flat-foot optimised gait has no loading response, so the default ankle law refuses it:
+#: its rows run the previous ankle (configs/protocols/future_work.yaml says why)
+PREVIOUS_ANKLE = ["controllers.ankle.params.stance_law=bandwidth", "controllers.ankle.params.swing_setpoint=gait",
+                  "controllers.ankle.params.ground_bound=false", "controllers.ankle.fallback.params.stance_law=bandwidth",
+                  "controllers.ankle.fallback.params.swing_setpoint=gait",
+                  "controllers.ankle.fallback.params.ground_bound=false"]
+
+
 def main() -> None:
     only_knee_ankle = "--knee-ankle" in sys.argv[1:]
     out: dict[str, Any] = {"duration_s": DURATION_S, "optimised_gait": [], "knee_ankle": []}
     for terrain in TERRAINS:
         if not only_knee_ankle:
-            out["optimised_gait"].append(run(f"sim_{terrain}.yaml", ["gait=optimized_subject1"], False))
+            out["optimised_gait"].append(run(f"sim_{terrain}.yaml", ["gait=optimized_subject1", *PREVIOUS_ANKLE], False))
             print(terrain, "gait done", file=sys.stderr)
         out["knee_ankle"].append(run(f"sim_knee_ankle_{terrain}.yaml", [], True))
         print(terrain, "knee-ankle done", file=sys.stderr)
