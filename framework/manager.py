@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+from types import MappingProxyType
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -95,7 +96,9 @@ class ControllerManager:
         self._lock = threading.Lock()
         self._has_pending = False  # set under the lock with a slot's pending; read per tick without it
         # the safety layer's limits for both joints (a controller may command either)
-        limits = joint_limits(config.safety, config.device, ("knee", "ankle"), config.scheduler.rate_hz)
+        # read-only: one mapping is shared by every slot's context (and swaps reuse it)
+        limits = MappingProxyType(joint_limits(config.safety, config.device, ("knee", "ankle"),
+                                               config.scheduler.rate_hz))
         self._context = {
             slot: ControllerContext(slot=slot, rate_hz=config.scheduler.rate_hz, device=config.device,
                                     subject=config.subject, gait_file=config.gait, base_dir=config.base_dir,

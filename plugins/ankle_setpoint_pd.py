@@ -213,6 +213,8 @@ class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
     def update(self, inputs: ControlInputs) -> ControllerOutput:
         st = inputs.state
         if self.gait is None or not st.valid:
+            # the domain sequence is unknown across the gap: no lift-off is inferred after it
+            self._last_domain = None
             return ControllerOutput({"ankle": math.nan}, ok=False,
                                     reason="not configured" if self.gait is None else st.reason)
         if (st.domain != Domain.STANCE and self._last_domain == Domain.STANCE

@@ -90,7 +90,8 @@ class IdClfQpConfig(StrictModel):
     plan_within_limits: bool = Field(True, description=(
         "the QP's torque box is this tick's window of the safety layer's limits: the peak and the "
         "slew from the torque written last tick (framework/limits.py), so the safety layer passes "
-        "the command unchanged; false: the peak only (the safety layer slew-limits it)"))
+        "the command unchanged (needs the context's limits: without them, the peak only); false: "
+        "the peak only (the safety layer slew-limits it)"))
     switch_blend_accel: bool = Field(True, description=(
         "with switch_blend_s > 0: keep the output's acceleration continuous too (the blend's "
         "c''(0) takes the jump of the reference acceleration); false: y and y' only, the blend "
@@ -464,7 +465,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
 
     def _window(self, inputs: ControlInputs) -> tuple[float, float] | None:
         """Narrow the torque box to what the safety layer passes this tick (None: not planning
-        within the limits, or no torque written yet)."""
+        within the limits, or no written torque given, as in a hand-built ControlInputs)."""
         limits = self.limits
         if limits is None:
             return None

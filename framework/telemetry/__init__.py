@@ -51,12 +51,40 @@ def _segment_names(name: str) -> dict[str, str]:
         raise RingError(f"{path} is not a telemetry index: {exc}") from None
 
 
+def reap_dead_rings(include_own: bool = False) -> int:
+    """Unlink the segments (and index files) of every producer in this runtime directory
+    that has died: a kill -9, a crash or a killed test leaves its rings in /dev/shm, and
+    each name is otherwise reclaimed only when that same name runs again (unique names, as
+    tests and evaluations use, never are). A reader that still has one mapped keeps its
+    mapping. ``include_own``: also this process's (a test session that is done). Returns
+    the number of index files reaped."""
+    from framework.telemetry.ring import pid_alive, unlink_segment
+
+    reaped = 0
+    for path in runtime_dir().glob("*.ring"):
+        try:
+            data = json.loads(path.read_text())
+            pid = int(data.get("pid", 0) or 0)
+            segments = (str(data["ticks"]), str(data["events"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # being written, or not an index: leave it
+        if (pid == os.getpid() and not include_own) or (pid != os.getpid() and pid_alive(pid)):
+            continue
+        for segment in segments:
+            unlink_segment(segment)
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+        reaped += 1
+    return reaped
+
+
 def _claim_index(name: str) -> dict[str, str]:
     """New random segment names for ``name``; reclaims the segments of a producer that
     died (kill -9) and refuses a name a live producer holds."""
     from framework.telemetry.ring import pid_alive, unlink_segment
 
     path = index_path(name)
+    reap_dead_rings()
     old: dict[str, str] | None = None
     with contextlib.suppress(RingError):  # no index (or a corrupt one): nothing to reclaim
         old = _segment_names(name)
@@ -143,5 +171,5 @@ def decode_event(rec: np.ndarray) -> dict[str, Any]:
 __all__ = [
     "EVENT_DTYPE", "STAGES", "TICK_DTYPE", "Command", "MailboxClient", "MailboxError", "MailboxServer",
     "ReadResult", "RingError", "RingReader", "RingWriter", "TelemetryReader", "TelemetryWriter",
-    "decode_event", "empty_tick", "event_ring_name", "tick_ring_name",
+    "decode_event", "empty_tick", "event_ring_name", "reap_dead_rings", "tick_ring_name",
 ]

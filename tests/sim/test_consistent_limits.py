@@ -377,3 +377,35 @@ def test_loading_gains_apply_the_published_impedance_from_foot_flat_only(device:
     # the bandwidth rate is a setting of the loading-response gains now, not refused
     assert AnkleSetpointPD.from_params({"stance_law": "quasi_stiffness", "loading_gains": "bandwidth",
                                         "bandwidth_stance_rad_s": 30.0}, "ankle").config.bandwidth_stance_rad_s == 30.0
+
+
+@pytest.mark.parametrize("gait_name", ["optimized_subject1", "optimized_subject2", "optimized_subject1_second_pass"])
+def test_the_default_law_refuses_a_gait_with_no_loading_response(device: DeviceSpec, subject: SubjectSpec,
+                                                                 gait_name: str) -> None:
+    """A flat-foot gait (the HZD optimiser's) has its stance ankle minimum at heel strike: the
+    quasi-stiffness law would hold the strike angle all stance, so configure refuses it and
+    names the way out; the bandwidth law takes it; the normative gait has its onset at 13 %."""
+    path = str(CONFIGS / "gaits" / f"{gait_name}.yaml")
+    law = AnkleSetpointPD(AnkleSetpointPDConfig(), "ankle")
+    with pytest.raises(ValueError, match="rises from heel strike.*use stance_law: bandwidth"):
+        law.configure(ControllerContext("ankle", 166.0, device, subject, path))
+    previous = AnkleSetpointPD(AnkleSetpointPDConfig(stance_law="bandwidth"), "ankle")
+    previous.configure(ControllerContext("ankle", 166.0, device, subject, path))
+    assert previous.gains_stance[0] > 0.0
+    normative = _ankle(device, subject)
+    assert 0.1 < normative.hold_from_tau < 0.16
+
+
+def test_no_lift_off_is_inferred_across_an_invalid_state(device: DeviceSpec, subject: SubjectSpec) -> None:
+    """Stance, then invalid states across the switch, then swing: the first valid swing tick is
+    not a lift-off (its angle is a mid-swing angle), so the swing set-point is the curve's."""
+    pd = _ankle(device, subject, ground_bound=False)
+    pd.update(_stance_state(0.15, 0.9))
+    q = np.array([0.0, 0.0, 0.0, 0.9, 0.3])
+    bad = EstimatedState(0.0, q, np.zeros(5), Domain.NON_STANCE, 0.2, np.zeros(3), np.zeros(3), False, False, "gap")
+    assert not pd.update(ControlInputs(0.0, 1.0 / 166.0, bad, SensorFrame(0.0, {}, None, None, None), {})).ok
+    swing = EstimatedState(0.0, q, np.zeros(5), Domain.NON_STANCE, 0.3, np.zeros(3), np.zeros(3), False, True)
+    out = pd.update(ControlInputs(0.0, 1.0 / 166.0, swing, SensorFrame(0.0, {}, None, None, None), {}))
+    assert pd.gait is not None
+    assert out.desired_rad["ankle"] == pytest.approx(pd.gait.curve(Domain.NON_STANCE, "ankle").value(0.3))
+    assert pd.swing_hold_rad == -math.inf
