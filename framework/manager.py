@@ -13,8 +13,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
-from types import MappingProxyType
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 from framework.config.base import PluginSpec
