@@ -387,7 +387,7 @@ def test_the_default_law_refuses_a_gait_with_no_loading_response(device: DeviceS
     names the way out; the bandwidth law takes it; the normative gait has its onset at 13 %."""
     path = str(CONFIGS / "gaits" / f"{gait_name}.yaml")
     law = AnkleSetpointPD(AnkleSetpointPDConfig(), "ankle")
-    with pytest.raises(ValueError, match="rises from heel strike.*use stance_law: bandwidth"):
+    with pytest.raises(ValueError, match=r"rises from heel strike.*use stance_law: bandwidth"):
         law.configure(ControllerContext("ankle", 166.0, device, subject, path))
     previous = AnkleSetpointPD(AnkleSetpointPDConfig(stance_law="bandwidth"), "ankle")
     previous.configure(ControllerContext("ankle", 166.0, device, subject, path))
