@@ -23,6 +23,7 @@ gives the reasons for each choice.
 from __future__ import annotations
 
 import math
+from math import isfinite
 from pathlib import Path
 from typing import ClassVar, Literal
 
@@ -281,17 +282,21 @@ class IdClfQp(Controller[IdClfQpConfig]):
         return ControllerOutput({"knee": math.nan}, clf_v=clf_v, clf_bound=clf_bound, qp_status=status,
                                 solve_time_s=solve_time_s, ok=False, reason=reason)
 
+    @staticmethod
+    def _measured(state: EstimatedState) -> tuple[float, float, float, float, float]:
+        """(F_f x, z, pitch; ground F_z, M_y) as measured, for both update paths."""
+        f0, f1, f2 = state.socket_wrench.tolist()
+        _, g1, g2 = state.ground.tolist()
+        return f0, f1, f2, g1, g2
+
     def _forces(self, inputs: ControlInputs, stance: bool, model: DeviceModel) -> str:
         """Set lambda bounds, contact-row weights and F_f; returns an error reason or ''."""
         state = inputs.state
         if self._sensed:
-            sw = state.socket_wrench
-            f0, f1, f2 = sw.tolist()
-            _, g1, g2 = state.ground.tolist()
-            isfinite = math.isfinite
+            f0, f1, f2, g1, g2 = self._measured(state)
             if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
                 return "measured forces missing"
-            self.last_ff[:] = sw
+            self.last_ff[:] = state.socket_wrench
             self._ff = (f0, f1, f2)
             # lambda_x free in stance (held by the soft x contact row), measured Fz, My fixed
             g2 += self._pivot_rx * g1  # the measured moment (about the sole point) about the pivot
@@ -544,13 +549,10 @@ class IdClfQp(Controller[IdClfQpConfig]):
         doing ``_contact``, ``_forces``' bounds, ``_assemble`` and the solver's preparation;
         the same order of the Python parts (forces checked before the output's blend moves)."""
         if self._sensed:
-            sw = state.socket_wrench
-            f0, f1, f2 = sw.tolist()
-            _, g1, g2 = state.ground.tolist()
-            isfinite = math.isfinite
+            f0, f1, f2, g1, g2 = self._measured(state)
             if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
                 return self._fail(QpStatus.NOT_APPLICABLE, "measured forces missing")
-            self.last_ff[:] = sw
+            self.last_ff[:] = state.socket_wrench
         else:
             g1 = g2 = 0.0
             if self._estimate:
