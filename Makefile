@@ -43,7 +43,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy framework hal plugins dashboard
 
 pytest: $(STAMP) browser-deps postgres-deps
-	$(BIN)/pytest -q -p no:cacheprovider
+	$(BIN)/pytest -q -p no:cacheprovider --durations=20
 
 check: lint typecheck
 

@@ -34,7 +34,10 @@ the foot left the ground at until the curve, past its minimum, dorsiflexes back 
 (walking.md, "Consistent limits, fifth pass"); ``gait`` follows the curve throughout.
 ``ground_bound`` (default on) keeps the stance torque to what the measured ground load
 can react with the foot in equilibrium (the load's normal force at the sole's heel or
-toe edge): no push-off moment against a foot the load has left.
+toe edge): no push-off moment against a foot the load has left. The insole is an
+optional input: ``needs`` lists only what the law cannot run without, so a dead insole
+(the estimate's ground load not finite) turns the bound off rather than sending the ankle
+to its fallback.
 
 Together these are the defaults since the sixth pass: the ankle stays inside its soft
 limit and the safety layer takes no action in normal walking on the four terrains.
@@ -117,6 +120,7 @@ class AnkleSetpointPDConfig(StrictModel):
 
 class AnkleSetpointPD(Controller[AnkleSetpointPDConfig]):
     Config: ClassVar[type[StrictModel]] = AnkleSetpointPDConfig
+    # the insole feeds ground_bound only and is optional (module docstring)
     needs: ClassVar[frozenset[str]] = frozenset({"joints"})
 
     def __init__(self, config: AnkleSetpointPDConfig, slot: str) -> None:
