@@ -179,14 +179,20 @@ def gait_optimize(subject: Annotated[str, typer.Argument(help="subject file or n
                   no_cache: Annotated[bool, typer.Option("--no-cache", help="always solve")] = False,
                   verbose: Annotated[bool, typer.Option("--verbose", help="IPOPT iteration log")] = False,
                   warm_start: Annotated[Path | None, typer.Option(
-                      help="start from this report's trajectory, not the normative guess")] = None) -> None:
+                      help="start from this report's trajectory, not the normative guess")] = None,
+                  contact: Annotated[str, typer.Option(
+                      help="flat_foot (two domains) or multicontact (heel rocker, toe roll)")] = "flat_foot") -> None:
     """HZD gait optimisation of the amputee-prosthesis biped (paper section IV)."""
     from framework.gaitopt.command import GaitOptError, optimize
     from framework.gaitopt.nlp import GaitOptOptions
 
+    if contact not in ("flat_foot", "multicontact"):
+        typer.echo(f"gait optimize: --contact must be flat_foot or multicontact, not '{contact}'", err=True)
+        raise typer.Exit(2)
     try:
         result = optimize(subject, out, device=device,
-                          options=GaitOptOptions(terrain=terrain, intervals=intervals),
+                          options=GaitOptOptions(terrain=terrain, intervals=intervals, contact_model=contact,
+                                                 virtual_constraints=contact != "multicontact"),
                           cache_dir=cache_dir, use_cache=not no_cache, print_level=5 if verbose else 0,
                           warm_start=warm_start)
     except ConfigError as exc:

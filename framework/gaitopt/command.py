@@ -303,6 +303,11 @@ def optimize(subject: str | Path, out: str | Path, device: str = "ampro3",
     ``warm_start``: a report whose trajectory is the initial point instead of the normative
     guess (recorded in the report under ``warm_start``)."""
     opts = options or GaitOptOptions()
+    if opts.contact_model == "multicontact":
+        from framework.gaitopt.multicontact import optimize_multicontact
+
+        return optimize_multicontact(subject, out, device, opts, cache_dir, use_cache,
+                                     print_level, warm_start)
     out_path = Path(out)
     inputs = load_inputs(subject, device, opts.terrain)
     warm = load_warm_start(warm_start, opts) if warm_start is not None else None

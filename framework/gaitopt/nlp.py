@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -89,6 +89,11 @@ class GaitOptOptions(StrictModel):
     #: docs/decisions/gaitopt.md). 0: the device's hard range (passes 1-2).
     joint_limit_margin_rad: float = Field(SafetyConfig.model_fields["joint_limit_margin_rad"].default,
                                           ge=0.0, le=0.2)
+    #: Contact model: "flat_foot" (two domains, the paper's) or "multicontact" (four domains: heel
+    #: rocker and toe roll with double support; framework/gaitopt/multicontact.py, post-hoc curves).
+    contact_model: Literal["flat_foot", "multicontact"] = "flat_foot"
+    #: Hermite-Simpson intervals of each double-support domain (multicontact only).
+    double_support_intervals: int = Field(6, ge=1, le=40)
     tol: float = Field(1e-6, gt=0.0)
     constraint_tol: float = Field(1e-6, gt=0.0)
     max_iter: int = Field(1500, ge=1)

@@ -9,7 +9,8 @@ knee-ankle runs the heel-strike / flat-foot / toe-roll durations per stance from
 
     .venv/bin/python docs/results/future_work/acceptance_runs.py > docs/results/future_work/acceptance.json
 
-``--knee-ankle`` runs item 2 only. Safety actions include ``torque_saturated`` (a QP at its
+``--knee-ankle`` runs item 2 only. ``--multicontact [multicontact two_domain normative]`` runs
+the multi-contact optimised gait against its baselines (docs/decisions/gaitopt.md). Safety actions include ``torque_saturated`` (a QP at its
 own torque box; the flag fires on the solver's 1e-10 overshoot of the bound).
 """
 
@@ -106,7 +107,29 @@ PREVIOUS_ANKLE = ["controllers.ankle.params.stance_law=bandwidth", "controllers.
                   "controllers.ankle.fallback.params.ground_bound=false"]
 
 
+#: the multi-contact optimised gait (gaitopt.md "Multi-contact gait") has a loading response, so
+#: its rows run main's default ankle law; the baselines beside it: the committed two-domain
+#: optimum (previous ankle law, as its rows above) and the normative gait (default law)
+MULTICONTACT_ROWS = {"multicontact": ["gait=optimized_subject1_multicontact"],
+                     "two_domain": ["gait=optimized_subject1", *PREVIOUS_ANKLE],
+                     "normative": []}
+
+
+def main_multicontact(rows: list[str]) -> None:
+    out: dict[str, Any] = {"duration_s": DURATION_S, "rows": {r: [] for r in rows}}
+    for terrain in TERRAINS:
+        for row in rows:
+            out["rows"][row].append(run(f"sim_{terrain}.yaml", MULTICONTACT_ROWS[row], False))
+            print(terrain, row, "done", file=sys.stderr)
+    print(json.dumps(out, indent=2))
+
+
 def main() -> None:
+    if "--multicontact" in sys.argv[1:]:
+        # --multicontact [row ...]: rows of MULTICONTACT_ROWS (default: all three)
+        rows = [a for a in sys.argv[1:] if a in MULTICONTACT_ROWS] or list(MULTICONTACT_ROWS)
+        main_multicontact(rows)
+        return
     only_knee_ankle = "--knee-ankle" in sys.argv[1:]
     out: dict[str, Any] = {"duration_s": DURATION_S, "optimised_gait": [], "knee_ankle": []}
     for terrain in TERRAINS:
