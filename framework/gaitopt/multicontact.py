@@ -202,6 +202,10 @@ def build_mc_nlp(problem: Problem) -> tuple[dict[str, Any], dict[str, Any], _Lay
         m = sum(rows(k) for _, k in CONTACTS[d])
         for name, r in (("q", NQ), ("v", NQ), ("a", NQ), ("u", NU), ("lam", m)):
             lay.add(f"{d}_{name}", r, p)
+    deg = o.bezier_degree
+    if o.virtual_constraints:
+        lay.add("stance_alpha", 2, deg + 1)   # one curve through ph, ps, pt
+        lay.add("hs_alpha", 2, deg + 1)
     for d in MC_DOMAINS:  # impact at the end of d into NEXT[d]
         lay.add(f"{d}_vplus", NQ, 1)
         lay.add(f"{d}_impulse", sum(rows(k) for _, k in CONTACTS[NEXT[d]]), 1)
@@ -218,6 +222,17 @@ def build_mc_nlp(problem: Problem) -> tuple[dict[str, Any], dict[str, Any], _Lay
     w_joint = np.array([o.weight_torso, 1, 1, 1, 1, 1, 1], dtype=float)
     w_joint[1:] *= o.weight_tracking
     sole_p = funs[("prosthesis", "flat")]
+    joints = [IDX["prosthesis_knee"], IDX["prosthesis_ankle"]]
+    if o.virtual_constraints:
+        ts = ca.SX.sym("tau")
+        bern = ca.Function("bern", [ts], [ca.vertcat(*[math.comb(deg, k) * ts**k * (1 - ts) ** (deg - k)
+                                                       for k in range(deg + 1)])])
+        # dB/dtau = deg * sum (alpha_{k+1} - alpha_k) b_{k, deg-1}: as weights on alpha
+        dbern = ca.Function("dbern", [ts], [ca.jacobian(bern(ts), ts)])
+        hx_fun = ca.Function("hx", [q_s], [q_s[0] - sole_p(q_s, ca.DM.zeros(NQ))[0][0]])
+        hxd_fun = ca.Function("hxd", [q_s, v_s], [v_s[0] - (sole_p(q_s, v_s)[1] @ v_s)[0]])
+        hx_start = hx_fun(lay.view(x, "ph_q")[:, 0])
+        hx_span = hx_fun(lay.view(x, "pt_q")[:, -1]) - hx_start
     for d in MC_DOMAINS:
         n = nint[d]
         pts = 2 * n + 1
@@ -301,6 +316,23 @@ def build_mc_nlp(problem: Problem) -> tuple[dict[str, Any], dict[str, Any], _Lay
         pv = dyn.point_velocities(q[:, -1], vplus)
         for side, kind in sorted(released):
             g.add("liftoff", pv[1, frame_index[f"{side}_{kind}"]], 0.0, np.inf)
+        if o.virtual_constraints:
+            # HZD outputs: the prosthesis joints ARE the curves on every point; their rates at
+            # both ends of every domain are the curve's (through the impacts inside the stance).
+            if d in PROSTHESIS_STANCE:
+                alpha = lay.view(x, "stance_alpha")
+                tau_d = (hx_fun.map(pts)(q) - hx_start) / hx_span
+                rate = [hxd_fun(q[:, i], v[:, i]) / hx_span for i in (0, -1)]
+            else:
+                alpha = lay.view(x, "hs_alpha")
+                tau_d = ca.DM(np.linspace(0.0, 1.0, pts)).T
+                rate = [ca.DM(1.0 / dur[d])] * 2
+            y = q[joints, :] - alpha @ bern.map(pts)(tau_d)
+            # ps and pt start at the previous stance domain's last q (continuity) on the same
+            # curve: their first output rows would repeat those (a rank-deficient Jacobian)
+            g.add("outputs", y[:, 1:] if d in ("ps", "pt") else y)
+            for k, i in enumerate((0, -1)):
+                g.add("output_ends", v[joints, i] - (alpha @ dbern(tau_d[i])) * rate[k])
         # Costs (stride means, Simpson weights on the half-interval grid).
         simpson = np.ones(pts)
         simpson[1:-1:2] = 4.0
@@ -418,11 +450,34 @@ def warm_from_two_domain(problem: Problem, lay: _Layout, base: Solution) -> Floa
 
 # --------------------------------------------------------------------------- solve
 
+def warm_from_multicontact(problem: Problem, lay: _Layout, base: Solution) -> FloatArray:
+    """A stored four-domain optimum (same layout) as the start, the curves' coefficients by the
+    invariant-ends fit of :func:`build_mc_outputs` (virtual constraints from the post-hoc optimum)."""
+    x0 = np.zeros(lay.size)
+    u_max = problem.torque_limits()
+    wn = problem.weight_n
+    for d in MC_DOMAINS:
+        lay.put(x0, f"{d}_q", base.q[d])
+        lay.put(x0, f"{d}_v", base.qd[d])
+        lay.put(x0, f"{d}_a", base.qdd[d])
+        lay.put(x0, f"{d}_u", base.u[d] / u_max[:, None])
+        lay.put(x0, f"{d}_lam", base.wrench[d] / wn)
+        lay.put(x0, f"{d}_vplus", base.post_impact_qd[d])
+        lay.put(x0, f"{d}_impulse", base.impulse[d] / wn)
+    if problem.options.virtual_constraints:
+        alphas = fitted_curves(problem, base)[0]
+        lay.put(x0, "stance_alpha", alphas["stance"])
+        lay.put(x0, "hs_alpha", alphas["non_stance"])
+    return x0
+
+
 def solve_multicontact(problem: Problem, warm: Solution, print_level: int = 0) -> Solution:
+    """From ``warm``: a two-domain optimum (resampled in time) or a four-domain one (``ph`` in
+    its ``q``: used as it is)."""
     t0 = time.perf_counter()
     o = problem.options
     nlp, extra, lay, g = build_mc_nlp(problem)
-    x0 = warm_from_two_domain(problem, lay, warm)
+    x0 = (warm_from_multicontact if "ph" in warm.q else warm_from_two_domain)(problem, lay, warm)
     solver = _solver(nlp, o, print_level, max(o.max_cpu_s - (time.perf_counter() - t0), 1.0))
     build = time.perf_counter() - t0
     run = _ipopt(solver, extra, x0, None, extra["lbg"], extra["ubg"])
@@ -448,6 +503,8 @@ def solve_multicontact(problem: Problem, warm: Solution, print_level: int = 0) -
         wrench={d: get(xv, f"{d}_lam") * wn for d in MC_DOMAINS},
         impulse={d: get(xv, f"{d}_impulse").ravel() * wn for d in MC_DOMAINS},
         post_impact_qd={d: get(xv, f"{d}_vplus").ravel() for d in MC_DOMAINS},
+        alpha=({"stance": get(xv, "stance_alpha"), "non_stance": get(xv, "hs_alpha")}
+               if o.virtual_constraints else {}),
         stages=[{"stage": "multicontact", "status": run.status, "iterations": run.iterations,
                  "time_s": run.time_s, "cost": terms[0] + terms[1] + terms[2]}])
 
@@ -468,6 +525,27 @@ def stance_phase(problem: Problem, sol: Solution) -> tuple[FloatArray, FloatArra
     return x, np.array(rs), float(x[0]), float(x[-1])
 
 
+def fitted_curves(problem: Problem, sol: Solution) -> tuple[dict[str, FloatArray], FloatArray, float, float]:
+    """Invariant-ends least-squares curves (2 x (degree + 1) per gait-file domain) of a
+    four-domain trajectory, the stance tau of its ph, ps, pt points and the phase range."""
+    deg = problem.options.bezier_degree
+    dur = durations(problem)
+    x, rate, x0, x1 = stance_phase(problem, sol)
+    span = x1 - x0
+    tau_st = (x - x0) / span
+    q_st = np.hstack([sol.q[d] for d in PROSTHESIS_STANCE])
+    v_first, v_last = sol.qd["ph"][:, 0], sol.qd["pt"][:, -1]
+    tau_hs = np.linspace(0.0, 1.0, sol.q["hs"].shape[1])
+    out: dict[str, list[FloatArray]] = {"stance": [], "non_stance": []}
+    for joint in ("knee", "ankle"):
+        i = IDX[f"prosthesis_{joint}"]
+        out["stance"].append(fit_bezier(tau_st, q_st[i], deg, float(rate[0] / span), float(rate[-1] / span),
+                                        float(v_first[i]), float(v_last[i])))
+        out["non_stance"].append(fit_bezier(tau_hs, sol.q["hs"][i], deg, 1.0 / dur["hs"], 1.0 / dur["hs"],
+                                            float(sol.qd["hs"][i, 0]), float(sol.qd["hs"][i, -1])))
+    return {k: np.array(v) for k, v in out.items()}, tau_st, x0, x1
+
+
 def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, key: str,
                      wall_s: float) -> tuple[dict[str, Any], dict[str, Any]]:
     from framework.gaitopt.command import code_version
@@ -475,21 +553,17 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
     o = problem.options
     deg = o.bezier_degree
     dur = durations(problem)
-    x, rate, x0, x1 = stance_phase(problem, sol)
-    span = x1 - x0
-    tau_st = (x - x0) / span
+    alphas, tau_st, x0, x1 = fitted_curves(problem, sol)
+    if sol.alpha:  # virtual constraints: the curves are the NLP's own
+        alphas = {k: np.asarray(v) for k, v in sol.alpha.items()}
     q_st = np.hstack([sol.q[d] for d in PROSTHESIS_STANCE])
-    v_first, v_last = sol.qd["ph"][:, 0], sol.qd["pt"][:, -1]
+    tau_hs = np.linspace(0.0, 1.0, sol.q["hs"].shape[1])
     curves: dict[str, dict[str, list[float]]] = {"stance": {}, "non_stance": {}}
     fit: dict[str, dict[str, dict[str, float]]] = {"stance": {}, "non_stance": {}}
-    tau_hs = np.linspace(0.0, 1.0, sol.q["hs"].shape[1])
-    for joint in ("knee", "ankle"):
+    for row, joint in enumerate(("knee", "ankle")):
         i = IDX[f"prosthesis_{joint}"]
-        for key_d, tau, y, r0, r1, yd0, yd1 in (
-                ("stance", tau_st, q_st[i], rate[0] / span, rate[-1] / span, v_first[i], v_last[i]),
-                ("non_stance", tau_hs, sol.q["hs"][i], 1.0 / dur["hs"], 1.0 / dur["hs"],
-                 sol.qd["hs"][i, 0], sol.qd["hs"][i, -1])):
-            alpha = fit_bezier(tau, y, deg, float(r0), float(r1), float(yd0), float(yd1))
+        for key_d, tau, y in (("stance", tau_st, q_st[i]), ("non_stance", tau_hs, sol.q["hs"][i])):
+            alpha = alphas[key_d][row]
             err = bernstein_basis(deg, tau) @ alpha - y
             curves[key_d][joint] = [round(float(c), 12) for c in alpha]
             fit[key_d][joint] = {"rms_rad": float(np.sqrt(np.mean(err**2))), "max_rad": float(np.abs(err).max())}
@@ -506,8 +580,10 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
         "description": (f"HZD gait optimisation, multi-contact (four domains: heel rocker with double "
                         f"support, flat foot, toe roll with double support, swing; {o.intervals} / "
                         f"{o.double_support_intervals} Hermite-Simpson intervals per single / double "
-                        f"support), degree-{deg} Bezier fitted to the optimum with invariant ends, stance "
-                        "over the forward hip position"),
+                        f"support), degree-{deg} Bezier "
+                        + ("as virtual constraints (the curves are the optimum)" if o.virtual_constraints
+                           else "fitted to the optimum with invariant ends")
+                        + ", stance over the forward hip position"),
         "source": "prosthesis gait optimize --contact multicontact (framework/gaitopt; docs/decisions/gaitopt.md)",
         "subject": inputs.subject.name,
         "device": inputs.device.name,
@@ -574,6 +650,29 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
     return gait, report
 
 
+def solution_from_mc_trajectory(traj: dict[str, Any], options: GaitOptOptions) -> Solution:
+    """A stored four-domain trajectory (this layout: points per domain, coordinates) to start from."""
+    if list(traj.get("coordinates", [])) != list(COORDINATES):
+        raise ValueError(f"trajectory coordinates {traj.get('coordinates')} are not {list(COORDINATES)}")
+    n = intervals(options)
+    doms = traj["domains"]
+    for d in MC_DOMAINS:
+        if len(doms[d]["t_s"]) != 2 * n[d] + 1:
+            raise ValueError(f"domain {d} has {len(doms[d]['t_s'])} points, this problem {2 * n[d] + 1}")
+
+    def arr(d: str, k: str) -> FloatArray:
+        return np.asarray(doms[d][k], dtype=np.float64)
+
+    imp = traj["impacts"]
+    return Solution(status="stored", success=True, iterations=0, solve_time_s=0.0, build_time_s=0.0,
+                    cost_terms={}, residuals={}, times={d: arr(d, "t_s") for d in MC_DOMAINS},
+                    q={d: arr(d, "q") for d in MC_DOMAINS}, qd={d: arr(d, "qd") for d in MC_DOMAINS},
+                    qdd={d: arr(d, "qdd") for d in MC_DOMAINS}, u={d: arr(d, "torque_nm") for d in MC_DOMAINS},
+                    wrench={d: arr(d, "ground_wrench") for d in MC_DOMAINS},
+                    impulse={d: np.asarray(imp[d]["impulse"], dtype=np.float64) for d in MC_DOMAINS},
+                    post_impact_qd={d: np.asarray(imp[d]["qd_plus"], dtype=np.float64) for d in MC_DOMAINS})
+
+
 def optimize_multicontact(subject: str | Path, out: str | Path, device: str, options: GaitOptOptions,
                           cache_dir: Path | None, use_cache: bool, print_level: int,
                           warm_start: Path | None) -> OptimizeResult:
@@ -598,9 +697,12 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
                            "<report> (e.g. configs/gaits/optimized_subject1.report.json)")
     try:
         report_in = json.loads(Path(warm_start).read_text())
-        warm = solution_from_trajectory(report_in["trajectory"])
+        traj = report_in["trajectory"]
+        warm = (solution_from_mc_trajectory(traj, options) if "ph" in traj["domains"]
+                else solution_from_trajectory(traj))
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise GaitOptError(f"warm start {warm_start}: not a two-domain gait optimisation report ({exc})") from exc
+        raise GaitOptError(f"warm start {warm_start}: not a two-domain gait optimisation report "
+                           f"nor a multicontact one with this layout ({exc})") from exc
     out_path = Path(out)
     inputs = load_inputs(subject, device, options.terrain)
     key = cache_key(inputs, options, warm_start)

@@ -271,3 +271,23 @@ def test_committed_multicontact_phase_runs_through_the_three_stance_sub_domains(
     at = report["stance_sub_domains"]["tau_at"]
     assert abs(tau[ends[0]] - at["foot_flat"]) < 1e-9 and abs(tau[ends[1]] - at["human_heel_strike"]) < 1e-9
     assert 0.05 < at["foot_flat"] < at["human_heel_strike"] < 0.95
+
+
+def test_cli_names_what_is_wrong_with_a_multicontact_request(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from framework.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "x.yaml"
+    subject = str(CONFIGS / "subjects" / "subject1.yaml")
+    result = runner.invoke(app, ["gait", "optimize", subject, "--out", str(out), "--contact", "multicontact"])
+    assert result.exit_code == 2 and "--warm-start" in result.output
+    result = runner.invoke(app, ["gait", "optimize", subject, "--out", str(out), "--contact", "heel"])
+    assert result.exit_code == 2 and "flat_foot or multicontact" in result.output
+    not_a_report = tmp_path / "r.json"
+    not_a_report.write_text("{}")
+    result = runner.invoke(app, ["gait", "optimize", subject, "--out", str(out), "--contact", "multicontact",
+                                 "--warm-start", str(not_a_report)])
+    assert result.exit_code == 2 and "not a two-domain gait optimisation report" in result.output
+    assert not out.exists()

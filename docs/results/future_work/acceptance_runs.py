@@ -9,8 +9,9 @@ knee-ankle runs the heel-strike / flat-foot / toe-roll durations per stance from
 
     .venv/bin/python docs/results/future_work/acceptance_runs.py > docs/results/future_work/acceptance.json
 
-``--knee-ankle`` runs item 2 only. ``--multicontact [multicontact two_domain normative]`` runs
-the multi-contact optimised gait against its baselines (docs/decisions/gaitopt.md). Safety actions include ``torque_saturated`` (a QP at its
+``--knee-ankle`` runs item 2 only. ``--multicontact [row ...]`` runs
+the multi-contact optimised gait against its baselines (MULTICONTACT_ROWS; default the three
+subject-1 rows; docs/decisions/gaitopt.md). Safety actions include ``torque_saturated`` (a QP at its
 own torque box; the flag fires on the solver's 1e-10 overshoot of the bound).
 """
 
@@ -112,7 +113,12 @@ PREVIOUS_ANKLE = ["controllers.ankle.params.stance_law=bandwidth", "controllers.
 #: optimum (previous ankle law, as its rows above) and the normative gait (default law)
 MULTICONTACT_ROWS = {"multicontact": ["gait=optimized_subject1_multicontact"],
                      "two_domain": ["gait=optimized_subject1", *PREVIOUS_ANKLE],
-                     "normative": []}
+                     "normative": [],
+                     # subject 2 (not in the default set: name the rows to run them)
+                     "multicontact_subject2": ["subject=subject2", "gait=optimized_subject2_multicontact"],
+                     "two_domain_subject2": ["subject=subject2", "gait=optimized_subject2", *PREVIOUS_ANKLE],
+                     "normative_subject2": ["subject=subject2"]}
+DEFAULT_MULTICONTACT_ROWS = ["multicontact", "two_domain", "normative"]
 
 
 def main_multicontact(rows: list[str]) -> None:
@@ -127,7 +133,7 @@ def main_multicontact(rows: list[str]) -> None:
 def main() -> None:
     if "--multicontact" in sys.argv[1:]:
         # --multicontact [row ...]: rows of MULTICONTACT_ROWS (default: all three)
-        rows = [a for a in sys.argv[1:] if a in MULTICONTACT_ROWS] or list(MULTICONTACT_ROWS)
+        rows = [a for a in sys.argv[1:] if a in MULTICONTACT_ROWS] or DEFAULT_MULTICONTACT_ROWS
         main_multicontact(rows)
         return
     only_knee_ankle = "--knee-ankle" in sys.argv[1:]
