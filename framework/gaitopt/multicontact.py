@@ -406,6 +406,52 @@ def _mc_box(problem: Problem, lay: _Layout) -> tuple[FloatArray, FloatArray]:
 
 # --------------------------------------------------------------------------- initial point
 
+#: The contact each domain's normative guess puts on the ground, and where (x of that point).
+_GUESS_ANCHOR = {"ph": ("prosthesis", "heel"), "ps": ("prosthesis", "flat"), "pt": ("prosthesis", "toe"),
+                 "hs": ("human", "flat")}
+
+
+def normative_guess(problem: Problem, lay: _Layout) -> FloatArray:
+    """The data's angles at each point's cycle fraction, torso upright, the domain's anchor
+    contact on the ground where the cycle puts it (a flat foot made flat by its ankle), the
+    other foot wherever the angles leave it; velocities and accelerations by finite differences,
+    no torque, body weight shared by the contacts. The kinematic guess of the two-domain
+    problem, per domain; IPOPT fixes the rest."""
+    funs = contact_functions(problem.dyn)
+    times = point_times(problem)
+    dev = problem.device.foot
+    place = {"ph": dev.heel_x_m, "ps": 0.0, "pt": dev.toe_x_m, "hs": 0.5 * problem.stride_m}
+    lo, hi = _bounds(problem)[0]
+    x0 = np.zeros(lay.size)
+    for d in MC_DOMAINS:
+        t = times[d]
+        tg = mc_targets(problem, t)
+        q = np.zeros((NQ, len(t)))
+        for row, name in enumerate(("human_hip", "human_knee", "human_ankle", "residual_hip",
+                                    "prosthesis_knee", "prosthesis_ankle"), start=1):
+            q[IDX[name]] = tg[row]
+        side, kind = _GUESS_ANCHOR[d]
+        if kind == "flat":
+            hip, knee, ankle = (IDX["residual_hip" if side == "prosthesis" else "human_hip"],
+                                IDX[f"{side}_knee"], IDX[f"{side}_ankle"])
+            q[ankle] = np.clip(-q[hip] + q[knee], lo[ankle] + 1e-3, hi[ankle] - 1e-3)  # foot pitch 0
+        q[3:] = np.clip(q[3:], lo[3:, None] + 1e-3, hi[3:, None] - 1e-3)
+        for i in range(len(t)):
+            h = np.array(funs[(side, kind)](q[:, i], np.zeros(NQ))[0]).ravel()
+            q[0, i] += place[d] - h[0]
+            q[1, i] -= h[1]
+        v = np.asarray(np.gradient(q, t, axis=1))
+        a = np.asarray(np.gradient(v, t, axis=1))
+        lay.put(x0, f"{d}_q", q)
+        lay.put(x0, f"{d}_v", np.clip(v, -4.0, 4.0))
+        lay.put(x0, f"{d}_a", np.clip(a, -100.0, 100.0))
+        share = 1.0 / len(CONTACTS[d])
+        lay.put(x0, f"{d}_lam", np.repeat(np.concatenate([[0.0, share] + ([0.0] if k == "flat" else [])
+                                                          for _, k in CONTACTS[d]])[:, None], len(t), 1))
+        lay.put(x0, f"{d}_vplus", np.clip(v[:, -1], -4.0, 4.0))
+    return x0
+
+
 def warm_from_two_domain(problem: Problem, lay: _Layout, base: Solution) -> FloatArray:
     """A two-domain optimum (ps then hs, the prosthesis strike at t = 0) resampled in time onto
     the four domains: q, qd, qdd and torques interpolated in the two-domain domain that covers
@@ -471,13 +517,16 @@ def warm_from_multicontact(problem: Problem, lay: _Layout, base: Solution) -> Fl
     return x0
 
 
-def solve_multicontact(problem: Problem, warm: Solution, print_level: int = 0) -> Solution:
+def solve_multicontact(problem: Problem, warm: Solution | None, print_level: int = 0) -> Solution:
     """From ``warm``: a two-domain optimum (resampled in time) or a four-domain one (``ph`` in
-    its ``q``: used as it is)."""
+    its ``q``: used as it is); None: the normative guess."""
     t0 = time.perf_counter()
     o = problem.options
     nlp, extra, lay, g = build_mc_nlp(problem)
-    x0 = (warm_from_multicontact if "ph" in warm.q else warm_from_two_domain)(problem, lay, warm)
+    if warm is None:
+        x0 = normative_guess(problem, lay)
+    else:
+        x0 = (warm_from_multicontact if "ph" in warm.q else warm_from_two_domain)(problem, lay, warm)
     solver = _solver(nlp, o, print_level, max(o.max_cpu_s - (time.perf_counter() - t0), 1.0))
     build = time.perf_counter() - t0
     run = _ipopt(solver, extra, x0, None, extra["lbg"], extra["ubg"])
@@ -676,8 +725,9 @@ def solution_from_mc_trajectory(traj: dict[str, Any], options: GaitOptOptions) -
 def optimize_multicontact(subject: str | Path, out: str | Path, device: str, options: GaitOptOptions,
                           cache_dir: Path | None, use_cache: bool, print_level: int,
                           warm_start: Path | None) -> OptimizeResult:
-    """As :func:`command.optimize`, for the four-domain problem. The start is a two-domain
-    report's trajectory (``warm_start``, resampled in time; required)."""
+    """As :func:`command.optimize`, for the four-domain problem. The start: the normative guess,
+    or a stored report's trajectory (``warm_start``: a two-domain one resampled in time, or a
+    four-domain one of this layout)."""
     import yaml
 
     from framework.gaitopt.command import (
@@ -692,14 +742,14 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
         write_gait_yaml,
     )
 
-    if warm_start is None:
-        raise GaitOptError("--contact multicontact starts from a two-domain optimum: give --warm-start "
-                           "<report> (e.g. configs/gaits/optimized_subject1.report.json)")
+    warm: Solution | None = None
+    report_in: dict[str, Any] = {}
     try:
-        report_in = json.loads(Path(warm_start).read_text())
-        traj = report_in["trajectory"]
-        warm = (solution_from_mc_trajectory(traj, options) if "ph" in traj["domains"]
-                else solution_from_trajectory(traj))
+        if warm_start is not None:
+            report_in = json.loads(Path(warm_start).read_text())
+            traj = report_in["trajectory"]
+            warm = (solution_from_mc_trajectory(traj, options) if "ph" in traj["domains"]
+                    else solution_from_trajectory(traj))
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise GaitOptError(f"warm start {warm_start}: not a two-domain gait optimisation report "
                            f"nor a multicontact one with this layout ({exc})") from exc
@@ -719,8 +769,9 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
     problem = make_problem(inputs.subject, inputs.device, inputs.friction, options)
     sol = solve_multicontact(problem, warm, print_level)
     gait, report = build_mc_outputs(problem, sol, inputs, out_path.stem, key, time.perf_counter() - t0)
-    report["warm_start"] = {"report": str(warm_start), "code_version": report_in.get("code_version"),
-                            "cost_terms": report_in.get("cost_terms"), "resampled": "in time onto the four domains"}
+    report["warm_start"] = None if warm_start is None else {
+        "report": str(warm_start), "code_version": report_in.get("code_version"),
+        "cost_terms": report_in.get("cost_terms"), "resampled": "in time onto the four domains"}
     if not all(math.isfinite(c) for d in ("stance", "non_stance") for j in gait[d].values() for c in j):
         raise GaitOptError(f"IPOPT ended with {sol.status} and non-finite coefficients: nothing written")
     out_path.parent.mkdir(parents=True, exist_ok=True)

@@ -281,8 +281,6 @@ def test_cli_names_what_is_wrong_with_a_multicontact_request(tmp_path: Path) -> 
     runner = CliRunner()
     out = tmp_path / "x.yaml"
     subject = str(CONFIGS / "subjects" / "subject1.yaml")
-    result = runner.invoke(app, ["gait", "optimize", subject, "--out", str(out), "--contact", "multicontact"])
-    assert result.exit_code == 2 and "--warm-start" in result.output
     result = runner.invoke(app, ["gait", "optimize", subject, "--out", str(out), "--contact", "heel"])
     assert result.exit_code == 2 and "flat_foot or multicontact" in result.output
     not_a_report = tmp_path / "r.json"
@@ -291,3 +289,15 @@ def test_cli_names_what_is_wrong_with_a_multicontact_request(tmp_path: Path) -> 
                                  "--warm-start", str(not_a_report)])
     assert result.exit_code == 2 and "not a two-domain gait optimisation report" in result.output
     assert not out.exists()
+
+
+def test_coarse_multicontact_problem_converges_from_the_normative_guess(tmp_path: Path) -> None:
+    """No warm start: the data's angles per domain (about 70 iterations, a few s)."""
+    result = optimize(CONFIGS / "subjects" / "subject1.yaml", tmp_path / "mc.yaml", options=COARSE,
+                      cache_dir=tmp_path / "cache")
+    r = result.report
+    assert r["warm_start"] is None
+    assert r["ipopt"]["status"] == "Solve_Succeeded" and r["converged"] is True
+    assert r["residual_max"] <= 1e-6
+    # the same problem as the warm-started coarse run: a cost of the same size
+    assert 0.0 < r["cost_terms"]["total"] < 0.1
