@@ -267,6 +267,21 @@ class BipedControllerConfig(StrictModel):
     #: its stance gains and the joint angles it had at the switch (0: off) [verify]. The
     #: default since biped3's second re-comparison (biped.md, "Results of the re-comparison").
     weight_transfer_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    #: Weight acceptance over the loading response (biped.md, "The weight transfer ended by
+    #: the landing's impact"): the transfer ends only once the prosthesis has carried that
+    #: share of the weight without a break for this many gait strides (0.1: the loading
+    #: response, 0-10 % of the gait cycle, Perry & Burnfield 2010) [verify]; 0: at the first
+    #: tick it does (an impact spike counts). The default since biped4 (with ``preswing_gains``).
+    weight_acceptance_fraction: float = Field(0.1, ge=0.0, le=0.5)
+    #: Push-off by the trailing intact leg while the weight transfer holds it (biped.md, "Push-off
+    #: by the trailing leg in the weight transfer"; Kuo 2002): the virtual force on the hip
+    #: m w (v_gait - v) of ``stance_speed_feedback``, through that leg's joints.
+    transfer_speed_feedback: bool = False
+    #: Pre-swing (biped.md, "Pre-swing gains for the trailing leg"): in prosthesis stance a
+    #: loaded intact leg has the stance gains only while the weight transfer holds it, then the
+    #: swing-side gains (the weight is on the prosthesis; its knee flexes passively in
+    #: pre-swing, Perry & Burnfield 2010) [verify]. The default since biped4 (biped.md "Fourth step").
+    preswing_gains: bool = True
     #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
     #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
     #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
@@ -529,11 +544,14 @@ class BipedController:
         # a loaded human leg is a stance leg (also the trailing one pushing off in early
         # prosthesis stance); an unloaded one a swing leg
         human_stance = loaded["human"]
+        # pre-swing: the weight is on the prosthesis, the loaded trailing leg gets swing gains
+        leg_stance = human_stance and not (c.preswing_gains and dom.stance_foot == "prosthesis"
+                                           and not transferring)
         # the stance ankle tracks its angle only with c.stance_ankle_tracking; else its foot on
         # the ground sets the angle and the ankle applies the gait's torque (the CoP) with
         # the light swing-side PD
-        ankle_stance = human_stance and c.stance_ankle_tracking
-        mask = [human_stance, human_stance, ankle_stance, not human_stance]
+        ankle_stance = leg_stance and c.stance_ankle_tracking
+        mask = [leg_stance, leg_stance, ankle_stance, not human_stance]
         kp = np.where(mask, kp_h, kp_s)
         kd = np.where(mask, kd_h, kd_s)
         support = dom.stance_foot
@@ -609,6 +627,10 @@ class BipedController:
         derr[swing - 3] = v[2] - thigh_dot_ref - v[swing]
         u += kp * err + kd * derr
         if c.stance_speed_feedback and dom.stance_foot == "human" and loaded["human"] and not loaded["prosthesis"]:
+            u[:3] += self.speed_torques(v_ref - vel)
+        if c.transfer_speed_feedback and transfer:
+            # the trailing leg pushes the body onto the prosthesis at the gait's speed
+            # (double support; v, v_ref over the prosthesis ankle, the domain's stance foot)
             u[:3] += self.speed_torques(v_ref - vel)
         # Torso pitch in the world frame by the stance hip: the torso feels +u of each hip
         # (both turn about -y), so stance hip = torso torque - swing hip (Yin et al. 2007).
@@ -786,6 +808,8 @@ class BipedHuman(Human):
         self._socket_nominal = 0.0
         self._weight_n = (self.body.mass_kg + ctx.prosthesis_mass_kg) * GRAVITY
         self._transferring = False   # prosthesis stance begun, the weight not yet on it
+        self._accepting_since: float | None = None   # the prosthesis has held the share since
+        self._stride_s = sum(d.duration_s for d in self.domains.values())
         self._prosthesis_fz = 0.0
         self._prosthesis_ankle = (0.0, 0.0)
         self._prosthesis_knee = 0.0
@@ -983,9 +1007,18 @@ class BipedHuman(Human):
         loaded = {"human": self.body.fz > CONTACT_OFF_N, "prosthesis": self._prosthesis_fz > CONTACT_OFF_N}
         ankles = {"human": self.body.ankle_x(), "prosthesis": self._prosthesis_ankle}
         s = self.phase(t)
-        share = self.config.controller.weight_transfer_fraction
-        if self._transferring and (not loaded["human"] or self._prosthesis_fz >= share * self._weight_n):
-            self._transferring = False   # the weight is on the prosthesis, or the foot is off
+        c = self.config.controller
+        if self._transferring:
+            # the weight is on the prosthesis once it has held the share for the acceptance
+            # time without a break (0: at once), or the trailing foot is off
+            if self._prosthesis_fz < c.weight_transfer_fraction * self._weight_n:
+                self._accepting_since = None
+            elif self._accepting_since is None:
+                self._accepting_since = t
+            accepted = self._accepting_since is not None and \
+                t - self._accepting_since >= c.weight_acceptance_fraction * self._stride_s
+            if not loaded["human"] or accepted:
+                self._transferring = False
         u = self.controller.torques(self.domain, s, loaded, ankles, dt, self._prosthesis_knee,
                                     self._transferring)
         if self.wbc is not None and loaded["human"]:
@@ -1037,6 +1070,7 @@ class BipedHuman(Human):
         if self.domain == "hs" and s >= min_s and self._prosthesis_fz > CONTACT_ON_N:
             self.controller.transfer_q[:] = self.body.q[_HIP:_ANKLE + 1]
             self._transferring = self.config.controller.weight_transfer_fraction > 0.0
+            self._accepting_since = None
             self.domain, self.t_domain, self._s = "ps", t, 0.0
             self._d_offset = None if self.config.controller.normalise_step else 0.0
             self.strides += 1

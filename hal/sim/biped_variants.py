@@ -3,7 +3,7 @@ on the fixed contact"): every switch of :class:`hal.sim.biped_human.BipedControl
 that an earlier step measured, at the value its reason fixes, run on seeds 1-3 and ranked by
 the criterion written in biped.md before the runs.
 
-``python -m hal.sim.biped_variants [seconds] [--only name,...] [--workers N]`` prints one JSON
+``python -m hal.sim.biped_variants [seconds] [--only name,...] [--seeds 1,2,3] [--workers N]`` prints one JSON
 object per run (as :func:`hal.sim.biped_measure.measure`, plus ``variant``, ``seed`` and the
 criterion's ``walking_s``) and then the ranking. Nothing is tuned here: it measures.
 """
@@ -25,10 +25,10 @@ _C = "sim.human.params.controller."
 #: The first step's controller: joint PDs, the gait's foot placement, no waiting, the gait's
 #: torques as feedforward.
 _PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait", f"{_C}feedforward=1.0",
-       f"{_C}weight_transfer_fraction=0.0"]
+       f"{_C}weight_transfer_fraction=0.0", f"{_C}weight_acceptance_fraction=0.0", f"{_C}preswing_gains=false"]
 #: The second step's default: the stance QP, capture-point placement, waiting for the knee.
 _QP = [f"{_C}wbc=true", f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture", f"{_C}feedforward=1.0",
-       f"{_C}weight_transfer_fraction=0.0"]
+       f"{_C}weight_transfer_fraction=0.0", f"{_C}weight_acceptance_fraction=0.0", f"{_C}preswing_gains=false"]
 
 #: name -> overrides, each complete over the switches above (the runs do not depend on the
 #: shipped default). "default" is the second step's default, the one shipped before biped3.
@@ -76,6 +76,21 @@ VARIANTS: dict[str, list[str]] = {
                                         f"{_C}foot_placement=capture"],
     "adopted+weight_transfer+hip_extension": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
                                               f"{_C}hip_extension_nm_per_rad=400"],
+    # biped4 (biped.md "Fourth step"): judged on seeds 1-3 and 4-6 against adopted+weight_transfer;
+    # "adopted+weight_transfer+acceptance+preswing" is the default since
+    "adopted+weight_transfer+acceptance": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                           f"{_C}weight_acceptance_fraction=0.1"],
+    "adopted+weight_transfer+push": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                     f"{_C}transfer_speed_feedback=true"],
+    "adopted+weight_transfer+acceptance+push": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                                f"{_C}weight_acceptance_fraction=0.1",
+                                                f"{_C}transfer_speed_feedback=true"],
+    "adopted+weight_transfer+preswing": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                         f"{_C}preswing_gains=true"],
+    "adopted+weight_transfer+acceptance+preswing": [*_PD, f"{_C}feedforward=0.0",
+                                                    f"{_C}weight_transfer_fraction=0.5",
+                                                    f"{_C}weight_acceptance_fraction=0.1",
+                                                    f"{_C}preswing_gains=true"],
     "adopted+both": [*_PD, f"{_C}feedforward=0.0", f"{_C}torso_needs_load=true",
                      f"{_C}weight_transfer_fraction=0.5"],
 }
@@ -133,7 +148,9 @@ def main(argv: list[str]) -> None:
         names = argv[argv.index("--only") + 1].split(",")
     workers = int(argv[argv.index("--workers") + 1]) if "--workers" in argv else 2
     extra = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
-    jobs = [(n, seed, seconds, extra) for n in names for seed in (1, 2, 3)]
+    # seeds 1-3 are the ranking's set; "--seeds 4,5,6" the second set that checks it (biped4)
+    seeds = [int(x) for x in argv[argv.index("--seeds") + 1].split(",")] if "--seeds" in argv else [1, 2, 3]
+    jobs = [(n, seed, seconds, extra) for n in names for seed in seeds]
     runs = []
     with ProcessPoolExecutor(workers, initializer=_nice) as pool:
         for run in pool.map(_one, jobs):

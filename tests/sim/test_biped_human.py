@@ -424,13 +424,14 @@ def test_protocol_row_selects_the_biped_human(tmp_path: Path) -> None:
 
 def test_evaluation_runs_the_biped_row_and_records_its_fall(tmp_path: Path) -> None:
     """Table C's biped job through the evaluation's own runner: it runs, and the fall is
-    recorded as a fall (docs/decisions/biped.md, "Third step": the job's seed 1 falls at
-    1.38 s, hip down; seeds 0 and 2 at 1.57 and 2.77 s)."""
+    recorded as a fall (docs/decisions/biped.md, "Fourth step": the job's seed 1 falls at
+    1.57 s, the prosthesis foot off the ground in its stance; seeds 0 and 2 at 2.47 and 2.50 s,
+    hip down)."""
     protocol = load_protocol(REPO / "configs/protocols/future_work.yaml")
     outcome = run_job(protocol, TrialJob("rubber_floor", "subject1", "id_clf_qp_biped", 1), str(tmp_path))
     assert outcome.error == ""
     assert outcome.falls == 1 and outcome.stop_reason.startswith("fall: ")
-    assert "biped human hip" in outcome.stop_reason
+    assert "lost ground contact in stance" in outcome.stop_reason
     assert 1.0 < outcome.sim_s < 3.0
 
 
@@ -444,15 +445,16 @@ def test_biped_walk_what_it_achieves() -> None:
     human = world.human
     assert isinstance(human, BipedHuman)
     t_end = world.t
-    # what it does today (docs/decisions/biped.md, "Results of the re-comparison"; the
-    # default adopted there: joint PDs, no feedforward, weight transfer before toe-off): seed 1
-    # takes five strides and 58 intact-foot strikes over ~4.8 m and falls at 8.03 s (torso)
-    assert t_end > 7.0, (t_end, falls)
-    assert human.strides >= 5, (human.strides, t_end, falls)
+    # what it does today (docs/decisions/biped.md, "Fourth step"; the default adopted there:
+    # joint PDs, no feedforward, the weight transfer held through the loading response, the
+    # trailing leg on pre-swing gains after it): seed 1 walks the 10 s, seven strides over
+    # ~6.7 m (in the 40 s run it falls at 11.1 s); seeds 2 and 3 fall at 2.7 and 7.3 s
+    assert falls == [] and t_end >= WALK_S - 0.01, (t_end, falls)
+    assert human.strides >= 7, (human.strides, t_end, falls)
     assert len(human.stride_t) == human.strides and human.stride_t == sorted(human.stride_t)
     assert 1.0 < human.stride_t[0] < human.stride_t[-1] < t_end
-    assert human.human_strikes >= 40
-    assert human.body.q[0] > 4.0      # it went forward of where it started (x = -0.13 m)
+    assert human.human_strikes >= 20
+    assert human.body.q[0] > 6.0      # it went forward of where it started (x = -0.13 m)
     assert human.wbc is None          # the stance QP is off by default (biped3)
 
 
@@ -462,9 +464,10 @@ GAIT_SPEED_M_S = 0.73
 GAIT_STRIDE_S = 1.43
 
 
-@pytest.mark.xfail(strict=True, reason="the biped human falls within seconds or stops walking after a few "
-                   "strides (docs/decisions/biped.md)")
 def test_biped_walks_ten_seconds_without_a_fall() -> None:
+    """Seed 1 walks 10 s (a strict xfail until biped4, docs/decisions/biped.md "Fourth step"):
+    no fall, at least half the gait's speed, a stride at least every two gait strides. Not the
+    issue's 40 s: the same seed falls at 11.1 s, seeds 2 and 3 at 2.7 and 7.3 s."""
     _, world, falls = _run(WALK_S)
     human = world.human
     assert isinstance(human, BipedHuman)
@@ -516,7 +519,9 @@ def test_weight_transfer_holds_the_trailing_leg_until_the_prosthesis_has_the_wei
     angles held at the switch (at rest); the transfer ends once the prosthesis carries the
     share of the body's weight."""
     world = _world()
-    human = _human(world, controller={"weight_transfer_fraction": 0.5})
+    # the share rule alone (the acceptance time, biped4's default 0.1 strides, has its own test)
+    human = _human(world, controller={"weight_transfer_fraction": 0.5, "weight_acceptance_fraction": 0.0,
+                                      "preswing_gains": False})
     ctrl = human.controller
     q = human.domains["ps"].at(0.2)[0]
     ctrl.transfer_q[:] = q[3:6] + np.array([0.0, 0.1, -0.05])
@@ -631,3 +636,90 @@ def test_phase_needs_contact_holds_the_phase_while_the_stance_foot_is_in_the_air
             assert human._s == pytest.approx(0.5, abs=0.02), (switch, load)
         else:
             assert human._s == 0.4
+
+
+def test_weight_acceptance_outlasts_the_impact_and_restarts_on_a_break() -> None:
+    """``weight_acceptance_fraction`` (biped.md, "The weight transfer ended by the landing's
+    impact"): the transfer ends only once the prosthesis has held half the weight without a
+    break for 0.1 gait strides (0.143 s); a dip below the share starts the count again; the
+    intact foot unloading still ends it; with 0 it ends on the first tick (as before)."""
+    world = _world()
+    human = _human(world, controller={"weight_acceptance_fraction": 0.1})
+    need = 0.1 * human._stride_s
+    assert need == pytest.approx(0.1 * 1.4286, abs=1e-3)
+    q = human.domains["ps"].at(0.2)[0]
+    body = human.body
+
+    def tick(t: float, share: float, foot_n: float = 400.0) -> bool:
+        body.q[:], body.v[:] = q[:NH], 0.0
+        body.update()
+        body.fz = foot_n
+        human._prosthesis_fz = share * human._weight_n
+        human._control(t, 5e-4)
+        return human._transferring
+
+    human.domain, human._s, human._transferring = "ps", 0.2, True
+    assert tick(0.0, 1.5)                 # the impact's first tick: not yet accepted
+    assert tick(0.1, 0.6)
+    assert tick(0.12, 0.4)                # a break: the count starts again
+    assert tick(0.13, 0.6)
+    assert tick(0.13 + need - 0.01, 0.6)
+    assert not tick(0.13 + need + 1e-6, 0.6)
+    human._transferring, human._accepting_since = True, None
+    assert tick(1.0, 0.6)
+    assert not tick(1.001, 0.6, foot_n=0.0)   # the trailing foot is off
+    human = _human(world, controller={"weight_acceptance_fraction": 0.0})
+    human.domain, human._s, human._transferring = "ps", 0.2, True
+    assert not tick(0.0, 0.5)             # fraction 0: at once
+
+
+def test_transfer_push_is_the_speed_force_only_while_the_transfer_holds() -> None:
+    """``transfer_speed_feedback`` (biped.md, "Push-off by the trailing leg in the weight
+    transfer"): during the transfer the trailing leg's torques are the hold's plus T_x^T F of
+    F = m w (v_gait - v) (v over the prosthesis ankle); at rest that is a forward push (the
+    gait's speed ~0.9 m/s early in prosthesis stance); out of the transfer nothing changes."""
+    world = _world()
+    on = _human(world, controller={"transfer_speed_feedback": True})
+    off = _human(world)
+    for h in (on, off):
+        h.controller.transfer_q[:] = h.domains["ps"].at(0.15)[0][3:6]
+    loaded = {"human": True, "prosthesis": True}
+    u_on = _torques(on, "ps", 0.15, loaded, transferring=True)
+    u_off = _torques(off, "ps", 0.15, loaded, transferring=True)
+    v_ref = on.controller.hip_over_ankle("ps", 0.15)[1]
+    assert v_ref > 0.8
+    # at rest (the helper zeroes the body's velocity; the prosthesis ankle's rate is the gait's)
+    q, qd, _ = on.domains["ps"].at(0.15)
+    vel = 0.0 - on._gait_prosthesis_ankle(q, qd)[1]
+    body = on.body
+    body.q[:], body.v[:] = q[:NH], 0.0
+    body.update()
+    push = on.controller.speed_torques(v_ref - vel)
+    np.testing.assert_allclose(u_on[:3] - u_off[:3], push, rtol=1e-9, atol=1e-9)
+    assert np.abs(push).max() > 50.0
+    assert u_on[3] == pytest.approx(u_off[3] - (u_on[0] - u_off[0]), abs=1e-6)   # torso law: - swing hip
+    np.testing.assert_allclose(_torques(on, "ps", 0.15, loaded), _torques(off, "ps", 0.15, loaded), atol=1e-9)
+
+
+def test_preswing_gains_release_the_loaded_trailing_leg_after_the_transfer() -> None:
+    """``preswing_gains`` (biped.md, "Pre-swing gains for the trailing leg"): in prosthesis
+    stance, once the transfer is over, a loaded intact leg gets the torques of an unloaded
+    (swing) one, not the stance gains' drive toward the swing targets that launched the body;
+    while the transfer holds it, the stance gains as before; human stance is unchanged."""
+    world = _world()
+    on = _human(world, controller={"preswing_gains": True})
+    off = _human(world, controller={"preswing_gains": False})
+    both = {"human": True, "prosthesis": True}
+    swinging = {"human": False, "prosthesis": True}
+    u_on = _torques(on, "ps", 0.2, both)
+    np.testing.assert_allclose(u_on, _torques(off, "ps", 0.2, swinging), atol=1e-9)
+    u_old = _torques(off, "ps", 0.2, both)
+    assert abs(u_old[1]) > 3.0 * abs(u_on[1]) > 0.0     # the stance knee gain (1240 vs 267 N m/rad)
+    kp_h, _ = off.controller.gains["hs"]
+    kp_s, _ = off.controller.gains["ps"]
+    assert kp_h[1] > 4.0 * kp_s[1] and kp_h[2] > 40.0 * kp_s[2]
+    for h in (on, off):
+        h.controller.transfer_q[:] = h.domains["ps"].at(0.1)[0][3:6]
+    np.testing.assert_allclose(_torques(on, "ps", 0.2, both, transferring=True),
+                               _torques(off, "ps", 0.2, both, transferring=True), atol=1e-9)
+    np.testing.assert_allclose(_torques(on, "hs", 0.5, both), _torques(off, "hs", 0.5, both), atol=1e-9)
