@@ -39,6 +39,13 @@ as feedforward, and the weight transferred onto the prosthesis before the traili
 leg starts its swing (``weight_transfer_fraction``). Rejected there and kept as switches:
 the torso law only through a loaded leg, a stance-leg speed feedback, a push-off, a phase
 held while the stance foot is in the air.
+
+Fourth step (biped4, the default now; biped.md "Fourth step", judged on seeds 1-3 and 4-6):
+the weight transfer ends only after the prosthesis has held half the weight through the
+loading response (``weight_acceptance_fraction``), the released trailing leg has swing-side
+gains (``preswing_gains``), and the gait's push-off torque acts on the trailing ankle
+(``push_off``). Rejected there and kept as switches: a speed push in the transfer, a time
+floor on the phase, the prosthesis step bounded by the pendulum's orbital energy.
 """
 
 from __future__ import annotations
@@ -282,6 +289,16 @@ class BipedControllerConfig(StrictModel):
     #: swing-side gains (the weight is on the prosthesis; its knee flexes passively in
     #: pre-swing, Perry & Burnfield 2010) [verify]. The default since biped4 (biped.md "Fourth step").
     preswing_gains: bool = True
+    #: A time floor on the state phase (biped.md, "The swing at its own pace"): in the domains
+    #: named, the phase is the later of the state phase and the time in the domain over the
+    #: gait's duration (swing time changes little with speed, Grieve & Gear 1966 [verify];
+    #: SIMBICON's timed swing state).
+    swing_time_floor: Literal["none", "prosthesis_stance", "both"] = "none"
+    #: The prosthesis step bounded by the speed it lands with (biped.md, "The prosthesis step
+    #: bounded by the speed it lands with"): the swinging prosthesis' ankle lands no further
+    #: ahead of the hip than sqrt(v^2 - v_min^2) / omega (linear inverted pendulum's orbital
+    #: energy, Kajita et al. 2001: the body then passes over the foot at v_min or faster).
+    prosthesis_step_bound: bool = False
     #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
     #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
     #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
@@ -289,8 +306,9 @@ class BipedControllerConfig(StrictModel):
     stance_speed_feedback: bool = False
     #: Push-off of the trailing intact leg (biped.md, "Push-off"; Kuo 2002): the gait's ankle
     #: torque as feedforward on the stance ankle over the second half of human stance and,
-    #: during the weight transfer, the gait's torque at the end of human stance.
-    push_off: bool = False
+    #: during the weight transfer, the gait's torque at the end of human stance. The default
+    #: since biped4 (biped.md, "Earlier switches on this step's default").
+    push_off: bool = True
     #: The state phase advances only while the domain's stance foot carries load (biped.md,
     #: "A phase only on a planted stance foot").
     phase_needs_contact: bool = False
@@ -449,6 +467,9 @@ class BipedController:
         # the linear inverted pendulum's rate at the gait's mean hip height (capture point)
         hip_z = float(np.mean(np.concatenate([d.q[1] for d in domains.values()])))
         self.omega = math.sqrt(GRAVITY / hip_z)
+        # the gait's lowest forward hip speed in prosthesis stance, the prosthesis leg extended
+        self.v_min_ps = float(np.min(domains["ps"].qd[0]))
+        self.prosthesis_leg = self.residual_length + links.socket.length_m + links.shank.length_m
         self.config = config
         self.rows = _actuated_rows(report)
         opts = report.get("options", {})
@@ -622,6 +643,9 @@ class BipedController:
         torso_ref = q[2] if swing_ik else qr[2]
         c_d, c_v = (0.0, 0.0) if capture else (c.c_d, c.c_v)
         thigh_ref = torso_ref - qr[swing] - c_d * (d - d_ref) - c_v * (vel - v_ref)
+        if c.prosthesis_step_bound and swing == _RES and dom.stance_foot == "human" and not loaded["prosthesis"]:
+            # the thigh no further forward than the extended prosthesis landing d_max ahead
+            thigh_ref = max(thigh_ref, -math.asin(min(self.step_bound(float(v[0])) / self.prosthesis_leg, 1.0)))
         thigh_dot_ref = qdr[2] - qdr[swing]
         err[swing - 3] = q[2] - thigh_ref - q[swing]      # hip target = torso - thigh target
         derr[swing - 3] = v[2] - thigh_dot_ref - v[swing]
@@ -653,6 +677,11 @@ class BipedController:
         if torso_law:
             self.implicit_damping[stance - 3] = 0.0
         return np.asarray(u)
+
+    def step_bound(self, speed: float) -> float:
+        """How far ahead of the hip a foot may land for a body at ``speed`` to pass over it at
+        the gait's lowest prosthesis-stance speed or faster: sqrt(v^2 - v_min^2) / omega."""
+        return math.sqrt(max(speed * speed - self.v_min_ps ** 2, 0.0)) / self.omega
 
     def speed_torques(self, dv: float) -> FloatArray:
         """(hip, knee, ankle) torques pushing the hip forward with m w dv, the foot planted:
@@ -919,6 +948,15 @@ class BipedHuman(Human):
         self.controller.held = False
         self._s = min(max(self._s, s), 1.0)
 
+    def _phase_floor(self, t: float) -> None:
+        """``swing_time_floor``: the swing goes on at the gait's pace when the body is slower."""
+        floor = self.config.controller.swing_time_floor
+        if floor == "none" or self.config.controller.phase == "time" or (floor == "prosthesis_stance"
+                                                                       and self.domain != "ps"):
+            return
+        timed = (t - self.t_domain) / self.domains[self.domain].duration_s
+        self._s = min(max(self._s, timed), 1.0)
+
     # -- dynamics ---------------------------------------------------------------
     def wrench(self, t: float, q: FloatArray, qd: FloatArray, ground_fz_n: float,
                out: FloatArray) -> None:
@@ -949,6 +987,7 @@ class BipedHuman(Human):
         tau = self.coupling_tau.copy()
         tau += body.contact_force()
         self._update_phase()
+        self._phase_floor(t)
         self._domain_switch(t)
         if self.config.controller.enabled and not self.fallen_reason:
             a = self._actuated_acceleration(tau, self._control(t, dt), dt)

@@ -22,13 +22,16 @@ GAIT_STRIDE_S = 1.43
 TIE_S = 0.3
 
 _C = "sim.human.params.controller."
+#: biped4's switches, off (the earlier variants stay what they were when the default moved).
+_OFF = [f"{_C}weight_acceptance_fraction=0.0", f"{_C}preswing_gains=false", f"{_C}push_off=false",
+        f"{_C}transfer_speed_feedback=false", f"{_C}swing_time_floor=none", f"{_C}prosthesis_step_bound=false"]
 #: The first step's controller: joint PDs, the gait's foot placement, no waiting, the gait's
 #: torques as feedforward.
 _PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait", f"{_C}feedforward=1.0",
-       f"{_C}weight_transfer_fraction=0.0", f"{_C}weight_acceptance_fraction=0.0", f"{_C}preswing_gains=false"]
+       f"{_C}weight_transfer_fraction=0.0", *_OFF]
 #: The second step's default: the stance QP, capture-point placement, waiting for the knee.
 _QP = [f"{_C}wbc=true", f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture", f"{_C}feedforward=1.0",
-       f"{_C}weight_transfer_fraction=0.0", f"{_C}weight_acceptance_fraction=0.0", f"{_C}preswing_gains=false"]
+       f"{_C}weight_transfer_fraction=0.0", *_OFF]
 
 #: name -> overrides, each complete over the switches above (the runs do not depend on the
 #: shipped default). "default" is the second step's default, the one shipped before biped3.
@@ -77,7 +80,24 @@ VARIANTS: dict[str, list[str]] = {
     "adopted+weight_transfer+hip_extension": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
                                               f"{_C}hip_extension_nm_per_rad=400"],
     # biped4 (biped.md "Fourth step"): judged on seeds 1-3 and 4-6 against adopted+weight_transfer;
-    # "adopted+weight_transfer+acceptance+preswing" is the default since
+    # "biped4" (= "adopted+weight_transfer+acceptance+preswing") was its first adoption and
+    # "biped4+push_off" its second, the default since
+    "biped4": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+               f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true", f"{_C}swing_time_floor=none"],
+    **{f"biped4+{k}": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                       f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true",
+                       f"{_C}swing_time_floor=none", f"{_C}{v}"]
+       for k, v in (("push_off", "push_off=true"), ("hip_extension", "hip_extension_nm_per_rad=400"),
+                    ("capture", "foot_placement=capture"), ("speed", "stance_speed_feedback=true"),
+                    ("phase_needs_contact", "phase_needs_contact=true"), ("torso_needs_load", "torso_needs_load=true"),
+                    ("push", "transfer_speed_feedback=true"), ("c_d_0", "c_d=0.0"), ("swing_ik", "swing_ik=true"),
+                    ("step_bound", "prosthesis_step_bound=true"))},
+    "biped4+floor_ps": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                        f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true",
+                        f"{_C}swing_time_floor=prosthesis_stance"],
+    "biped4+floor_both": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                          f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true",
+                          f"{_C}swing_time_floor=both"],
     "adopted+weight_transfer+acceptance": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
                                            f"{_C}weight_acceptance_fraction=0.1"],
     "adopted+weight_transfer+push": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",

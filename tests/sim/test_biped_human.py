@@ -425,13 +425,12 @@ def test_protocol_row_selects_the_biped_human(tmp_path: Path) -> None:
 def test_evaluation_runs_the_biped_row_and_records_its_fall(tmp_path: Path) -> None:
     """Table C's biped job through the evaluation's own runner: it runs, and the fall is
     recorded as a fall (docs/decisions/biped.md, "Fourth step": the job's seed 1 falls at
-    1.57 s, the prosthesis foot off the ground in its stance; seeds 0 and 2 at 2.47 and 2.50 s,
-    hip down)."""
+    1.75 s, hip down; seeds 0 and 2 at 2.45 s)."""
     protocol = load_protocol(REPO / "configs/protocols/future_work.yaml")
     outcome = run_job(protocol, TrialJob("rubber_floor", "subject1", "id_clf_qp_biped", 1), str(tmp_path))
     assert outcome.error == ""
     assert outcome.falls == 1 and outcome.stop_reason.startswith("fall: ")
-    assert "lost ground contact in stance" in outcome.stop_reason
+    assert "biped human hip" in outcome.stop_reason
     assert 1.0 < outcome.sim_s < 3.0
 
 
@@ -447,14 +446,14 @@ def test_biped_walk_what_it_achieves() -> None:
     t_end = world.t
     # what it does today (docs/decisions/biped.md, "Fourth step"; the default adopted there:
     # joint PDs, no feedforward, the weight transfer held through the loading response, the
-    # trailing leg on pre-swing gains after it): seed 1 walks the 10 s, seven strides over
-    # ~6.7 m (in the 40 s run it falls at 11.1 s); seeds 2 and 3 fall at 2.7 and 7.3 s
-    assert falls == [] and t_end >= WALK_S - 0.01, (t_end, falls)
-    assert human.strides >= 7, (human.strides, t_end, falls)
+    # trailing leg on pre-swing gains after it, the gait's push-off): seed 1 takes four strides
+    # over ~3.6 m and falls at 7.73 s (hip down); seeds 2 and 3 fall at 11.1 and 8.3 s
+    assert 7.0 < t_end < WALK_S and len(falls) == 1, (t_end, falls)
+    assert human.strides >= 4, (human.strides, t_end, falls)
     assert len(human.stride_t) == human.strides and human.stride_t == sorted(human.stride_t)
     assert 1.0 < human.stride_t[0] < human.stride_t[-1] < t_end
-    assert human.human_strikes >= 20
-    assert human.body.q[0] > 6.0      # it went forward of where it started (x = -0.13 m)
+    assert human.human_strikes >= 15
+    assert human.body.q[0] > 3.0      # it went forward of where it started (x = -0.13 m)
     assert human.wbc is None          # the stance QP is off by default (biped3)
 
 
@@ -464,10 +463,13 @@ GAIT_SPEED_M_S = 0.73
 GAIT_STRIDE_S = 1.43
 
 
+@pytest.mark.xfail(strict=True, reason="the biped human falls within seconds (seed 1 at 7.73 s; "
+                   "docs/decisions/biped.md, Fourth step)")
 def test_biped_walks_ten_seconds_without_a_fall() -> None:
-    """Seed 1 walks 10 s (a strict xfail until biped4, docs/decisions/biped.md "Fourth step"):
-    no fall, at least half the gait's speed, a stride at least every two gait strides. Not the
-    issue's 40 s: the same seed falls at 11.1 s, seeds 2 and 3 at 2.7 and 7.3 s."""
+    """No fall in 10 s, at least half the gait's speed, a stride at least every two gait strides
+    (seed 1). biped4's first adoption (acceptance + pre-swing) passed it (seed 1 walked 10 s,
+    fell at 11.1 s); its second (+ push-off), by the criterion on both seed sets, falls at
+    7.73 s on seed 1, so the strict xfail is back (docs/decisions/biped.md, "Fourth step")."""
     _, world, falls = _run(WALK_S)
     human = world.human
     assert isinstance(human, BipedHuman)
@@ -521,7 +523,7 @@ def test_weight_transfer_holds_the_trailing_leg_until_the_prosthesis_has_the_wei
     world = _world()
     # the share rule alone (the acceptance time, biped4's default 0.1 strides, has its own test)
     human = _human(world, controller={"weight_transfer_fraction": 0.5, "weight_acceptance_fraction": 0.0,
-                                      "preswing_gains": False})
+                                      "preswing_gains": False, "push_off": False})
     ctrl = human.controller
     q = human.domains["ps"].at(0.2)[0]
     ctrl.transfer_q[:] = q[3:6] + np.array([0.0, 0.1, -0.05])
@@ -603,7 +605,7 @@ def test_push_off_is_the_gaits_ankle_torque_late_in_stance_and_in_the_transfer()
     end of human stance; the other joints are unchanged."""
     world = _world()
     on = _human(world, controller={"push_off": True})
-    off = _human(world)
+    off = _human(world, controller={"push_off": False})
     both = {"human": True, "prosthesis": False}
     rows = on.controller.rows
     for s, extra in ((0.3, 0.0), (0.7, float(on.domains["hs"].at(0.7)[2][rows][2]))):
@@ -723,3 +725,47 @@ def test_preswing_gains_release_the_loaded_trailing_leg_after_the_transfer() -> 
     np.testing.assert_allclose(_torques(on, "ps", 0.2, both, transferring=True),
                                _torques(off, "ps", 0.2, both, transferring=True), atol=1e-9)
     np.testing.assert_allclose(_torques(on, "hs", 0.5, both), _torques(off, "hs", 0.5, both), atol=1e-9)
+
+
+def test_swing_time_floor_keeps_the_phase_at_the_gaits_pace_or_ahead() -> None:
+    """``swing_time_floor`` (biped.md, "The swing at its own pace"): the phase is the later of
+    the state phase and the time in the domain over the gait's duration, in prosthesis stance
+    only with ``prosthesis_stance``, in both domains with ``both``; never behind the state."""
+    world = _world()
+    for floor, ps_s, hs_s in (("none", 0.2, 0.2), ("prosthesis_stance", 0.7, 0.2), ("both", 0.7, 0.7)):
+        human = _human(world, controller={"swing_time_floor": floor})
+        for key, expected in (("ps", ps_s), ("hs", hs_s)):
+            human.domain, human.t_domain, human._s = key, 1.0, 0.2
+            human._phase_floor(1.0 + 0.7 * human.domains[key].duration_s)
+            assert human._s == pytest.approx(expected), (floor, key)
+            human._s = 0.9                      # the state ahead of the clock: kept
+            human._phase_floor(1.0 + 0.7 * human.domains[key].duration_s)
+            assert human._s == pytest.approx(0.9)
+
+
+def test_prosthesis_step_bound_is_the_pendulums_orbital_energy() -> None:
+    """``prosthesis_step_bound`` (biped.md, "The prosthesis step bounded by the speed it lands
+    with"): d_max = sqrt(v^2 - v_min^2) / omega, 0 at or below the gait's lowest
+    prosthesis-stance speed, above the gait's own landing (0.256 m) at its landing speed
+    (0.99 m/s); a slow body's swinging prosthesis is held back, nothing else changes."""
+    world = _world()
+    # the gait the biped config walks (on the third-pass gait the bound, 0.226 m at its landing
+    # speed, is short of its step, 0.279 m: biped.md)
+    gait = "optimized_subject1_second_pass"
+    on = _human(world, gait_report=gait, controller={"prosthesis_step_bound": True})
+    off = _human(world, gait_report=gait)
+    ctrl = on.controller
+    assert ctrl.v_min_ps == pytest.approx(0.363, abs=1e-3)
+    assert ctrl.step_bound(ctrl.v_min_ps) == 0.0 and ctrl.step_bound(0.1) == 0.0
+    assert ctrl.step_bound(0.7) == pytest.approx(math.sqrt(0.49 - ctrl.v_min_ps ** 2) / ctrl.omega)
+    gait_landing = -ctrl.hip_over_ankle("ps", 0.0)[0]
+    assert ctrl.step_bound(float(on.domains["ps"].qd[0, 0])) > gait_landing > 0.25
+    swinging = {"human": True, "prosthesis": False}
+    u_on, u_off = _torques(on, "hs", 0.9, swinging), _torques(off, "hs", 0.9, swinging)
+    # at rest (the helper's body) d_max = 0: the thigh target goes back to vertical, the
+    # residual hip extends (its angle is torso - thigh pitch) and the torso law takes it up
+    assert u_on[3] < u_off[3] - 10.0
+    assert u_on[0] - u_off[0] == pytest.approx(-(u_on[3] - u_off[3]), abs=1e-6)
+    np.testing.assert_allclose(u_on[1:3], u_off[1:3], atol=1e-9)
+    for key, loaded in (("hs", {"human": True, "prosthesis": True}), ("ps", {"human": False, "prosthesis": True})):
+        np.testing.assert_allclose(_torques(on, key, 0.9, loaded), _torques(off, key, 0.9, loaded), atol=1e-9)
