@@ -2,7 +2,8 @@
 # amputee-prosthesis biped simulated as a body (hal/sim/biped_human.py), walking the
 # HZD-optimised gait of subject 1 under its own controller (SIMBICON-style PDs on the gait's
 # pose, the weight transferred before toe-off through the loading response, pre-swing gains, the
-# gait's push-off; biped3's and biped4's comparisons), so the socket wrench comes
+# gait's push-off, hip extension against a flexed prosthesis knee; biped3's and biped4's
+# comparisons), so the socket wrench comes
 # from its dynamics. The prosthesis side is configs/sim_rubber_floor.yaml's:
 # force-sensing knee ID-CLF-QP (fallback: trajectory PD), set-point PD on the ankle, both on
 # the same optimised gait. Result and parameters: docs/decisions/biped.md.

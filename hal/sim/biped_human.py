@@ -44,7 +44,9 @@ Fourth step (biped4, the default now; biped.md "Fourth step", judged on seeds 1-
 the weight transfer ends only after the prosthesis has held half the weight through the
 loading response (``weight_acceptance_fraction``), the released trailing leg has swing-side
 gains (``preswing_gains``), and the gait's push-off torque acts on the trailing ankle
-(``push_off``). Rejected there and kept as switches: a speed push in the transfer, a time
+(``push_off``), and the residual hip extends against a prosthesis knee flexed beyond the
+gait's (``hip_extension_nm_per_rad``, the scripted human's adaptation; adopted on a held-out
+seed set). Rejected there and kept as switches: a speed push in the transfer, a time
 floor on the phase, the prosthesis step bounded by the pendulum's orbital energy.
 """
 
@@ -246,8 +248,9 @@ class BipedControllerConfig(StrictModel):
     #: Hip-extension moment on the residual hip in prosthesis stance when the prosthesis knee
     #: is flexed beyond the gait's by more than the tolerance: the scripted human's adaptation
     #: (hal.sim.walker AdaptationConfig: 400 N m/rad, at most 1.0 N m/kg, tolerance 0.12 rad;
-    #: Seroussi et al. 1996) [verify]. 0: off.
-    hip_extension_nm_per_rad: float = Field(0.0, ge=0.0, le=2000.0)
+    #: Seroussi et al. 1996) [verify]. 0: off. The default since biped4's held-out check
+    #: (biped.md, "A held-out check of hip extension").
+    hip_extension_nm_per_rad: float = Field(400.0, ge=0.0, le=2000.0)
     hip_extension_max_nm_per_kg: float = Field(1.0, ge=0.0, le=3.0)
     knee_tolerance_rad: float = Field(0.12, ge=0.0, le=1.0)
     #: Wait for the prosthesis (biped.md, "Waiting for the knee"): in human stance, while the

@@ -24,7 +24,8 @@ TIE_S = 0.3
 _C = "sim.human.params.controller."
 #: biped4's switches, off (the earlier variants stay what they were when the default moved).
 _OFF = [f"{_C}weight_acceptance_fraction=0.0", f"{_C}preswing_gains=false", f"{_C}push_off=false",
-        f"{_C}transfer_speed_feedback=false", f"{_C}swing_time_floor=none", f"{_C}prosthesis_step_bound=false"]
+        f"{_C}transfer_speed_feedback=false", f"{_C}swing_time_floor=none", f"{_C}prosthesis_step_bound=false",
+        f"{_C}hip_extension_nm_per_rad=0.0"]
 #: The first step's controller: joint PDs, the gait's foot placement, no waiting, the gait's
 #: torques as feedforward.
 _PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait", f"{_C}feedforward=1.0",
@@ -80,8 +81,8 @@ VARIANTS: dict[str, list[str]] = {
     "adopted+weight_transfer+hip_extension": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
                                               f"{_C}hip_extension_nm_per_rad=400"],
     # biped4 (biped.md "Fourth step"): judged on seeds 1-3 and 4-6 against adopted+weight_transfer;
-    # "biped4" (= "adopted+weight_transfer+acceptance+preswing") was its first adoption and
-    # "biped4+push_off" its second, the default since
+    # "biped4" (= "adopted+weight_transfer+acceptance+preswing") was its first adoption,
+    # "biped4+push_off" its second and "biped4p+hip_extension" its third, the default since
     "biped4": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
                f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true", f"{_C}swing_time_floor=none"],
     **{f"biped4+{k}": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",

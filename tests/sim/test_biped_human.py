@@ -257,7 +257,8 @@ def test_hip_extension_against_a_flexed_knee_is_the_scripted_humans_law() -> Non
     nothing within the tolerance, and nothing with the switch off."""
     world = _world()
     on = _human(world, controller={"hip_extension_nm_per_rad": 400.0})
-    off = _human(world)
+    off = _human(world, controller={"hip_extension_nm_per_rad": 0.0})
+    assert BipedConfig().controller.hip_extension_nm_per_rad == 400.0   # the default since biped4
     mass = world.human.ctx.subject.mass_kg
     for excess, extra in ((0.0, 0.0), (0.1, 0.0), (0.2, 400.0 * 0.08), (1.0, 1.0 * mass)):
         u_on, u_off = _gait_torques(on, excess), _gait_torques(off, excess)
@@ -446,14 +447,15 @@ def test_biped_walk_what_it_achieves() -> None:
     t_end = world.t
     # what it does today (docs/decisions/biped.md, "Fourth step"; the default adopted there:
     # joint PDs, no feedforward, the weight transfer held through the loading response, the
-    # trailing leg on pre-swing gains after it, the gait's push-off): seed 1 takes four strides
-    # over ~3.6 m and falls at 7.73 s (hip down); seeds 2 and 3 fall at 11.1 and 8.3 s
-    assert 7.0 < t_end < WALK_S and len(falls) == 1, (t_end, falls)
-    assert human.strides >= 4, (human.strides, t_end, falls)
+    # trailing leg on pre-swing gains after it, the gait's push-off, the residual hip's
+    # extension against a flexed prosthesis knee): seed 1 walks the 10 s, seven strides over
+    # ~7 m (in the 40 s run it falls at 27.7 s after 21 strides)
+    assert falls == [] and t_end >= WALK_S - 0.01, (t_end, falls)
+    assert human.strides >= 7, (human.strides, t_end, falls)
     assert len(human.stride_t) == human.strides and human.stride_t == sorted(human.stride_t)
     assert 1.0 < human.stride_t[0] < human.stride_t[-1] < t_end
-    assert human.human_strikes >= 15
-    assert human.body.q[0] > 3.0      # it went forward of where it started (x = -0.13 m)
+    assert human.human_strikes >= 20
+    assert human.body.q[0] > 6.0      # it went forward of where it started (x = -0.13 m)
     assert human.wbc is None          # the stance QP is off by default (biped3)
 
 
@@ -463,13 +465,11 @@ GAIT_SPEED_M_S = 0.73
 GAIT_STRIDE_S = 1.43
 
 
-@pytest.mark.xfail(strict=True, reason="the biped human falls within seconds (seed 1 at 7.73 s; "
-                   "docs/decisions/biped.md, Fourth step)")
 def test_biped_walks_ten_seconds_without_a_fall() -> None:
     """No fall in 10 s, at least half the gait's speed, a stride at least every two gait strides
-    (seed 1). biped4's first adoption (acceptance + pre-swing) passed it (seed 1 walked 10 s,
-    fell at 11.1 s); its second (+ push-off), by the criterion on both seed sets, falls at
-    7.73 s on seed 1, so the strict xfail is back (docs/decisions/biped.md, "Fourth step")."""
+    (seed 1). A strict xfail until biped4 (docs/decisions/biped.md, "Fourth step"). Not the
+    issue's 40 s: seed 1 falls at 27.7 s, seeds 2 and 3 at 11.8 and 20.5 s, and of seeds 4-12
+    none walks 40 s either."""
     _, world, falls = _run(WALK_S)
     human = world.human
     assert isinstance(human, BipedHuman)
