@@ -19,7 +19,8 @@ data's 60 % stance: 10 % each), the single supports the rest of the subject's st
 Transcription, bounds and cost as the two-domain problem (:mod:`framework.gaitopt.nlp`); the
 prosthesis curves are fitted afterwards with invariant ends (one stance curve over the hip
 position through the three stance sub-domains; the hip over the prosthesis sole point is kept
-increasing through them).
+increasing through them); ``virtual_constraints`` makes them NLP variables instead (tried once,
+did not converge). The start is the normative guess or a stored report (``--warm-start``).
 """
 
 from __future__ import annotations
@@ -406,7 +407,7 @@ def _mc_box(problem: Problem, lay: _Layout) -> tuple[FloatArray, FloatArray]:
 
 # --------------------------------------------------------------------------- initial point
 
-#: The contact each domain's normative guess puts on the ground, and where (x of that point).
+#: The contact each domain's normative guess puts on the ground (at `place` in normative_guess).
 _GUESS_ANCHOR = {"ph": ("prosthesis", "heel"), "ps": ("prosthesis", "flat"), "pt": ("prosthesis", "toe"),
                  "hs": ("human", "flat")}
 
