@@ -18,10 +18,13 @@ estimator's own load guard decides stance and non-stance. The active contact poi
 frames of :mod:`framework.model`) give the soft contact rows and carry the ground wrench.
 
 Decision variables x = (qdd[5], u_knee, u_ankle, lambda = (f_x, f_z, m_y) at the contact
-point, delta). Cost: w_out |J_y qdd + b_y - nu_pd|^2 + sum over contact rows
-w |J_c qdd + Jdot_c qd|^2 + rho delta^2 + sigma |x - x_prev|^2; subject to
+point, delta, s_knee, s_ankle). Cost: w_out |J_y qdd + b_y - nu_pd|^2 + sum over contact rows
+w |J_c qdd + Jdot_c qd|^2 + rho delta^2 + w_b |s|^2 + sigma |x - x_prev|^2; subject to
 D qdd + H = B u + J_p^T lambda + J_f^T F_f, f_z = F_z measured, m_y by the domain, the CLF
-row relaxed by delta >= 0 and the two torque boxes. Weights and their reasons are
+row relaxed by delta >= 0, the two torque boxes, and per joint two exponential control
+barrier rows on its soft range (hdd + k1 hd + k0 h >= 0 for h = q - q_min and q_max - q,
+relaxed by s_j >= 0; :class:`JointBarrier`; by default third order, the slew window
+moving the acceleration). Weights and their reasons are
 ``id_clf_qp``'s (:class:`plugins.id_clf_qp.IdClfQpConfig`, ``docs/decisions/control.md``).
 """
 
@@ -29,11 +32,12 @@ from __future__ import annotations
 
 import enum
 import math
+import time
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
-from pydantic import model_validator
+from pydantic import Field, model_validator
 
 from framework.clf import ResClf
 from framework.config.base import StrictModel, bounded
@@ -44,13 +48,17 @@ from framework.limits import JointLimits
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins.id_clf_qp import IdClfQpConfig
-from plugins.qp_backends import INF, make_backend
+from plugins.qp_backends import INF, QpBuffers, QpResult, make_backend
 
 N_OUT = 2
 U = slice(NQ, NQ + 2)
 LAM = slice(NQ + 2, NQ + 5)  # ground wrench (fx, fz, my) at the active contact point, world axes
 DELTA = NQ + 5
-N_VAR = NQ + 6
+SLACK = slice(NQ + 6, NQ + 8)  # barrier slack per joint (knee, ankle)
+N_VAR = NQ + 8
+#: inequality rows: the CLF, then per joint (knee, ankle) its upper and lower barrier row
+N_IN = 5
+BARRIER_ROWS = slice(1, 5)
 JOINTS = ("knee", "ankle")
 _IDX = (KNEE_INDEX, ANKLE_INDEX)
 
@@ -152,6 +160,80 @@ class HeelToeGuard:
         return new
 
 
+class JointBarrier:
+    """Exponential control barrier rows on one joint's soft range (Nguyen and Sreenath 2016;
+    the CBF-QP of Ames et al. 2017, 2019), for h = q - q_min and h = q_max - q; each bound is
+    one row linear in the QP's qdd.
+
+    Order 2: hdd + k1 hd + k0 h >= 0, critically damped (k1 = 2 w, k0 = w^2) at
+    ``w = sqrt(rate / (inertia * speed))``: a row that starts to bind at zero acceleration
+    asks for a jerk of w^2 v and the drive gives at most its slew over the joint's inertia.
+    Order 3: the acceleration is the state the slew window moves, h^(3) + k2 hdd + k1 hd +
+    k0 h >= 0 with the jerk over one tick from the previous tick's qdd, triple pole (k2 = 3 w,
+    k1 = 3 w^2, k0 = w^3) at ``w = sqrt(rate / (3 inertia speed))`` (jerk k1 v at binding).
+    ``speed`` is the gait's top desired speed of the joint (docs/decisions/knee-ankle.md,
+    "Third session").
+    """
+
+    def __init__(self, q_min: float, q_max: float, rate_nm_s: float, inertia_kgm2: float, speed_rad_s: float,
+                 order: int = 2, dt_s: float = 1.0 / 166.0) -> None:
+        if not q_min < q_max:
+            raise ValueError(f"soft range [{q_min}, {q_max}] rad is empty")
+        if not (rate_nm_s > 0.0 and inertia_kgm2 > 0.0 and speed_rad_s > 0.0):
+            raise ValueError(f"barrier bandwidth needs a positive slew ({rate_nm_s} N m/s), inertia "
+                             f"({inertia_kgm2} kg m^2) and gait speed ({speed_rad_s} rad/s)")
+        if order not in (2, 3) or not dt_s > 0.0:
+            raise ValueError(f"barrier order must be 2 or 3 and the tick positive (got {order}, {dt_s} s)")
+        self.q_min, self.q_max, self.order, self.dt_s = q_min, q_max, order, dt_s
+        jerk = rate_nm_s / inertia_kgm2
+        if order == 2:
+            self.omega = math.sqrt(jerk / speed_rad_s)
+            self.k2, self.k1, self.k0 = 0.0, 2.0 * self.omega, self.omega ** 2
+        else:
+            self.omega = math.sqrt(jerk / (3.0 * speed_rad_s))
+            self.k2, self.k1, self.k0 = 3.0 * self.omega, 3.0 * self.omega ** 2, self.omega ** 3
+
+    def qdd_bounds(self, q: float, qd: float, qdd_prev: float = 0.0) -> tuple[float, float]:
+        """(lowest, highest) qdd the two rows allow at (q, qd) (order 3: and last tick's qdd)."""
+        low = -self.k0 * (q - self.q_min) - self.k1 * qd
+        high = self.k0 * (self.q_max - q) - self.k1 * qd
+        if self.order == 3:
+            inv = 1.0 / self.dt_s
+            scale = 1.0 / (inv + self.k2)
+            low, high = (low + qdd_prev * inv) * scale, (high + qdd_prev * inv) * scale
+        return low, high
+
+
+def gait_top_speed(gait: Gait, joint: str, samples: int = 2001) -> float:
+    """The gait file's top desired speed of ``joint`` [rad/s] over both domains at their
+    nominal durations (tau sampled on ``samples`` points)."""
+    ph = gait.phase
+    top = 0.0
+    for domain, duration in ((Domain.STANCE, ph.stance_duration_s), (Domain.NON_STANCE, ph.non_stance_duration_s)):
+        curve = gait.curve(domain, joint)
+        top = max(top, max(abs(curve.evaluate(float(t))[1]) for t in np.linspace(0.0, 1.0, samples)) / duration)
+    return top
+
+
+def daqp_without_reduction(buf: QpBuffers, h: FloatArray, f: FloatArray) -> tuple[FloatArray | None, int]:
+    """The problem in ``buf`` solved by daqp without its equality reduction: (x or None,
+    iterations). ``plugins.qp_backends`` forces the reduction (without it daqp misreports some
+    saturated swing problems); with it daqp misreports some stance-end problems of this QP
+    as infeasible that are feasible (qdd and delta are free; docs/decisions/knee-ankle.md)."""
+    import daqp
+
+    n, n_in = buf.lb.size, buf.b_in.size
+    a = np.vstack([buf.a_eq, buf.a_in])
+    bu = np.concatenate([buf.ub, buf.b_eq, buf.b_in])
+    bl = np.concatenate([buf.lb, buf.b_eq, np.full(n_in, -INF)])
+    sense = np.zeros(bu.size, dtype=np.intc)
+    sense[n:n + buf.b_eq.size] = 5  # equality rows
+    sense[:n][buf.lb == buf.ub] = 5  # fixed variables
+    x, _, flag, info = daqp.solve(h, f, a, bu, bl, sense, eq_reduction=0)
+    iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+    return (np.asarray(x) if flag in (1, 2) else None), iters
+
+
 class KneeAnkleIdClfQpConfig(IdClfQpConfig):
     """``id_clf_qp``'s parameters (same meaning, same defaults) plus the heel-toe guard.
 
@@ -181,6 +263,16 @@ class KneeAnkleIdClfQpConfig(IdClfQpConfig):
     region_off_n: float = bounded(10.0, ge=0.0, le=1000.0, description="a region is unloaded below this force")
     min_contact_dwell_s: float = bounded(0.03, ge=0.0, le=0.5, description="minimum time in a sub-domain")
     min_flat_s: float = bounded(0.1, ge=0.0, le=0.5, description="shortest flat foot before a toe roll")
+    position_barrier: bool = Field(True, description=(
+        "plan within the soft joint range: an exponential control barrier row per bound on the QP's qdd "
+        "(needs the safety layer's limits in the controller context)"))
+    w_barrier_slack: float = bounded(1e6, ge=1.0, le=1e9, description=(
+        "weight on each joint's barrier slack^2 (four orders above w_contact: relaxed only where the "
+        "torque box leaves no qdd that keeps the barrier)"))
+    barrier_order: Literal[2, 3] = Field(3, description=(
+        "3 (adopted by the criterion written before its runs): with the jerk over one tick from last "
+        "tick's qdd, the slew window moving the acceleration; 2: hdd + k1 hd + k0 h >= 0 (measured, "
+        "not adopted)"))
 
     @model_validator(mode="after")
     def _ordered(self) -> KneeAnkleIdClfQpConfig:
@@ -217,7 +309,7 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         self._pe = self.clf.p_eps
         self._lf_m = self.clf.f.T @ self._pe + self._pe @ self.clf.f
         self._lg_m = 2.0 * self._pe @ self.clf.g
-        self.backend = make_backend(p.backend, N_VAR, NQ, 1, p.warm_start)
+        self.backend = make_backend(p.backend, N_VAR, NQ, N_IN, p.warm_start)
         # id_clf_qp's switch blend, one per output (off at the default switch_blend_s = 0)
         self._blends = (SwitchBlend(p.switch_blend_s), SwitchBlend(p.switch_blend_s))
         self.guard = HeelToeGuard(config.region_on_n, config.region_off_n, config.min_contact_dwell_s,
@@ -233,6 +325,18 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         self._limits: tuple[JointLimits, JointLimits] | None = None
         #: ticks whose slew-windowed QP daqp could not solve (solved again on the full box)
         self.slew_retries = 0
+        #: ticks daqp's forced equality reduction reported infeasible (solved again without it)
+        self.numeric_retries = 0
+        #: per joint (knee, ankle) the barrier on its soft range, or None (off, or no limits)
+        self.barriers: tuple[JointBarrier, JointBarrier] | None = None
+        #: ticks solved with the barrier rows, ticks a row was active (binding), ticks a slack
+        #: was used (relaxed: it moves a joint by more than 1 micro-rad in one tick), per joint
+        self.barrier_ticks = 0
+        self.barrier_active = np.zeros(N_OUT, dtype=np.int64)
+        self.barrier_relaxed = np.zeros(N_OUT, dtype=np.int64)
+        #: the last tick's (active, relaxed) per joint and slack [rad/s^2]
+        self.last_barrier: tuple[tuple[bool, bool], tuple[bool, bool], FloatArray] | None = None
+        self._relax_tol = 0.0
         self.x_prev = np.zeros(N_VAR)
         self.last_x: FloatArray | None = None
         self.last_domain = ContactDomain.NON_STANCE
@@ -251,8 +355,20 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         scale = self.config.torque_limit_scale
         self.u_max = np.array([joints.knee.torque_limit_nm, joints.ankle.torque_limit_nm]) * scale
         limits = context.limits
-        self._limits = ((limits["knee"], limits["ankle"])
-                        if self.config.plan_within_limits and "knee" in limits and "ankle" in limits else None)
+        both = "knee" in limits and "ankle" in limits
+        self._limits = (limits["knee"], limits["ankle"]) if self.config.plan_within_limits and both else None
+        if self.config.position_barrier and both:
+            at_zero = DeviceModel(context.device, include_armature=self.config.include_armature)
+            at_zero.compute(np.zeros(NQ), np.zeros(NQ))
+            self.barriers = tuple(  # type: ignore[assignment]
+                JointBarrier(limits[j].position_min_rad, limits[j].position_max_rad, limits[j].rate_nm_s,
+                             float(at_zero.D[idx, idx]), gait_top_speed(self.gait, j),
+                             self.config.barrier_order, 1.0 / context.rate_hz)
+                for j, idx in zip(JOINTS, _IDX, strict=True))
+        else:
+            self.barriers = None
+        # relaxed: the slack moves the joint by more than 1e-6 rad over one tick (s dt^2 / 2)
+        self._relax_tol = 2e-6 * context.rate_hz * context.rate_hz
         foot = context.device.foot
         sole = foot.toe_x_m - foot.heel_x_m
         self._heel_x, self._toe_x, self._sole_length = foot.heel_x_m, foot.toe_x_m, sole
@@ -379,6 +495,48 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
             done = True
         return done
 
+    def _barrier_rows(self, state: EstimatedState, a_in: FloatArray, b_in: FloatArray,
+                      lb: FloatArray, ub: FloatArray) -> None:
+        """Write the barrier rows (or, without barriers, rows that never bind and fixed zero slacks)."""
+        rows = a_in[BARRIER_ROWS]
+        rows[:] = 0.0
+        barriers = self.barriers
+        if barriers is None:
+            b_in[BARRIER_ROWS] = INF
+            lb[SLACK] = ub[SLACK] = 0.0
+            return
+        lb[SLACK], ub[SLACK] = 0.0, INF
+        for j, (barrier, idx) in enumerate(zip(barriers, _IDX, strict=True)):
+            low, high = barrier.qdd_bounds(float(state.q[idx]), float(state.qd[idx]), float(self.x_prev[idx]))
+            up, down = 2 * j, 2 * j + 1
+            rows[up, idx], rows[up, SLACK.start + j] = 1.0, -1.0  # qdd - s <= high
+            rows[down, idx], rows[down, SLACK.start + j] = -1.0, -1.0  # -qdd - s <= -low
+            b_in[1 + up], b_in[1 + down] = high, -low
+
+    def _count_barrier(self, x: FloatArray, a_in: FloatArray, b_in: FloatArray) -> None:
+        gap = b_in[BARRIER_ROWS] - a_in[BARRIER_ROWS] @ x
+        slack = x[SLACK].copy()
+        active = (bool(min(gap[0], gap[1]) <= 1e-6), bool(min(gap[2], gap[3]) <= 1e-6))
+        relaxed = (bool(slack[0] > self._relax_tol), bool(slack[1] > self._relax_tol))
+        self.barrier_ticks += 1
+        self.barrier_active += active
+        self.barrier_relaxed += relaxed
+        self.last_barrier = (active, relaxed, slack)
+
+    def _solve(self, h: FloatArray, f: FloatArray) -> QpResult:
+        """The backend's solve; for native daqp, a problem its forced equality reduction reports
+        infeasible is solved again without the reduction (:func:`daqp_without_reduction`)."""
+        res = self.backend.solve_buffers(h, f, self.x_prev)
+        if res.x is not None or res.status != QpStatus.INFEASIBLE or self.backend.name != "daqp_native":
+            return res
+        self.numeric_retries += 1
+        buf = self.backend.buffers
+        assert buf is not None
+        t0 = time.perf_counter()
+        x, iters = daqp_without_reduction(buf, h, f)
+        dt = res.solve_time_s + time.perf_counter() - t0
+        return QpResult(x, res.status if x is None else QpStatus.SOLVED, res.iterations + iters, dt)
+
     # ------------------------------------------------------------------ tick
 
     def update(self, inputs: ControlInputs) -> ControllerOutput:
@@ -419,7 +577,7 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         jc, jdc, w = self.contact_rows(domain, model)
         # cost as one stacked least-squares form 1/2 |R x + r|^2
         n_c = jc.shape[0]
-        r = np.zeros((N_OUT + n_c + N_VAR + 1, N_VAR))
+        r = np.zeros((N_OUT + n_c + N_VAR + 3, N_VAR))
         rv = np.zeros(r.shape[0])
         c = math.sqrt(2.0 * p.w_output)
         r[:N_OUT, :NQ] = c * jy
@@ -429,7 +587,8 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         s = math.sqrt(2.0 * p.sigma)
         r[N_OUT + n_c:N_OUT + n_c + N_VAR] = s * np.eye(N_VAR)
         rv[N_OUT + n_c:N_OUT + n_c + N_VAR] = -s * self.x_prev
-        r[-1, DELTA] = math.sqrt(2.0 * p.rho)
+        r[-3, DELTA] = math.sqrt(2.0 * p.rho)
+        r[-2, SLACK.start] = r[-1, SLACK.start + 1] = math.sqrt(2.0 * p.w_barrier_slack)
         h = r.T @ r
         f = r.T @ rv
         buf = self.backend.buffers
@@ -461,14 +620,15 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         buf.a_in[0, :NQ] = lg @ jy
         buf.a_in[0, DELTA] = -1.0
         buf.b_in[0] = -self.rate * v - lf - float(lg @ by)
+        self._barrier_rows(state, buf.a_in, buf.b_in, buf.lb, buf.ub)
         self.last_terms = (jy.copy(), by.copy(), nu.copy(), v, lf, lg.copy())
-        res = self.backend.solve_buffers(h, f, self.x_prev)
+        res = self._solve(h, f)
         if res.x is None and windowed:
             # the window is a preference: daqp reports some narrow-box problems infeasible
             # (the problem itself is feasible: qdd is free), so solve on the full box
             self.slew_retries += 1
             buf.lb[U], buf.ub[U] = -self.u_max, self.u_max
-            res = self.backend.solve_buffers(h, f, self.x_prev)
+            res = self._solve(h, f)
         if res.x is None:
             return self._fail(res.status, f"QP {res.status.name.lower()} ({self.backend.name})", res.solve_time_s)
         x = res.x
@@ -478,6 +638,8 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
             np.clip(x[U], window[0], window[1], out=x[U])
         self.x_prev[:] = x
         self.last_x = x
+        if self.barriers is not None:
+            self._count_barrier(x, buf.a_in, buf.b_in)
         u = x[U]
         vdot = lf + float(lg @ (jy @ x[:NQ] + by))
         return ControllerOutput({"knee": float(u[0]), "ankle": float(u[1])}, clf_v=v, clf_vdot=vdot,
@@ -488,4 +650,5 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
                                 contact_domain=int(domain))
 
 
-__all__ = ["CONTACT_FRAMES", "ContactDomain", "HeelToeGuard", "KneeAnkleIdClfQp", "KneeAnkleIdClfQpConfig"]
+__all__ = ["CONTACT_FRAMES", "ContactDomain", "HeelToeGuard", "JointBarrier", "KneeAnkleIdClfQp",
+           "KneeAnkleIdClfQpConfig", "daqp_without_reduction", "gait_top_speed"]

@@ -427,10 +427,13 @@ def test_torque_window_keeps_each_tick_within_the_slew_of_the_written_torque(dev
     assert bound >= 3 and ctrl.slew_retries == 0
 
 
-def test_torque_window_the_solver_refuses_is_solved_again_on_the_full_box(device: DeviceSpec, gait: Gait) -> None:
-    """daqp reports some narrow-box problems infeasible (the problem is feasible: qdd is free):
-    the tick is solved again on the full box and its torques clamped into the window (what the
-    safety layer would make of them), instead of failing."""
+@pytest.mark.parametrize("refusal", [QpStatus.MAX_ITER, QpStatus.INFEASIBLE])
+def test_torque_window_the_solver_refuses_is_solved_again_on_the_full_box(device: DeviceSpec, gait: Gait,
+                                                                          refusal: QpStatus) -> None:
+    """A windowed problem the solver gives up on is solved again on the full box and its
+    torques clamped into the window (what the safety layer would make of them), instead of
+    failing. One daqp calls infeasible is first solved by daqp without its equality reduction
+    (the problem is feasible: qdd is free), on the same window."""
     ctrl = _with_limits(device)
     assert ctrl.model is not None
     state = stance_state(ctrl.model, gait, 0.4, np.random.default_rng(3), noise=0.02)
@@ -444,14 +447,19 @@ def test_torque_window_the_solver_refuses_is_solved_again_on_the_full_box(device
         assert buf is not None
         boxes.append((float(buf.lb[U][1]), float(buf.ub[U][1])))
         if buf.ub[U][1] < ctrl.u_max[1]:
-            return QpResult(None, QpStatus.INFEASIBLE, 0, 0.0)
+            return QpResult(None, refusal, 0, 0.0)
         return real(h, f, x0)
 
     ctrl.backend.solve_buffers = narrow_refused  # type: ignore[method-assign]
     out = ctrl.update(inputs)
-    assert out.ok and ctrl.slew_retries == 1
+    assert out.ok
     step = float(ctrl.u_max[1] / 0.05 / 166.0)
-    assert boxes == [(pytest.approx(-step), pytest.approx(step)), (-ctrl.u_max[1], ctrl.u_max[1])]
+    if refusal == QpStatus.MAX_ITER:
+        assert ctrl.slew_retries == 1 and ctrl.numeric_retries == 0
+        assert boxes == [(pytest.approx(-step), pytest.approx(step)), (-ctrl.u_max[1], ctrl.u_max[1])]
+    else:
+        assert ctrl.slew_retries == 0 and ctrl.numeric_retries == 1
+        assert boxes == [(pytest.approx(-step), pytest.approx(step))]
     assert abs(out.torque_nm["ankle"]) <= step * (1 + 1e-12)
 
 
@@ -493,8 +501,8 @@ def test_fallback_to_the_knee_qp_and_ankle_pd_pair_on_qp_failure(device: DeviceS
     assert ok.outputs["ankle"].contact_domain in (int(H), int(F), int(T))
     assert "knee" not in ok.outputs  # the knee slot stands by
 
-    def failing(h: object, f: object, x0: object) -> QpResult:  # injected solver failure
-        return QpResult(None, QpStatus.INFEASIBLE, 0, 0.0)
+    def failing(h: object, f: object, x0: object) -> QpResult:  # injected solver failure (not retried)
+        return QpResult(None, QpStatus.FAILED, 0, 0.0)
 
     main.backend.solve_buffers = failing  # type: ignore[method-assign]
     dec = manager.update(base, frozenset())
