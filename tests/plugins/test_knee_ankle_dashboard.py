@@ -81,3 +81,54 @@ def test_the_standing_by_knee_slot_is_shown_as_standing_by() -> None:
     ankle = metadata["joints"].index("ankle")
     tick["fallback_active"][ankle] = 1  # the QP failed: its fallback runs, the knee slot steps in
     assert active_controllers(frame, config)["knee"]["standby_for"] is None
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_the_page_shows_heel_strike_flat_foot_and_toe_roll(tmp_path: Path, telemetry_name: str) -> None:
+    """A real knee-ankle trial (``prosthesis run`` of the shipped rubber-floor config, real
+    time, the dashboard its child process) in Debian's chromium: the status line names each
+    stance sub-domain as the foot rolls, and the phase plot has the sub-domain trace."""
+    import os
+    import time
+
+    from playwright.sync_api import expect
+
+    from tests.dashboard.conftest import free_port
+    from tests.dashboard.test_browser import (
+        ENV_TOKENS,
+        PAGE_TIMEOUT_MS,
+        REPO,
+        _login,
+        _process,
+        _wait_http,
+        chromium_browser,
+    )
+    from tests.waiting import DEFAULT_TIMEOUT_S
+
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    argv = [str(REPO / ".venv/bin/prosthesis"), "run", "configs/sim_knee_ankle_rubber_floor.yaml",
+            "--duration", "120", "--set", f"dashboard.port={port}", "--set", f"telemetry.name={telemetry_name}",
+            "--set", "dashboard.enabled=true", "--set", "recording.enabled=false"]
+    seen: set[str] = set()
+    wanted = {"heel strike", "flat foot", "toe roll"}
+    with chromium_browser(tmp_path) as browser, \
+            _process(argv, {**os.environ, **ENV_TOKENS}, tmp_path / "knee_ankle_trial.log"):
+        token = ENV_TOKENS["PROSTHESIS_OPERATOR_TOKEN"]
+        _wait_http(f"{base}/api/state", token)
+        page = _login(browser, base, token)
+        view = page.frame_locator("#view")
+        status = view.get_by_text("Loop live").first  # the status markdown
+        expect(status).to_be_visible(timeout=PAGE_TIMEOUT_MS)
+        # each stance shows heel strike for ~50 ms and toe roll for ~0.6 s: sample the status
+        # line until all three were on the page (a deadline against a hang, not a speed check)
+        deadline = time.monotonic() + 4 * DEFAULT_TIMEOUT_S
+        while not wanted <= seen and time.monotonic() < deadline:
+            text = str(view.locator("body").inner_text())
+            seen.update(name for name in wanted if f"domain stance ({name})" in text)
+        assert seen == wanted, seen
+        expect(view.get_by_text("stance sub-domain (1 heel, 2 flat, 3 toe)").first).to_be_attached(
+            timeout=PAGE_TIMEOUT_MS)
+        page.screenshot(path=str(tmp_path / "knee_ankle_live.png"))
+        page.context.close()

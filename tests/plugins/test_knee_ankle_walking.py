@@ -7,10 +7,12 @@ to an MCAP trial record and read back, and the checks run on what was read.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from framework.config.loader import load_config
 from framework.loop import ControlLoop
@@ -43,6 +45,12 @@ def test_rubber_floor_40_s_walks_with_heel_flat_toe(tmp_path: Path) -> None:
     writer.finish()
     record = read_record(tmp_path / "trial.mcap").ticks
     sub = [int(v) for v in record["contact_domain"]]
+    # the same sub-domains read with the mcap library itself: channel /gait, JSON messages
+    with (tmp_path / "trial.mcap").open("rb") as f:
+        gait = [json.loads(message.data)["contact_domain"]
+                for _, channel, message in make_reader(f).iter_messages(topics=["/gait"])
+                if channel.message_encoding == "json"]
+    assert gait == sub and {1, 2, 3} <= set(gait)
     fallback = record["fallback_active"].max(axis=1)  # either slot on its fallback
     falls = [e for e in loop.events if e["kind"] == "fall"]
     assert not falls, falls
@@ -62,3 +70,7 @@ def test_rubber_floor_40_s_walks_with_heel_flat_toe(tmp_path: Path) -> None:
     assert len(rolled) >= 15, stances
     # the two-joint QP is in control almost all the time (its fallback pair < 1 % of ticks)
     assert np.mean(fallback) < 0.01
+    # it plans within the safety layer's limits: no safety action in the 40 s (seed 1;
+    # docs/decisions/knee-ankle.md, "Third session")
+    actions = [e for e in loop.events if e["kind"] in ("joint_limit", "rate_limited", "torque_saturated")]
+    assert actions == []
