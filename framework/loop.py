@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import operator
 import os
 import time
 from collections.abc import Callable
@@ -59,6 +60,7 @@ _DRIVES_LOST = int(SafetyFlag.DRIVES_LOST)
 MAX_SUMMARY_EVENTS = 2000
 _NO_INPUTS: frozenset[str] = frozenset()
 _ESTIMATE_FAILED = frozenset({"load_cell", "insole", "imu"})
+_SLOT_KEY = operator.attrgetter("active_name", "fallback_active")
 
 
 class Estimator(Protocol):
@@ -71,13 +73,16 @@ class JointOnlyEstimator:
     def update(self, frame: SensorFrame) -> EstimatedState:
         q = np.zeros(5)
         qd = np.zeros(5)
-        for offset, joint in enumerate(JOINTS):
-            state = frame.joints.get(joint)
-            if state is not None:
-                q[3 + offset] = state.position_rad
-                qd[3 + offset] = state.velocity_rad_s
+        joints = frame.joints
+        knee, ankle = joints.get("knee"), joints.get("ankle")  # JOINTS, unrolled
+        if knee is not None:
+            q[3] = knee.position_rad
+            qd[3] = knee.velocity_rad_s
+        if ankle is not None:
+            q[4] = ankle.position_rad
+            qd[4] = ankle.velocity_rad_s
         return EstimatedState(frame.t_s, q, qd, _NON_STANCE, 0.0, np.zeros(3), _NAN3.copy(), False,
-                              bool(frame.joints))
+                              bool(joints))
 
 
 def build_estimator(config: RunConfig) -> Estimator:
@@ -187,7 +192,8 @@ class ControlLoop:
         # slot's active controller or fallback state changed (a swap, a fallback edge)
         self._joint_slots = [(JOINTS.index(name), runtime) for name, runtime in manager.slots.items()
                              if name in JOINTS]
-        self._slot_seen: list[tuple[str, bool]] = []
+        self._slot_runtimes = tuple(runtime for _index, runtime in self._joint_slots)
+        self._slot_seen: tuple[tuple[str, bool], ...] | None = None  # None: never built
         self._slot_cache: list[SlotState] = []
         self._last_devices: tuple[Any, ...] = ()
         self._failing: set[str] = set()
@@ -380,17 +386,13 @@ class ControlLoop:
     def _slot_states(self) -> list[SlotState]:
         """The joint slots' states; the same list object until one of them changes (the
         list is never mutated: a change builds a new one)."""
-        seen = self._slot_seen
-        slots = self._joint_slots
-        if len(seen) == len(slots):
-            for (name, fallback), (_index, runtime) in zip(seen, slots, strict=True):
-                if name != runtime.active_name or fallback != runtime.fallback_active:
-                    break
-            else:
-                return self._slot_cache
-        self._slot_seen = [(runtime.active_name, runtime.fallback_active) for _index, runtime in slots]
+        # the slots' (active name, fallback) pairs, gathered in C: one tuple compare per tick
+        seen = tuple(map(_SLOT_KEY, self._slot_runtimes))
+        if seen == self._slot_seen:
+            return self._slot_cache
+        self._slot_seen = seen
         self._slot_cache = [SlotState(index, runtime.names.index(runtime.active_name), runtime.fallback_active)
-                            for index, runtime in slots]
+                            for index, runtime in self._joint_slots]
         return self._slot_cache
 
     # -- commands -----------------------------------------------------------
@@ -454,7 +456,9 @@ class ControlLoop:
     def _collect_notices(self, t: float) -> bool:
         """Service events into the record; a stop request ends the run this tick."""
         events, stops = self.services.drain()
-        events = [("hal", ev) for ev in self.hal.drain_events()] + events
+        hal_events = self.hal.drain_events()
+        if hal_events:
+            events = [("hal", ev) for ev in hal_events] + events
         for source, event in events:
             self._event(t, event.kind, event.detail, source)
         for stop in stops:

@@ -25,6 +25,8 @@ from framework.registry import CONTROLLERS, Registry
 from framework.safety import SafetyEvent
 from framework.signals import ControllerOutput, EstimatedState, QpStatus
 
+_NO_SLOTS: frozenset[str] = frozenset()
+
 
 class ControllerLoadError(Exception):
     pass
@@ -249,20 +251,27 @@ class ControllerManager:
         torques: dict[str, float] = {}
         outputs: dict[str, ControllerOutput] = {}
         decision = TickDecision(torques, outputs)
-        standby = self._standby() if self._takeover else set()
+        # without a take-over candidate no slot stands by and no partner steps in (only
+        # _fallback_with_standby sets partner flags): the per-slot bookkeeping is skipped
+        takeover = self._takeover
+        standby = self._standby() if takeover else _NO_SLOTS
+        t_s, dt_s, state, sensors, applied = base.t_s, base.dt_s, base.state, base.sensors, base.applied_nm
+        slots = self.slots
         for slot_name in self.order:
-            if slot_name in standby:
-                self.slots[slot_name].standing_by = True
+            if takeover and slot_name in standby:
+                slots[slot_name].standing_by = True
                 continue
-            slot = self.slots[slot_name]
-            inputs = ControlInputs(base.t_s, base.dt_s, base.state, base.sensors, dict(torques), base.applied_nm)
-            self._partner_flags = {}
+            slot = slots[slot_name]
+            inputs = ControlInputs(t_s, dt_s, state, sensors, dict(torques), applied)
+            if takeover:
+                self._partner_flags = {}
             output, used_fallback, failed = self._run_slot(slot, inputs, unusable, standby)
-            for partner, (used, bad) in self._partner_flags.items():  # standby slots that stepped in
-                if used:
-                    decision.fallback_slots.add(partner)
-                if bad:
-                    decision.failed_slots.add(partner)
+            if takeover:
+                for partner, (used, bad) in self._partner_flags.items():  # standby slots that stepped in
+                    if used:
+                        decision.fallback_slots.add(partner)
+                    if bad:
+                        decision.failed_slots.add(partner)
             if slot.ramp is not None:
                 output = self._blend(slot, inputs, output)
             for joint in slot.active.commanded_joints():
@@ -276,9 +285,9 @@ class ControllerManager:
 
     def _run_slot(self, slot: SlotRuntime, inputs: ControlInputs, unusable: frozenset[str],
                   standby: set[str] | frozenset[str] = frozenset()) -> tuple[ControllerOutput, bool, bool]:
-        active = slot.active
+        active = slot.candidates[slot.active_name]  # slot.active without the property call
         joints = active.commanded_joints()
-        missing = active.needs & unusable
+        missing = active.needs & unusable if unusable else unusable  # the common tick: nothing unusable
         reason = ""
         failed = False
         if missing:
@@ -293,7 +302,8 @@ class ControllerManager:
                     reason = "non-finite torque"
                     failed = True
                 else:
-                    self._leave_fallback(slot, inputs.t_s)
+                    if slot.fallback_active:
+                        self._leave_fallback(slot, inputs.t_s)
                     return output, False, False
             except Exception as exc:
                 reason = f"{type(exc).__name__}: {exc}"

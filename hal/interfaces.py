@@ -122,9 +122,17 @@ class HardwareLayer:
     _drives_enabled: bool = field(default=True, init=False, repr=False)
 
     def devices(self) -> list[Device]:
+        # called once per tick by read(): no comprehension (a function frame in 3.11), no copies
         found: list[Device] = list(self.joints.values())
-        found += [d for d in (self.load_cell, self.insole, self.imu) if d is not None]
-        return found + self.extra_devices
+        if self.load_cell is not None:
+            found.append(self.load_cell)
+        if self.insole is not None:
+            found.append(self.insole)
+        if self.imu is not None:
+            found.append(self.imu)
+        if self.extra_devices:
+            found += self.extra_devices
+        return found
 
     def start(self) -> None:
         for device in self.devices():

@@ -57,6 +57,10 @@ class JointPD(Controller[JointPDConfig]):
             raise ValueError(f"joint_pd: unknown joint '{self.joint}'")
         self.index = SUBSYSTEM_COORDINATES.index(self.joint)
         self.target = config.setpoint_rad if config.setpoint_rad is not None else 0.0
+        # the gains read once (the config is never changed in place: new gains build a new
+        # instance); the same values, so the same torques to the bit
+        self._kp, self._kd, self._amplitude = config.kp_nm_rad, config.kd_nm_s_rad, config.amplitude_rad
+        self._omega = 2.0 * math.pi * config.frequency_hz
 
     def commanded_joints(self) -> tuple[str, ...]:
         return (self.joint,)
@@ -66,12 +70,13 @@ class JointPD(Controller[JointPDConfig]):
             self.target = float(state.q[self.index])
 
     def update(self, inputs: ControlInputs) -> ControllerOutput:
-        p = self.config
-        q = float(inputs.state.q[self.index])
-        qd = float(inputs.state.qd[self.index])
-        omega = 2.0 * math.pi * p.frequency_hz
-        target = self.target + p.amplitude_rad * math.sin(omega * inputs.t_s)
-        target_vel = p.amplitude_rad * omega * math.cos(omega * inputs.t_s)
-        tau = p.kp_nm_rad * (target - q) + p.kd_nm_s_rad * (target_vel - qd)
-        return ControllerOutput({self.joint: tau}, desired_rad={self.joint: target},
-                                desired_vel_rad_s={self.joint: target_vel})
+        state = inputs.state
+        index = self.index
+        q = float(state.q[index])
+        qd = float(state.qd[index])
+        omega, amplitude, t = self._omega, self._amplitude, inputs.t_s
+        target = self.target + amplitude * math.sin(omega * t)
+        target_vel = amplitude * omega * math.cos(omega * t)
+        tau = self._kp * (target - q) + self._kd * (target_vel - qd)
+        joint = self.joint
+        return ControllerOutput({joint: tau}, desired_rad={joint: target}, desired_vel_rad_s={joint: target_vel})
