@@ -138,6 +138,7 @@ def paced_pack_ab(config_path: Path, duration_s: float) -> dict[str, Any]:
         times[which].append((clock() - t0) * 1e6)
 
     loop = ControlLoop.from_config(config)
+    loop.use_record_buffer(False)  # the bench stand packs through the record buffer otherwise: this times pack_tick
     loop_module.pack_tick = alternate
     try:
         summary = loop.run()

@@ -39,13 +39,20 @@ from framework.signals import (
     EstimatedState,
     Health,
     JointCommand,
+    QpStatus,
     SensorFrame,
 )
 from framework.telemetry import STAGES, MailboxServer, TelemetryWriter, empty_tick
 from framework.telemetry import commands as cmds
 from framework.telemetry.metadata import KIND_INPUTS, RunMetadata
-from framework.telemetry.pack import SlotState, TickSnapshot, pack_tick, use_compiled_writer
-from framework.telemetry.record import MAX_DEVICES
+from framework.telemetry.pack import (
+    RecordBuffer,
+    SlotState,
+    TickSnapshot,
+    pack_tick,
+    use_compiled_writer,
+)
+from framework.telemetry.record import MAX_DEVICES, TICK_DTYPE
 from framework.trial.scoring import MIN_DOMAIN_S, StepCounter, score_arrays
 from hal.interfaces import HardwareLayer
 
@@ -60,7 +67,12 @@ _DRIVES_LOST = int(SafetyFlag.DRIVES_LOST)
 MAX_SUMMARY_EVENTS = 2000
 _NO_INPUTS: frozenset[str] = frozenset()
 _ESTIMATE_FAILED = frozenset({"load_cell", "insole", "imu"})
+_NOT_APPLICABLE = int(QpStatus.NOT_APPLICABLE)
 _SLOT_KEY = operator.attrgetter("active_name", "fallback_active")
+#: the joint-only estimate's constant record values: domain, phase, in_contact (R_DOMAIN ...
+#: R_IN_CONTACT); est_ground (the NaN triple) and socket_wrench (zeros), R_EST_GROUND ...
+_JOINT_ONLY_SCALARS = [int(_NON_STANCE), 0.0, int(False)]
+_JOINT_ONLY_WRENCHES = _NAN3.tolist() + np.zeros(3).tolist()
 
 
 class Estimator(Protocol):
@@ -69,6 +81,15 @@ class Estimator(Protocol):
 
 class JointOnlyEstimator:
     """For runs without a gait (bench stand): joints only, socket fixed."""
+
+    def __init__(self) -> None:
+        self._record: list[Any] | None = None
+
+    def bind_record(self, values: list[Any] | None) -> bool:
+        """Opt in to the tick record buffer: :meth:`update` stores the estimate's record
+        values (``q`` ... ``socket_wrench``) into ``values`` as it makes them."""
+        self._record = values
+        return True
 
     def update(self, frame: SensorFrame) -> EstimatedState:
         q = np.zeros(5)
@@ -81,6 +102,12 @@ class JointOnlyEstimator:
         if ankle is not None:
             q[4] = ankle.position_rad
             qd[4] = ankle.velocity_rad_s
+        record = self._record
+        if record is not None:  # as pack.py packs the estimate: the arrays' values, int(domain)
+            record[3:8] = q.tolist()
+            record[8:13] = qd.tolist()
+            record[13:16] = _JOINT_ONLY_SCALARS
+            record[74:80] = _JOINT_ONLY_WRENCHES
         return EstimatedState(frame.t_s, q, qd, _NON_STANCE, 0.0, np.zeros(3), _NAN3.copy(), False,
                               bool(joints))
 
@@ -172,6 +199,11 @@ class ControlLoop:
         # paced, every period starts with cold caches, where numpy's element writes measured
         # faster than the compiled writer; unpaced (lockstep), the compiled one is faster
         use_compiled_writer(self.rec, self.blank, not self.scheduler.realtime)
+        # the tick record buffer (docs/architecture.md): when the layer and the estimator both
+        # opt in, they store their record values as they make them and the loop packs the
+        # list in one struct call instead of gathering a snapshot; otherwise pack_tick
+        self._record: RecordBuffer | None = None
+        self.use_record_buffer(True)
         self.world_us = np.zeros(self.stats.capacity)
         self.events: list[dict[str, Any]] = []
         self.events_dropped = 0
@@ -195,6 +227,9 @@ class ControlLoop:
         self._slot_runtimes = tuple(runtime for _index, runtime in self._joint_slots)
         self._slot_seen: tuple[tuple[str, bool], ...] | None = None  # None: never built
         self._slot_cache: list[SlotState] = []
+        self._slot_stored: list[SlotState] | None = None  # the slot list _slot_values were made from
+        self._slot_values: list[Any] = []
+        self._slot_blank = -1
         self._last_devices: tuple[Any, ...] = ()
         self._failing: set[str] = set()
         self._failure_run = 0
@@ -236,6 +271,21 @@ class ControlLoop:
             raise
         return loop
 
+    def use_record_buffer(self, on: bool) -> bool:
+        """Pack through the tick record buffer when the layer and the estimator both take
+        it (``on``), or always with :func:`pack_tick`. Returns whether the buffer is used."""
+        self._record = None
+        bind_estimator = getattr(self.estimator, "bind_record", None)
+        if on and bind_estimator is not None and self.rec.dtype == TICK_DTYPE:
+            buffer = RecordBuffer(self.rec, self.blank)
+            if self.hal.bind_record(buffer.values) and bind_estimator(buffer.values):
+                self._record = buffer
+        if self._record is None:
+            self.hal.bind_record(None)
+            if bind_estimator is not None:
+                bind_estimator(None)
+        return self._record is not None
+
     def metadata(self) -> RunMetadata:
         devices = self.hal.devices()[:MAX_DEVICES]
         truth_source = next((s.name for s in self.services if s.truth() is not None), None)
@@ -264,6 +314,9 @@ class ControlLoop:
         self.t = t
         failed: list[str] = []
         t0 = clock()
+        record = self._record
+        if record is not None:
+            record.begin()  # this tick's values start as the blank's
         try:
             self._handle_commands(t)
         except Exception as exc:
@@ -324,10 +377,15 @@ class ControlLoop:
             if self._walking_on:
                 self.walking.update(t, int(state.domain), self._knee(frame), self._knee_desired(decision))
             truth = self.services.truth()
-            pack_tick(self.rec, self.blank, TickSnapshot(
-                self.seq, t, time.time_ns(), frame, state, decision.outputs, decision.torques, torques,
-                self._slot_states(), int(flags), self.safety.estopped, self.trial_active, lateness_us,
-                self.stats.overruns, self.walking.steps, stages, truth[1] if truth is not None else None))
+            # the buffer holds what the layer and the estimator stored this tick only if both
+            # ran (no stage failed) and the frame was joints-only; a truth sample is packed here
+            if (record is None or failed or truth is not None or not self._store_tick(
+                    record.values, t, decision, torques, int(flags), lateness_us, stages)
+                    or not record.commit()):
+                pack_tick(self.rec, self.blank, TickSnapshot(
+                    self.seq, t, time.time_ns(), frame, state, decision.outputs, decision.torques, torques,
+                    self._slot_states(), int(flags), self.safety.estopped, self.trial_active, lateness_us,
+                    self.stats.overruns, self.walking.steps, stages, truth[1] if truth is not None else None))
             if self.telemetry is not None:
                 self.telemetry.ticks.publish(self.rec)
             self._publish_events(t)
@@ -369,6 +427,50 @@ class ControlLoop:
             with contextlib.suppress(Exception):
                 self._event(t, "controlled_stop", self.stop_reason[:192], "loop")
             return False
+        return True
+
+    def _store_tick(self, values: list[Any], t: float, decision: TickDecision, torques: dict[str, float],
+                    flags: int, lateness_us: float, stages: tuple[float, ...]) -> bool:
+        """The loop's own record values into the buffer, as ``pack.py`` packs them from a
+        snapshot (the controllers' outputs, the torques, the slots and the tick's counters).
+        False: a slot state the buffer does not place (pack_tick decides)."""
+        values[0], values[1], values[2] = self.seq, t, time.time_ns()
+        knee_output = None
+        for output in decision.outputs.values():  # a later output's values win, as in pack.py
+            desired = output.desired_rad
+            if desired:
+                if "knee" in desired:
+                    values[23], values[25] = desired["knee"], output.desired_vel_rad_s.get("knee", math.nan)
+                if "ankle" in desired:
+                    values[24], values[26] = desired["ankle"], output.desired_vel_rad_s.get("ankle", math.nan)
+            if "knee" in output.torque_nm:
+                knee_output = output
+            if output.contact_domain >= 0:
+                values[16] = output.contact_domain
+        if knee_output is not None:
+            values[31:38] = (knee_output.clf_v, knee_output.clf_vdot, knee_output.clf_bound, knee_output.delta,
+                             int(knee_output.qp_status), knee_output.qp_iterations, knee_output.solve_time_s * 1e6)
+        else:
+            values[35] = _NOT_APPLICABLE
+        ctrl = decision.torques
+        values[27:31] = (ctrl.get("knee", 0.0), ctrl.get("ankle", 0.0), torques.get("knee", 0.0),
+                         torques.get("ankle", 0.0))
+        slots = self._slot_states()
+        record = self._record
+        blank_reads = record.blank_reads if record is not None else -1
+        # the slots' record values change with the list (or a blank read again) only
+        if slots is not self._slot_stored or blank_reads != self._slot_blank:
+            self._slot_blank = blank_reads
+            stored = values[38:42]
+            for slot in slots:
+                index = slot.joint_index
+                if index != 0 and index != 1:
+                    return False
+                stored[index], stored[2 + index] = slot.active_index, slot.fallback_active
+            self._slot_stored, self._slot_values = slots, stored
+        values[38:42] = self._slot_values
+        values[104:116] = (*stages, lateness_us, self.stats.overruns, flags, self.safety.estopped,
+                           self.trial_active, self.walking.steps)
         return True
 
     @staticmethod

@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 from framework.services import ServiceEvent
 from framework.signals import (
@@ -120,6 +120,8 @@ class HardwareLayer:
     imu: Imu | None = None
     extra_devices: list[Device] = field(default_factory=list)
     _drives_enabled: bool = field(default=True, init=False, repr=False)
+    #: the tick record buffer's values (framework.telemetry.pack.RecordBuffer) while bound
+    _record: list[Any] | None = field(default=None, init=False, repr=False)
 
     def devices(self) -> list[Device]:
         # called once per tick by read(): no comprehension (a function frame in 3.11), no copies
@@ -151,6 +153,18 @@ class HardwareLayer:
             with contextlib.suppress(Exception):
                 device.stop()
 
+    def bind_record(self, values: list[Any] | None) -> bool:
+        """Opt in to the tick record buffer (docs/architecture.md, "The tick record
+        buffer"): from now on :meth:`read` stores the frame's joint samples, the first
+        joint's sample meta and the device healths into ``values`` at the record's indices
+        as it makes the frame. Only a joints-only layer takes it (a load cell, insole or IMU
+        is packed by the loop as before): returns whether it is bound. ``None`` unbinds."""
+        # a subclass that reads its own way (hal/build.py's clocked layer) does not store: not bound
+        bound = (values is not None and type(self).read is HardwareLayer.read and self.load_cell is None
+                 and self.insole is None and self.imu is None)
+        self._record = values if bound else None
+        return bound
+
     def read(self, now_s: float) -> SensorFrame:
         devices = self.devices()  # once per tick: polled and health-checked in the same order
         for device in devices:
@@ -161,7 +175,7 @@ class HardwareLayer:
             if sample is not None:
                 joints[name] = sample
         load_cell, insole, imu = self.load_cell, self.insole, self.imu
-        return SensorFrame(
+        frame = SensorFrame(
             t_s=now_s,
             joints=joints,
             load_cell=load_cell.latest() if load_cell is not None else None,
@@ -169,6 +183,10 @@ class HardwareLayer:
             imu=imu.latest() if imu is not None else None,
             devices=tuple([device.health(now_s) for device in devices]),
         )
+        record = self._record
+        if record is not None and frame.load_cell is None and frame.insole is None and frame.imu is None:
+            _store_frame(record, frame)
+        return frame
 
     def write(self, command: JointCommand) -> None:
         """Torques to the drives. ``enabled=False`` (drives lost, from the safety layer)
@@ -188,6 +206,24 @@ class HardwareLayer:
     def latency_report(self) -> dict[str, dict[str, float]]:
         """Per device, sample -> snapshot latency where the layer measures it (ms)."""
         return {}
+
+
+def _store_frame(record: list[Any], frame: SensorFrame) -> None:
+    """The joints-only frame's record values, as ``framework.telemetry.pack`` packs them
+    (the same values, the same choices; indices ``R_*`` of that module, checked there at
+    import against the record's dtype)."""
+    joints = frame.joints
+    knee = joints.get("knee")
+    if knee is not None:
+        record[17], record[19], record[21] = knee.position_rad, knee.velocity_rad_s, knee.torque_nm
+    ankle = joints.get("ankle")
+    if ankle is not None:
+        record[18], record[20], record[22] = ankle.position_rad, ankle.velocity_rad_s, ankle.torque_nm
+    if joints:  # the first joint's meta stands for the joints input
+        meta = next(iter(joints.values())).meta
+        record[62], record[66], record[70] = meta.seq, meta.t_sample_s, meta.health
+    for i, device in enumerate(frame.devices[:8]):
+        record[80 + i], record[88 + i], record[96 + i] = device.health, device.age_s * 1e3, device.lost
 
 
 def ok_health(name: str, rate_hz: float, age_s: float, received: int, lost: int = 0,

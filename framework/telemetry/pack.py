@@ -499,3 +499,127 @@ def _pack_compiled(views: _Views, scratch: _Scratch, tick: TickSnapshot) -> bool
     return bool(_kernel.pack_record(
         views.rec_bytes, views.blank_bytes, buffer, _N_FLOATS, _TABLE, present,
         state.q, state.qd, state.ground, state.socket_wrench, cells, quat, gyro, accel, tq, tqd, tg, ts) == 0)
+
+
+# ---- the record buffer: values written where they are produced (opt-in) ---------------
+# docs/architecture.md, "The tick record buffer". The record's scalars (all but the insole's
+# 101 cells) as one Python list in TICK_DTYPE order; producers that opt in store their
+# values at these indices as they make them, the loop stores its own, and one ``struct``
+# call packs the list. Index of each field's first scalar:
+R_SEQ, R_T, R_WALL, R_Q, R_QD, R_DOMAIN, R_PHASE, R_IN_CONTACT, R_CONTACT = 0, 1, 2, 3, 8, 13, 14, 15, 16
+R_JOINT_POS, R_JOINT_VEL, R_JOINT_TORQUE, R_DESIRED, R_DESIRED_VEL = 17, 19, 21, 23, 25
+R_CTRL, R_CMD, R_CLF_V, R_CLF_VDOT, R_CLF_BOUND, R_DELTA = 27, 29, 31, 32, 33, 34
+R_QP_STATUS, R_QP_ITERATIONS, R_SOLVE_US, R_ACTIVE, R_FALLBACK = 35, 36, 37, 38, 40
+R_INSOLE_FZ, R_INSOLE_MY, R_INSOLE_COP, R_LOAD_CELL = 42, 43, 44, 46
+R_IMU_QUAT, R_IMU_GYRO, R_IMU_ACCEL = 52, 56, 59
+R_SENSOR_SEQ, R_SENSOR_T, R_SENSOR_HEALTH, R_EST_GROUND, R_SOCKET = 62, 66, 70, 74, 77
+R_DEVICE_HEALTH, R_DEVICE_AGE, R_DEVICE_LOST, R_STAGE = 80, 88, 96, 104
+R_LATENESS, R_OVERRUNS, R_FLAGS, R_ESTOP, R_TRIAL, R_STEPS = 110, 111, 112, 113, 114, 115
+R_TRUE_Q, R_TRUE_QD, R_TRUE_GROUND, R_TRUE_SOCKET, R_TRUE_COP = 116, 121, 126, 129, 132
+_R_HEAD, _R_COUNT = 42, 133  # scalars before the insole cells; all of them
+_CODES = {"<f8": "d", "<f4": "f", "|u1": "B", "<u4": "I", "<i8": "q", "<u8": "Q"}
+
+
+def _buffer_layout() -> tuple[struct.Struct, int, int] | None:
+    """(struct of the 133 scalars as one run, the cells' byte offset, the cells' bytes), or
+    None when TICK_DTYPE is not the layout the indices above were written for."""
+    expected = {"seq": R_SEQ, "t_s": R_T, "wall_ns": R_WALL, "q": R_Q, "qd": R_QD, "domain": R_DOMAIN,
+                "phase": R_PHASE, "in_contact": R_IN_CONTACT, "contact_domain": R_CONTACT,
+                "joint_pos_rad": R_JOINT_POS, "joint_vel_rad_s": R_JOINT_VEL, "joint_torque_meas_nm": R_JOINT_TORQUE,
+                "desired_rad": R_DESIRED, "desired_vel_rad_s": R_DESIRED_VEL, "torque_ctrl_nm": R_CTRL,
+                "torque_cmd_nm": R_CMD, "clf_v": R_CLF_V, "clf_vdot": R_CLF_VDOT, "clf_bound": R_CLF_BOUND,
+                "delta": R_DELTA, "qp_status": R_QP_STATUS, "qp_iterations": R_QP_ITERATIONS, "solve_us": R_SOLVE_US,
+                "active_controller": R_ACTIVE, "fallback_active": R_FALLBACK, "insole_fz_n": R_INSOLE_FZ,
+                "insole_my_nm": R_INSOLE_MY, "insole_cop_m": R_INSOLE_COP, "load_cell": R_LOAD_CELL,
+                "imu_quat_wxyz": R_IMU_QUAT, "imu_gyro_rad_s": R_IMU_GYRO, "imu_accel_m_s2": R_IMU_ACCEL,
+                "sensor_seq": R_SENSOR_SEQ, "sensor_t_sample_s": R_SENSOR_T, "sensor_health": R_SENSOR_HEALTH,
+                "est_ground": R_EST_GROUND, "socket_wrench": R_SOCKET, "device_health": R_DEVICE_HEALTH,
+                "device_age_ms": R_DEVICE_AGE, "device_lost": R_DEVICE_LOST, "stage_us": R_STAGE,
+                "lateness_us": R_LATENESS, "overruns": R_OVERRUNS, "safety_flags": R_FLAGS, "estop": R_ESTOP,
+                "trial_active": R_TRIAL, "steps": R_STEPS, "true_q": R_TRUE_Q, "true_qd": R_TRUE_QD,
+                "true_ground": R_TRUE_GROUND, "true_socket_wrench": R_TRUE_SOCKET, "true_cop_x_m": R_TRUE_COP}
+    names = [n for n in TICK_DTYPE.names or () if n != "insole_cells_kpa"]
+    head_fields = 25  # seq ... fallback_active, then the insole's cells
+    if names != list(expected) or (TICK_DTYPE.names or ())[head_fields] != "insole_cells_kpa":
+        return None
+    fmt, n, head_bytes = "<", 0, 0
+    for k, name in enumerate(names):
+        sub = TICK_DTYPE.fields[name][0]  # type: ignore[index]
+        if expected[name] != n or sub.base.str not in _CODES or len(sub.shape) > 1:
+            return None
+        count = sub.shape[0] if sub.shape else 1
+        fmt += f"{count}{_CODES[sub.base.str]}"
+        n += count
+        head_bytes += sub.itemsize if k < head_fields else 0
+    cells, cells_at = TICK_DTYPE.fields["insole_cells_kpa"][:2]  # type: ignore[index]
+    run = struct.Struct(fmt)
+    if n != _R_COUNT or head_bytes != cells_at or run.size + cells.itemsize != TICK_DTYPE.itemsize:
+        return None
+    return run, cells_at, cells.itemsize
+
+
+_BUFFER_LAYOUT = _buffer_layout() if JOINT_NAMES == ("knee", "ankle") and MAX_DEVICES == 8 else None
+
+
+class RecordBuffer:
+    """One record's scalars as a list (``values``, indices ``R_*``), packed into the record.
+
+    Per tick: :meth:`begin` resets ``values`` to the blank's (what is absent stays the
+    blank's NaN / -1 / 255), the producers and the loop store their values, :meth:`commit`
+    writes the record: the 133 scalars with one ``struct`` call into a scratch run, copied
+    around the insole's cells, which keep the blank's bytes (a tick with an insole is packed
+    by :func:`pack_tick`). Conversions are the compiled writer's (``d`` is the double as it
+    is; ``f`` the double -> float cast, ``cvtsd2ss``); what ``struct`` refuses (an integer
+    out of its field's range, a float where an integer goes, a float32 overflow) makes
+    :meth:`commit` return False and the caller packs the tick with :func:`pack_tick`, which
+    decides as always.
+    """
+
+    __slots__ = ("_blank_bytes", "_blank_cells", "_blank_seen", "_blank_values", "_cells", "_head", "_rec_view",
+                 "_run", "_scratch", "_scratch_view", "blank_reads", "values")
+
+    def __init__(self, rec: np.ndarray, blank: np.ndarray) -> None:
+        if _BUFFER_LAYOUT is None or rec.dtype != TICK_DTYPE:
+            raise ValueError("the record buffer needs a TICK_DTYPE record of the layout it was written for")
+        views = _views(rec, blank)
+        self._run, cells_at, cells_len = _BUFFER_LAYOUT
+        self._head = cells_at
+        self._cells = slice(cells_at, cells_at + cells_len)
+        self._rec_view = memoryview(views.rec_bytes)  # type: ignore[arg-type]  # numpy arrays are buffers
+        self._blank_bytes = views.blank_bytes
+        self._blank_seen = b""
+        self._blank_values: list[Any] = []
+        self._blank_cells = b""
+        self._scratch = bytearray(self._run.size)
+        self._scratch_view = memoryview(self._scratch)
+        self.values: list[Any] = [0] * _R_COUNT
+        #: how many times the blank's values were read (a value cached from them is stale
+        #: when this changed)
+        self.blank_reads = 0
+
+    def begin(self) -> list[Any]:
+        """The tick's list, reset to the blank's values (the blank is read again when its
+        bytes changed: a 1.6 kB copy and compare, ~0.2 us)."""
+        now = self._blank_bytes.tobytes()
+        if now != self._blank_seen:
+            cells = self._cells
+            self._blank_values = list(self._run.unpack(now[: cells.start] + now[cells.stop:]))
+            self._blank_cells = now[cells]
+            self._blank_seen = now
+            self.blank_reads += 1
+        values = self.values
+        values[:] = self._blank_values
+        return values
+
+    def commit(self) -> bool:
+        """Write the record from ``values``; False: ``struct`` refused a value (nothing is
+        left half-written that the caller's :func:`pack_tick` does not overwrite)."""
+        try:
+            self._run.pack_into(self._scratch, 0, *self.values)
+        except (struct.error, OverflowError, TypeError, ValueError):
+            return False
+        rec, scratch, head, cells = self._rec_view, self._scratch_view, self._head, self._cells
+        rec[:head] = scratch[:head]
+        rec[cells] = self._blank_cells
+        rec[cells.stop:] = scratch[head:]
+        return True

@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-import framework.loop as loop_module
 from framework.config.loader import load_config
 from framework.controller import ControlInputs
 from framework.loop import ControlLoop
@@ -58,23 +57,26 @@ def run(loop: ControlLoop, each: Any = None) -> int:
     return i + 1
 
 
-def test_bench_stand_records_are_mains(monkeypatch: pytest.MonkeyPatch) -> None:
-    loop = stand_loop(2.0)
-    digest = hashlib.sha256()
-    original = loop_module.pack_tick
-    torques: list[float] = []
+def test_bench_stand_records_are_mains() -> None:
+    """Through the record buffer (the stand's default) and through pack_tick."""
+    for buffered in (True, False):
+        loop = stand_loop(2.0)
+        assert loop.use_record_buffer(buffered) is buffered
+        digest = hashlib.sha256()
+        torques: list[float] = []
 
-    def keep(rec: np.ndarray, blank: np.ndarray, tick: Any) -> None:
-        original(rec, blank, tick)
-        copy = rec.copy()
-        copy["wall_ns"], copy["stage_us"], copy["lateness_us"] = 0, 0, 0
-        digest.update(copy.tobytes())
-        torques.append(float(rec["torque_cmd_nm"][0]))
+        def keep(i: int, lp: ControlLoop, digest: Any = digest, torques: list[float] = torques) -> None:
+            if i > 0:  # the record of tick i - 1
+                copy = lp.rec.copy()
+                copy["wall_ns"], copy["stage_us"], copy["lateness_us"] = 0, 0, 0
+                digest.update(copy.tobytes())
+                torques.append(float(lp.rec["torque_cmd_nm"][0]))
 
-    monkeypatch.setattr(loop_module, "pack_tick", keep)
-    assert run(loop) == 2000
-    assert len(torques) == 2000 and max(abs(t) for t in torques) > 1.0  # the PDs did work
-    assert digest.hexdigest() == MAIN_DIGEST
+        ticks = run(loop, keep)
+        keep(ticks, loop)
+        assert ticks == 2000
+        assert len(torques) == 2000 and max(abs(t) for t in torques) > 1.0  # the PDs did work
+        assert digest.hexdigest() == MAIN_DIGEST
 
 
 class PreviousJointPD(JointPD):

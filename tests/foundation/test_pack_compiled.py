@@ -220,6 +220,7 @@ def test_a_trial_packs_every_tick_compiled(config: str, monkeypatch: pytest.Monk
     cfg = load_config(ROOT / "configs" / config, ["duration_s=0.3", "scheduler.rate_hz=1000",
                                                   "scheduler.realtime=false"])
     loop = ControlLoop.from_config(cfg, telemetry=False)
+    loop.use_record_buffer(False)  # the bench stand would pack through the record buffer: this tests pack_tick
     ref = empty_tick()
     mismatched = []
     original = pack_module.pack_tick
