@@ -78,8 +78,7 @@ class TickDecision:
     failed_slots: set[str] = field(default_factory=set)
 
 
-def _finite(output: ControllerOutput, joints: tuple[str, ...]) -> bool:
-    torque = output.torque_nm
+def _finite(torque: dict[str, float], joints: tuple[str, ...]) -> bool:
     for joint in joints:  # noqa: SIM110 - all() over a generator costs a frame per joint
         if not math.isfinite(torque.get(joint, math.nan)):
             return False
@@ -298,7 +297,7 @@ class ControllerManager:
                 if not output.ok:
                     reason = output.reason or f"controller reported failure (qp status {QpStatus(output.qp_status).name})"
                     failed = True
-                elif not _finite(output, joints):
+                elif not _finite(output.torque_nm, joints):
                     reason = "non-finite torque"
                     failed = True
                 else:
@@ -363,7 +362,7 @@ class ControllerManager:
         if slot.fallback is not None:
             try:
                 output = slot.fallback.update(inputs)
-                if output.ok and _finite(output, joints):
+                if output.ok and _finite(output.torque_nm, joints):
                     slot.fallback_failed = False
                     return output, True, failed
             except Exception as exc:

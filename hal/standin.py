@@ -100,7 +100,14 @@ class StandJoint(JointActuator):
         return JointState(self.name, joint.q, joint.qd, joint.torque, SampleMeta(t, t, seq))
 
     def command_torque(self, torque_nm: float, now_s: float) -> None:
-        self.pendulum.torque = max(-self.limit, min(self.limit, torque_nm)) if self.enabled else 0.0
+        if not self.enabled:
+            self.pendulum.torque = 0.0
+            return
+        # max(-limit, min(limit, torque)) without the two builtin calls, choice for choice:
+        # min(a, b) is b only if b < a, max(a, b) is b only if b > a (so NaN gives +limit)
+        limit = self.limit
+        clipped = torque_nm if torque_nm < limit else limit
+        self.pendulum.torque = clipped if clipped > -limit else -limit
 
     def health(self, now_s: float) -> DeviceHealth:
         return DeviceHealth(self.name, _OK, 0.0, now_s - self.stand.t, self.seq, 0, 0)

@@ -189,3 +189,27 @@ def test_slot_states_follow_a_swap_and_a_fallback() -> None:
     # the list is rebuilt only on the two edges
     assert len({id(s) for s in states}) == 3
     assert states[5] is states[9] and states[11] is states[29] and states[31] is states[-1]
+
+
+def test_stand_joint_clips_as_min_max_did() -> None:
+    """StandJoint.command_torque's comparisons against max(-limit, min(limit, torque)),
+    bits included (NaN gives +limit, -0.0 stays -0.0)."""
+    from framework.config.loader import load_config as load
+    from hal.standin import BenchStand, StandJoint
+
+    device = load(ROOT / "configs" / "bench_stand.yaml").device
+    rng = np.random.default_rng(5)
+    values = [math.nan, -math.nan, math.inf, -math.inf, 0.0, -0.0, 5e-324, -5e-324, 1e300, -1e300,
+              *rng.normal(0.0, 60.0, 2000).tolist()]
+    checked = 0
+    for limit in (0.0, -0.0, 1e-300, 30.0, 60.0, math.inf):
+        joint = StandJoint("knee", BenchStand(device), limit)
+        joint.enable()
+        for x in values:
+            joint.command_torque(x, 0.0)
+            assert bits(joint.pendulum.torque) == bits(max(-limit, min(limit, x)))
+            checked += 1
+        joint.disable()
+        joint.command_torque(1.0, 0.0)
+        assert bits(joint.pendulum.torque) == bits(0.0)
+    assert checked == 6 * 2010
