@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import operator
 import os
 import time
 from collections.abc import Callable
@@ -21,8 +20,7 @@ import numpy as np
 
 import hal
 from framework.config.models import RunConfig
-from framework.controller import ControlInputs
-from framework.manager import ControllerManager, TickDecision
+from framework.manager import ControllerManager, SlotRuntime, TickDecision
 from framework.registry import Registry, default_registry
 from framework.safety import SafetyEvent, SafetyFlag, SafetyLayer
 from framework.scheduler import (
@@ -68,7 +66,6 @@ MAX_SUMMARY_EVENTS = 2000
 _NO_INPUTS: frozenset[str] = frozenset()
 _ESTIMATE_FAILED = frozenset({"load_cell", "insole", "imu"})
 _NOT_APPLICABLE = int(QpStatus.NOT_APPLICABLE)
-_SLOT_KEY = operator.attrgetter("active_name", "fallback_active")
 #: the joint-only estimate's constant record values: domain, phase, in_contact (R_DOMAIN ...
 #: R_IN_CONTACT); est_ground (the NaN triple) and socket_wrench (zeros), R_EST_GROUND ...
 _JOINT_ONLY_SCALARS = [int(_NON_STANCE), 0.0, int(False)]
@@ -224,8 +221,7 @@ class ControlLoop:
         # slot's active controller or fallback state changed (a swap, a fallback edge)
         self._joint_slots = [(JOINTS.index(name), runtime) for name, runtime in manager.slots.items()
                              if name in JOINTS]
-        self._slot_runtimes = tuple(runtime for _index, runtime in self._joint_slots)
-        self._slot_seen: tuple[tuple[str, bool], ...] | None = None  # None: never built
+        self._slot_seen = -1  # SlotRuntime.changes when the list was built (-1: never)
         self._slot_cache: list[SlotState] = []
         self._slot_stored: list[SlotState] | None = None  # the slot list _slot_values were made from
         self._slot_values: list[Any] = []
@@ -345,7 +341,7 @@ class ControlLoop:
             # the common tick: every input usable, no set built
             unusable = (inputs_status.unusable | unusable_extra
                         if inputs_status.stale or inputs_status.faulted or unusable_extra else _NO_INPUTS)
-            decision = self.manager.update(ControlInputs(t, self.dt, state, frame, {}, self._applied), unusable)
+            decision = self.manager.update_from(t, self.dt, state, frame, self._applied, unusable)
         except Exception as exc:  # the manager guards each controller; this is the manager itself
             failed.append(self._stage_failed(t, "control", exc))
             decision = TickDecision(dict.fromkeys(self.joint_names, 0.0), {}, set(), set(self.manager.order))
@@ -488,11 +484,10 @@ class ControlLoop:
     def _slot_states(self) -> list[SlotState]:
         """The joint slots' states; the same list object until one of them changes (the
         list is never mutated: a change builds a new one)."""
-        # the slots' (active name, fallback) pairs, gathered in C: one tuple compare per tick
-        seen = tuple(map(_SLOT_KEY, self._slot_runtimes))
-        if seen == self._slot_seen:
+        changes = SlotRuntime.changes  # moves whenever a slot's active name or fallback changed
+        if changes == self._slot_seen:
             return self._slot_cache
-        self._slot_seen = seen
+        self._slot_seen = changes
         self._slot_cache = [SlotState(index, runtime.names.index(runtime.active_name), runtime.fallback_active)
                             for index, runtime in self._joint_slots]
         return self._slot_cache

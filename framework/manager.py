@@ -13,9 +13,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any
+from typing import Any, ClassVar
 
 from framework.config.base import PluginSpec
 from framework.config.models import RunConfig
@@ -23,9 +24,11 @@ from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.limits import joint_limits
 from framework.registry import CONTROLLERS, Registry
 from framework.safety import SafetyEvent
-from framework.signals import ControllerOutput, EstimatedState, QpStatus
+from framework.signals import ControllerOutput, EstimatedState, QpStatus, SensorFrame
 
 _NO_SLOTS: frozenset[str] = frozenset()
+_RECORDED = frozenset({"active_name", "fallback_active"})  # the SlotRuntime fields the tick record shows
+_UNSET = object()
 
 
 class ControllerLoadError(Exception):
@@ -64,6 +67,15 @@ class SlotRuntime:
     ramp: Ramp | None = None
     pending: tuple[str, Controller[Any], str] | None = None  # (name, instance, who)
     standing_by: bool = False  # another slot's controller commands this joint (activate on stepping in)
+    #: how many times any slot's recorded state (``active_name``, ``fallback_active``) changed
+    #: value: the loop rebuilds the record's slot states when this moved (one int compare a tick)
+    changes: ClassVar[int] = 0
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        # counted here, not at each assignment, so no writer of these two can be missed
+        if name in _RECORDED and getattr(self, name, _UNSET) != value:
+            SlotRuntime.changes += 1
+        object.__setattr__(self, name, value)
 
     @property
     def active(self) -> Controller[Any]:
@@ -247,6 +259,12 @@ class ControllerManager:
 
     # ----- per tick -----------------------------------------------------
     def update(self, base: ControlInputs, unusable: frozenset[str]) -> TickDecision:
+        return self.update_from(base.t_s, base.dt_s, base.state, base.sensors, base.applied_nm, unusable)
+
+    def update_from(self, t_s: float, dt_s: float, state: EstimatedState, sensors: SensorFrame,
+                    applied: Mapping[str, float], unusable: frozenset[str]) -> TickDecision:
+        """:meth:`update` from the inputs' fields (the loop's tick: no base ``ControlInputs``
+        is built only to be taken apart; each slot gets its own)."""
         torques: dict[str, float] = {}
         outputs: dict[str, ControllerOutput] = {}
         decision = TickDecision(torques, outputs)
@@ -254,7 +272,6 @@ class ControllerManager:
         # _fallback_with_standby sets partner flags): the per-slot bookkeeping is skipped
         takeover = self._takeover
         standby = self._standby() if takeover else _NO_SLOTS
-        t_s, dt_s, state, sensors, applied = base.t_s, base.dt_s, base.state, base.sensors, base.applied_nm
         slots = self.slots
         for slot_name in self.order:
             if takeover and slot_name in standby:

@@ -213,3 +213,25 @@ def test_stand_joint_clips_as_min_max_did() -> None:
         joint.command_torque(1.0, 0.0)
         assert bits(joint.pendulum.torque) == bits(0.0)
     assert checked == 6 * 2010
+
+
+def test_a_slot_change_is_counted_by_value() -> None:
+    """The record's slot states are rebuilt when SlotRuntime.changes moves: every change of
+    active_name or fallback_active counts, wherever it is made; same-value writes do not."""
+    from framework.manager import SlotRuntime
+
+    loop = stand_loop(0.01)
+    slot = loop.manager.slots["knee"]
+    first = loop._slot_states()
+    assert loop._slot_states() is first
+    before = SlotRuntime.changes
+    slot.fallback_active = False  # the same value
+    slot.standing_by = True  # not recorded
+    assert SlotRuntime.changes == before and loop._slot_states() is first
+    slot.fallback_active = True
+    assert SlotRuntime.changes == before + 1
+    second = loop._slot_states()
+    assert second is not first and second[0].fallback_active is True
+    slot.active_name = "zero_torque"
+    third = loop._slot_states()
+    assert SlotRuntime.changes == before + 2 and third[0].active_index == 1
