@@ -93,17 +93,19 @@ class JointOnlyEstimator:
         qd = np.zeros(5)
         joints = frame.joints
         knee, ankle = joints.get("knee"), joints.get("ankle")  # JOINTS, unrolled
+        kp = kv = ap = av = 0.0
         if knee is not None:
-            q[3] = knee.position_rad
-            qd[3] = knee.velocity_rad_s
+            q[3] = kp = knee.position_rad
+            qd[3] = kv = knee.velocity_rad_s
         if ankle is not None:
-            q[4] = ankle.position_rad
-            qd[4] = ankle.velocity_rad_s
+            q[4] = ap = ankle.position_rad
+            qd[4] = av = ankle.velocity_rad_s
         record = self._record
-        if record is not None:  # as pack.py packs the estimate: the arrays' values, int(domain)
-            record[3:8] = q.tolist()
-            record[8:13] = qd.tolist()
-            record[13:16] = _JOINT_ONLY_SCALARS
+        if record is not None:
+            # as pack.py packs the estimate: q, qd, domain, phase, in_contact; a value stored in
+            # q went through the same double conversion struct makes (one that numpy takes and
+            # struct refuses, e.g. a numeric string, sends the tick to pack_tick)
+            record[3:16] = [0.0, 0.0, 0.0, kp, ap, 0.0, 0.0, 0.0, kv, av, *_JOINT_ONLY_SCALARS]
             record[74:80] = _JOINT_ONLY_WRENCHES
         return EstimatedState(frame.t_s, q, qd, _NON_STANCE, 0.0, np.zeros(3), _NAN3.copy(), False,
                               bool(joints))
@@ -271,15 +273,20 @@ class ControlLoop:
         """Pack through the tick record buffer when the layer and the estimator both take
         it (``on``), or always with :func:`pack_tick`. Returns whether the buffer is used."""
         self._record = None
+        # an estimator or a layer without bind_record (any other implementation) does not store
         bind_estimator = getattr(self.estimator, "bind_record", None)
-        if on and bind_estimator is not None and self.rec.dtype == TICK_DTYPE:
-            buffer = RecordBuffer(self.rec, self.blank)
-            if self.hal.bind_record(buffer.values) and bind_estimator(buffer.values):
+        bind_hal = getattr(self.hal, "bind_record", None)
+        if on and bind_estimator is not None and bind_hal is not None and self.rec.dtype == TICK_DTYPE:
+            try:
+                buffer = RecordBuffer(self.rec, self.blank)
+            except ValueError:  # the record is not the layout the buffer was written for
+                buffer = None
+            if buffer is not None and bind_hal(buffer.values) and bind_estimator(buffer.values):
                 self._record = buffer
         if self._record is None:
-            self.hal.bind_record(None)
-            if bind_estimator is not None:
-                bind_estimator(None)
+            for bind in (bind_hal, bind_estimator):
+                if bind is not None:
+                    bind(None)
         return self._record is not None
 
     def metadata(self) -> RunMetadata:
@@ -503,9 +510,10 @@ class ControlLoop:
             kind = "command_rejected" if error else "command_applied"
             self._event(t, kind, f"{command.id} {name}{': ' + error if error else ''}", command.who,
                         ref=command.id)
-        for _raw, why in self.mailbox.rejected:
-            self._event(t, "command_rejected", f"malformed: {why}", "mailbox")
-        self.mailbox.rejected.clear()
+        if self.mailbox.rejected:
+            for _raw, why in self.mailbox.rejected:
+                self._event(t, "command_rejected", f"malformed: {why}", "mailbox")
+            self.mailbox.rejected.clear()
 
     def _on_estop(self, t: float, command: cmds.Estop, who: str) -> str | None:
         self.safety.estop(t, command.reason, who)

@@ -222,8 +222,12 @@ def _store_frame(record: list[Any], frame: SensorFrame) -> None:
     if joints:  # the first joint's meta stands for the joints input
         meta = next(iter(joints.values())).meta
         record[62], record[66], record[70] = meta.seq, meta.t_sample_s, meta.health
-    for i, device in enumerate(frame.devices[:8]):
-        record[80 + i], record[88 + i], record[96 + i] = device.health, device.age_s * 1e3, device.lost
+    i = 80  # device slot k: health at 80 + k, age at 88 + k, lost at 96 + k; eight slots
+    for device in frame.devices:
+        if i == 88:
+            break
+        record[i], record[i + 8], record[i + 16] = device.health, device.age_s * 1e3, device.lost
+        i += 1
 
 
 def ok_health(name: str, rate_hz: float, age_s: float, received: int, lost: int = 0,
