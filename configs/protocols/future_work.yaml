@@ -51,6 +51,12 @@ controllers:
     ankle: &previous_ankle
       type: ankle_setpoint_pd
       params: {stance_law: bandwidth, swing_setpoint: gait, ground_bound: false}
+  # the multi-contact optimum (heel rocker, flat foot, toe roll, double supports;
+  # docs/decisions/gaitopt.md "Multi-contact gait"): its stance ankle has a loading response,
+  # so it runs the default ankle law
+  id_clf_qp_multicontact:
+    type: id_clf_qp
+    gait: optimized_subject1_multicontact
   # the optimised-gait row with the bipedal human (hal/sim/biped_human.py) instead of the
   # scripted one: the socket wrench from the human body's dynamics (docs/decisions/biped.md)
   id_clf_qp_biped:
@@ -65,10 +71,10 @@ controllers:
     knee: {type: id_clf_qp, fallback: {type: pd}}
 tables:
   - name: gaits
-    title: "Table A: force-sensing knee ID-CLF-QP, normative vs optimised gait (subject 1)"
+    title: "Table A: force-sensing knee ID-CLF-QP, normative vs optimised gaits (two-domain, multi-contact; subject 1)"
     terrains: [rubber_floor, track, grass, sidewalk]
     subjects: [subject1]
-    controllers: [id_clf_qp, id_clf_qp_optimized]
+    controllers: [id_clf_qp, id_clf_qp_optimized, id_clf_qp_multicontact]
     rows: terrain
     columns: controller
   - name: knee_ankle
@@ -92,6 +98,7 @@ labels:
   sidewalk: Sidewalk
   id_clf_qp: Knee QP + ankle PD (normative gait)
   id_clf_qp_optimized: Knee QP + ankle PD (optimised gait)
+  id_clf_qp_multicontact: Knee QP + ankle PD (multi-contact optimised gait)
   knee_ankle_id_clf_qp: Knee-ankle QP
   id_clf_qp_biped: Knee QP + ankle PD (optimised gait, biped human)
   subject1: Subject 1

@@ -96,6 +96,18 @@ def test_a_row_gait_override_reaches_the_trial_config(tmp_path: Path) -> None:
     assert trial_fingerprint(protocol, a) != trial_fingerprint(protocol, b)
 
 
+def test_the_multicontact_row_walks_its_gait_with_the_default_ankle(tmp_path: Path) -> None:
+    """The multi-contact optimum has a loading response, so its row keeps the base's ankle
+    (the default quasi-stiffness law), unlike the flat-foot row's previous ankle."""
+    multi = _loaded(tmp_path, FUTURE, "id_clf_qp_multicontact")
+    flat = _loaded(tmp_path, FUTURE, "id_clf_qp_optimized")
+    assert Path(str(multi.gait)).name == "optimized_subject1_multicontact.yaml"
+    assert multi.controllers.slots["ankle"].params == {}
+    assert flat.controllers.slots["ankle"].params["stance_law"] == "bandwidth"
+    manager = ControllerManager(multi, default_registry())
+    assert manager.slots["ankle"].candidates["ankle_setpoint_pd"].commanded_joints() == ("ankle",)
+
+
 def test_a_both_joint_row_takes_the_ankle_slot_and_the_knee_stands_by(tmp_path: Path) -> None:
     config = _loaded(tmp_path, FUTURE, "knee_ankle_id_clf_qp")
     slots = config.controllers.slots
@@ -133,9 +145,10 @@ def test_future_work_protocol_plan() -> None:
     cells = expand(protocol)
     named = [j for jobs in cells.values() for j in jobs]
     distinct = {trial_fingerprint(protocol, j) for j in unique_jobs(cells)}
-    # 2 tables x 4 terrains x 2 controllers x 3 seeds; the knee QP with the normative gait
-    # is in both tables and runs once; table C (biped human, rubber floor): 2 controllers x
-    # 3 seeds, the optimised-gait row with the scripted human already in table A
-    assert len(named) == 48 + 6
-    assert len(distinct) == 36 + 3
+    # table A 4 terrains x 3 gaits x 3 seeds, table B 4 terrains x 2 controllers x 3 seeds
+    # (the knee QP with the normative gait is in both and runs once); table C (biped human,
+    # rubber floor): 2 controllers x 3 seeds, the optimised-gait row with the scripted human
+    # already in table A
+    assert len(named) == 36 + 24 + 6
+    assert len(distinct) == 36 + 12 + 3
     assert protocol.shared_gains["epsilon"] == 0.025 and protocol.seeds == [0, 1, 2]
