@@ -39,6 +39,15 @@ as feedforward, and the weight transferred onto the prosthesis before the traili
 leg starts its swing (``weight_transfer_fraction``). Rejected there and kept as switches:
 the torso law only through a loaded leg, a stance-leg speed feedback, a push-off, a phase
 held while the stance foot is in the air.
+
+Fourth step (biped4, the default now; biped.md "Fourth step", judged on seeds 1-3 and 4-6):
+the weight transfer ends only after the prosthesis has held half the weight through the
+loading response (``weight_acceptance_fraction``), the released trailing leg has swing-side
+gains (``preswing_gains``), and the gait's push-off torque acts on the trailing ankle
+(``push_off``), and the residual hip extends against a prosthesis knee flexed beyond the
+gait's (``hip_extension_nm_per_rad``, the scripted human's adaptation; adopted on a held-out
+seed set). Rejected there and kept as switches: a speed push in the transfer, a time
+floor on the phase, the prosthesis step bounded by the pendulum's orbital energy.
 """
 
 from __future__ import annotations
@@ -239,8 +248,9 @@ class BipedControllerConfig(StrictModel):
     #: Hip-extension moment on the residual hip in prosthesis stance when the prosthesis knee
     #: is flexed beyond the gait's by more than the tolerance: the scripted human's adaptation
     #: (hal.sim.walker AdaptationConfig: 400 N m/rad, at most 1.0 N m/kg, tolerance 0.12 rad;
-    #: Seroussi et al. 1996) [verify]. 0: off.
-    hip_extension_nm_per_rad: float = Field(0.0, ge=0.0, le=2000.0)
+    #: Seroussi et al. 1996) [verify]. 0: off. The default since biped4's held-out check
+    #: (biped.md, "A held-out check of hip extension").
+    hip_extension_nm_per_rad: float = Field(400.0, ge=0.0, le=2000.0)
     hip_extension_max_nm_per_kg: float = Field(1.0, ge=0.0, le=3.0)
     knee_tolerance_rad: float = Field(0.12, ge=0.0, le=1.0)
     #: Wait for the prosthesis (biped.md, "Waiting for the knee"): in human stance, while the
@@ -267,6 +277,31 @@ class BipedControllerConfig(StrictModel):
     #: its stance gains and the joint angles it had at the switch (0: off) [verify]. The
     #: default since biped3's second re-comparison (biped.md, "Results of the re-comparison").
     weight_transfer_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    #: Weight acceptance over the loading response (biped.md, "The weight transfer ended by
+    #: the landing's impact"): the transfer ends only once the prosthesis has carried that
+    #: share of the weight without a break for this many gait strides (0.1: the loading
+    #: response, 0-10 % of the gait cycle, Perry & Burnfield 2010) [verify]; 0: at the first
+    #: tick it does (an impact spike counts). The default since biped4 (with ``preswing_gains``).
+    weight_acceptance_fraction: float = Field(0.1, ge=0.0, le=0.5)
+    #: Push-off by the trailing intact leg while the weight transfer holds it (biped.md, "Push-off
+    #: by the trailing leg in the weight transfer"; Kuo 2002): the virtual force on the hip
+    #: m w (v_gait - v) of ``stance_speed_feedback``, through that leg's joints.
+    transfer_speed_feedback: bool = False
+    #: Pre-swing (biped.md, "Pre-swing gains for the trailing leg"): in prosthesis stance a
+    #: loaded intact leg has the stance gains only while the weight transfer holds it, then the
+    #: swing-side gains (the weight is on the prosthesis; its knee flexes passively in
+    #: pre-swing, Perry & Burnfield 2010) [verify]. The default since biped4 (biped.md "Fourth step").
+    preswing_gains: bool = True
+    #: A time floor on the state phase (biped.md, "The swing at its own pace"): in the domains
+    #: named, the phase is the later of the state phase and the time in the domain over the
+    #: gait's duration (swing time changes little with speed, Grieve & Gear 1966 [verify];
+    #: SIMBICON's timed swing state).
+    swing_time_floor: Literal["none", "prosthesis_stance", "both"] = "none"
+    #: The prosthesis step bounded by the speed it lands with (biped.md, "The prosthesis step
+    #: bounded by the speed it lands with"): the swinging prosthesis' ankle lands no further
+    #: ahead of the hip than sqrt(v^2 - v_min^2) / omega (linear inverted pendulum's orbital
+    #: energy, Kajita et al. 2001: the body then passes over the foot at v_min or faster).
+    prosthesis_step_bound: bool = False
     #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
     #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
     #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
@@ -274,8 +309,9 @@ class BipedControllerConfig(StrictModel):
     stance_speed_feedback: bool = False
     #: Push-off of the trailing intact leg (biped.md, "Push-off"; Kuo 2002): the gait's ankle
     #: torque as feedforward on the stance ankle over the second half of human stance and,
-    #: during the weight transfer, the gait's torque at the end of human stance.
-    push_off: bool = False
+    #: during the weight transfer, the gait's torque at the end of human stance. The default
+    #: since biped4 (biped.md, "Earlier switches on this step's default").
+    push_off: bool = True
     #: The state phase advances only while the domain's stance foot carries load (biped.md,
     #: "A phase only on a planted stance foot").
     phase_needs_contact: bool = False
@@ -434,6 +470,9 @@ class BipedController:
         # the linear inverted pendulum's rate at the gait's mean hip height (capture point)
         hip_z = float(np.mean(np.concatenate([d.q[1] for d in domains.values()])))
         self.omega = math.sqrt(GRAVITY / hip_z)
+        # the gait's lowest forward hip speed in prosthesis stance, the prosthesis leg extended
+        self.v_min_ps = float(np.min(domains["ps"].qd[0]))
+        self.prosthesis_leg = self.residual_length + links.socket.length_m + links.shank.length_m
         self.config = config
         self.rows = _actuated_rows(report)
         opts = report.get("options", {})
@@ -529,11 +568,14 @@ class BipedController:
         # a loaded human leg is a stance leg (also the trailing one pushing off in early
         # prosthesis stance); an unloaded one a swing leg
         human_stance = loaded["human"]
+        # pre-swing: the weight is on the prosthesis, the loaded trailing leg gets swing gains
+        leg_stance = human_stance and not (c.preswing_gains and dom.stance_foot == "prosthesis"
+                                           and not transferring)
         # the stance ankle tracks its angle only with c.stance_ankle_tracking; else its foot on
         # the ground sets the angle and the ankle applies the gait's torque (the CoP) with
         # the light swing-side PD
-        ankle_stance = human_stance and c.stance_ankle_tracking
-        mask = [human_stance, human_stance, ankle_stance, not human_stance]
+        ankle_stance = leg_stance and c.stance_ankle_tracking
+        mask = [leg_stance, leg_stance, ankle_stance, not human_stance]
         kp = np.where(mask, kp_h, kp_s)
         kd = np.where(mask, kd_h, kd_s)
         support = dom.stance_foot
@@ -604,11 +646,18 @@ class BipedController:
         torso_ref = q[2] if swing_ik else qr[2]
         c_d, c_v = (0.0, 0.0) if capture else (c.c_d, c.c_v)
         thigh_ref = torso_ref - qr[swing] - c_d * (d - d_ref) - c_v * (vel - v_ref)
+        if c.prosthesis_step_bound and swing == _RES and dom.stance_foot == "human" and not loaded["prosthesis"]:
+            # the thigh no further forward than the extended prosthesis landing d_max ahead
+            thigh_ref = max(thigh_ref, -math.asin(min(self.step_bound(float(v[0])) / self.prosthesis_leg, 1.0)))
         thigh_dot_ref = qdr[2] - qdr[swing]
         err[swing - 3] = q[2] - thigh_ref - q[swing]      # hip target = torso - thigh target
         derr[swing - 3] = v[2] - thigh_dot_ref - v[swing]
         u += kp * err + kd * derr
         if c.stance_speed_feedback and dom.stance_foot == "human" and loaded["human"] and not loaded["prosthesis"]:
+            u[:3] += self.speed_torques(v_ref - vel)
+        if c.transfer_speed_feedback and transfer:
+            # the trailing leg pushes the body onto the prosthesis at the gait's speed
+            # (double support; v, v_ref over the prosthesis ankle, the domain's stance foot)
             u[:3] += self.speed_torques(v_ref - vel)
         # Torso pitch in the world frame by the stance hip: the torso feels +u of each hip
         # (both turn about -y), so stance hip = torso torque - swing hip (Yin et al. 2007).
@@ -631,6 +680,11 @@ class BipedController:
         if torso_law:
             self.implicit_damping[stance - 3] = 0.0
         return np.asarray(u)
+
+    def step_bound(self, speed: float) -> float:
+        """How far ahead of the hip a foot may land for a body at ``speed`` to pass over it at
+        the gait's lowest prosthesis-stance speed or faster: sqrt(v^2 - v_min^2) / omega."""
+        return math.sqrt(max(speed * speed - self.v_min_ps ** 2, 0.0)) / self.omega
 
     def speed_torques(self, dv: float) -> FloatArray:
         """(hip, knee, ankle) torques pushing the hip forward with m w dv, the foot planted:
@@ -786,6 +840,8 @@ class BipedHuman(Human):
         self._socket_nominal = 0.0
         self._weight_n = (self.body.mass_kg + ctx.prosthesis_mass_kg) * GRAVITY
         self._transferring = False   # prosthesis stance begun, the weight not yet on it
+        self._accepting_since: float | None = None   # the prosthesis has held the share since
+        self._stride_s = sum(d.duration_s for d in self.domains.values())
         self._prosthesis_fz = 0.0
         self._prosthesis_ankle = (0.0, 0.0)
         self._prosthesis_knee = 0.0
@@ -895,6 +951,15 @@ class BipedHuman(Human):
         self.controller.held = False
         self._s = min(max(self._s, s), 1.0)
 
+    def _phase_floor(self, t: float) -> None:
+        """``swing_time_floor``: the swing goes on at the gait's pace when the body is slower."""
+        floor = self.config.controller.swing_time_floor
+        if floor == "none" or self.config.controller.phase == "time" or (floor == "prosthesis_stance"
+                                                                       and self.domain != "ps"):
+            return
+        timed = (t - self.t_domain) / self.domains[self.domain].duration_s
+        self._s = min(max(self._s, timed), 1.0)
+
     # -- dynamics ---------------------------------------------------------------
     def wrench(self, t: float, q: FloatArray, qd: FloatArray, ground_fz_n: float,
                out: FloatArray) -> None:
@@ -925,6 +990,7 @@ class BipedHuman(Human):
         tau = self.coupling_tau.copy()
         tau += body.contact_force()
         self._update_phase()
+        self._phase_floor(t)
         self._domain_switch(t)
         if self.config.controller.enabled and not self.fallen_reason:
             a = self._actuated_acceleration(tau, self._control(t, dt), dt)
@@ -983,9 +1049,18 @@ class BipedHuman(Human):
         loaded = {"human": self.body.fz > CONTACT_OFF_N, "prosthesis": self._prosthesis_fz > CONTACT_OFF_N}
         ankles = {"human": self.body.ankle_x(), "prosthesis": self._prosthesis_ankle}
         s = self.phase(t)
-        share = self.config.controller.weight_transfer_fraction
-        if self._transferring and (not loaded["human"] or self._prosthesis_fz >= share * self._weight_n):
-            self._transferring = False   # the weight is on the prosthesis, or the foot is off
+        c = self.config.controller
+        if self._transferring:
+            # the weight is on the prosthesis once it has held the share for the acceptance
+            # time without a break (0: at once), or the trailing foot is off
+            if self._prosthesis_fz < c.weight_transfer_fraction * self._weight_n:
+                self._accepting_since = None
+            elif self._accepting_since is None:
+                self._accepting_since = t
+            accepted = self._accepting_since is not None and \
+                t - self._accepting_since >= c.weight_acceptance_fraction * self._stride_s
+            if not loaded["human"] or accepted:
+                self._transferring = False
         u = self.controller.torques(self.domain, s, loaded, ankles, dt, self._prosthesis_knee,
                                     self._transferring)
         if self.wbc is not None and loaded["human"]:
@@ -1037,6 +1112,7 @@ class BipedHuman(Human):
         if self.domain == "hs" and s >= min_s and self._prosthesis_fz > CONTACT_ON_N:
             self.controller.transfer_q[:] = self.body.q[_HIP:_ANKLE + 1]
             self._transferring = self.config.controller.weight_transfer_fraction > 0.0
+            self._accepting_since = None
             self.domain, self.t_domain, self._s = "ps", t, 0.0
             self._d_offset = None if self.config.controller.normalise_step else 0.0
             self.strides += 1
