@@ -248,3 +248,95 @@ def blas_agrees(seed: int = 0, trials: int = 20) -> bool:
 
 #: numba's BLAS products equal numpy's here (see :func:`blas_agrees`)
 BLAS_AGREES = blas_agrees()
+
+
+# --------------------------------------------------------------------------- output + QP tick
+# ``ctrl_tick``'s constants, after qp_tick's part of the workspace (written at configure):
+# the PD gains, the scalar CLF, the phase, J_f's x row and the knee's two Bezier curves in
+# Horner form (``framework.gait.Bezier``'s ``_c0``, ``_c1``, ``_c2``: highest power first).
+O_KP, O_KD, O_P11, O_P12, O_P22, O_SPAN, O_NS_S, O_THIGH, O_PHASE_JAC = range(WS_SIZE, WS_SIZE + 9)
+O_NCOEF = WS_SIZE + 9                 # 6 counts: (stance, non-stance) x (value, d1, d2)
+O_JF0 = O_NCOEF + 6                   # (NQ,): J_f's x row (constant on the device model)
+MAX_COEFFS = 16                       # per polynomial: degree <= 15 (the gait files have 6)
+O_COEFFS = O_JF0 + NQ                 # 6 x MAX_COEFFS
+O_OUT = O_COEFFS + 6 * MAX_COEFFS     # 8 results: y, ydot, y_d, yd_dot, b_y, V, LfV, LgV
+WS_SIZE_OUTPUT = O_OUT + 8
+KNEE = 3  # framework.model.KNEE_INDEX (checked by the controller)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _horner(ws: Any, k: int, t: float) -> float:
+    """``Bezier._horner`` on the k-th stored polynomial: acc = acc * t + c, from acc = 0.0."""
+    acc = 0.0
+    base = O_COEFFS + k * MAX_COEFFS
+    for i in range(int(ws[O_NCOEF + k])):
+        acc = acc * t + ws[base + i]
+    return acc
+
+
+@njit(void(_C1, _A2, _A1, _A1, _SENSE, _A1, _A1, _A1, _A1,
+           float64, float64, float64, float64, float64, float64, float64, float64, float64, float64, float64),
+      cache=True, nogil=True)
+def ctrl_tick(ws: Any, a: Any, bu: Any, bl: Any, sense: Any, h_model: Any, jdh: Any, q: Any, qd: Any,
+              stance: float, tau: float, ns_expected: float, u_ankle: float,
+              f0: float, f1: float, f2: float, g1: float, g2: float, u_lo: float, u_hi: float) -> None:
+    """``IdClfQp._output`` (with the switch blend off), the PD term ``nu``, the scalar CLF's
+    ``terms`` and then :func:`qp_tick`, in one call. ``ws[O_OUT:O_OUT + 8]`` receives
+    (y, ydot, y_d, yd_dot, b_y, V, LfV, LgV); J_y is the workspace's row ``WS_JYC``.
+
+    The same operations on the same operands as the Python: Horner in plain floats, the
+    phase's pitch terms by libm's cos and sin, ``grad . qd`` by BLAS ddot as numpy's
+    ``np.dot`` of two 5-vectors, products and sums in the Python's order (no FMA contraction
+    without ``fastmath``), so the same bits (tests/plugins/test_id_clf_qp_kernel.py)."""
+    jyc = ws[WS_JYC:WS_JYC + 4 * NQ]
+    st = stance != 0.0
+    seg = 0 if st else 3
+    yd = _horner(ws, seg, tau)
+    dyd = _horner(ws, seg + 1, tau)
+    ddyd = _horner(ws, seg + 2, tau)
+    drift = 0.0
+    if st and 0.0 < tau < 1.0:
+        span = ws[O_SPAN]
+        grad = np.empty(NQ)  # span * d tau / d q = J_f,x - J_h,x (+ the hip's lever on the pitch)
+        for j in range(NQ):
+            grad[j] = ws[O_JF0 + j] - jyc[NQ + j]
+        thigh = ws[O_THIGH]
+        pitch = q[2]
+        if thigh == 0.0:  # StancePhase.pitch_terms
+            dx_dpitch, pitch_drift = 0.0, 0.0
+        else:
+            rate = qd[2]
+            dx_dpitch, pitch_drift = thigh * np.cos(pitch), -thigh * np.sin(pitch) * rate * rate
+        grad[2] += dx_dpitch
+        taud = np.dot(grad, np.ascontiguousarray(qd)) / span
+        drift = (pitch_drift - jdh[0]) / span
+        if ws[O_PHASE_JAC] != 0.0:  # J_y = e_knee - dy_d/dtau * dtau/dq
+            s = -dyd / span
+            for j in range(NQ):
+                jyc[j] = grad[j] * s
+            jyc[KNEE] += 1.0
+        else:
+            for j in range(NQ):
+                jyc[j] = 0.0
+            jyc[KNEE] = 1.0
+    else:
+        taud = 0.0
+        if not st and tau < 1.0:
+            taud = 1.0 / (ns_expected if ns_expected > 0.0 else ws[O_NS_S])
+        for j in range(NQ):
+            jyc[j] = 0.0
+        jyc[KNEE] = 1.0
+    by = -ddyd * taud * taud
+    if ws[O_PHASE_JAC] != 0.0:
+        by -= dyd * drift
+    yd_dot = dyd * taud
+    y, ydot = q[KNEE] - yd, qd[KNEE] - yd_dot
+    nu = -ws[O_KP] * y - ws[O_KD] * ydot
+    p11, p12, p22 = ws[O_P11], ws[O_P12], ws[O_P22]  # ScalarClf.terms
+    v = p11 * y * y + 2.0 * p12 * y * ydot + p22 * ydot * ydot
+    lf = 2.0 * p11 * y * ydot + 2.0 * p12 * ydot * ydot
+    lg = 2.0 * (p12 * y + p22 * ydot)
+    qp_tick(ws, a, bu, bl, sense, h_model, jdh, q, qd, stance, by, nu, u_ankle,
+            f0, f1, f2, g1, g2, u_lo, u_hi, v, lf, lg)
+    ws[O_OUT], ws[O_OUT + 1], ws[O_OUT + 2], ws[O_OUT + 3] = y, ydot, yd, yd_dot
+    ws[O_OUT + 4], ws[O_OUT + 5], ws[O_OUT + 6], ws[O_OUT + 7] = by, v, lf, lg

@@ -36,6 +36,7 @@ from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.estimation import FLAT_FOOT_RAD, SocketWrenchObserver
 from framework.gait import (
     SWITCH_BLEND_S,
+    Bezier,
     Gait,
     StancePhase,
     SwitchBlend,
@@ -46,7 +47,7 @@ from framework.limits import JointLimits
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins import _kernels
-from plugins._kernels import assemble_small, qp_tick
+from plugins._kernels import assemble_small, ctrl_tick, qp_tick
 from plugins.qp_backends import INF, DaqpNative, QpResult, make_backend
 
 N_VAR = NQ + 1 + 3 + 1
@@ -126,10 +127,12 @@ class IdClfQp(Controller[IdClfQpConfig]):
             buf.lb, buf.ub, buf.a_eq, buf.b_eq, buf.a_in, buf.b_in)
         # one workspace for the compiled tick: its header holds constants, and J_y / J_h,
         # x_prev, H and f are views into it that the numpy path uses as plain arrays
-        self._ws = np.zeros(_kernels.WS_SIZE)
+        self._ws = np.zeros(_kernels.WS_SIZE_OUTPUT)
+        self._ws_out = self._ws[_kernels.O_OUT:_kernels.O_OUT + 8]  # ctrl_tick's results
         self._h = self._ws[_kernels.WS_H:_kernels.WS_F].reshape(N_VAR, N_VAR)
         self._f = self._ws[_kernels.WS_F:_kernels.WS_R]
         self._fused = False  # set in configure: the compiled tick applies
+        self._fused_output = False  # ... and with the output, PD and CLF terms in it (ctrl_tick)
         self._ek = np.zeros(NQ)
         self._ek[KNEE_INDEX] = 1.0
         self.x_prev = self._ws[_kernels.WS_XPREV:_kernels.WS_H]
@@ -183,7 +186,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self._ff: tuple[float, float, float] = (0.0, 0.0, 0.0)
         n_rows = _kernels.N_ROWS
         self._r = self._ws[_kernels.WS_R:_kernels.WS_RV].reshape(n_rows, N_VAR)
-        self._rv = self._ws[_kernels.WS_RV:_kernels.WS_SIZE]
+        self._rv = self._ws[_kernels.WS_RV:_kernels.WS_RV + n_rows]
         self._r_out, self._r_c = self._r[0, :NQ], self._r[1:4, :NQ]
         self._rv_head, self._rv_reg = self._rv[0:4], self._rv[4:4 + N_VAR]
         self._neg_sqrt_2sigma = -math.sqrt(2.0 * p.sigma)
@@ -267,6 +270,33 @@ class IdClfQp(Controller[IdClfQpConfig]):
         ws[k.K_SW_SENSED:k.K_SW_SENSED + 3] = self._sw_sensed_stance
         ws[k.K_SW_CONTACT:k.K_SW_CONTACT + 3] = self._sw_contact
         ws[k.K_C_OUT] = self._c_out
+        self._init_fused_output()
+
+    def _init_fused_output(self) -> None:
+        """Whether the output, the PD term and the CLF terms go into the compiled tick too
+        (``_kernels.ctrl_tick``), and its constants: with the switch blend off (its correction
+        is then exactly 0: the Python's ``y - 0.0`` is ``y``) and Horner curves that fit."""
+        assert self.model is not None
+        k, ws = _kernels, self._ws
+        curves = self._knee_curves
+        self._fused_output = bool(
+            self._fused and self.config.switch_blend_s == 0.0 and KNEE_INDEX == k.KNEE
+            and all(isinstance(c, Bezier) and len(c._c0) <= k.MAX_COEFFS for c in curves))
+        if not self._fused_output:
+            return
+        ws[k.O_KP], ws[k.O_KD] = self.kp, self.kd
+        sc = self.scalar
+        ws[k.O_P11], ws[k.O_P12], ws[k.O_P22] = sc.p11, sc.p12, sc.p22
+        ws[k.O_SPAN], ws[k.O_NS_S] = self._span, self._non_stance_s
+        ws[k.O_THIGH] = self._phase.thigh
+        ws[k.O_PHASE_JAC] = float(self._phase_in_jacobian)
+        ws[k.O_JF0:k.O_JF0 + NQ] = self.model.J_f[0]
+        for i, curve in enumerate(curves):
+            for d, coeffs in enumerate((curve._c0, curve._c1, curve._c2)):
+                slot = 3 * i + d
+                ws[k.O_NCOEF + slot] = len(coeffs)
+                base = k.O_COEFFS + slot * k.MAX_COEFFS
+                ws[base:base + len(coeffs)] = coeffs
 
     def activate(self, state: EstimatedState) -> None:
         self._blend.reset()
@@ -492,6 +522,8 @@ class IdClfQp(Controller[IdClfQpConfig]):
             return self._fail(QpStatus.NOT_APPLICABLE, f"state invalid: {state.reason}")
         model.compute(state.q, state.qd)
         stance = state.domain == _STANCE
+        if self._fused_output:
+            return self._update_fused_output(inputs, state, model, stance)
         if self._fused:
             return self._update_fused(inputs, state, model, stance)
         jc, jdc = self._contact(state, model, stance)
@@ -579,6 +611,41 @@ class IdClfQp(Controller[IdClfQpConfig]):
             qp_tick(*qp, -self.u_max, self.u_max, v, lf, lg)
             res = backend.solve_prepared(self._h, self._f)
         return self._result(res, window, v, lf, lg, jy, by, u_ankle, yd, yd_dot)
+
+
+    def _update_fused_output(self, inputs: ControlInputs, state: EstimatedState, model: DeviceModel,
+                             stance: bool) -> ControllerOutput:
+        """:meth:`_update_fused` with ``_output``, ``nu`` and the CLF terms inside the compiled
+        call too (``_kernels.ctrl_tick``; the switch blend off), in the same order: forces
+        checked first, the window before the kernel."""
+        if self._sensed:
+            f0, f1, f2, g1, g2 = self._measured(state)
+            if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
+                return self._fail(QpStatus.NOT_APPLICABLE, "measured forces missing")
+            self.last_ff[:] = state.socket_wrench
+        else:
+            g1 = g2 = 0.0
+            if self._estimate:
+                self.last_ff[:] = self._estimate_ff(inputs, model)
+            f0, f1, f2 = self.last_ff.tolist()
+        u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
+        window = self._window(inputs)
+        u_lo, u_hi = (-self.u_max, self.u_max) if window is None else window
+        a, bu, bl, sense = self._daqp
+        qp = (self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, state.q, state.qd,
+              1.0 if stance else 0.0, state.phase, state.non_stance_duration_s, u_ankle, f0, f1, f2, g1, g2)
+        ctrl_tick(*qp, u_lo, u_hi)
+        backend = self.backend
+        assert isinstance(backend, DaqpNative)
+        res = backend.solve_prepared(self._h, self._f)
+        if res.x is None and window is not None:
+            # as update: a refused narrow window is solved again on the full box, then clamped
+            # (the same tick written again with the full box: x_prev has not moved)
+            self.window_retries += 1
+            ctrl_tick(*qp, -self.u_max, self.u_max)
+            res = backend.solve_prepared(self._h, self._f)
+        _y, _yd, yd, yd_dot, by, v, lf, lg = self._ws_out.tolist()
+        return self._result(res, window, v, lf, lg, self._jy, by, u_ankle, yd, yd_dot)
 
 
 class IdClfQpNoSensor(IdClfQp):

@@ -96,24 +96,39 @@ def _agree(a: ControllerOutput, b: ControllerOutput) -> None:
             assert _bits(getattr(a, name)) == _bits(getattr(b, name)), name
 
 
-def _counting(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+#: the two compiled paths: ctrl_tick (output, PD and CLF terms inside; the default with the
+#: switch blend off) and qp_tick alone (the output in Python: the path with the blend on)
+KERNELS = ["ctrl_tick", "qp_tick"]
+
+
+def _counting(monkeypatch: pytest.MonkeyPatch, kernel: str = "ctrl_tick") -> list[int]:
     calls = [0]
-    real = id_clf_qp.qp_tick
+    real = getattr(id_clf_qp, kernel)
 
     def counted(*args: Any) -> None:
         calls[0] += 1
         real(*args)
 
-    monkeypatch.setattr(id_clf_qp, "qp_tick", counted)
+    monkeypatch.setattr(id_clf_qp, kernel, counted)
     return calls
 
 
+def _compiled(cls: type[IdClfQp], device: DeviceSpec, kernel: str, **params: Any) -> IdClfQp:
+    """A controller on the compiled path ``kernel`` (see KERNELS)."""
+    c = make_knee_qp(cls, device, **params)
+    assert c._fused and c._fused_output
+    if kernel == "qp_tick":
+        c._fused_output = False
+    return c
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize(("cls", "params"), CASES, ids=IDS)
 def test_kernel_tick_agrees_with_numpy_tick_on_random_ticks(device: DeviceSpec, gait: Gait, cls: type[IdClfQp],
-                                                            params: dict[str, object],
+                                                            params: dict[str, object], kernel: str,
                                                             monkeypatch: pytest.MonkeyPatch) -> None:
-    calls = _counting(monkeypatch)
-    new = make_knee_qp(cls, device, **params)
+    calls = _counting(monkeypatch, kernel)
+    new = _compiled(cls, device, kernel, **params)
     old = make_knee_qp(cls, device, kernel=False, **params)
     assert new._fused and not old._fused
     n, rx_seen = 90, set()
@@ -129,17 +144,18 @@ def test_kernel_tick_agrees_with_numpy_tick_on_random_ticks(device: DeviceSpec, 
         assert rx_seen == {-1.0, 0.0, 1.0}  # heel, sole point and toe all exercised
 
 
-def test_one_ulp_is_seen(device: DeviceSpec, gait: Gait, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_one_ulp_is_seen(device: DeviceSpec, gait: Gait, kernel: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """A kernel one ulp off in one input (the ankle torque) is seen by the same checks."""
-    real = id_clf_qp.qp_tick
+    real = getattr(id_clf_qp, kernel)
 
     def off(*args: Any) -> None:
         args = list(args)
-        args[12] = float(np.nextafter(args[12], math.inf))  # u_ankle
+        args[12] = float(np.nextafter(args[12], math.inf))  # u_ankle (argument 12 of both)
         real(*args)
 
-    monkeypatch.setattr(id_clf_qp, "qp_tick", off)
-    new = make_knee_qp(IdClfQp, device)
+    monkeypatch.setattr(id_clf_qp, kernel, off)
+    new = _compiled(IdClfQp, device, kernel)
     old = make_knee_qp(IdClfQp, device, kernel=False)
     seen = 0
     for st in _states(device, gait, 12, 42):
@@ -214,11 +230,42 @@ def test_kernel_off_or_inapplicable_keeps_the_numpy_tick(device: DeviceSpec,
 def test_compiled_at_import_once(device: DeviceSpec, gait: Gait) -> None:
     """The signature is explicit: compiled (or loaded from the cache) at import, never on a
     tick; views and buffers of the controller give no second specialisation."""
-    assert len(_kernels.qp_tick.signatures) == 1
-    ctrl = make_knee_qp(IdClfQp, device)
-    for st in _states(device, gait, 4, 45):
-        ctrl.update(_inputs(st, 1.0))
-    assert len(_kernels.qp_tick.signatures) == 1
+    kernels = (_kernels.qp_tick, _kernels.ctrl_tick)
+    assert [len(k.signatures) for k in kernels] == [1, 1]
+    for kernel in KERNELS:
+        ctrl = _compiled(IdClfQp, device, kernel)
+        for st in _states(device, gait, 4, 45):
+            ctrl.update(_inputs(st, 1.0))
+    assert [len(k.signatures) for k in kernels] == [1, 1]
+
+
+def test_output_kernel_with_a_socket_x_phase(device: DeviceSpec, gait: Gait,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """The phase's pitch terms are zero for a socket_x phase (no hip lever): ctrl_tick's
+    branch for it against the numpy tick, bit for bit."""
+    calls = _counting(monkeypatch)
+    new, old = make_knee_qp(IdClfQp, device), make_knee_qp(IdClfQp, device, kernel=False)
+    new._ws[_kernels.O_THIGH] = 0.0
+    old._phase.thigh = 0.0
+    n = 0
+    for st in _states(device, gait, 30, 47):
+        _agree(new.update(_inputs(st, 2.5)), old.update(_inputs(st, 2.5)))
+        assert _solver_inputs(new) == _solver_inputs(old)
+        n += 1
+    assert calls[0] == n == 30
+
+
+def test_switch_blend_keeps_the_output_in_python(device: DeviceSpec, gait: Gait,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the switch blend on, the output (and the blend's state) stays in Python: the
+    compiled path is qp_tick alone, and it agrees with the numpy tick."""
+    calls = _counting(monkeypatch, "qp_tick")
+    new = make_knee_qp(IdClfQp, device, switch_blend_s=0.1)
+    old = make_knee_qp(IdClfQp, device, kernel=False, switch_blend_s=0.1)
+    assert new._fused and not new._fused_output
+    for st in _states(device, gait, 30, 48):
+        _agree(new.update(_inputs(st, 2.5)), old.update(_inputs(st, 2.5)))
+    assert calls[0] == 30
 
 
 def _copy_inputs(inp: ControlInputs) -> ControlInputs:
@@ -259,10 +306,11 @@ def recorded() -> list[ControlInputs]:
     return _record(400)
 
 
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("cls", [IdClfQp, IdClfQpNoSensor, IdClfQpForceEstimate])
 def test_kernel_tick_agrees_on_recorded_ticks(device: DeviceSpec, recorded: list[ControlInputs],
-                                              cls: type[IdClfQp]) -> None:
-    new, old = make_knee_qp(cls, device), make_knee_qp(cls, device, kernel=False)
+                                              cls: type[IdClfQp], kernel: str) -> None:
+    new, old = _compiled(cls, device, kernel), make_knee_qp(cls, device, kernel=False)
     new.activate(recorded[0].state)
     old.activate(recorded[0].state)
     stance = solved = 0
