@@ -227,7 +227,7 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
     gc.collect()
     gc.freeze()
     n = len(frames)
-    full, flo, t_est, t_solve, t_terms, t_rest = (np.zeros(n) for _ in range(6))
+    full, flo, t_est, t_solve, t_terms, t_rest, cpu = (np.zeros(n) for _ in range(7))
     again = np.zeros(n)
     collections = [0, 0, 0]
 
@@ -240,13 +240,18 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
     est.reset()
     ctrl.activate(est.update(frames[0]))
     pc = time.perf_counter
+    tt = time.thread_time_ns
     applied = {}
+    steal0 = read_steal()
+    w0 = pc()
     for i, frame in enumerate(frames):
+        c0 = tt()  # the thread's CPU time, outside the wall-clock pair (its read is a syscall)
         t0 = pc()
         state = est.update(frame)
         t1 = pc()
         out = ctrl.update(ControlInputs(frame.t_s, dt_s, state, frame, known, applied))
         t2 = pc()
+        cpu[i] = (tt() - c0) * 1e-9
         applied = written(out, applied)
         st = states[i]
         floor.prepare(qps[i])
@@ -259,6 +264,8 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
         t_solve[i] = out.solve_time_s
         t_rest[i] = (t2 - t1) - out.solve_time_s - (t5 - t4)
     ru1 = resource.getrusage(resource.RUSAGE_THREAD)
+    wall = pc() - w0
+    steal1 = read_steal()
     # a second pass over the same states: a tick slow in both is slow by its own work (a
     # code path), one slow in one pass only was hit by something outside it
     est.reset()
@@ -278,7 +285,37 @@ def measure(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, floor: Raw
                 "involuntary_switches": ru1.ru_nivcsw - ru0.ru_nivcsw}
     return {"full": full, "floor": flo, "estimator": t_est, "model_terms": t_terms,
             "solve": t_solve, "assembly_and_overhead": t_rest, "failures": failures,
-            "generic": generic, "again": again, "counters": counters}
+            "generic": generic, "again": again, "counters": counters, "thread_cpu": cpu,
+            "steal": steal_summary(steal0, steal1, wall)}
+
+
+def read_steal() -> dict[str, int] | None:
+    """The ``steal`` column of /proc/stat (USER_HZ ticks) for all CPUs and each CPU; None
+    where the file or the column is missing."""
+    try:
+        lines = Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return None
+    out: dict[str, int] = {}
+    for line in lines:
+        parts = line.split()
+        if parts and parts[0].startswith("cpu") and len(parts) > 8:
+            out[parts[0]] = int(parts[8])
+    return out or None
+
+
+def steal_summary(before: dict[str, int] | None, after: dict[str, int] | None,
+                  wall_s: float) -> dict[str, Any]:
+    """Steal over the measured pass: ticks per CPU and the share of the pass's wall time
+    (a guest whose host does not account steal reports 0: then the stalls are not seen here,
+    only in the per-update wall minus CPU time and in the stall probe)."""
+    if before is None or after is None:
+        return {"available": False}
+    hz = os.sysconf("SC_CLK_TCK")
+    ticks = {k: after[k] - before[k] for k in after if k in before}
+    n_cpu = max(1, len(ticks) - 1)
+    return {"available": True, "ticks": ticks, "user_hz": hz, "wall_s": round(wall_s, 3),
+            "share_all_cpus": round(ticks.get("cpu", 0) / hz / (wall_s * n_cpu), 4) if wall_s > 0 else 0.0}
 
 
 def stall_probe(seconds: float = 0.5, gap_s: float = 20e-6) -> dict[str, float]:
@@ -389,6 +426,11 @@ def main() -> None:
         "controller_update_us": full_p,
         "floor_us": floor_p,
         "floor_solver": floor.solver,
+        # the thread's CPU time per update (estimator + update, measured around the wall pair):
+        # what the code costs the CPU, with the host's and the guest's stalls only where the
+        # guest charges them to the running thread; the target is the wall time above
+        "controller_update_thread_cpu_us": pct(r["thread_cpu"]),
+        "steal_during_measured_pass": r["steal"],
         "compiled": {"tick": bool(getattr(ctrl, "_fused", False)),
                      "insole_scan": bool(getattr(est.insole, "compiled", False))},
         "ratio_p99": round(ratio_p99, 2),
