@@ -12,7 +12,8 @@ controller's own ``solve_time_s``) and the rest (assembly and per-tick overhead)
 Usage: python bench/controller_tick.py [--strides 30] [--rate 166] [--priority N] [--cpu K] [--profile]
        [--floor c|python] [--numpy]
 ``--numpy`` runs the controller and the estimator without their compiled parts (the ID-CLF-QP's
-``kernel: false``, the insole scan's ``compiled=False``; the same bits), for a same-tree A/B.
+``kernel: false``, the estimator's and the insole scan's ``compiled=False``; the same bits), for a
+same-tree A/B.
 ``--priority`` / ``--cpu`` apply the control loop's own real-time settings (SCHED_FIFO,
 affinity; ``framework.scheduler``) to the measurement, as a deployed loop runs; off by
 default, since on a shared machine they take a core from everyone else. ``--profile`` adds
@@ -371,7 +372,8 @@ def profile(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, rate: floa
                 row["own_us"] = min(row["own_us"], best[key]["own_us"])
                 row["cumulative_us"] = min(row["cumulative_us"], best[key]["cumulative_us"])
             best[key] = row
-    rows = [{"function": k, "calls_per_tick": v["calls_per_tick"], "own_us": round(v["own_us"], 2),
+    rows: list[dict[str, Any]] = [
+            {"function": k, "calls_per_tick": v["calls_per_tick"], "own_us": round(v["own_us"], 2),
              "cumulative_us": round(v["cumulative_us"], 2)} for k, v in best.items()]
     return {"passes": passes,
             "top_tottime": sorted(rows, key=lambda r: -r["own_us"])[:top],
@@ -401,6 +403,8 @@ def main() -> None:
     if args.numpy:
         params["kernel"] = False
         est.insole.compiled = False
+        if hasattr(est, "compiled"):  # the estimator's compiled tick (third step)
+            est.compiled = False
     ctrl = IdClfQp.from_params(params, "knee")
     assert isinstance(ctrl, IdClfQp)
     # the run's limits (the safety layer's defaults), as the loop passes them
@@ -432,6 +436,8 @@ def main() -> None:
         "controller_update_thread_cpu_us": pct(r["thread_cpu"]),
         "steal_during_measured_pass": r["steal"],
         "compiled": {"tick": bool(getattr(ctrl, "_fused", False)),
+                     "output_in_tick": bool(getattr(ctrl, "_fused_output", False)),
+                     "estimator_tick": bool(getattr(est, "compiled", False)),
                      "insole_scan": bool(getattr(est.insole, "compiled", False))},
         "ratio_p99": round(ratio_p99, 2),
         "ratio_p50": round(ratio_p50, 2),

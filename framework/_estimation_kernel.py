@@ -14,6 +14,7 @@ only where it agrees (docs/decisions/performance.md, "Controller, compiled").
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -142,3 +143,216 @@ def agrees(seed: int = 0, n_cells: int = 101, window: int = 5, scans: int = 30) 
 
 #: the kernel gives numpy's bits here (checked once, at import)
 AGREES = agrees()
+
+
+# --------------------------------------------------------------------------- the estimator's tick
+# ``Estimator``'s per-tick float work (``framework.estimation.Estimator.update`` after the
+# frame's Python reads: the contact guard, the pre-swing guard, the domain switch, the stance
+# base or the IMU's swing base, the socket wrench, the phase) on one state array. Every value
+# is the Python's operation on the same operands (libm's sin, cos and atan2, no FMA
+# contraction without ``fastmath``), so the same bits; ``tests/foundation/test_estimation_kernel.py``
+# runs both over recorded and synthetic ticks.
+# outputs (the EstimatedState's arrays, then the scalars read back per tick)
+E_Q, E_QD, E_SOCKET, E_GROUND = 0, 5, 10, 13
+E_STANCE, E_TAU, E_EXPECTED, E_SWITCHED = 16, 17, 18, 19
+# state
+E_ANCHOR_X, E_ANCHOR_Z, E_PIVOT_X, E_T_SWITCH, E_T_LIFT_OFF, E_T_PREV = 20, 21, 22, 23, 24, 25
+E_HAS_LAST, E_LAST_STANCE, E_TRAILING, E_GUARD_T, E_SWITCHES = 26, 27, 28, 29, 30
+# constants (written once)
+C_LS, C_LSH, C_H, C_MX, C_MZ, C_MP, C_IMU_OFF = 32, 33, 34, 35, 36, 37, 38
+C_PITCH_IMU, C_STANCE_IMU, C_HEEL, C_TOE, C_ADAPT, C_SCUFF, C_PRE_SWING = 39, 40, 41, 42, 43, 44, 45
+C_HAS_GAIT, C_X0, C_SPAN, C_THIGH, C_STANCE_S, C_NS_S = 46, 47, 48, 49, 50, 51
+C_ON, C_OFF, C_DWELL, C_DT, C_FLAT = 52, 53, 54, 55, 56
+EST_SIZE = 57
+_X, _Z, _PITCH, _KNEE, _ANKLE = 0, 1, 2, 3, 4
+_VX, _VZ, _RATE, _KD, _AD = 5, 6, 7, 8, 9
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pivot(es: Any, pitch: float) -> float:
+    """``Estimator._pivot``."""
+    foot = pitch + es[_KNEE] - es[_ANKLE]
+    if foot < -es[C_FLAT]:
+        return es[C_HEEL]
+    return es[C_TOE] if foot > es[C_FLAT] else 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _point_offset(es: Any, px: float, pitch: float, knee: float, ankle: float,
+                  r0: float, r1: float, r2: float) -> tuple[float, float, float, float]:
+    """``Estimator._point_offset`` (with ``_sole_offset``)."""
+    ls, lsh, h = es[C_LS], es[C_LSH], es[C_H]
+    a1, a2, a3 = pitch, pitch + knee, pitch + knee - ankle
+    q1, q2, q3 = r0, r0 + r1, r0 + r1 - r2
+    s1, c1, s2, c2, s3, c3 = math.sin(a1), math.cos(a1), math.sin(a2), math.cos(a2), math.sin(a3), math.cos(a3)
+    x = -ls * s1 - lsh * s2 - h * s3
+    z = -ls * c1 - lsh * c2 - h * c3
+    vx = -ls * c1 * q1 - lsh * c2 * q2 - h * c3 * q3
+    vz = ls * s1 * q1 + lsh * s2 * q2 + h * s3 * q3
+    if px == 0.0:
+        return x, z, vx, vz
+    a3 = pitch + knee - ankle
+    q3 = r0 + r1 - r2
+    s3, c3 = math.sin(a3), math.cos(a3)
+    return x + px * c3, z - px * s3, vx - px * s3 * q3, vz - px * c3 * q3
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _trailing_toe(es: Any, fz: float, t: float) -> bool:
+    """``Estimator._trailing_toe``."""
+    expected = es[E_EXPECTED] if math.isfinite(es[E_EXPECTED]) else es[C_NS_S]
+    window = es[C_PRE_SWING] * expected
+    if es[E_TRAILING] != 0.0:
+        if t - es[E_T_LIFT_OFF] >= window + es[C_SCUFF]:
+            es[E_TRAILING] = 0.0
+            return False
+        es[E_TRAILING] = 1.0 if fz >= es[C_OFF] else 0.0
+        return True
+    if fz > es[C_ON] and t - es[E_T_LIFT_OFF] < window:
+        es[E_TRAILING] = 1.0
+        return True
+    return False
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _guard(es: Any, fz: float, t: float) -> bool:
+    """``framework.gait.ContactGuard.update``."""
+    if t - es[E_GUARD_T] < es[C_DWELL]:
+        return False
+    if es[E_STANCE] != 0.0 and fz < es[C_OFF]:
+        es[E_STANCE] = 0.0
+    elif es[E_STANCE] == 0.0 and fz > es[C_ON]:
+        es[E_STANCE] = 1.0
+    else:
+        return False
+    es[E_GUARD_T] = t
+    es[E_SWITCHES] += 1.0
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _on_switch(es: Any, t: float, was_stance: bool) -> None:
+    """``Estimator._on_switch``."""
+    if was_stance:
+        has_held = math.isfinite(es[E_T_SWITCH])
+        held = t - es[E_T_SWITCH] if has_held else 0.0
+        if has_held and held < es[C_SCUFF] and math.isfinite(es[E_T_LIFT_OFF]):
+            es[E_T_SWITCH] = es[E_T_LIFT_OFF]  # a scuff: the interrupted non-stance goes on
+            return
+        es[E_HAS_LAST] = 1.0 if has_held else 0.0
+        es[E_LAST_STANCE] = held
+        es[E_T_LIFT_OFF] = t
+    else:
+        px = _pivot(es, es[_PITCH]) if es[C_STANCE_IMU] != 0.0 else 0.0
+        ox = _point_offset(es, px, es[_PITCH], es[_KNEE], es[_ANKLE], 0.0, 0.0, 0.0)[0]
+        es[E_ANCHOR_X], es[E_ANCHOR_Z] = es[_X] + ox, 0.0
+        es[E_PIVOT_X] = px
+    es[E_T_SWITCH] = t
+
+
+@njit(void(_C1, float64, float64, float64, float64, float64, float64,
+           float64, float64, float64, float64, float64,
+           float64, float64, float64, float64, float64, float64, float64, float64, float64, float64),
+      cache=True, nogil=True)
+def est_tick(es: Any, t: float, knee_ok: float, knee: float, kd: float, ankle_ok: float, ankle: float,
+             ad: float, ins_ok: float, contact_fz: float, fz_n: float, my_nm: float,
+             imu_ok: float, qw: float, qx: float, qy: float, qz: float, gyro_y: float,
+             lc_ok: float, lfx: float, lfz: float, lmy: float) -> None:
+    """``Estimator.update`` from the frame's numbers (the Python reads the frame, checks its
+    healths and runs the insole scan); ``es[E_SWITCHED]`` says whether the guard switched."""
+    if knee_ok != 0.0:
+        es[_KNEE], es[_KD] = knee, kd
+    if ankle_ok != 0.0:
+        es[_ANKLE], es[_AD] = ankle, ad
+    es[E_SWITCHED] = 0.0
+    if ins_ok != 0.0:
+        es[E_GROUND], es[E_GROUND + 1], es[E_GROUND + 2] = math.nan, fz_n, -my_nm
+        was_stance = es[E_STANCE] != 0.0
+        free = was_stance or es[C_PRE_SWING] == 0.0 or not _trailing_toe(es, contact_fz, t)
+        if free and _guard(es, contact_fz, t):
+            es[E_SWITCHED] = 1.0
+            _on_switch(es, t, was_stance)
+    else:
+        es[E_GROUND] = es[E_GROUND + 1] = es[E_GROUND + 2] = math.nan
+    stance = es[E_STANCE] != 0.0
+    imu = imu_ok != 0.0
+    ip = ir = 0.0
+    if imu:  # imu_pitch_rad, less the mount's pitch
+        ip = math.atan2(2.0 * (qw * qy - qz * qx), 1.0 - 2.0 * (qx * qx + qy * qy)) - es[C_IMU_OFF]
+        ir = gyro_y
+    if stance:  # Estimator._stance_base
+        knee, ankle, kd, ad = es[_KNEE], es[_ANKLE], es[_KD], es[_AD]
+        use_imu = es[C_STANCE_IMU] != 0.0 and imu
+        if use_imu:
+            pitch, rate = ip, ir
+        else:
+            pitch, rate = ankle - knee, ad - kd
+        px = _pivot(es, pitch) if use_imu else 0.0
+        ox, oz, vx, vz = _point_offset(es, px, pitch, knee, ankle, rate, kd, ad)
+        if px != es[E_PIVOT_X]:
+            es[E_ANCHOR_X], es[E_ANCHOR_Z] = es[_X] + ox, es[_Z] + oz
+            es[E_PIVOT_X] = px
+        es[_X], es[_Z], es[_PITCH] = es[E_ANCHOR_X] - ox, es[E_ANCHOR_Z] - oz, pitch
+        es[_VX], es[_VZ], es[_RATE] = -vx, -vz, rate
+    elif imu:
+        es[_PITCH], es[_RATE] = ip, ir
+        dt = t - es[E_T_PREV] if math.isfinite(es[E_T_PREV]) else es[C_DT]
+        es[_X] += es[_VX] * dt
+        es[_Z] += es[_VZ] * dt
+    es[E_T_PREV] = t
+    if lc_ok != 0.0:  # _socket_wrench
+        pitch = es[_PITCH]
+        th = pitch + es[C_MP]
+        c, s = math.cos(th), math.sin(th)
+        fx = c * lfx + s * lfz
+        fz = -s * lfx + c * lfz
+        cb, sb = math.cos(pitch), math.sin(pitch)
+        mx, mz = es[C_MX], es[C_MZ]
+        rx = cb * mx + sb * mz
+        rz = -sb * mx + cb * mz
+        es[E_SOCKET], es[E_SOCKET + 1], es[E_SOCKET + 2] = fx, fz, lmy + rz * fx - rx * fz
+    else:
+        es[E_SOCKET] = es[E_SOCKET + 1] = es[E_SOCKET + 2] = math.nan
+    # Estimator._phase
+    if es[C_HAS_GAIT] == 0.0:
+        es[E_TAU] = 0.0
+        return
+    expected = es[C_NS_S]
+    if es[C_ADAPT] != 0.0 and es[E_HAS_LAST] != 0.0:
+        expected *= es[E_LAST_STANCE] / es[C_STANCE_S]
+    es[E_EXPECTED] = expected
+    if stance:
+        pitch = ip if es[C_PITCH_IMU] != 0.0 and imu else es[_PITCH]
+        knee, ankle = es[_KNEE], es[_ANKLE]
+        a2 = pitch + knee
+        sole_x = -es[C_LS] * math.sin(pitch) - es[C_LSH] * math.sin(a2) - es[C_H] * math.sin(a2 - ankle)
+        tau = (-sole_x + es[C_THIGH] * math.sin(pitch) - es[C_X0]) / es[C_SPAN]
+    else:
+        tau = (t - es[E_T_SWITCH]) / expected
+    # min(1.0, max(0.0, tau)) as Python's builtins take it (the first argument unless the
+    # second is strictly greater / smaller: a NaN gives 0.0)
+    tau = tau if tau > 0.0 else 0.0
+    es[E_TAU] = tau if tau < 1.0 else 1.0
+
+
+@njit(cache=True)
+def _trig(v: Any, out: Any) -> None:
+    for i in range(v.shape[0]):
+        out[i, 0], out[i, 1] = math.sin(v[i]), math.cos(v[i])
+        out[i, 2] = math.atan2(v[i], v[(i + 1) % v.shape[0]])
+
+
+def tick_agrees(seed: int = 0, n: int = 200) -> bool:
+    """True when numba's sin, cos and atan2 give Python's ``math`` bits here (the estimator's
+    tick takes its trigonometry from them; the whole tick is tested against the Python in
+    tests/foundation/test_estimation_kernel.py)."""
+    v = np.random.default_rng(seed).uniform(-4.0, 4.0, n)
+    v[:4] = (0.0, -0.0, 1e-300, math.pi)
+    out = np.empty((n, 3))
+    _trig(v, out)
+    want = [(math.sin(a), math.cos(a), math.atan2(a, v[(i + 1) % n])) for i, a in enumerate(v.tolist())]
+    return bool(np.array(want).tobytes() == out.tobytes())
+
+
+#: the estimator's tick takes libm's bits here (checked once, at import)
+TICK_AGREES = tick_agrees()

@@ -342,7 +342,7 @@ class Estimator:
     """
 
     def __init__(self, device: DeviceSpec, gait_file: str | None, rate_hz: float,
-                 config: EstimationConfig, base_dir: str = "") -> None:
+                 config: EstimationConfig, base_dir: str = "", compiled: bool = True) -> None:
         self.device = device
         self.config = config
         self.dt = 1.0 / rate_hz
@@ -371,6 +371,15 @@ class Estimator:
                 self._pre_swing_fraction = max(0.0, (NORMATIVE_STANCE_FRACTION - f) / (1.0 - f))
         self.insole = InsoleProcessor(device, config.insole_sigma_cells, config.insole_window)
         self.guard = ContactGuard(config.contact_on_n, config.contact_off_n, config.min_domain_s)
+        #: the per-tick float work in one compiled call (framework/_estimation_kernel.est_tick,
+        #: the same bits; its state lives in ``_es``); False: the Python methods below
+        self.compiled = compiled and _scan_kernel.TICK_AGREES
+        self._es = np.zeros(_scan_kernel.EST_SIZE)
+        k = _scan_kernel
+        self._es_q, self._es_qd = self._es[k.E_Q:k.E_Q + 5], self._es[k.E_QD:k.E_QD + 5]
+        self._es_socket, self._es_ground = self._es[k.E_SOCKET:k.E_SOCKET + 3], self._es[k.E_GROUND:k.E_GROUND + 3]
+        self._es_out = self._es[k.E_STANCE:k.E_SWITCHED + 1]
+        self._est_tick = _scan_kernel.est_tick
         self.reset()
 
     def reset(self) -> None:
@@ -388,6 +397,30 @@ class Estimator:
         self._tau = 0.0
         self._expected_ns = math.nan
         self._trailing = False          # a pre-swing load of the trailing toe is being ignored
+        self._reset_compiled()
+
+    def _reset_compiled(self) -> None:
+        """The compiled tick's state as :meth:`reset` leaves the Python's, and its constants."""
+        k, es = _scan_kernel, self._es
+        es[:] = 0.0
+        es[k.E_T_SWITCH] = es[k.E_T_LIFT_OFF] = es[k.E_T_PREV] = es[k.E_GUARD_T] = -math.inf
+        es[k.E_EXPECTED] = math.nan
+        es[k.C_LS], es[k.C_LSH], es[k.C_H] = self._lengths
+        es[k.C_MX], es[k.C_MZ], es[k.C_MP] = self._mount
+        es[k.C_IMU_OFF] = self._imu_offset
+        es[k.C_PITCH_IMU], es[k.C_STANCE_IMU] = float(self._pitch_from_imu), float(self._stance_imu)
+        es[k.C_HEEL], es[k.C_TOE] = self._heel_x, self._toe_x
+        es[k.C_ADAPT], es[k.C_SCUFF], es[k.C_PRE_SWING] = float(self._adapt_swing), self._scuff_s, \
+            self._pre_swing_fraction
+        if self.gait is not None:
+            ph = self._stance_phase
+            es[k.C_HAS_GAIT], es[k.C_X0], es[k.C_SPAN], es[k.C_THIGH] = 1.0, ph.x0, ph.span, ph.thigh
+            es[k.C_STANCE_S], es[k.C_NS_S] = self._stance_s, self._non_stance_s
+        g = self.guard
+        es[k.C_ON], es[k.C_OFF], es[k.C_DWELL] = g.on_n, g.off_n, g.min_dwell_s
+        es[k.C_DT], es[k.C_FLAT] = self.dt, FLAT_FOOT_RAD
+        es[k.E_STANCE], es[k.E_GUARD_T] = float(g.in_contact), g.t_switch_s
+        es[k.E_SWITCHES] = g.switches
 
     # ------------------------------------------------------------------ pieces
 
@@ -484,6 +517,8 @@ class Estimator:
     # ------------------------------------------------------------------ tick
 
     def update(self, frame: SensorFrame) -> EstimatedState:
+        if self.compiled:
+            return self._update_compiled(frame)
         t = frame.t_s
         reasons: list[str] = []
         self._read_joints(frame, reasons)
@@ -525,6 +560,58 @@ class Estimator:
                               _STANCE if stance else _NON_STANCE, self._tau, np.array(socket),
                               np.array(ground), stance, valid=not reasons, reason="; ".join(reasons),
                               non_stance_duration_s=self._expected_ns)
+
+    def _update_compiled(self, frame: SensorFrame) -> EstimatedState:
+        """:meth:`update` with the float work in ``est_tick``: the frame's reads, the health
+        checks, the reasons and the insole scan stay here (the same order of effects)."""
+        t = frame.t_s
+        reasons: list[str] = []
+        joints = frame.joints
+        js = joints.get("knee")
+        if js is not None and js.meta.health == _OK:
+            k_ok, knee, kd = 1.0, js.position_rad, js.velocity_rad_s
+        else:
+            k_ok, knee, kd = 0.0, 0.0, 0.0
+            reasons.append(_joint_reason("knee", js))
+        js = joints.get("ankle")
+        if js is not None and js.meta.health == _OK:
+            a_ok, ankle, ad = 1.0, js.position_rad, js.velocity_rad_s
+        else:
+            a_ok, ankle, ad = 0.0, 0.0, 0.0
+            reasons.append(_joint_reason("ankle", js))
+        ins = frame.insole
+        if ins is None or ins.meta.health != _OK:
+            reasons.append("insole missing" if ins is None else f"insole {ins.meta.health.name.lower()}")
+            i_ok = contact = fz = my = 0.0
+        else:
+            proc = self.insole
+            proc.ingest(ins)
+            i_ok, fz, my = 1.0, proc.fz_n, proc.my_nm
+            contact = proc.raw_fz_n if self._contact_raw else fz
+        imu = frame.imu
+        if imu is not None and imu.meta.health == _OK:
+            m_ok = 1.0
+            w, x, y, z = imu.quat_wxyz.tolist()
+            gy = float(imu.gyro_rad_s[1])
+        else:
+            m_ok = w = x = y = z = gy = 0.0
+        lc = frame.load_cell
+        if lc is not None and lc.meta.health == _OK:
+            l_ok, lfx, lfz, lmy = 1.0, lc.fx_n, lc.fz_n, lc.my_nm
+        else:
+            l_ok = lfx = lfz = lmy = 0.0
+        self._est_tick(self._es, t, k_ok, knee, kd, a_ok, ankle, ad, i_ok, contact, fz, my,
+                       m_ok, w, x, y, z, gy, l_ok, lfx, lfz, lmy)
+        st, tau, expected, switched = self._es_out.tolist()
+        stance = st != 0.0
+        if switched:  # the guard object follows the compiled guard (read by no tick)
+            g, k = self.guard, _scan_kernel
+            g.in_contact, g.t_switch_s, g.switches = stance, float(self._es[k.E_GUARD_T]), int(self._es[k.E_SWITCHES])
+        if not stance and not m_ok:
+            reasons.append("imu missing" if imu is None else "imu unhealthy")
+        return EstimatedState(t, self._es_q.copy(), self._es_qd.copy(), _STANCE if stance else _NON_STANCE, tau,
+                              self._es_socket.copy(), self._es_ground.copy(), stance, valid=not reasons,
+                              reason="; ".join(reasons), non_stance_duration_s=expected)
 
     def _trailing_toe(self, fz: float, t: float) -> bool:
         """True while a load that rose in pre-swing is ignored: the trailing toe pushing off,
