@@ -162,8 +162,8 @@ E_HAS_LAST, E_LAST_STANCE, E_TRAILING, E_GUARD_T, E_SWITCHES = 26, 27, 28, 29, 3
 C_LS, C_LSH, C_H, C_MX, C_MZ, C_MP, C_IMU_OFF = 32, 33, 34, 35, 36, 37, 38
 C_PITCH_IMU, C_STANCE_IMU, C_HEEL, C_TOE, C_ADAPT, C_SCUFF, C_PRE_SWING = 39, 40, 41, 42, 43, 44, 45
 C_HAS_GAIT, C_X0, C_SPAN, C_THIGH, C_STANCE_S, C_NS_S = 46, 47, 48, 49, 50, 51
-C_ON, C_OFF, C_DWELL, C_DT, C_FLAT = 52, 53, 54, 55, 56
-EST_SIZE = 57
+C_ON, C_OFF, C_DWELL, C_DT, C_FLAT, C_RAW = 52, 53, 54, 55, 56, 57
+EST_SIZE = 58
 _X, _Z, _PITCH, _KNEE, _ANKLE = 0, 1, 2, 3, 4
 _VX, _VZ, _RATE, _KD, _AD = 5, 6, 7, 8, 9
 
@@ -250,23 +250,29 @@ def _on_switch(es: Any, t: float, was_stance: bool) -> None:
     es[E_T_SWITCH] = t
 
 
-@njit(void(_C1, float64, float64, float64, float64, float64, float64,
-           float64, float64, float64, float64, float64,
-           float64, float64, float64, float64, float64, float64, float64, float64, float64, float64),
+@njit(void(_C1, _C1, _C2, _C2, _C2, _C1, float64, float64, float64, float64, float64, float64,
+           float64, float64, float64, float64, float64, float64, float64, float64, float64, float64,
+           float64, float64, float64),
       cache=True, nogil=True)
-def est_tick(es: Any, t: float, knee_ok: float, knee: float, kd: float, ankle_ok: float, ankle: float,
-             ad: float, ins_ok: float, contact_fz: float, fz_n: float, my_nm: float,
-             imu_ok: float, qw: float, qx: float, qy: float, qz: float, gyro_y: float,
-             lc_ok: float, lfx: float, lfz: float, lmy: float) -> None:
-    """``Estimator.update`` from the frame's numbers (the Python reads the frame, checks its
-    healths and runs the insole scan); ``es[E_SWITCHED]`` says whether the guard switched."""
+def est_tick(es: Any, cells: Any, ring: Any, parts: Any, weights: Any, st: Any, t: float,
+             knee_ok: float, knee: float, kd: float, ankle_ok: float, ankle: float, ad: float,
+             ins_ok: float, new_scan: float, imu_ok: float, qw: float, qx: float, qy: float, qz: float,
+             gyro_y: float, lc_ok: float, lfx: float, lfz: float, lmy: float) -> None:
+    """``Estimator.update`` from the frame's numbers (the Python reads the frame and checks its
+    healths and the insole's sequence number): with ``new_scan`` the insole scan first
+    (:func:`scan` on the processor's arrays); ``es[E_SWITCHED]`` says whether the guard switched."""
     if knee_ok != 0.0:
         es[_KNEE], es[_KD] = knee, kd
     if ankle_ok != 0.0:
         es[_ANKLE], es[_AD] = ankle, ad
     es[E_SWITCHED] = 0.0
     if ins_ok != 0.0:
-        es[E_GROUND], es[E_GROUND + 1], es[E_GROUND + 2] = math.nan, fz_n, -my_nm
+        if new_scan != 0.0:
+            scan(cells, ring, parts, weights, st)
+        fz_n = st[FZ]
+        # raw: the latest scan's load, a scan ahead of the moving average (opt-in, walking.md)
+        contact_fz = st[RAW_FZ] if es[C_RAW] != 0.0 else fz_n
+        es[E_GROUND], es[E_GROUND + 1], es[E_GROUND + 2] = math.nan, fz_n, -st[MY]
         was_stance = es[E_STANCE] != 0.0
         free = was_stance or es[C_PRE_SWING] == 0.0 or not _trailing_toe(es, contact_fz, t)
         if free and _guard(es, contact_fz, t):
@@ -356,3 +362,16 @@ def tick_agrees(seed: int = 0, n: int = 200) -> bool:
 
 #: the estimator's tick takes libm's bits here (checked once, at import)
 TICK_AGREES = tick_agrees()
+
+
+def compiled_entry(dispatcher: Any) -> Any:
+    """The compiled function behind a one-signature numba dispatcher, called without the
+    dispatcher's per-call type resolution (~0.03 us an argument, ~0.6 us for ``est_tick``).
+    Its unboxing checks each array's dtype and layout but not its number of dimensions, so
+    only arrays of known shape may be passed (the callers' own buffers, checked inputs).
+    Anything else than one compiled signature: the dispatcher itself."""
+    sigs = getattr(dispatcher, "signatures", None)
+    if not sigs or len(sigs) != 1:
+        return dispatcher
+    res = getattr(dispatcher, "overloads", {}).get(sigs[0])
+    return getattr(res, "entry_point", None) or dispatcher

@@ -117,9 +117,54 @@ class InsoleProcessor:
         st[_scan_kernel.N_PER_KPA] = self._n_per_kpa
         st[_scan_kernel.WINDOW] = self.window
         st[_scan_kernel.EXACT_EVERY] = _EXACT_SUM_EVERY
-        self.fz_n = self.my_nm = self.cop_x_m = self.cop_y_m = 0.0
-        self.raw_fz_n = 0.0  # the latest scan's plain cell sum (contact detection)
+        self._set(0.0, 0.0, 0.0, 0.0, 0.0)
         self._summary: InsoleSummary | None = _ZERO_SUMMARY
+
+    def _set(self, raw_fz: float, fz: float, my: float, cop_x: float, cop_y: float) -> None:
+        # the outputs as floats; ``_in_state``: they are in the scan state instead (written by
+        # the estimator's compiled tick, which runs the scan itself), read on demand
+        self._raw_fz, self._fz, self._my, self._cop_x, self._cop_y = raw_fz, fz, my, cop_x, cop_y
+        self._in_state = False
+
+    def _outputs(self) -> tuple[float, float, float, float, float]:
+        if self._in_state:
+            self._set(*self._st[_RAW_FZ:_COP_Y1].tolist())
+        return self._raw_fz, self._fz, self._my, self._cop_x, self._cop_y
+
+    @property
+    def raw_fz_n(self) -> float:
+        """The latest scan's plain cell sum (contact detection)."""
+        return self._outputs()[0]
+
+    @property
+    def fz_n(self) -> float:
+        return self._outputs()[1]
+
+    @property
+    def my_nm(self) -> float:
+        return self._outputs()[2]
+
+    @property
+    def cop_x_m(self) -> float:
+        return self._outputs()[3]
+
+    @property
+    def cop_y_m(self) -> float:
+        return self._outputs()[4]
+
+    def scan_input(self, frame: InsoleFrame) -> FloatArray | None:
+        """The frame's cells for a compiled scan (C-contiguous float64, the layout's size), or
+        None for a repeated sequence number (not counted twice); the caller runs the scan."""
+        seq = frame.meta.seq
+        if seq == self._last_seq:
+            return None
+        cells = np.asarray(frame.cells_kpa, dtype=float)
+        if cells.shape != (self.n_cells,):
+            raise ValueError(f"insole frame has {cells.size} cells, layout has {self.n_cells}")
+        self._last_seq = seq
+        self._summary = None
+        self._in_state = True
+        return cells if cells.flags.c_contiguous else np.ascontiguousarray(cells)
 
     @property
     def summary(self) -> InsoleSummary:
@@ -147,13 +192,13 @@ class InsoleProcessor:
                 cells = np.ascontiguousarray(cells)
             st = self._st
             self._scan(cells, self._cells, self._parts, self.weights, st)
-            self.raw_fz_n, self.fz_n, self.my_nm, self.cop_x_m, self.cop_y_m = st[_RAW_FZ:_COP_Y1].tolist()
+            self._set(*st[_RAW_FZ:_COP_Y1].tolist())
             self._summary = None
             return
         head = self._head
         row = self._cells[head]
         np.maximum(cells, 0.0, out=row)
-        self.raw_fz_n = float(row.sum()) * self._n_per_kpa
+        raw_fz = float(row.sum()) * self._n_per_kpa
         old = self._parts[head]
         ofz, oxf, oyf = old.tolist()
         np.dot(self.weights, row, out=old)  # the new scan's parts replace the oldest's
@@ -173,9 +218,9 @@ class InsoleProcessor:
         fz = self._s_fz * inv
         if fz > 1e-9:
             my = self._s_xf * inv
-            self.fz_n, self.my_nm, self.cop_x_m, self.cop_y_m = fz, my, my / fz, self._s_yf * inv / fz
+            self._set(raw_fz, fz, my, my / fz, self._s_yf * inv / fz)
         else:
-            self.fz_n = self.my_nm = self.cop_x_m = self.cop_y_m = 0.0
+            self._set(raw_fz, 0.0, 0.0, 0.0, 0.0)
         self._summary = None
 
     def smoothed_map_kpa(self) -> FloatArray:
@@ -373,13 +418,15 @@ class Estimator:
         self.guard = ContactGuard(config.contact_on_n, config.contact_off_n, config.min_domain_s)
         #: the per-tick float work in one compiled call (framework/_estimation_kernel.est_tick,
         #: the same bits; its state lives in ``_es``); False: the Python methods below
-        self.compiled = compiled and _scan_kernel.TICK_AGREES
+        self.compiled = compiled and _scan_kernel.TICK_AGREES and self.insole.compiled
         self._es = np.zeros(_scan_kernel.EST_SIZE)
         k = _scan_kernel
         self._es_q, self._es_qd = self._es[k.E_Q:k.E_Q + 5], self._es[k.E_QD:k.E_QD + 5]
         self._es_socket, self._es_ground = self._es[k.E_SOCKET:k.E_SOCKET + 3], self._es[k.E_GROUND:k.E_GROUND + 3]
         self._es_out = self._es[k.E_STANCE:k.E_SWITCHED + 1]
-        self._est_tick = _scan_kernel.est_tick
+        # the compiled entry point: every array is this estimator's own or a checked scan
+        self._est_tick = _scan_kernel.compiled_entry(_scan_kernel.est_tick)
+        self._no_cells = np.zeros(self.insole.n_cells)  # the cells argument when there is no scan
         self.reset()
 
     def reset(self) -> None:
@@ -418,7 +465,7 @@ class Estimator:
             es[k.C_STANCE_S], es[k.C_NS_S] = self._stance_s, self._non_stance_s
         g = self.guard
         es[k.C_ON], es[k.C_OFF], es[k.C_DWELL] = g.on_n, g.off_n, g.min_dwell_s
-        es[k.C_DT], es[k.C_FLAT] = self.dt, FLAT_FOOT_RAD
+        es[k.C_DT], es[k.C_FLAT], es[k.C_RAW] = self.dt, FLAT_FOOT_RAD, float(self._contact_raw)
         es[k.E_STANCE], es[k.E_GUARD_T] = float(g.in_contact), g.t_switch_s
         es[k.E_SWITCHES] = g.switches
 
@@ -517,7 +564,7 @@ class Estimator:
     # ------------------------------------------------------------------ tick
 
     def update(self, frame: SensorFrame) -> EstimatedState:
-        if self.compiled:
+        if self.compiled and self.insole.compiled:  # (the tick runs the compiled scan)
             return self._update_compiled(frame)
         t = frame.t_s
         reasons: list[str] = []
@@ -580,14 +627,18 @@ class Estimator:
             a_ok, ankle, ad = 0.0, 0.0, 0.0
             reasons.append(_joint_reason("ankle", js))
         ins = frame.insole
+        proc = self.insole
+        cells = self._no_cells
         if ins is None or ins.meta.health != _OK:
             reasons.append("insole missing" if ins is None else f"insole {ins.meta.health.name.lower()}")
-            i_ok = contact = fz = my = 0.0
+            i_ok = new = 0.0
         else:
-            proc = self.insole
-            proc.ingest(ins)
-            i_ok, fz, my = 1.0, proc.fz_n, proc.my_nm
-            contact = proc.raw_fz_n if self._contact_raw else fz
+            i_ok = 1.0
+            c = proc.scan_input(ins)
+            if c is None:  # a repeated scan
+                new = 0.0
+            else:
+                new, cells = 1.0, c
         imu = frame.imu
         if imu is not None and imu.meta.health == _OK:
             m_ok = 1.0
@@ -600,8 +651,8 @@ class Estimator:
             l_ok, lfx, lfz, lmy = 1.0, lc.fx_n, lc.fz_n, lc.my_nm
         else:
             l_ok = lfx = lfz = lmy = 0.0
-        self._est_tick(self._es, t, k_ok, knee, kd, a_ok, ankle, ad, i_ok, contact, fz, my,
-                       m_ok, w, x, y, z, gy, l_ok, lfx, lfz, lmy)
+        self._est_tick(self._es, cells, proc._cells, proc._parts, proc.weights, proc._st, t, k_ok, knee, kd,
+                       a_ok, ankle, ad, i_ok, new, m_ok, w, x, y, z, gy, l_ok, lfx, lfz, lmy)
         st, tau, expected, switched = self._es_out.tolist()
         stance = st != 0.0
         if switched:  # the guard object follows the compiled guard (read by no tick)

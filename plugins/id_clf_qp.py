@@ -30,6 +30,7 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
+from framework._estimation_kernel import compiled_entry
 from framework.clf import ResClf, ScalarClf
 from framework.config.base import StrictModel, bounded
 from framework.controller import ControlInputs, Controller, ControllerContext
@@ -55,6 +56,9 @@ U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
 _L0, _L1, _L2 = range(NQ + 1, NQ + 4)  # LAM's three entries, for element writes
 ForceSource = Literal["sensed", "holonomic_zero", "holonomic_estimate"]
 _STANCE = Domain.STANCE
+#: ctrl_tick without the dispatcher's per-call typing (~0.5 us): every array it gets is the
+#: controller's, the model's or daqp's own buffer, or the state's q / qd checked 1-D per tick
+ctrl_tick_entry = compiled_entry(ctrl_tick)
 
 
 class IdClfQpConfig(StrictModel):
@@ -632,9 +636,11 @@ class IdClfQp(Controller[IdClfQpConfig]):
         window = self._window(inputs)
         u_lo, u_hi = (-self.u_max, self.u_max) if window is None else window
         a, bu, bl, sense = self._daqp
-        qp = (self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, state.q, state.qd,
+        q, qd = state.q, state.qd
+        tick = ctrl_tick_entry if q.ndim == 1 and qd.ndim == 1 else ctrl_tick  # (the dispatcher checks)
+        qp = (self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, q, qd,
               1.0 if stance else 0.0, state.phase, state.non_stance_duration_s, u_ankle, f0, f1, f2, g1, g2)
-        ctrl_tick(*qp, u_lo, u_hi)
+        tick(*qp, u_lo, u_hi)
         backend = self.backend
         assert isinstance(backend, DaqpNative)
         res = backend.solve_prepared(self._h, self._f)
@@ -642,7 +648,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
             # as update: a refused narrow window is solved again on the full box, then clamped
             # (the same tick written again with the full box: x_prev has not moved)
             self.window_retries += 1
-            ctrl_tick(*qp, -self.u_max, self.u_max)
+            tick(*qp, -self.u_max, self.u_max)
             res = backend.solve_prepared(self._h, self._f)
         _y, _yd, yd, yd_dot, by, v, lf, lg = self._ws_out.tolist()
         return self._result(res, window, v, lf, lg, self._jy, by, u_ankle, yd, yd_dot)

@@ -79,6 +79,10 @@ def _replay(frames: list[SensorFrame], device: DeviceSpec, config: EstimationCon
         invalid += not a.valid
     g, h = new.guard, old.guard
     assert (g.in_contact, g.t_switch_s, g.switches) == (h.in_contact, h.t_switch_s, h.switches)
+    # the insole processor's outputs and map, read after the compiled tick ran its scan
+    assert new.insole.summary == old.insole.summary
+    assert (new.insole.raw_fz_n, new.insole.fz_n) == (old.insole.raw_fz_n, old.insole.fz_n)
+    assert new.insole.smoothed_map_kpa().tobytes() == old.insole.smoothed_map_kpa().tobytes()
     return stance, invalid, new
 
 
@@ -228,6 +232,8 @@ def test_fallback_when_the_trigonometry_differs(device: DeviceSpec, monkeypatch:
 
 def test_compiled_at_import_once(device: DeviceSpec, walking: list[SensorFrame]) -> None:
     assert len(kernel.est_tick.signatures) == 1
+    # the estimator calls the compiled entry point, not the dispatcher
+    assert Estimator(device, GAIT, 166.0, EstimationConfig())._est_tick is not kernel.est_tick
     est = Estimator(device, GAIT, 166.0, EstimationConfig())
     for frame in walking[:50]:
         est.update(frame)

@@ -101,8 +101,13 @@ def _agree(a: ControllerOutput, b: ControllerOutput) -> None:
 KERNELS = ["ctrl_tick", "qp_tick"]
 
 
+#: the module name each path calls (ctrl_tick through its compiled entry point)
+CALLED = {"ctrl_tick": "ctrl_tick_entry", "qp_tick": "qp_tick"}
+
+
 def _counting(monkeypatch: pytest.MonkeyPatch, kernel: str = "ctrl_tick") -> list[int]:
     calls = [0]
+    kernel = CALLED[kernel]
     real = getattr(id_clf_qp, kernel)
 
     def counted(*args: Any) -> None:
@@ -147,14 +152,14 @@ def test_kernel_tick_agrees_with_numpy_tick_on_random_ticks(device: DeviceSpec, 
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_one_ulp_is_seen(device: DeviceSpec, gait: Gait, kernel: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """A kernel one ulp off in one input (the ankle torque) is seen by the same checks."""
-    real = getattr(id_clf_qp, kernel)
+    real = getattr(id_clf_qp, CALLED[kernel])
 
     def off(*args: Any) -> None:
         args = list(args)
         args[12] = float(np.nextafter(args[12], math.inf))  # u_ankle (argument 12 of both)
         real(*args)
 
-    monkeypatch.setattr(id_clf_qp, kernel, off)
+    monkeypatch.setattr(id_clf_qp, CALLED[kernel], off)
     new = _compiled(IdClfQp, device, kernel)
     old = make_knee_qp(IdClfQp, device, kernel=False)
     seen = 0
@@ -232,6 +237,7 @@ def test_compiled_at_import_once(device: DeviceSpec, gait: Gait) -> None:
     tick; views and buffers of the controller give no second specialisation."""
     kernels = (_kernels.qp_tick, _kernels.ctrl_tick)
     assert [len(k.signatures) for k in kernels] == [1, 1]
+    assert id_clf_qp.ctrl_tick_entry is not _kernels.ctrl_tick  # the compiled entry point
     for kernel in KERNELS:
         ctrl = _compiled(IdClfQp, device, kernel)
         for st in _states(device, gait, 4, 45):
