@@ -340,3 +340,18 @@ def ctrl_tick(ws: Any, a: Any, bu: Any, bl: Any, sense: Any, h_model: Any, jdh: 
             f0, f1, f2, g1, g2, u_lo, u_hi, v, lf, lg)
     ws[O_OUT], ws[O_OUT + 1], ws[O_OUT + 2], ws[O_OUT + 3] = y, ydot, yd, yd_dot
     ws[O_OUT + 4], ws[O_OUT + 5], ws[O_OUT + 6], ws[O_OUT + 7] = by, v, lf, lg
+
+
+@njit(float64(_C1, _C1, float64, float64, float64, float64, float64, float64), cache=True, nogil=True)
+def post_tick(ws: Any, x: Any, clamp: float, low: float, high: float, by: float, lf: float, lg: float) -> float:
+    """``IdClfQp._result`` after a solve, for ``ctrl_tick``'s path: the knee torque clamped
+    into the window (``clamp`` != 0: the solver's tolerance on the bound removed), x copied to
+    x_prev, and the CLF's achieved ``Vdot = LfV + LgV (J_y qdd + b_y)``, returned (J_y . qdd by
+    BLAS ddot, as numpy's ``np.dot`` of two 5-vectors)."""
+    if clamp != 0.0:
+        u = x[NQ]
+        x[NQ] = low if u < low else high if u > high else u
+    for i in range(N_VAR):
+        ws[WS_XPREV + i] = x[i]
+    ydd = np.dot(ws[WS_JYC:WS_JYC + NQ], x[0:NQ]) + by  # the regulated output's acceleration
+    return lf + lg * ydd

@@ -48,7 +48,7 @@ from framework.limits import JointLimits
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins import _kernels
-from plugins._kernels import assemble_small, ctrl_tick, qp_tick
+from plugins._kernels import assemble_small, ctrl_tick, post_tick, qp_tick
 from plugins.qp_backends import INF, DaqpNative, QpResult, make_backend
 
 N_VAR = NQ + 1 + 3 + 1
@@ -56,9 +56,11 @@ U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
 _L0, _L1, _L2 = range(NQ + 1, NQ + 4)  # LAM's three entries, for element writes
 ForceSource = Literal["sensed", "holonomic_zero", "holonomic_estimate"]
 _STANCE = Domain.STANCE
+_X_SHAPE, _F64 = (N_VAR,), np.dtype(np.float64)
 #: ctrl_tick without the dispatcher's per-call typing (~0.5 us): every array it gets is the
 #: controller's, the model's or daqp's own buffer, or the state's q / qd checked 1-D per tick
 ctrl_tick_entry = compiled_entry(ctrl_tick)
+post_tick_entry = compiled_entry(post_tick)  # its x is the solver's (N_VAR,) float64 result
 
 
 class IdClfQpConfig(StrictModel):
@@ -651,7 +653,24 @@ class IdClfQp(Controller[IdClfQpConfig]):
             tick(*qp, -self.u_max, self.u_max)
             res = backend.solve_prepared(self._h, self._f)
         _y, _yd, yd, yd_dot, by, v, lf, lg = self._ws_out.tolist()
-        return self._result(res, window, v, lf, lg, self._jy, by, u_ankle, yd, yd_dot)
+        x = res.x
+        if x is None or x.shape != _X_SHAPE or x.dtype != _F64 or not x.flags.c_contiguous:
+            return self._result(res, window, v, lf, lg, self._jy, by, u_ankle, yd, yd_dot)
+        bound = -self._rate * v
+        # _result's work (the switch blend is off here): clamp, x_prev, Vdot
+        if window is None:
+            vdot = post_tick_entry(self._ws, x, 0.0, 0.0, 0.0, by, lf, lg)
+        else:
+            vdot = post_tick_entry(self._ws, x, 1.0, window[0], window[1], by, lf, lg)
+        self.last_x = x
+        xs = x.tolist()
+        u = xs[U]
+        if self._estimate:
+            self._u_prev[0], self._u_prev[1] = u, u_ankle
+        return ControllerOutput({"knee": u}, clf_v=v, clf_vdot=vdot, clf_bound=bound,
+                                delta=xs[DELTA], qp_status=res.status,
+                                qp_iterations=res.iterations, solve_time_s=res.solve_time_s,
+                                desired_rad={"knee": yd}, desired_vel_rad_s={"knee": yd_dot})
 
 
 class IdClfQpNoSensor(IdClfQp):

@@ -235,14 +235,16 @@ def test_kernel_off_or_inapplicable_keeps_the_numpy_tick(device: DeviceSpec,
 def test_compiled_at_import_once(device: DeviceSpec, gait: Gait) -> None:
     """The signature is explicit: compiled (or loaded from the cache) at import, never on a
     tick; views and buffers of the controller give no second specialisation."""
-    kernels = (_kernels.qp_tick, _kernels.ctrl_tick)
-    assert [len(k.signatures) for k in kernels] == [1, 1]
-    assert id_clf_qp.ctrl_tick_entry is not _kernels.ctrl_tick  # the compiled entry point
+    kernels = (_kernels.qp_tick, _kernels.ctrl_tick, _kernels.post_tick)
+    assert [len(k.signatures) for k in kernels] == [1, 1, 1]
+    # the compiled entry points
+    assert id_clf_qp.ctrl_tick_entry is not _kernels.ctrl_tick
+    assert id_clf_qp.post_tick_entry is not _kernels.post_tick
     for kernel in KERNELS:
         ctrl = _compiled(IdClfQp, device, kernel)
         for st in _states(device, gait, 4, 45):
             ctrl.update(_inputs(st, 1.0))
-    assert [len(k.signatures) for k in kernels] == [1, 1]
+    assert [len(k.signatures) for k in kernels] == [1, 1, 1]
 
 
 def test_output_kernel_with_a_socket_x_phase(device: DeviceSpec, gait: Gait,
