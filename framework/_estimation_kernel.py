@@ -163,7 +163,9 @@ C_LS, C_LSH, C_H, C_MX, C_MZ, C_MP, C_IMU_OFF = 32, 33, 34, 35, 36, 37, 38
 C_PITCH_IMU, C_STANCE_IMU, C_HEEL, C_TOE, C_ADAPT, C_SCUFF, C_PRE_SWING = 39, 40, 41, 42, 43, 44, 45
 C_HAS_GAIT, C_X0, C_SPAN, C_THIGH, C_STANCE_S, C_NS_S = 46, 47, 48, 49, 50, 51
 C_ON, C_OFF, C_DWELL, C_DT, C_FLAT, C_RAW = 52, 53, 54, 55, 56, 57
-EST_SIZE = 58
+# the insole processor's arrays in the same buffer: cells, window, and where each part starts
+C_NCELLS, C_WINDOW, C_O_ST, C_O_W, C_O_RING, C_O_PARTS = 58, 59, 60, 61, 62, 63
+EST_SIZE = 64
 _X, _Z, _PITCH, _KNEE, _ANKLE = 0, 1, 2, 3, 4
 _VX, _VZ, _RATE, _KD, _AD = 5, 6, 7, 8, 9
 
@@ -250,17 +252,21 @@ def _on_switch(es: Any, t: float, was_stance: bool) -> None:
     es[E_T_SWITCH] = t
 
 
-@njit(void(_C1, _C1, _C2, _C2, _C2, _C1, float64, float64, float64, float64, float64, float64,
+@njit(void(_C1, _C1, float64, float64, float64, float64, float64, float64,
            float64, float64, float64, float64, float64, float64, float64, float64, float64, float64,
            float64, float64, float64),
       cache=True, nogil=True)
-def est_tick(es: Any, cells: Any, ring: Any, parts: Any, weights: Any, st: Any, t: float,
+def est_tick(es: Any, cells: Any, t: float,
              knee_ok: float, knee: float, kd: float, ankle_ok: float, ankle: float, ad: float,
              ins_ok: float, new_scan: float, imu_ok: float, qw: float, qx: float, qy: float, qz: float,
              gyro_y: float, lc_ok: float, lfx: float, lfz: float, lmy: float) -> None:
     """``Estimator.update`` from the frame's numbers (the Python reads the frame and checks its
     healths and the insole's sequence number): with ``new_scan`` the insole scan first
-    (:func:`scan` on the processor's arrays); ``es[E_SWITCHED]`` says whether the guard switched."""
+    (:func:`scan` on the processor's arrays, which follow the state in ``es``: one array
+    argument for all); ``es[E_SWITCHED]`` says whether the guard switched."""
+    n, win = int(es[C_NCELLS]), int(es[C_WINDOW])
+    o_st, o_w, o_ring, o_parts = int(es[C_O_ST]), int(es[C_O_W]), int(es[C_O_RING]), int(es[C_O_PARTS])
+    st = es[o_st:o_st + STATE_SIZE]
     if knee_ok != 0.0:
         es[_KNEE], es[_KD] = knee, kd
     if ankle_ok != 0.0:
@@ -268,7 +274,8 @@ def est_tick(es: Any, cells: Any, ring: Any, parts: Any, weights: Any, st: Any, 
     es[E_SWITCHED] = 0.0
     if ins_ok != 0.0:
         if new_scan != 0.0:
-            scan(cells, ring, parts, weights, st)
+            scan(cells, es[o_ring:o_ring + win * n].reshape((win, n)), es[o_parts:o_parts + win * 3].reshape((win, 3)),
+                 es[o_w:o_w + 3 * n].reshape((3, n)), st)
         fz_n = st[FZ]
         # raw: the latest scan's load, a scan ahead of the moving average (opt-in, walking.md)
         contact_fz = st[RAW_FZ] if es[C_RAW] != 0.0 else fz_n

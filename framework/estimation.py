@@ -66,6 +66,10 @@ _RAW_FZ, _COP_Y1 = _scan_kernel.RAW_FZ, _scan_kernel.COP_Y + 1  # the compiled s
 _EXACT_SUM_EVERY = 1000
 
 
+def _round8(k: int) -> int:
+    return (k + 7) // 8 * 8
+
+
 class InsoleProcessor:
     """Gaussian smoothing over the cell grid, moving average over scans, summary.
 
@@ -79,7 +83,8 @@ class InsoleProcessor:
     kernel's import-time check against numpy fails).
     """
 
-    def __init__(self, device: DeviceSpec, sigma_cells: float, window: int, compiled: bool = True) -> None:
+    def __init__(self, device: DeviceSpec, sigma_cells: float, window: int, compiled: bool = True,
+                 head: int = 0) -> None:
         layout = insole_layout(device.foot.insole)
         self.x = layout.x_m
         self.y = layout.y_m
@@ -95,14 +100,28 @@ class InsoleProcessor:
             self.smooth = np.eye(layout.n_cells)
         # rows: Fz, sum(x F), sum(y F) of the smoothed map per kPa of each raw cell
         rows = np.stack([np.ones(layout.n_cells), layout.x_m, layout.y_m])
-        self.weights = np.ascontiguousarray(rows @ self.smooth) * (1000.0 * self.area_m2)
+        weights = np.ascontiguousarray(rows @ self.smooth) * (1000.0 * self.area_m2)
         self.window = window
-        self.n_cells = layout.n_cells
+        n = self.n_cells = layout.n_cells
         self._n_per_kpa = 1000.0 * self.area_m2
-        self._cells = np.zeros((window, layout.n_cells))  # clipped raw scans, for the map
-        self._parts = np.zeros((window, 3))                # per-scan (Fz, sum x F, sum y F)
+        # one buffer (the estimator's compiled tick gets it as one argument; ``head`` floats
+        # in front are its own state): the scan state, the weights, the ring of clipped raw
+        # scans (for the map) and the per-scan (Fz, sum x F, sum y F); each part starts on a
+        # multiple of 8 floats
+        sizes = (_scan_kernel.STATE_SIZE, 3 * n, window * n, window * 3)
+        offsets, at = [], _round8(head)
+        for size in sizes:
+            offsets.append(at)
+            at = _round8(at + size)
+        self.buffer = np.zeros(at)
+        self.offsets = (offsets[0], offsets[1], offsets[2], offsets[3])
+        o_st, o_w, o_ring, o_parts = self.offsets
+        self._st = self.buffer[o_st:o_st + sizes[0]]  # the compiled scan's sums and outputs
+        self.weights = self.buffer[o_w:o_w + sizes[1]].reshape(3, n)
+        self.weights[:] = weights
+        self._cells = self.buffer[o_ring:o_ring + sizes[2]].reshape(window, n)
+        self._parts = self.buffer[o_parts:o_parts + sizes[3]].reshape(window, 3)
         self.compiled = compiled and _scan_kernel.AGREES
-        self._st = np.zeros(_scan_kernel.STATE_SIZE)  # the compiled scan's sums and outputs
         self._scan = _scan_kernel.scan
         self.reset()
 
@@ -414,12 +433,13 @@ class Estimator:
                 # toe-off the trailing toe is still on the ground (docs/decisions/walking.md)
                 f = ph.stance_duration_s / (ph.stance_duration_s + ph.non_stance_duration_s)
                 self._pre_swing_fraction = max(0.0, (NORMATIVE_STANCE_FRACTION - f) / (1.0 - f))
-        self.insole = InsoleProcessor(device, config.insole_sigma_cells, config.insole_window)
+        self.insole = InsoleProcessor(device, config.insole_sigma_cells, config.insole_window,
+                                      head=_scan_kernel.EST_SIZE)
         self.guard = ContactGuard(config.contact_on_n, config.contact_off_n, config.min_domain_s)
         #: the per-tick float work in one compiled call (framework/_estimation_kernel.est_tick,
         #: the same bits; its state lives in ``_es``); False: the Python methods below
         self.compiled = compiled and _scan_kernel.TICK_AGREES and self.insole.compiled
-        self._es = np.zeros(_scan_kernel.EST_SIZE)
+        self._es = self.insole.buffer  # the tick's state first, then the insole's arrays
         k = _scan_kernel
         self._es_q, self._es_qd = self._es[k.E_Q:k.E_Q + 5], self._es[k.E_QD:k.E_QD + 5]
         self._es_socket, self._es_ground = self._es[k.E_SOCKET:k.E_SOCKET + 3], self._es[k.E_GROUND:k.E_GROUND + 3]
@@ -449,7 +469,7 @@ class Estimator:
     def _reset_compiled(self) -> None:
         """The compiled tick's state as :meth:`reset` leaves the Python's, and its constants."""
         k, es = _scan_kernel, self._es
-        es[:] = 0.0
+        es[:k.EST_SIZE] = 0.0  # (the insole's part: its own reset)
         es[k.E_T_SWITCH] = es[k.E_T_LIFT_OFF] = es[k.E_T_PREV] = es[k.E_GUARD_T] = -math.inf
         es[k.E_EXPECTED] = math.nan
         es[k.C_LS], es[k.C_LSH], es[k.C_H] = self._lengths
@@ -466,6 +486,9 @@ class Estimator:
         g = self.guard
         es[k.C_ON], es[k.C_OFF], es[k.C_DWELL] = g.on_n, g.off_n, g.min_dwell_s
         es[k.C_DT], es[k.C_FLAT], es[k.C_RAW] = self.dt, FLAT_FOOT_RAD, float(self._contact_raw)
+        proc = self.insole
+        es[k.C_NCELLS], es[k.C_WINDOW] = proc.n_cells, proc.window
+        es[k.C_O_ST], es[k.C_O_W], es[k.C_O_RING], es[k.C_O_PARTS] = proc.offsets
         es[k.E_STANCE], es[k.E_GUARD_T] = float(g.in_contact), g.t_switch_s
         es[k.E_SWITCHES] = g.switches
 
@@ -651,8 +674,8 @@ class Estimator:
             l_ok, lfx, lfz, lmy = 1.0, lc.fx_n, lc.fz_n, lc.my_nm
         else:
             l_ok = lfx = lfz = lmy = 0.0
-        self._est_tick(self._es, cells, proc._cells, proc._parts, proc.weights, proc._st, t, k_ok, knee, kd,
-                       a_ok, ankle, ad, i_ok, new, m_ok, w, x, y, z, gy, l_ok, lfx, lfz, lmy)
+        self._est_tick(self._es, cells, t, k_ok, knee, kd, a_ok, ankle, ad, i_ok, new, m_ok, w, x, y, z, gy,
+                       l_ok, lfx, lfz, lmy)
         st, tau, expected, switched = self._es_out.tolist()
         stance = st != 0.0
         if switched:  # the guard object follows the compiled guard (read by no tick)

@@ -625,17 +625,24 @@ class IdClfQp(Controller[IdClfQpConfig]):
         call too (``_kernels.ctrl_tick``; the switch blend off), in the same order: forces
         checked first, the window before the kernel."""
         if self._sensed:
-            f0, f1, f2, g1, g2 = self._measured(state)
+            sw = state.socket_wrench
+            f0, f1, f2 = sw.tolist()  # (_measured, inline)
+            _, g1, g2 = state.ground.tolist()
             if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
                 return self._fail(QpStatus.NOT_APPLICABLE, "measured forces missing")
-            self.last_ff[:] = state.socket_wrench
+            self.last_ff[:] = sw
         else:
             g1 = g2 = 0.0
             if self._estimate:
                 self.last_ff[:] = self._estimate_ff(inputs, model)
             f0, f1, f2 = self.last_ff.tolist()
         u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
-        window = self._window(inputs)
+        # _window without its writes of the box: the kernel writes [u_lo, u_hi]
+        limits, window = self.limits, None
+        if limits is not None:
+            applied = inputs.applied_nm.get("knee")
+            if applied is not None:
+                window = limits.torque_window(applied, self.u_max)
         u_lo, u_hi = (-self.u_max, self.u_max) if window is None else window
         a, bu, bl, sense = self._daqp
         q, qd = state.q, state.qd
