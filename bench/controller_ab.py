@@ -7,8 +7,9 @@ alternating order, and compares every output field as bits (NaN-aware): the esti
 state, and the ``ControllerOutput`` of all three ID-CLF-QP variants (the no-sensor and the
 force-estimating variants replay the force-sensing trial's inputs). Timing fields
 (``solve_time_s``) are not compared. The base code is the commit's own
-``framework/{model,estimation,clf}.py`` and ``plugins/{qp_backends,id_clf_qp}.py`` loaded
-under another package name; everything else is shared.
+``framework/{model,estimation,clf,_estimation_kernel}.py`` and
+``plugins/{qp_backends,id_clf_qp,_kernels}.py`` loaded under another package name (the kernels
+compiled from the base's source); everything else is shared.
 
 The replayed controllers get the run's joint limits, so the recorded ``applied_nm`` sets
 their slew window as in the loop. A second section, ``compiled_vs_numpy``, replays the same
@@ -50,7 +51,10 @@ CONFIG = ROOT / "configs" / "sim_rubber_floor.yaml"
 #: the files whose base version is loaded, and the module names their imports use
 SWAPPED = {"framework/model.py": "framework.model", "framework/estimation.py": "framework.estimation",
            "framework/clf.py": "framework.clf", "plugins/qp_backends.py": "plugins.qp_backends",
-           "plugins/id_clf_qp.py": "plugins.id_clf_qp"}
+           "plugins/id_clf_qp.py": "plugins.id_clf_qp",
+           # the compiled kernels too (numba compiles the base's copies in the temporary directory)
+           "framework/_estimation_kernel.py": "framework._estimation_kernel",
+           "plugins/_kernels.py": "plugins._kernels"}
 VARIANTS = ("IdClfQp", "IdClfQpNoSensor", "IdClfQpForceEstimate")
 TIMING = {"solve_time_s"}
 
@@ -61,14 +65,18 @@ def load_base(commit: str, into: Path) -> dict[str, Any]:
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     for path in SWAPPED:
-        text = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:{path}"], check=True,
-                              capture_output=True, text=True).stdout
+        found = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:{path}"], capture_output=True, text=True)
+        if found.returncode != 0:  # not in the base commit (a kernel file added later): skipped
+            continue
+        text = found.stdout
         for other in SWAPPED.values():
-            text = text.replace(f"from {other} import", f"from _ab_base.{other.rsplit('.', 1)[1]} import")
+            pkg_name, name = other.rsplit(".", 1)
+            text = text.replace(f"from {other} import", f"from _ab_base.{name} import")
+            text = text.replace(f"from {pkg_name} import {name}", f"from _ab_base import {name}")
         (pkg / Path(path).name).write_text(text)
     sys.path.insert(0, str(into))
     mods = {m.rsplit(".", 1)[1]: importlib.import_module(f"_ab_base.{m.rsplit('.', 1)[1]}")
-            for m in SWAPPED.values()}
+            for m in SWAPPED.values() if (pkg / f"{m.rsplit('.', 1)[1]}.py").exists()}
     # make_backend resolves the registry's entry points, which name the working tree's
     # module: the base controller gets the base module's backend classes instead
     backends = mods["qp_backends"]
@@ -249,8 +257,11 @@ def compiled_vs_numpy(est_mod: Any, qp_mod: Any, config: Any, context: Controlle
     ests = [est_mod.Estimator(context.device, context.gait_file, context.rate_hz, config.estimation)
             for _ in range(2)]
     ests[1].insole.compiled = False
+    if hasattr(ests[1], "compiled"):  # the estimator's compiled tick (third step)
+        ests[1].compiled = False
     outs, times = alternate([e.update for e in ests], frames)
     result: dict[str, Any] = {"estimator": {"compiled_scan": ests[0].insole.compiled,
+                                            "compiled_tick": bool(getattr(ests[0], "compiled", False)),
                                             "mismatching_ticks": compare(outs[0], outs[1]),
                                             "compiled_us": pct(times[0]), "numpy_us": pct(times[1])}}
     for name in VARIANTS:
@@ -261,7 +272,9 @@ def compiled_vs_numpy(est_mod: Any, qp_mod: Any, config: Any, context: Controlle
             ctrl.activate(inputs[0].state)
             ctrls.append(ctrl)
         outs, times = alternate([c.update for c in ctrls], inputs)
-        result[name] = {"compiled_tick": ctrls[0]._fused, "mismatching_ticks": compare(outs[0], outs[1]),
+        result[name] = {"compiled_tick": ctrls[0]._fused,
+                        "output_in_tick": bool(getattr(ctrls[0], "_fused_output", False)),
+                        "mismatching_ticks": compare(outs[0], outs[1]),
                         "qp_status_equal": all(a.qp_status == b.qp_status for a, b in zip(*outs, strict=True)),
                         "solved": sum(o.ok for o in outs[0]),
                         "compiled_us": pct(times[0]), "numpy_us": pct(times[1]),
