@@ -260,7 +260,8 @@ O_JF0 = O_NCOEF + 6                   # (NQ,): J_f's x row (constant on the devi
 MAX_COEFFS = 16                       # per polynomial: degree <= 15 (the gait files have 6)
 O_COEFFS = O_JF0 + NQ                 # 6 x MAX_COEFFS
 O_OUT = O_COEFFS + 6 * MAX_COEFFS     # 8 results: y, ydot, y_d, yd_dot, b_y, V, LfV, LgV
-WS_SIZE_OUTPUT = O_OUT + 8
+O_FF = O_OUT + 8                      # (3,): F_f of this tick (the controller's ``last_ff``)
+WS_SIZE_OUTPUT = O_FF + 3
 KNEE = 3  # framework.model.KNEE_INDEX (checked by the controller)
 
 
@@ -275,14 +276,18 @@ def _horner(ws: Any, k: int, t: float) -> float:
 
 
 @njit(void(_C1, _A2, _A1, _A1, _SENSE, _A1, _A1, _A1, _A1,
-           float64, float64, float64, float64, float64, float64, float64, float64, float64, float64, float64),
+           float64, float64, float64, float64, float64, float64, float64, float64),
       cache=True, nogil=True)
 def ctrl_tick(ws: Any, a: Any, bu: Any, bl: Any, sense: Any, h_model: Any, jdh: Any, q: Any, qd: Any,
               stance: float, tau: float, ns_expected: float, u_ankle: float,
-              f0: float, f1: float, f2: float, g1: float, g2: float, u_lo: float, u_hi: float) -> None:
+              g1: float, g2: float, u_lo: float, u_hi: float) -> None:
     """``IdClfQp._output`` (with the switch blend off), the PD term ``nu``, the scalar CLF's
-    ``terms`` and then :func:`qp_tick`, in one call. ``ws[O_OUT:O_OUT + 8]`` receives
-    (y, ydot, y_d, yd_dot, b_y, V, LfV, LgV); J_y is the workspace's row ``WS_JYC``.
+    ``terms`` and then :func:`qp_tick`, in one call. F_f is read from ``ws[O_FF:O_FF + 3]`` (the
+    controller's ``last_ff``, written before the call); ``ws[O_OUT:O_OUT + 8]`` receives
+    (y, ydot, y_d, yd_dot, b_y, V, LfV, LgV); J_y is the workspace's row ``WS_JYC``. (17
+    arguments: besides being fewer, CPython 3.11 counts a call with exactly 20 positional
+    arguments as one more generation-0 allocation each time, which ran the collector every
+    ~700 ticks.)
 
     The same operations on the same operands as the Python: Horner in plain floats, the
     phase's pitch terms by libm's cos and sin, ``grad . qd`` by BLAS ddot as numpy's
@@ -337,7 +342,7 @@ def ctrl_tick(ws: Any, a: Any, bu: Any, bl: Any, sense: Any, h_model: Any, jdh: 
     lf = 2.0 * p11 * y * ydot + 2.0 * p12 * ydot * ydot
     lg = 2.0 * (p12 * y + p22 * ydot)
     qp_tick(ws, a, bu, bl, sense, h_model, jdh, q, qd, stance, by, nu, u_ankle,
-            f0, f1, f2, g1, g2, u_lo, u_hi, v, lf, lg)
+            ws[O_FF], ws[O_FF + 1], ws[O_FF + 2], g1, g2, u_lo, u_hi, v, lf, lg)
     ws[O_OUT], ws[O_OUT + 1], ws[O_OUT + 2], ws[O_OUT + 3] = y, ydot, yd, yd_dot
     ws[O_OUT + 4], ws[O_OUT + 5], ws[O_OUT + 6], ws[O_OUT + 7] = by, v, lf, lg
 

@@ -143,7 +143,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self._ek[KNEE_INDEX] = 1.0
         self.x_prev = self._ws[_kernels.WS_XPREV:_kernels.WS_H]
         self.last_x: FloatArray | None = None
-        self.last_ff = np.zeros(3)
+        self.last_ff = self._ws[_kernels.O_FF:_kernels.O_FF + 3]  # (ctrl_tick reads it there)
         self.gait: Gait | None = None
         self.model: DeviceModel | None = None
         self.u_max = 0.0
@@ -630,12 +630,11 @@ class IdClfQp(Controller[IdClfQpConfig]):
             _, g1, g2 = state.ground.tolist()
             if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
                 return self._fail(QpStatus.NOT_APPLICABLE, "measured forces missing")
-            self.last_ff[:] = sw
+            self.last_ff[:] = sw  # F_f for the kernel (the workspace's O_FF)
         else:
             g1 = g2 = 0.0
             if self._estimate:
                 self.last_ff[:] = self._estimate_ff(inputs, model)
-            f0, f1, f2 = self.last_ff.tolist()
         u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
         # _window without its writes of the box: the kernel writes [u_lo, u_hi]
         limits, window = self.limits, None
@@ -648,7 +647,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
         q, qd = state.q, state.qd
         tick = ctrl_tick_entry if q.ndim == 1 and qd.ndim == 1 else ctrl_tick  # (the dispatcher checks)
         qp = (self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, q, qd,
-              1.0 if stance else 0.0, state.phase, state.non_stance_duration_s, u_ankle, f0, f1, f2, g1, g2)
+              1.0 if stance else 0.0, state.phase, state.non_stance_duration_s, u_ankle, g1, g2)
         tick(*qp, u_lo, u_hi)
         backend = self.backend
         assert isinstance(backend, DaqpNative)

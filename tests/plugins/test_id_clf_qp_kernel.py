@@ -329,3 +329,29 @@ def test_kernel_tick_agrees_on_recorded_ticks(device: DeviceSpec, recorded: list
         solved += a.ok
     assert len(recorded) == 400 and 100 < stance < 350  # both domains in the replay
     assert solved >= 390
+
+
+def test_the_compiled_tick_leaves_the_collector_alone(device: DeviceSpec, gait: Gait) -> None:
+    """Net generation-0 allocations per update stay near zero (a call with exactly 20
+    positional arguments counted one each in CPython 3.11: ctrl_tick had 20, and the
+    collector then ran every ~700 ticks); no tracked objects are left behind."""
+    import gc
+
+    ctrl = make_knee_qp(IdClfQp, device)
+    states = _states(device, gait, 60, 49)
+    for st in states:
+        ctrl.update(_inputs(st, 1.0))
+    inputs = [_inputs(st, 1.0) for st in states] * 10
+    gc.collect()
+    gc.disable()
+    try:
+        gc.collect()
+        count0, objects0 = gc.get_count()[0], len(gc.get_objects())
+        for inp in inputs:
+            ctrl.update(inp)
+        grown = gc.get_count()[0] - count0
+        del inp
+        left = len(gc.get_objects()) - objects0
+    finally:
+        gc.enable()
+    assert len(inputs) == 600 and grown < 60 and left <= 2
