@@ -683,9 +683,11 @@ class Estimator:
             g.in_contact, g.t_switch_s, g.switches = stance, float(self._es[k.E_GUARD_T]), int(self._es[k.E_SWITCHES])
         if not stance and not m_ok:
             reasons.append("imu missing" if imu is None else "imu unhealthy")
+        # every field positional (keywords cost ~0.7 us more; the field order is pinned by
+        # tests/foundation/test_estimation_kernel.py)
         return EstimatedState(t, self._es_q.copy(), self._es_qd.copy(), _STANCE if stance else _NON_STANCE, tau,
-                              self._es_socket.copy(), self._es_ground.copy(), stance, valid=not reasons,
-                              reason="; ".join(reasons), non_stance_duration_s=expected)
+                              self._es_socket.copy(), self._es_ground.copy(), stance, not reasons,
+                              "; ".join(reasons), expected)
 
     def _trailing_toe(self, fz: float, t: float) -> bool:
         """True while a load that rose in pre-swing is ignored: the trailing toe pushing off,

@@ -673,10 +673,10 @@ class IdClfQp(Controller[IdClfQpConfig]):
         u = xs[U]
         if self._estimate:
             self._u_prev[0], self._u_prev[1] = u, u_ankle
-        return ControllerOutput({"knee": u}, clf_v=v, clf_vdot=vdot, clf_bound=bound,
-                                delta=xs[DELTA], qp_status=res.status,
-                                qp_iterations=res.iterations, solve_time_s=res.solve_time_s,
-                                desired_rad={"knee": yd}, desired_vel_rad_s={"knee": yd_dot})
+        # positional (keywords cost ~1 us more here; the order is pinned by
+        # tests/plugins/test_id_clf_qp_kernel.py::test_outputs_built_positionally)
+        return ControllerOutput({"knee": u}, v, vdot, bound, xs[DELTA], res.status, res.iterations,
+                                res.solve_time_s, {"knee": yd}, {"knee": yd_dot})
 
 
 class IdClfQpNoSensor(IdClfQp):

@@ -355,3 +355,16 @@ def test_the_compiled_tick_leaves_the_collector_alone(device: DeviceSpec, gait: 
     finally:
         gc.enable()
     assert len(inputs) == 600 and grown < 60 and left <= 2
+
+
+def test_outputs_built_positionally() -> None:
+    """ctrl_tick's path and the estimator's compiled tick build ControllerOutput and
+    EstimatedState with positional arguments (cheaper): the field order they rely on."""
+    import dataclasses
+
+    assert [f.name for f in dataclasses.fields(ControllerOutput)][:10] == [
+        "torque_nm", "clf_v", "clf_vdot", "clf_bound", "delta", "qp_status", "qp_iterations",
+        "solve_time_s", "desired_rad", "desired_vel_rad_s"]
+    assert [f.name for f in dataclasses.fields(EstimatedState)] == [
+        "t_s", "q", "qd", "domain", "phase", "socket_wrench", "ground", "in_contact", "valid", "reason",
+        "non_stance_duration_s"]
