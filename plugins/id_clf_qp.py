@@ -56,7 +56,7 @@ U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
 _L0, _L1, _L2 = range(NQ + 1, NQ + 4)  # LAM's three entries, for element writes
 ForceSource = Literal["sensed", "holonomic_zero", "holonomic_estimate"]
 _STANCE = Domain.STANCE
-_X_SHAPE, _F64 = (N_VAR,), np.dtype(np.float64)
+_X_SHAPE, _X_STRIDES, _F64 = (N_VAR,), (8,), np.dtype(np.float64)  # the solver's x, contiguous
 #: ctrl_tick without the dispatcher's per-call typing (~0.5 us): every array it gets is the
 #: controller's, the model's or daqp's own buffer, or the state's q / qd checked 1-D per tick
 ctrl_tick_entry = compiled_entry(ctrl_tick)
@@ -660,7 +660,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
             res = backend.solve_prepared(self._h, self._f)
         _y, _yd, yd, yd_dot, by, v, lf, lg = self._ws_out.tolist()
         x = res.x
-        if x is None or x.shape != _X_SHAPE or x.dtype != _F64 or not x.flags.c_contiguous:
+        if x is None or x.shape != _X_SHAPE or x.dtype is not _F64 or x.strides != _X_STRIDES:
             return self._result(res, window, v, lf, lg, self._jy, by, u_ankle, yd, yd_dot)
         bound = -self._rate * v
         # _result's work (the switch blend is off here): clamp, x_prev, Vdot
