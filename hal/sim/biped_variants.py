@@ -3,7 +3,7 @@ on the fixed contact"): every switch of :class:`hal.sim.biped_human.BipedControl
 that an earlier step measured, at the value its reason fixes, run on seeds 1-3 and ranked by
 the criterion written in biped.md before the runs.
 
-``python -m hal.sim.biped_variants [seconds] [--only name,...] [--workers N]`` prints one JSON
+``python -m hal.sim.biped_variants [seconds] [--only name,...] [--seeds 1,2,3] [--workers N]`` prints one JSON
 object per run (as :func:`hal.sim.biped_measure.measure`, plus ``variant``, ``seed`` and the
 criterion's ``walking_s``) and then the ranking. Nothing is tuned here: it measures.
 """
@@ -22,13 +22,17 @@ GAIT_STRIDE_S = 1.43
 TIE_S = 0.3
 
 _C = "sim.human.params.controller."
+#: biped4's switches, off (the earlier variants stay what they were when the default moved).
+_OFF = [f"{_C}weight_acceptance_fraction=0.0", f"{_C}preswing_gains=false", f"{_C}push_off=false",
+        f"{_C}transfer_speed_feedback=false", f"{_C}swing_time_floor=none", f"{_C}prosthesis_step_bound=false",
+        f"{_C}hip_extension_nm_per_rad=0.0"]
 #: The first step's controller: joint PDs, the gait's foot placement, no waiting, the gait's
 #: torques as feedforward.
 _PD = [f"{_C}wbc=false", f"{_C}wait_for_knee=false", f"{_C}foot_placement=gait", f"{_C}feedforward=1.0",
-       f"{_C}weight_transfer_fraction=0.0"]
+       f"{_C}weight_transfer_fraction=0.0", *_OFF]
 #: The second step's default: the stance QP, capture-point placement, waiting for the knee.
 _QP = [f"{_C}wbc=true", f"{_C}wait_for_knee=true", f"{_C}foot_placement=capture", f"{_C}feedforward=1.0",
-       f"{_C}weight_transfer_fraction=0.0"]
+       f"{_C}weight_transfer_fraction=0.0", *_OFF]
 
 #: name -> overrides, each complete over the switches above (the runs do not depend on the
 #: shipped default). "default" is the second step's default, the one shipped before biped3.
@@ -76,6 +80,51 @@ VARIANTS: dict[str, list[str]] = {
                                         f"{_C}foot_placement=capture"],
     "adopted+weight_transfer+hip_extension": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
                                               f"{_C}hip_extension_nm_per_rad=400"],
+    # biped4 (biped.md "Fourth step"): judged on seeds 1-3 and 4-6 against adopted+weight_transfer;
+    # "biped4" (= "adopted+weight_transfer+acceptance+preswing") was its first adoption,
+    # "biped4+push_off" its second and "biped4p+hip_extension" its third, the default since
+    "biped4": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+               f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true", f"{_C}swing_time_floor=none"],
+    **{f"biped4+{k}": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                       f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true",
+                       f"{_C}swing_time_floor=none", f"{_C}{v}"]
+       for k, v in (("push_off", "push_off=true"), ("hip_extension", "hip_extension_nm_per_rad=400"),
+                    ("capture", "foot_placement=capture"), ("speed", "stance_speed_feedback=true"),
+                    ("phase_needs_contact", "phase_needs_contact=true"), ("torso_needs_load", "torso_needs_load=true"),
+                    ("push", "transfer_speed_feedback=true"), ("c_d_0", "c_d=0.0"), ("swing_ik", "swing_ik=true"),
+                    ("step_bound", "prosthesis_step_bound=true"))},
+    **{f"biped4p+{k}": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                        f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true", f"{_C}push_off=true",
+                        *[f"{_C}{x}" for x in v]]
+       for k, v in (("wait", ["wait_for_knee=true"]),
+                    ("wait_behind", ["wait_for_knee=true", "wait_behind_foot_only=true"]),
+                    ("min_domain_0.9", ["min_domain_fraction=0.9"]), ("clearance_feedback", ["clearance_feedback=true"]),
+                    ("vaulting", ["vaulting_m=0.02"]), ("push_off_hold", ["push_off_hold=true"]),
+                    ("no_stance_ankle_tracking", ["stance_ankle_tracking=false"]),
+                    ("normalise_step", ["normalise_step=true"]), ("clearance_0", ["swing_clearance_m=0.0"]),
+                    ("hip_extension", ["hip_extension_nm_per_rad=400"]), ("push", ["transfer_speed_feedback=true"]),
+                    ("phase_needs_contact", ["phase_needs_contact=true"]), ("c_d_0", ["c_d=0.0"]),
+                    ("wbc", ["wbc=true"]), ("step_bound", ["prosthesis_step_bound=true"]),
+                    ("floor_ps", ["swing_time_floor=prosthesis_stance"]), ("speed", ["stance_speed_feedback=true"]))},
+    "biped4+floor_ps": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                        f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true",
+                        f"{_C}swing_time_floor=prosthesis_stance"],
+    "biped4+floor_both": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                          f"{_C}weight_acceptance_fraction=0.1", f"{_C}preswing_gains=true",
+                          f"{_C}swing_time_floor=both"],
+    "adopted+weight_transfer+acceptance": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                           f"{_C}weight_acceptance_fraction=0.1"],
+    "adopted+weight_transfer+push": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                     f"{_C}transfer_speed_feedback=true"],
+    "adopted+weight_transfer+acceptance+push": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                                f"{_C}weight_acceptance_fraction=0.1",
+                                                f"{_C}transfer_speed_feedback=true"],
+    "adopted+weight_transfer+preswing": [*_PD, f"{_C}feedforward=0.0", f"{_C}weight_transfer_fraction=0.5",
+                                         f"{_C}preswing_gains=true"],
+    "adopted+weight_transfer+acceptance+preswing": [*_PD, f"{_C}feedforward=0.0",
+                                                    f"{_C}weight_transfer_fraction=0.5",
+                                                    f"{_C}weight_acceptance_fraction=0.1",
+                                                    f"{_C}preswing_gains=true"],
     "adopted+both": [*_PD, f"{_C}feedforward=0.0", f"{_C}torso_needs_load=true",
                      f"{_C}weight_transfer_fraction=0.5"],
 }
@@ -133,7 +182,9 @@ def main(argv: list[str]) -> None:
         names = argv[argv.index("--only") + 1].split(",")
     workers = int(argv[argv.index("--workers") + 1]) if "--workers" in argv else 2
     extra = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
-    jobs = [(n, seed, seconds, extra) for n in names for seed in (1, 2, 3)]
+    # seeds 1-3 are the ranking's set; "--seeds 4,5,6" the second set that checks it (biped4)
+    seeds = [int(x) for x in argv[argv.index("--seeds") + 1].split(",")] if "--seeds" in argv else [1, 2, 3]
+    jobs = [(n, seed, seconds, extra) for n in names for seed in seeds]
     runs = []
     with ProcessPoolExecutor(workers, initializer=_nice) as pool:
         for run in pool.map(_one, jobs):
