@@ -66,6 +66,10 @@ _RAW_FZ, _COP_Y1 = _scan_kernel.RAW_FZ, _scan_kernel.COP_Y + 1  # the compiled s
 _EXACT_SUM_EVERY = 1000
 
 
+def _round8(k: int) -> int:
+    return (k + 7) // 8 * 8
+
+
 class InsoleProcessor:
     """Gaussian smoothing over the cell grid, moving average over scans, summary.
 
@@ -79,7 +83,8 @@ class InsoleProcessor:
     kernel's import-time check against numpy fails).
     """
 
-    def __init__(self, device: DeviceSpec, sigma_cells: float, window: int, compiled: bool = True) -> None:
+    def __init__(self, device: DeviceSpec, sigma_cells: float, window: int, compiled: bool = True,
+                 head: int = 0) -> None:
         layout = insole_layout(device.foot.insole)
         self.x = layout.x_m
         self.y = layout.y_m
@@ -95,14 +100,28 @@ class InsoleProcessor:
             self.smooth = np.eye(layout.n_cells)
         # rows: Fz, sum(x F), sum(y F) of the smoothed map per kPa of each raw cell
         rows = np.stack([np.ones(layout.n_cells), layout.x_m, layout.y_m])
-        self.weights = np.ascontiguousarray(rows @ self.smooth) * (1000.0 * self.area_m2)
+        weights = np.ascontiguousarray(rows @ self.smooth) * (1000.0 * self.area_m2)
         self.window = window
-        self.n_cells = layout.n_cells
+        n = self.n_cells = layout.n_cells
         self._n_per_kpa = 1000.0 * self.area_m2
-        self._cells = np.zeros((window, layout.n_cells))  # clipped raw scans, for the map
-        self._parts = np.zeros((window, 3))                # per-scan (Fz, sum x F, sum y F)
+        # one buffer (the estimator's compiled tick gets it as one argument; ``head`` floats
+        # in front are its own state): the scan state, the weights, the ring of clipped raw
+        # scans (for the map) and the per-scan (Fz, sum x F, sum y F); each part starts on a
+        # multiple of 8 floats
+        sizes = (_scan_kernel.STATE_SIZE, 3 * n, window * n, window * 3)
+        offsets, at = [], _round8(head)
+        for size in sizes:
+            offsets.append(at)
+            at = _round8(at + size)
+        self.buffer = np.zeros(at)
+        self.offsets = (offsets[0], offsets[1], offsets[2], offsets[3])
+        o_st, o_w, o_ring, o_parts = self.offsets
+        self._st = self.buffer[o_st:o_st + sizes[0]]  # the compiled scan's sums and outputs
+        self.weights = self.buffer[o_w:o_w + sizes[1]].reshape(3, n)
+        self.weights[:] = weights
+        self._cells = self.buffer[o_ring:o_ring + sizes[2]].reshape(window, n)
+        self._parts = self.buffer[o_parts:o_parts + sizes[3]].reshape(window, 3)
         self.compiled = compiled and _scan_kernel.AGREES
-        self._st = np.zeros(_scan_kernel.STATE_SIZE)  # the compiled scan's sums and outputs
         self._scan = _scan_kernel.scan
         self.reset()
 
@@ -117,9 +136,54 @@ class InsoleProcessor:
         st[_scan_kernel.N_PER_KPA] = self._n_per_kpa
         st[_scan_kernel.WINDOW] = self.window
         st[_scan_kernel.EXACT_EVERY] = _EXACT_SUM_EVERY
-        self.fz_n = self.my_nm = self.cop_x_m = self.cop_y_m = 0.0
-        self.raw_fz_n = 0.0  # the latest scan's plain cell sum (contact detection)
+        self._set(0.0, 0.0, 0.0, 0.0, 0.0)
         self._summary: InsoleSummary | None = _ZERO_SUMMARY
+
+    def _set(self, raw_fz: float, fz: float, my: float, cop_x: float, cop_y: float) -> None:
+        # the outputs as floats; ``_in_state``: they are in the scan state instead (written by
+        # the estimator's compiled tick, which runs the scan itself), read on demand
+        self._raw_fz, self._fz, self._my, self._cop_x, self._cop_y = raw_fz, fz, my, cop_x, cop_y
+        self._in_state = False
+
+    def _outputs(self) -> tuple[float, float, float, float, float]:
+        if self._in_state:
+            self._set(*self._st[_RAW_FZ:_COP_Y1].tolist())
+        return self._raw_fz, self._fz, self._my, self._cop_x, self._cop_y
+
+    @property
+    def raw_fz_n(self) -> float:
+        """The latest scan's plain cell sum (contact detection)."""
+        return self._outputs()[0]
+
+    @property
+    def fz_n(self) -> float:
+        return self._outputs()[1]
+
+    @property
+    def my_nm(self) -> float:
+        return self._outputs()[2]
+
+    @property
+    def cop_x_m(self) -> float:
+        return self._outputs()[3]
+
+    @property
+    def cop_y_m(self) -> float:
+        return self._outputs()[4]
+
+    def scan_input(self, frame: InsoleFrame) -> FloatArray | None:
+        """The frame's cells for a compiled scan (C-contiguous float64, the layout's size), or
+        None for a repeated sequence number (not counted twice); the caller runs the scan."""
+        seq = frame.meta.seq
+        if seq == self._last_seq:
+            return None
+        cells = np.asarray(frame.cells_kpa, dtype=float)
+        if cells.shape != (self.n_cells,):
+            raise ValueError(f"insole frame has {cells.size} cells, layout has {self.n_cells}")
+        self._last_seq = seq
+        self._summary = None
+        self._in_state = True
+        return cells if cells.flags.c_contiguous else np.ascontiguousarray(cells)
 
     @property
     def summary(self) -> InsoleSummary:
@@ -147,13 +211,13 @@ class InsoleProcessor:
                 cells = np.ascontiguousarray(cells)
             st = self._st
             self._scan(cells, self._cells, self._parts, self.weights, st)
-            self.raw_fz_n, self.fz_n, self.my_nm, self.cop_x_m, self.cop_y_m = st[_RAW_FZ:_COP_Y1].tolist()
+            self._set(*st[_RAW_FZ:_COP_Y1].tolist())
             self._summary = None
             return
         head = self._head
         row = self._cells[head]
         np.maximum(cells, 0.0, out=row)
-        self.raw_fz_n = float(row.sum()) * self._n_per_kpa
+        raw_fz = float(row.sum()) * self._n_per_kpa
         old = self._parts[head]
         ofz, oxf, oyf = old.tolist()
         np.dot(self.weights, row, out=old)  # the new scan's parts replace the oldest's
@@ -173,9 +237,9 @@ class InsoleProcessor:
         fz = self._s_fz * inv
         if fz > 1e-9:
             my = self._s_xf * inv
-            self.fz_n, self.my_nm, self.cop_x_m, self.cop_y_m = fz, my, my / fz, self._s_yf * inv / fz
+            self._set(raw_fz, fz, my, my / fz, self._s_yf * inv / fz)
         else:
-            self.fz_n = self.my_nm = self.cop_x_m = self.cop_y_m = 0.0
+            self._set(raw_fz, 0.0, 0.0, 0.0, 0.0)
         self._summary = None
 
     def smoothed_map_kpa(self) -> FloatArray:
@@ -342,7 +406,7 @@ class Estimator:
     """
 
     def __init__(self, device: DeviceSpec, gait_file: str | None, rate_hz: float,
-                 config: EstimationConfig, base_dir: str = "") -> None:
+                 config: EstimationConfig, base_dir: str = "", compiled: bool = True) -> None:
         self.device = device
         self.config = config
         self.dt = 1.0 / rate_hz
@@ -369,8 +433,20 @@ class Estimator:
                 # toe-off the trailing toe is still on the ground (docs/decisions/walking.md)
                 f = ph.stance_duration_s / (ph.stance_duration_s + ph.non_stance_duration_s)
                 self._pre_swing_fraction = max(0.0, (NORMATIVE_STANCE_FRACTION - f) / (1.0 - f))
-        self.insole = InsoleProcessor(device, config.insole_sigma_cells, config.insole_window)
+        self.insole = InsoleProcessor(device, config.insole_sigma_cells, config.insole_window,
+                                      head=_scan_kernel.EST_SIZE)
         self.guard = ContactGuard(config.contact_on_n, config.contact_off_n, config.min_domain_s)
+        #: the per-tick float work in one compiled call (framework/_estimation_kernel.est_tick,
+        #: the same bits; its state lives in ``_es``); False: the Python methods below
+        self.compiled = compiled and _scan_kernel.TICK_AGREES and self.insole.compiled
+        self._es = self.insole.buffer  # the tick's state first, then the insole's arrays
+        k = _scan_kernel
+        self._es_q, self._es_qd = self._es[k.E_Q:k.E_Q + 5], self._es[k.E_QD:k.E_QD + 5]
+        self._es_socket, self._es_ground = self._es[k.E_SOCKET:k.E_SOCKET + 3], self._es[k.E_GROUND:k.E_GROUND + 3]
+        self._es_out = self._es[k.E_STANCE:k.E_SWITCHED + 1]
+        # the compiled entry point: every array is this estimator's own or a checked scan
+        self._est_tick = _scan_kernel.compiled_entry(_scan_kernel.est_tick)
+        self._no_cells = np.zeros(self.insole.n_cells)  # the cells argument when there is no scan
         self.reset()
 
     def reset(self) -> None:
@@ -388,6 +464,33 @@ class Estimator:
         self._tau = 0.0
         self._expected_ns = math.nan
         self._trailing = False          # a pre-swing load of the trailing toe is being ignored
+        self._reset_compiled()
+
+    def _reset_compiled(self) -> None:
+        """The compiled tick's state as :meth:`reset` leaves the Python's, and its constants."""
+        k, es = _scan_kernel, self._es
+        es[:k.EST_SIZE] = 0.0  # (the insole's part: its own reset)
+        es[k.E_T_SWITCH] = es[k.E_T_LIFT_OFF] = es[k.E_T_PREV] = es[k.E_GUARD_T] = -math.inf
+        es[k.E_EXPECTED] = math.nan
+        es[k.C_LS], es[k.C_LSH], es[k.C_H] = self._lengths
+        es[k.C_MX], es[k.C_MZ], es[k.C_MP] = self._mount
+        es[k.C_IMU_OFF] = self._imu_offset
+        es[k.C_PITCH_IMU], es[k.C_STANCE_IMU] = float(self._pitch_from_imu), float(self._stance_imu)
+        es[k.C_HEEL], es[k.C_TOE] = self._heel_x, self._toe_x
+        es[k.C_ADAPT], es[k.C_SCUFF], es[k.C_PRE_SWING] = float(self._adapt_swing), self._scuff_s, \
+            self._pre_swing_fraction
+        if self.gait is not None:
+            ph = self._stance_phase
+            es[k.C_HAS_GAIT], es[k.C_X0], es[k.C_SPAN], es[k.C_THIGH] = 1.0, ph.x0, ph.span, ph.thigh
+            es[k.C_STANCE_S], es[k.C_NS_S] = self._stance_s, self._non_stance_s
+        g = self.guard
+        es[k.C_ON], es[k.C_OFF], es[k.C_DWELL] = g.on_n, g.off_n, g.min_dwell_s
+        es[k.C_DT], es[k.C_FLAT], es[k.C_RAW] = self.dt, FLAT_FOOT_RAD, float(self._contact_raw)
+        proc = self.insole
+        es[k.C_NCELLS], es[k.C_WINDOW] = proc.n_cells, proc.window
+        es[k.C_O_ST], es[k.C_O_W], es[k.C_O_RING], es[k.C_O_PARTS] = proc.offsets
+        es[k.E_STANCE], es[k.E_GUARD_T] = float(g.in_contact), g.t_switch_s
+        es[k.E_SWITCHES] = g.switches
 
     # ------------------------------------------------------------------ pieces
 
@@ -484,6 +587,8 @@ class Estimator:
     # ------------------------------------------------------------------ tick
 
     def update(self, frame: SensorFrame) -> EstimatedState:
+        if self.compiled and self.insole.compiled:  # (the tick runs the compiled scan)
+            return self._update_compiled(frame)
         t = frame.t_s
         reasons: list[str] = []
         self._read_joints(frame, reasons)
@@ -525,6 +630,64 @@ class Estimator:
                               _STANCE if stance else _NON_STANCE, self._tau, np.array(socket),
                               np.array(ground), stance, valid=not reasons, reason="; ".join(reasons),
                               non_stance_duration_s=self._expected_ns)
+
+    def _update_compiled(self, frame: SensorFrame) -> EstimatedState:
+        """:meth:`update` with the float work in ``est_tick``: the frame's reads, the health
+        checks, the reasons and the insole scan stay here (the same order of effects)."""
+        t = frame.t_s
+        reasons: list[str] = []
+        joints = frame.joints
+        js = joints.get("knee")
+        if js is not None and js.meta.health == _OK:
+            k_ok, knee, kd = 1.0, js.position_rad, js.velocity_rad_s
+        else:
+            k_ok, knee, kd = 0.0, 0.0, 0.0
+            reasons.append(_joint_reason("knee", js))
+        js = joints.get("ankle")
+        if js is not None and js.meta.health == _OK:
+            a_ok, ankle, ad = 1.0, js.position_rad, js.velocity_rad_s
+        else:
+            a_ok, ankle, ad = 0.0, 0.0, 0.0
+            reasons.append(_joint_reason("ankle", js))
+        ins = frame.insole
+        proc = self.insole
+        cells = self._no_cells
+        if ins is None or ins.meta.health != _OK:
+            reasons.append("insole missing" if ins is None else f"insole {ins.meta.health.name.lower()}")
+            i_ok = new = 0.0
+        else:
+            i_ok = 1.0
+            c = proc.scan_input(ins)
+            if c is None:  # a repeated scan
+                new = 0.0
+            else:
+                new, cells = 1.0, c
+        imu = frame.imu
+        if imu is not None and imu.meta.health == _OK:
+            m_ok = 1.0
+            w, x, y, z = imu.quat_wxyz.tolist()
+            gy = float(imu.gyro_rad_s[1])
+        else:
+            m_ok = w = x = y = z = gy = 0.0
+        lc = frame.load_cell
+        if lc is not None and lc.meta.health == _OK:
+            l_ok, lfx, lfz, lmy = 1.0, lc.fx_n, lc.fz_n, lc.my_nm
+        else:
+            l_ok = lfx = lfz = lmy = 0.0
+        self._est_tick(self._es, cells, t, k_ok, knee, kd, a_ok, ankle, ad, i_ok, new, m_ok, w, x, y, z, gy,
+                       l_ok, lfx, lfz, lmy)
+        st, tau, expected, switched = self._es_out.tolist()
+        stance = st != 0.0
+        if switched:  # the guard object follows the compiled guard (read by no tick)
+            g, k = self.guard, _scan_kernel
+            g.in_contact, g.t_switch_s, g.switches = stance, float(self._es[k.E_GUARD_T]), int(self._es[k.E_SWITCHES])
+        if not stance and not m_ok:
+            reasons.append("imu missing" if imu is None else "imu unhealthy")
+        # every field positional (keywords cost ~0.7 us more; the field order is pinned by
+        # tests/foundation/test_estimation_kernel.py)
+        return EstimatedState(t, self._es_q.copy(), self._es_qd.copy(), _STANCE if stance else _NON_STANCE, tau,
+                              self._es_socket.copy(), self._es_ground.copy(), stance, not reasons,
+                              "; ".join(reasons), expected)
 
     def _trailing_toe(self, fz: float, t: float) -> bool:
         """True while a load that rose in pre-swing is ignored: the trailing toe pushing off,
