@@ -374,8 +374,11 @@ TICK_AGREES = tick_agrees()
 def compiled_entry(dispatcher: Any) -> Any:
     """The compiled function behind a one-signature numba dispatcher, called without the
     dispatcher's per-call type resolution (~0.03 us an argument, ~0.6 us for ``est_tick``).
-    Its unboxing checks each array's dtype and layout but not its number of dimensions, so
-    only arrays of known shape may be passed (the callers' own buffers, checked inputs).
+    Its unboxing checks no shape and only the item size of a dtype: a float32 or int32 array
+    is refused, an int64 one is read as float64 bits, and a strided array passed where the
+    signature says C layout is read as contiguous memory (measured: no error, wrong values;
+    tests/plugins/test_id_clf_qp_kernel.py). So only arrays of known shape, dtype and layout
+    may be passed (the callers' own buffers, inputs checked per call).
     Anything else than one compiled signature: the dispatcher itself."""
     sigs = getattr(dispatcher, "signatures", None)
     if not sigs or len(sigs) != 1:

@@ -57,8 +57,18 @@ _L0, _L1, _L2 = range(NQ + 1, NQ + 4)  # LAM's three entries, for element writes
 ForceSource = Literal["sensed", "holonomic_zero", "holonomic_estimate"]
 _STANCE = Domain.STANCE
 _X_SHAPE, _X_STRIDES, _F64 = (N_VAR,), (8,), np.dtype(np.float64)  # the solver's x, contiguous
+_Q_SHAPE = (NQ,)
+
+
+def _native_vector(a: FloatArray) -> bool:
+    """An array the compiled entry point may be given as it is: it checks no shape, and an
+    int64 array (float64's item size) is read as float64 bits (measured: no error, wrong
+    values). Strided arrays are copied too, so a kernel signature may ask for C layout."""
+    return a.shape == _Q_SHAPE and a.dtype is _F64 and a.strides == _X_STRIDES
+
+
 #: ctrl_tick without the dispatcher's per-call typing (~0.5 us): every array it gets is the
-#: controller's, the model's or daqp's own buffer, or the state's q / qd checked 1-D per tick
+#: controller's, the model's or daqp's own buffer, or the state's q / qd checked per tick (_native_vector)
 ctrl_tick_entry = compiled_entry(ctrl_tick)
 post_tick_entry = compiled_entry(post_tick)  # its x is the solver's (N_VAR,) float64 result
 
@@ -645,7 +655,10 @@ class IdClfQp(Controller[IdClfQpConfig]):
         u_lo, u_hi = (-self.u_max, self.u_max) if window is None else window
         a, bu, bl, sense = self._daqp
         q, qd = state.q, state.qd
-        tick = ctrl_tick_entry if q.ndim == 1 and qd.ndim == 1 else ctrl_tick  # (the dispatcher checks)
+        if not (_native_vector(q) and _native_vector(qd)):  # another estimator's arrays: copied
+            # (a wrong length never gets here: model.compute refused it)
+            q, qd = np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(qd, dtype=np.float64)
+        tick = ctrl_tick_entry
         qp = (self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, q, qd,
               1.0 if stance else 0.0, state.phase, state.non_stance_duration_s, u_ankle, g1, g2)
         tick(*qp, u_lo, u_hi)

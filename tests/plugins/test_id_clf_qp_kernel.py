@@ -368,3 +368,29 @@ def test_outputs_built_positionally() -> None:
     assert [f.name for f in dataclasses.fields(EstimatedState)] == [
         "t_s", "q", "qd", "domain", "phase", "socket_wrench", "ground", "in_contact", "valid", "reason",
         "non_stance_duration_s"]
+
+
+def test_another_estimators_arrays_are_copied_not_misread(device: DeviceSpec, gait: Gait) -> None:
+    """The compiled entry point reads an int64 array as float64 bits without an error; a state
+    carrying int64 or strided q / qd (another estimator's, a replay's views) gets the same bits
+    as its contiguous float64 copy; a wrong length raises before the kernel."""
+    st = _states(device, gait, 3, seed=11)[1]
+    whole_q, whole_qd = np.round(st.q * 4.0) / 4.0, np.round(st.qd)  # values an int64 array holds exactly
+    as_float = EstimatedState(st.t_s, whole_q, whole_qd, st.domain, st.phase, st.socket_wrench, st.ground, True)
+    ref = _compiled(IdClfQp, device, "ctrl_tick").update(_inputs(as_float, 0.5))
+    assert ref.ok
+    ints = EstimatedState(st.t_s, np.round(whole_q).astype(np.int64), whole_qd.astype(np.int64), st.domain,
+                          st.phase, st.socket_wrench, st.ground, True)
+    ints_ref = EstimatedState(st.t_s, ints.q.astype(float), ints.qd.astype(float), st.domain, st.phase,
+                              st.socket_wrench, st.ground, True)
+    _agree(_compiled(IdClfQp, device, "ctrl_tick").update(_inputs(ints_ref, 0.5)),
+           _compiled(IdClfQp, device, "ctrl_tick").update(_inputs(ints, 0.5)))
+    wide = np.zeros((5, 2))
+    wide[:, 0], wide[:, 1] = whole_q, whole_qd
+    strided = EstimatedState(st.t_s, wide[:, 0], wide[:, 1], st.domain, st.phase, st.socket_wrench, st.ground,
+                             True)
+    assert not strided.q.flags.c_contiguous
+    _agree(ref, _compiled(IdClfQp, device, "ctrl_tick").update(_inputs(strided, 0.5)))
+    short = EstimatedState(st.t_s, st.q[:4].copy(), st.qd, st.domain, st.phase, st.socket_wrench, st.ground, True)
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):  # the manager's fallback names it
+        _compiled(IdClfQp, device, "ctrl_tick").update(_inputs(short, 0.5))
