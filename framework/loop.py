@@ -20,8 +20,7 @@ import numpy as np
 
 import hal
 from framework.config.models import RunConfig
-from framework.controller import ControlInputs
-from framework.manager import ControllerManager, TickDecision
+from framework.manager import ControllerManager, SlotRuntime, TickDecision
 from framework.registry import Registry, default_registry
 from framework.safety import SafetyEvent, SafetyFlag, SafetyLayer
 from framework.scheduler import (
@@ -38,13 +37,20 @@ from framework.signals import (
     EstimatedState,
     Health,
     JointCommand,
+    QpStatus,
     SensorFrame,
 )
 from framework.telemetry import STAGES, MailboxServer, TelemetryWriter, empty_tick
 from framework.telemetry import commands as cmds
 from framework.telemetry.metadata import KIND_INPUTS, RunMetadata
-from framework.telemetry.pack import SlotState, TickSnapshot, pack_tick, use_compiled_writer
-from framework.telemetry.record import MAX_DEVICES
+from framework.telemetry.pack import (
+    RecordBuffer,
+    SlotState,
+    TickSnapshot,
+    pack_tick,
+    use_compiled_writer,
+)
+from framework.telemetry.record import MAX_DEVICES, TICK_DTYPE
 from framework.trial.scoring import MIN_DOMAIN_S, StepCounter, score_arrays
 from hal.interfaces import HardwareLayer
 
@@ -59,6 +65,11 @@ _DRIVES_LOST = int(SafetyFlag.DRIVES_LOST)
 MAX_SUMMARY_EVENTS = 2000
 _NO_INPUTS: frozenset[str] = frozenset()
 _ESTIMATE_FAILED = frozenset({"load_cell", "insole", "imu"})
+_NOT_APPLICABLE = int(QpStatus.NOT_APPLICABLE)
+#: the joint-only estimate's constant record values: domain, phase, in_contact (R_DOMAIN ...
+#: R_IN_CONTACT); est_ground (the NaN triple) and socket_wrench (zeros), R_EST_GROUND ...
+_JOINT_ONLY_SCALARS = [int(_NON_STANCE), 0.0, int(False)]
+_JOINT_ONLY_WRENCHES = _NAN3.tolist() + np.zeros(3).tolist()
 
 
 class Estimator(Protocol):
@@ -68,16 +79,36 @@ class Estimator(Protocol):
 class JointOnlyEstimator:
     """For runs without a gait (bench stand): joints only, socket fixed."""
 
+    def __init__(self) -> None:
+        self._record: list[Any] | None = None
+
+    def bind_record(self, values: list[Any] | None) -> bool:
+        """Opt in to the tick record buffer: :meth:`update` stores the estimate's record
+        values (``q`` ... ``socket_wrench``) into ``values`` as it makes them."""
+        self._record = values
+        return True
+
     def update(self, frame: SensorFrame) -> EstimatedState:
         q = np.zeros(5)
         qd = np.zeros(5)
-        for offset, joint in enumerate(JOINTS):
-            state = frame.joints.get(joint)
-            if state is not None:
-                q[3 + offset] = state.position_rad
-                qd[3 + offset] = state.velocity_rad_s
+        joints = frame.joints
+        knee, ankle = joints.get("knee"), joints.get("ankle")  # JOINTS, unrolled
+        kp = kv = ap = av = 0.0
+        if knee is not None:
+            q[3] = kp = knee.position_rad
+            qd[3] = kv = knee.velocity_rad_s
+        if ankle is not None:
+            q[4] = ap = ankle.position_rad
+            qd[4] = av = ankle.velocity_rad_s
+        record = self._record
+        if record is not None:
+            # as pack.py packs the estimate: q, qd, domain, phase, in_contact; a value stored in
+            # q went through the same double conversion struct makes (one that numpy takes and
+            # struct refuses, e.g. a numeric string, sends the tick to pack_tick)
+            record[3:16] = [0.0, 0.0, 0.0, kp, ap, 0.0, 0.0, 0.0, kv, av, *_JOINT_ONLY_SCALARS]
+            record[74:80] = _JOINT_ONLY_WRENCHES
         return EstimatedState(frame.t_s, q, qd, _NON_STANCE, 0.0, np.zeros(3), _NAN3.copy(), False,
-                              bool(frame.joints))
+                              bool(joints))
 
 
 def build_estimator(config: RunConfig) -> Estimator:
@@ -167,6 +198,11 @@ class ControlLoop:
         # paced, every period starts with cold caches, where numpy's element writes measured
         # faster than the compiled writer; unpaced (lockstep), the compiled one is faster
         use_compiled_writer(self.rec, self.blank, not self.scheduler.realtime)
+        # the tick record buffer (docs/architecture.md): when the layer and the estimator both
+        # opt in, they store their record values as they make them and the loop packs the
+        # list in one struct call instead of gathering a snapshot; otherwise pack_tick
+        self._record: RecordBuffer | None = None
+        self.use_record_buffer(True)
         self.world_us = np.zeros(self.stats.capacity)
         self.events: list[dict[str, Any]] = []
         self.events_dropped = 0
@@ -187,8 +223,11 @@ class ControlLoop:
         # slot's active controller or fallback state changed (a swap, a fallback edge)
         self._joint_slots = [(JOINTS.index(name), runtime) for name, runtime in manager.slots.items()
                              if name in JOINTS]
-        self._slot_seen: list[tuple[str, bool]] = []
+        self._slot_seen = -1  # SlotRuntime.changes when the list was built (-1: never)
         self._slot_cache: list[SlotState] = []
+        self._slot_stored: list[SlotState] | None = None  # the slot list _slot_values were made from
+        self._slot_values: list[Any] = []
+        self._slot_blank = -1
         self._last_devices: tuple[Any, ...] = ()
         self._failing: set[str] = set()
         self._failure_run = 0
@@ -230,6 +269,26 @@ class ControlLoop:
             raise
         return loop
 
+    def use_record_buffer(self, on: bool) -> bool:
+        """Pack through the tick record buffer when the layer and the estimator both take
+        it (``on``), or always with :func:`pack_tick`. Returns whether the buffer is used."""
+        self._record = None
+        # an estimator or a layer without bind_record (any other implementation) does not store
+        bind_estimator = getattr(self.estimator, "bind_record", None)
+        bind_hal = getattr(self.hal, "bind_record", None)
+        if on and bind_estimator is not None and bind_hal is not None and self.rec.dtype == TICK_DTYPE:
+            try:
+                buffer = RecordBuffer(self.rec, self.blank)
+            except ValueError:  # the record is not the layout the buffer was written for
+                buffer = None
+            if buffer is not None and bind_hal(buffer.values) and bind_estimator(buffer.values):
+                self._record = buffer
+        if self._record is None:
+            for bind in (bind_hal, bind_estimator):
+                if bind is not None:
+                    bind(None)
+        return self._record is not None
+
     def metadata(self) -> RunMetadata:
         devices = self.hal.devices()[:MAX_DEVICES]
         truth_source = next((s.name for s in self.services if s.truth() is not None), None)
@@ -258,6 +317,9 @@ class ControlLoop:
         self.t = t
         failed: list[str] = []
         t0 = clock()
+        record = self._record
+        if record is not None:
+            record.begin()  # this tick's values start as the blank's
         try:
             self._handle_commands(t)
         except Exception as exc:
@@ -286,7 +348,7 @@ class ControlLoop:
             # the common tick: every input usable, no set built
             unusable = (inputs_status.unusable | unusable_extra
                         if inputs_status.stale or inputs_status.faulted or unusable_extra else _NO_INPUTS)
-            decision = self.manager.update(ControlInputs(t, self.dt, state, frame, {}, self._applied), unusable)
+            decision = self.manager.update_from(t, self.dt, state, frame, self._applied, unusable)
         except Exception as exc:  # the manager guards each controller; this is the manager itself
             failed.append(self._stage_failed(t, "control", exc))
             decision = TickDecision(dict.fromkeys(self.joint_names, 0.0), {}, set(), set(self.manager.order))
@@ -318,10 +380,15 @@ class ControlLoop:
             if self._walking_on:
                 self.walking.update(t, int(state.domain), self._knee(frame), self._knee_desired(decision))
             truth = self.services.truth()
-            pack_tick(self.rec, self.blank, TickSnapshot(
-                self.seq, t, time.time_ns(), frame, state, decision.outputs, decision.torques, torques,
-                self._slot_states(), int(flags), self.safety.estopped, self.trial_active, lateness_us,
-                self.stats.overruns, self.walking.steps, stages, truth[1] if truth is not None else None))
+            # the buffer holds what the layer and the estimator stored this tick only if both
+            # ran (no stage failed) and the frame was joints-only; a truth sample is packed here
+            if (record is None or failed or truth is not None or not self._store_tick(
+                    record.values, t, decision, torques, int(flags), lateness_us, stages)
+                    or not record.commit()):
+                pack_tick(self.rec, self.blank, TickSnapshot(
+                    self.seq, t, time.time_ns(), frame, state, decision.outputs, decision.torques, torques,
+                    self._slot_states(), int(flags), self.safety.estopped, self.trial_active, lateness_us,
+                    self.stats.overruns, self.walking.steps, stages, truth[1] if truth is not None else None))
             if self.telemetry is not None:
                 self.telemetry.ticks.publish(self.rec)
             self._publish_events(t)
@@ -365,6 +432,50 @@ class ControlLoop:
             return False
         return True
 
+    def _store_tick(self, values: list[Any], t: float, decision: TickDecision, torques: dict[str, float],
+                    flags: int, lateness_us: float, stages: tuple[float, ...]) -> bool:
+        """The loop's own record values into the buffer, as ``pack.py`` packs them from a
+        snapshot (the controllers' outputs, the torques, the slots and the tick's counters).
+        False: a slot state the buffer does not place (pack_tick decides)."""
+        values[0], values[1], values[2] = self.seq, t, time.time_ns()
+        knee_output = None
+        for output in decision.outputs.values():  # a later output's values win, as in pack.py
+            desired = output.desired_rad
+            if desired:
+                if "knee" in desired:
+                    values[23], values[25] = desired["knee"], output.desired_vel_rad_s.get("knee", math.nan)
+                if "ankle" in desired:
+                    values[24], values[26] = desired["ankle"], output.desired_vel_rad_s.get("ankle", math.nan)
+            if "knee" in output.torque_nm:
+                knee_output = output
+            if output.contact_domain >= 0:
+                values[16] = output.contact_domain
+        if knee_output is not None:
+            values[31:38] = (knee_output.clf_v, knee_output.clf_vdot, knee_output.clf_bound, knee_output.delta,
+                             int(knee_output.qp_status), knee_output.qp_iterations, knee_output.solve_time_s * 1e6)
+        else:
+            values[35] = _NOT_APPLICABLE
+        ctrl = decision.torques
+        values[27:31] = (ctrl.get("knee", 0.0), ctrl.get("ankle", 0.0), torques.get("knee", 0.0),
+                         torques.get("ankle", 0.0))
+        slots = self._slot_states()
+        record = self._record
+        blank_reads = record.blank_reads if record is not None else -1
+        # the slots' record values change with the list (or a blank read again) only
+        if slots is not self._slot_stored or blank_reads != self._slot_blank:
+            self._slot_blank = blank_reads
+            stored = values[38:42]
+            for slot in slots:
+                index = slot.joint_index
+                if index != 0 and index != 1:
+                    return False
+                stored[index], stored[2 + index] = slot.active_index, slot.fallback_active
+            self._slot_stored, self._slot_values = slots, stored
+        values[38:42] = self._slot_values
+        values[104:116] = (*stages, lateness_us, self.stats.overruns, flags, self.safety.estopped,
+                           self.trial_active, self.walking.steps)
+        return True
+
     @staticmethod
     def _knee(frame: SensorFrame) -> float:
         knee = frame.joints.get("knee")
@@ -380,17 +491,12 @@ class ControlLoop:
     def _slot_states(self) -> list[SlotState]:
         """The joint slots' states; the same list object until one of them changes (the
         list is never mutated: a change builds a new one)."""
-        seen = self._slot_seen
-        slots = self._joint_slots
-        if len(seen) == len(slots):
-            for (name, fallback), (_index, runtime) in zip(seen, slots, strict=True):
-                if name != runtime.active_name or fallback != runtime.fallback_active:
-                    break
-            else:
-                return self._slot_cache
-        self._slot_seen = [(runtime.active_name, runtime.fallback_active) for _index, runtime in slots]
+        changes = SlotRuntime.changes  # moves whenever a slot's active name or fallback changed
+        if changes == self._slot_seen:
+            return self._slot_cache
+        self._slot_seen = changes
         self._slot_cache = [SlotState(index, runtime.names.index(runtime.active_name), runtime.fallback_active)
-                            for index, runtime in slots]
+                            for index, runtime in self._joint_slots]
         return self._slot_cache
 
     # -- commands -----------------------------------------------------------
@@ -404,9 +510,10 @@ class ControlLoop:
             kind = "command_rejected" if error else "command_applied"
             self._event(t, kind, f"{command.id} {name}{': ' + error if error else ''}", command.who,
                         ref=command.id)
-        for _raw, why in self.mailbox.rejected:
-            self._event(t, "command_rejected", f"malformed: {why}", "mailbox")
-        self.mailbox.rejected.clear()
+        if self.mailbox.rejected:
+            for _raw, why in self.mailbox.rejected:
+                self._event(t, "command_rejected", f"malformed: {why}", "mailbox")
+            self.mailbox.rejected.clear()
 
     def _on_estop(self, t: float, command: cmds.Estop, who: str) -> str | None:
         self.safety.estop(t, command.reason, who)
@@ -454,7 +561,9 @@ class ControlLoop:
     def _collect_notices(self, t: float) -> bool:
         """Service events into the record; a stop request ends the run this tick."""
         events, stops = self.services.drain()
-        events = [("hal", ev) for ev in self.hal.drain_events()] + events
+        hal_events = self.hal.drain_events()
+        if hal_events:
+            events = [("hal", ev) for ev in hal_events] + events
         for source, event in events:
             self._event(t, event.kind, event.detail, source)
         for stop in stops:

@@ -13,9 +13,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any
+from typing import Any, ClassVar
 
 from framework.config.base import PluginSpec
 from framework.config.models import RunConfig
@@ -23,7 +24,11 @@ from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.limits import joint_limits
 from framework.registry import CONTROLLERS, Registry
 from framework.safety import SafetyEvent
-from framework.signals import ControllerOutput, EstimatedState, QpStatus
+from framework.signals import ControllerOutput, EstimatedState, QpStatus, SensorFrame
+
+_NO_SLOTS: frozenset[str] = frozenset()
+_RECORDED = frozenset({"active_name", "fallback_active"})  # the SlotRuntime fields the tick record shows
+_UNSET = object()
 
 
 class ControllerLoadError(Exception):
@@ -62,6 +67,15 @@ class SlotRuntime:
     ramp: Ramp | None = None
     pending: tuple[str, Controller[Any], str] | None = None  # (name, instance, who)
     standing_by: bool = False  # another slot's controller commands this joint (activate on stepping in)
+    #: how many times any slot's recorded state (``active_name``, ``fallback_active``) changed
+    #: value: the loop rebuilds the record's slot states when this moved (one int compare a tick)
+    changes: ClassVar[int] = 0
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        # counted here, not at each assignment, so no writer of these two can be missed
+        if name in _RECORDED and getattr(self, name, _UNSET) != value:
+            SlotRuntime.changes += 1
+        object.__setattr__(self, name, value)
 
     @property
     def active(self) -> Controller[Any]:
@@ -76,8 +90,7 @@ class TickDecision:
     failed_slots: set[str] = field(default_factory=set)
 
 
-def _finite(output: ControllerOutput, joints: tuple[str, ...]) -> bool:
-    torque = output.torque_nm
+def _finite(torque: dict[str, float], joints: tuple[str, ...]) -> bool:
     for joint in joints:  # noqa: SIM110 - all() over a generator costs a frame per joint
         if not math.isfinite(torque.get(joint, math.nan)):
             return False
@@ -246,23 +259,35 @@ class ControllerManager:
 
     # ----- per tick -----------------------------------------------------
     def update(self, base: ControlInputs, unusable: frozenset[str]) -> TickDecision:
+        return self.update_from(base.t_s, base.dt_s, base.state, base.sensors, base.applied_nm, unusable)
+
+    def update_from(self, t_s: float, dt_s: float, state: EstimatedState, sensors: SensorFrame,
+                    applied: Mapping[str, float], unusable: frozenset[str]) -> TickDecision:
+        """:meth:`update` from the inputs' fields (the loop's tick: no base ``ControlInputs``
+        is built only to be taken apart; each slot gets its own)."""
         torques: dict[str, float] = {}
         outputs: dict[str, ControllerOutput] = {}
         decision = TickDecision(torques, outputs)
-        standby = self._standby() if self._takeover else set()
+        # without a take-over candidate no slot stands by and no partner steps in (only
+        # _fallback_with_standby sets partner flags): the per-slot bookkeeping is skipped
+        takeover = self._takeover
+        standby = self._standby() if takeover else _NO_SLOTS
+        slots = self.slots
         for slot_name in self.order:
-            if slot_name in standby:
-                self.slots[slot_name].standing_by = True
+            if takeover and slot_name in standby:
+                slots[slot_name].standing_by = True
                 continue
-            slot = self.slots[slot_name]
-            inputs = ControlInputs(base.t_s, base.dt_s, base.state, base.sensors, dict(torques), base.applied_nm)
-            self._partner_flags = {}
+            slot = slots[slot_name]
+            inputs = ControlInputs(t_s, dt_s, state, sensors, dict(torques), applied)
+            if takeover:
+                self._partner_flags = {}
             output, used_fallback, failed = self._run_slot(slot, inputs, unusable, standby)
-            for partner, (used, bad) in self._partner_flags.items():  # standby slots that stepped in
-                if used:
-                    decision.fallback_slots.add(partner)
-                if bad:
-                    decision.failed_slots.add(partner)
+            if takeover:
+                for partner, (used, bad) in self._partner_flags.items():  # standby slots that stepped in
+                    if used:
+                        decision.fallback_slots.add(partner)
+                    if bad:
+                        decision.failed_slots.add(partner)
             if slot.ramp is not None:
                 output = self._blend(slot, inputs, output)
             for joint in slot.active.commanded_joints():
@@ -276,9 +301,9 @@ class ControllerManager:
 
     def _run_slot(self, slot: SlotRuntime, inputs: ControlInputs, unusable: frozenset[str],
                   standby: set[str] | frozenset[str] = frozenset()) -> tuple[ControllerOutput, bool, bool]:
-        active = slot.active
+        active = slot.candidates[slot.active_name]  # slot.active without the property call
         joints = active.commanded_joints()
-        missing = active.needs & unusable
+        missing = active.needs & unusable if unusable else unusable  # the common tick: nothing unusable
         reason = ""
         failed = False
         if missing:
@@ -289,11 +314,12 @@ class ControllerManager:
                 if not output.ok:
                     reason = output.reason or f"controller reported failure (qp status {QpStatus(output.qp_status).name})"
                     failed = True
-                elif not _finite(output, joints):
+                elif not _finite(output.torque_nm, joints):
                     reason = "non-finite torque"
                     failed = True
                 else:
-                    self._leave_fallback(slot, inputs.t_s)
+                    if slot.fallback_active:
+                        self._leave_fallback(slot, inputs.t_s)
                     return output, False, False
             except Exception as exc:
                 reason = f"{type(exc).__name__}: {exc}"
@@ -353,7 +379,7 @@ class ControllerManager:
         if slot.fallback is not None:
             try:
                 output = slot.fallback.update(inputs)
-                if output.ok and _finite(output, joints):
+                if output.ok and _finite(output.torque_nm, joints):
                     slot.fallback_failed = False
                     return output, True, failed
             except Exception as exc:

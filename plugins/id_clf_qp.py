@@ -30,12 +30,14 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
+from framework._estimation_kernel import compiled_entry
 from framework.clf import ResClf, ScalarClf
 from framework.config.base import StrictModel, bounded
 from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.estimation import FLAT_FOOT_RAD, SocketWrenchObserver
 from framework.gait import (
     SWITCH_BLEND_S,
+    Bezier,
     Gait,
     StancePhase,
     SwitchBlend,
@@ -46,7 +48,7 @@ from framework.limits import JointLimits
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins import _kernels
-from plugins._kernels import assemble_small, qp_tick
+from plugins._kernels import assemble_small, ctrl_tick, post_tick, qp_tick
 from plugins.qp_backends import INF, DaqpNative, QpResult, make_backend
 
 N_VAR = NQ + 1 + 3 + 1
@@ -54,6 +56,21 @@ U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
 _L0, _L1, _L2 = range(NQ + 1, NQ + 4)  # LAM's three entries, for element writes
 ForceSource = Literal["sensed", "holonomic_zero", "holonomic_estimate"]
 _STANCE = Domain.STANCE
+_X_SHAPE, _X_STRIDES, _F64 = (N_VAR,), (8,), np.dtype(np.float64)  # the solver's x, contiguous
+_Q_SHAPE = (NQ,)
+
+
+def _native_vector(a: FloatArray) -> bool:
+    """An array the compiled entry point may be given as it is: it checks no shape, and an
+    int64 array (float64's item size) is read as float64 bits (measured: no error, wrong
+    values). Strided arrays are copied too, so a kernel signature may ask for C layout."""
+    return a.shape == _Q_SHAPE and a.dtype is _F64 and a.strides == _X_STRIDES
+
+
+#: ctrl_tick without the dispatcher's per-call typing (~0.5 us): every array it gets is the
+#: controller's, the model's or daqp's own buffer, or the state's q / qd checked per tick (_native_vector)
+ctrl_tick_entry = compiled_entry(ctrl_tick)
+post_tick_entry = compiled_entry(post_tick)  # its x is the solver's (N_VAR,) float64 result
 
 
 class IdClfQpConfig(StrictModel):
@@ -126,15 +143,17 @@ class IdClfQp(Controller[IdClfQpConfig]):
             buf.lb, buf.ub, buf.a_eq, buf.b_eq, buf.a_in, buf.b_in)
         # one workspace for the compiled tick: its header holds constants, and J_y / J_h,
         # x_prev, H and f are views into it that the numpy path uses as plain arrays
-        self._ws = np.zeros(_kernels.WS_SIZE)
+        self._ws = np.zeros(_kernels.WS_SIZE_OUTPUT)
+        self._ws_out = self._ws[_kernels.O_OUT:_kernels.O_OUT + 8]  # ctrl_tick's results
         self._h = self._ws[_kernels.WS_H:_kernels.WS_F].reshape(N_VAR, N_VAR)
         self._f = self._ws[_kernels.WS_F:_kernels.WS_R]
         self._fused = False  # set in configure: the compiled tick applies
+        self._fused_output = False  # ... and with the output, PD and CLF terms in it (ctrl_tick)
         self._ek = np.zeros(NQ)
         self._ek[KNEE_INDEX] = 1.0
         self.x_prev = self._ws[_kernels.WS_XPREV:_kernels.WS_H]
         self.last_x: FloatArray | None = None
-        self.last_ff = np.zeros(3)
+        self.last_ff = self._ws[_kernels.O_FF:_kernels.O_FF + 3]  # (ctrl_tick reads it there)
         self.gait: Gait | None = None
         self.model: DeviceModel | None = None
         self.u_max = 0.0
@@ -183,7 +202,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self._ff: tuple[float, float, float] = (0.0, 0.0, 0.0)
         n_rows = _kernels.N_ROWS
         self._r = self._ws[_kernels.WS_R:_kernels.WS_RV].reshape(n_rows, N_VAR)
-        self._rv = self._ws[_kernels.WS_RV:_kernels.WS_SIZE]
+        self._rv = self._ws[_kernels.WS_RV:_kernels.WS_RV + n_rows]
         self._r_out, self._r_c = self._r[0, :NQ], self._r[1:4, :NQ]
         self._rv_head, self._rv_reg = self._rv[0:4], self._rv[4:4 + N_VAR]
         self._neg_sqrt_2sigma = -math.sqrt(2.0 * p.sigma)
@@ -267,6 +286,33 @@ class IdClfQp(Controller[IdClfQpConfig]):
         ws[k.K_SW_SENSED:k.K_SW_SENSED + 3] = self._sw_sensed_stance
         ws[k.K_SW_CONTACT:k.K_SW_CONTACT + 3] = self._sw_contact
         ws[k.K_C_OUT] = self._c_out
+        self._init_fused_output()
+
+    def _init_fused_output(self) -> None:
+        """Whether the output, the PD term and the CLF terms go into the compiled tick too
+        (``_kernels.ctrl_tick``), and its constants: with the switch blend off (its correction
+        is then exactly 0: the Python's ``y - 0.0`` is ``y``) and Horner curves that fit."""
+        assert self.model is not None
+        k, ws = _kernels, self._ws
+        curves = self._knee_curves
+        self._fused_output = bool(
+            self._fused and self.config.switch_blend_s == 0.0 and KNEE_INDEX == k.KNEE
+            and all(isinstance(c, Bezier) and len(c._c0) <= k.MAX_COEFFS for c in curves))
+        if not self._fused_output:
+            return
+        ws[k.O_KP], ws[k.O_KD] = self.kp, self.kd
+        sc = self.scalar
+        ws[k.O_P11], ws[k.O_P12], ws[k.O_P22] = sc.p11, sc.p12, sc.p22
+        ws[k.O_SPAN], ws[k.O_NS_S] = self._span, self._non_stance_s
+        ws[k.O_THIGH] = self._phase.thigh
+        ws[k.O_PHASE_JAC] = float(self._phase_in_jacobian)
+        ws[k.O_JF0:k.O_JF0 + NQ] = self.model.J_f[0]
+        for i, curve in enumerate(curves):
+            for d, coeffs in enumerate((curve._c0, curve._c1, curve._c2)):
+                slot = 3 * i + d
+                ws[k.O_NCOEF + slot] = len(coeffs)
+                base = k.O_COEFFS + slot * k.MAX_COEFFS
+                ws[base:base + len(coeffs)] = coeffs
 
     def activate(self, state: EstimatedState) -> None:
         self._blend.reset()
@@ -492,6 +538,8 @@ class IdClfQp(Controller[IdClfQpConfig]):
             return self._fail(QpStatus.NOT_APPLICABLE, f"state invalid: {state.reason}")
         model.compute(state.q, state.qd)
         stance = state.domain == _STANCE
+        if self._fused_output:
+            return self._update_fused_output(inputs, state, model, stance)
         if self._fused:
             return self._update_fused(inputs, state, model, stance)
         jc, jdc = self._contact(state, model, stance)
@@ -579,6 +627,69 @@ class IdClfQp(Controller[IdClfQpConfig]):
             qp_tick(*qp, -self.u_max, self.u_max, v, lf, lg)
             res = backend.solve_prepared(self._h, self._f)
         return self._result(res, window, v, lf, lg, jy, by, u_ankle, yd, yd_dot)
+
+
+    def _update_fused_output(self, inputs: ControlInputs, state: EstimatedState, model: DeviceModel,
+                             stance: bool) -> ControllerOutput:
+        """:meth:`_update_fused` with ``_output``, ``nu`` and the CLF terms inside the compiled
+        call too (``_kernels.ctrl_tick``; the switch blend off), in the same order: forces
+        checked first, the window before the kernel."""
+        if self._sensed:
+            sw = state.socket_wrench
+            f0, f1, f2 = sw.tolist()  # (_measured, inline)
+            _, g1, g2 = state.ground.tolist()
+            if not (isfinite(f0) and isfinite(f1) and isfinite(f2) and isfinite(g1) and isfinite(g2)):
+                return self._fail(QpStatus.NOT_APPLICABLE, "measured forces missing")
+            self.last_ff[:] = sw  # F_f for the kernel (the workspace's O_FF)
+        else:
+            g1 = g2 = 0.0
+            if self._estimate:
+                self.last_ff[:] = self._estimate_ff(inputs, model)
+        u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
+        # _window without its writes of the box: the kernel writes [u_lo, u_hi]
+        limits, window = self.limits, None
+        if limits is not None:
+            applied = inputs.applied_nm.get("knee")
+            if applied is not None:
+                window = limits.torque_window(applied, self.u_max)
+        u_lo, u_hi = (-self.u_max, self.u_max) if window is None else window
+        a, bu, bl, sense = self._daqp
+        q, qd = state.q, state.qd
+        if not (_native_vector(q) and _native_vector(qd)):  # another estimator's arrays: copied
+            # (a wrong length never gets here: model.compute refused it)
+            q, qd = np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(qd, dtype=np.float64)
+        tick = ctrl_tick_entry
+        qp = (self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, q, qd,
+              1.0 if stance else 0.0, state.phase, state.non_stance_duration_s, u_ankle, g1, g2)
+        tick(*qp, u_lo, u_hi)
+        backend = self.backend
+        assert isinstance(backend, DaqpNative)
+        res = backend.solve_prepared(self._h, self._f)
+        if res.x is None and window is not None:
+            # as update: a refused narrow window is solved again on the full box, then clamped
+            # (the same tick written again with the full box: x_prev has not moved)
+            self.window_retries += 1
+            tick(*qp, -self.u_max, self.u_max)
+            res = backend.solve_prepared(self._h, self._f)
+        _y, _yd, yd, yd_dot, by, v, lf, lg = self._ws_out.tolist()
+        x = res.x
+        if x is None or x.shape != _X_SHAPE or x.dtype is not _F64 or x.strides != _X_STRIDES:
+            return self._result(res, window, v, lf, lg, self._jy, by, u_ankle, yd, yd_dot)
+        bound = -self._rate * v
+        # _result's work (the switch blend is off here): clamp, x_prev, Vdot
+        if window is None:
+            vdot = post_tick_entry(self._ws, x, 0.0, 0.0, 0.0, by, lf, lg)
+        else:
+            vdot = post_tick_entry(self._ws, x, 1.0, window[0], window[1], by, lf, lg)
+        self.last_x = x
+        xs = x.tolist()
+        u = xs[U]
+        if self._estimate:
+            self._u_prev[0], self._u_prev[1] = u, u_ankle
+        # positional (keywords cost ~1 us more here; the order is pinned by
+        # tests/plugins/test_id_clf_qp_kernel.py::test_outputs_built_positionally)
+        return ControllerOutput({"knee": u}, v, vdot, bound, xs[DELTA], res.status, res.iterations,
+                                res.solve_time_s, {"knee": yd}, {"knee": yd_dot})
 
 
 class IdClfQpNoSensor(IdClfQp):
