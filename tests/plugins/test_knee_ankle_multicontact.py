@@ -1,0 +1,71 @@
+"""knee_ankle_id_clf_qp on the optimiser's multi-contact gait (issue 15 item 2, fourth session).
+
+The gait is measured against the normative fit and not adopted by the criterion written before
+the runs (docs/decisions/knee-ankle.md, "Fourth session"): the shipped configs keep the
+normative gait, and the multi-contact gait stays one override away
+(``--set gait=optimized_subject1_multicontact``). These tests pin both: the configs' choice,
+and that the override really drives the two-joint QP with the multi-contact curves (the real
+loop in lockstep, simulated rubber floor, seed 1).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from framework.config.loader import load_config
+from framework.gait import load_gait
+from framework.loop import ControlLoop
+from framework.signals import Domain
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+TERRAINS = ("rubber_floor", "track", "grass", "sidewalk")
+MULTICONTACT = "optimized_subject1_multicontact"
+
+
+@pytest.mark.parametrize("terrain", TERRAINS)
+def test_configs_keep_the_normative_gait(terrain: str) -> None:
+    config = load_config(CONFIGS / f"sim_knee_ankle_{terrain}.yaml")
+    assert Path(config.gait).name == "normative.yaml"
+    assert config.controllers.slots["ankle"].type == "knee_ankle_id_clf_qp"
+
+
+def run(overrides: list[str], duration_s: float) -> tuple[np.ndarray, list[dict[str, object]], int]:
+    config = load_config(CONFIGS / "sim_knee_ankle_rubber_floor.yaml", [
+        *overrides, "scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false"])
+    loop = ControlLoop.from_config(config, telemetry=False)
+    loop.services.start()
+    loop.hal.start()
+    ticks: list[np.ndarray] = []
+    try:
+        for i in range(int(duration_s / loop.dt)):
+            keep = loop.tick(i, i * loop.dt, 0.0)
+            ticks.append(loop.rec.copy())
+            if not keep:
+                break
+    finally:
+        loop.hal.stop()
+        loop.services.stop()
+    return np.array(ticks), list(loop.events), loop.walking.steps
+
+
+@pytest.mark.slow
+def test_multicontact_gait_drives_the_two_joint_qp() -> None:
+    record, events, steps = run([f"gait={MULTICONTACT}"], 8.0)
+    assert not [e for e in events if e["kind"] in ("fall", "fallback")]
+    assert len(record) >= int(7.9 * 166) and steps >= 8  # ran the whole 8 s
+    multicontact = load_gait(CONFIGS / "gaits" / f"{MULTICONTACT}.yaml")
+    normative = load_gait(CONFIGS / "gaits" / "normative.yaml")
+    # ticks in a stance sub-domain of the two-joint QP (not its fallback pair)
+    qp = (record["contact_domain"] > 0) & (record["fallback_active"].max(axis=1) == 0)
+    assert qp.sum() > 500
+    assert {1, 3} <= set(record["contact_domain"][qp].tolist())
+    for j, joint in enumerate(("knee", "ankle")):
+        desired = record["desired_rad"][qp, j]
+        mc = np.array([multicontact.desired(Domain.STANCE, joint, float(p))[0] for p in record["phase"][qp]])
+        norm = np.array([normative.desired(Domain.STANCE, joint, float(p))[0] for p in record["phase"][qp]])
+        # the outputs are the multi-contact curves at the recorded phase, not the normative ones
+        assert np.max(np.abs(desired - mc)) < 1e-9
+        assert np.max(np.abs(desired - norm)) > 0.05
