@@ -133,8 +133,11 @@ class HeelToeGuard:
         else:
             self.fore_loaded = fore_n > self.on_n
 
-    def update(self, stance: bool, heel_n: float, fore_n: float, t_s: float) -> ContactDomain:
-        """One sample: the estimator's stance flag and the heel / forefoot region loads [N]."""
+    def update(self, stance: bool, heel_n: float, fore_n: float, t_s: float,
+               heel_rise: bool = False) -> ContactDomain:
+        """One sample: the estimator's stance flag and the heel / forefoot region loads [N].
+        ``heel_rise``: the controller plans a heel rise (its ankle at the dorsiflexion barrier),
+        so flat foot may go to toe roll with the forefoot loaded though the heel still is."""
         d = self.domain
         if not stance:
             self.heel_loaded = self.fore_loaded = False
@@ -151,7 +154,7 @@ class HeelToeGuard:
                 pass
             elif d == ContactDomain.HEEL and (fore or not heel):
                 new = ContactDomain.FLAT
-            elif d == ContactDomain.FLAT and fore and not heel and held >= self.min_flat_s:
+            elif d == ContactDomain.FLAT and fore and (heel_rise or not heel) and held >= self.min_flat_s:
                 new = ContactDomain.TOE
         if new != d:
             self.domain = new
@@ -273,6 +276,10 @@ class KneeAnkleIdClfQpConfig(IdClfQpConfig):
         "3 (adopted by the criterion written before its runs): with the jerk over one tick from last "
         "tick's qdd, the slew window moving the acceleration; 2: hdd + k1 hd + k0 h >= 0 (measured, "
         "not adopted)"))
+    barrier_heel_rise: bool = Field(False, description=(
+        "contact-aware dorsiflexion barrier: flat foot -> toe roll also while the heel is loaded when "
+        "the ankle's upper barrier row bound on the last tick (the planned heel rise gets the toe "
+        "contact model); measured, docs/decisions/knee-ankle.md, fourth session"))
 
     @model_validator(mode="after")
     def _ordered(self) -> KneeAnkleIdClfQpConfig:
@@ -332,6 +339,7 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         #: ticks solved with the barrier rows, ticks a row was active (binding), ticks a slack
         #: was used (relaxed: it moves a joint by more than 1 micro-rad in one tick), per joint
         self.barrier_ticks = 0
+        self.ankle_upper_bound = False
         self.barrier_active = np.zeros(N_OUT, dtype=np.int64)
         self.barrier_relaxed = np.zeros(N_OUT, dtype=np.int64)
         #: the last tick's (active, relaxed) per joint and slack [rad/s^2]
@@ -518,6 +526,8 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         slack = x[SLACK].copy()
         active = (bool(min(gap[0], gap[1]) <= 1e-6), bool(min(gap[2], gap[3]) <= 1e-6))
         relaxed = (bool(slack[0] > self._relax_tol), bool(slack[1] > self._relax_tol))
+        # the ankle's upper (dorsiflexion) row bound: the contact-aware variant's heel rise
+        self.ankle_upper_bound = bool(gap[2] <= 1e-6)
         self.barrier_ticks += 1
         self.barrier_active += active
         self.barrier_relaxed += relaxed
@@ -561,7 +571,9 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         heel_n = fore_n = math.nan
         if cells is not None and cells_ok:
             heel_n, fore_n = float(cells @ self._heel_w), float(cells @ self._fore_w)
-        domain = self.guard.update(stance, heel_n, fore_n, state.t_s)
+        rise = self.config.barrier_heel_rise and self.ankle_upper_bound
+        self.ankle_upper_bound = False  # last tick's only: a failed tick leaves it clear
+        domain = self.guard.update(stance, heel_n, fore_n, state.t_s, heel_rise=rise)
         self.last_domain = domain
         if not (np.all(np.isfinite(ff)) and math.isfinite(fz) and math.isfinite(my)):
             return self._fail(QpStatus.NOT_APPLICABLE, "measured forces missing")

@@ -19,6 +19,7 @@ from framework.config.loader import load_config
 from framework.gait import load_gait
 from framework.loop import ControlLoop
 from framework.signals import Domain
+from plugins.knee_ankle_id_clf_qp import ContactDomain, HeelToeGuard, KneeAnkleIdClfQpConfig
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 TERRAINS = ("rubber_floor", "track", "grass", "sidewalk")
@@ -69,3 +70,36 @@ def test_multicontact_gait_drives_the_two_joint_qp() -> None:
         # the outputs are the multi-contact curves at the recorded phase, not the normative ones
         assert np.max(np.abs(desired - mc)) < 1e-9
         assert np.max(np.abs(desired - norm)) > 0.05
+
+
+def flat_guard() -> tuple[HeelToeGuard, float]:
+    """A guard in flat foot since t = 0.1 s (heel strike at 0, forefoot loaded from 0.1 s)."""
+    guard = HeelToeGuard(on_n=20.0, off_n=10.0, min_dwell_s=0.03, min_flat_s=0.1)
+    assert guard.update(True, 300.0, 0.0, 0.0) == ContactDomain.HEEL
+    assert guard.update(True, 300.0, 200.0, 0.1) == ContactDomain.FLAT
+    return guard, 0.1
+
+
+def test_heel_rise_takes_a_loaded_flat_foot_to_toe_roll_after_min_flat() -> None:
+    guard, t0 = flat_guard()
+    # heel and forefoot loaded: without the heel rise flat foot holds however long
+    assert guard.update(True, 300.0, 300.0, t0 + 0.5) == ContactDomain.FLAT
+    guard, t0 = flat_guard()
+    # with it, not before min_flat_s of flat foot (the forefoot's landing)
+    assert guard.update(True, 300.0, 300.0, t0 + 0.05, heel_rise=True) == ContactDomain.FLAT
+    assert guard.update(True, 300.0, 300.0, t0 + 0.11, heel_rise=True) == ContactDomain.TOE
+    # forward only: the heel still loaded does not bring flat foot back
+    assert guard.update(True, 300.0, 300.0, t0 + 0.3) == ContactDomain.TOE
+    assert guard.switches == 3  # touch-down (heel), foot flat, toe roll
+
+
+def test_heel_rise_needs_the_forefoot_loaded() -> None:
+    guard, t0 = flat_guard()
+    assert guard.update(True, 300.0, 5.0, t0 + 0.2, heel_rise=True) == ContactDomain.FLAT
+    assert guard.update(True, 300.0, 300.0, t0 + 0.25, heel_rise=True) == ContactDomain.TOE
+
+
+def test_heel_rise_is_off_by_default() -> None:
+    assert KneeAnkleIdClfQpConfig().barrier_heel_rise is False
+    config = load_config(CONFIGS / "sim_knee_ankle_grass.yaml")
+    assert "barrier_heel_rise" not in config.controllers.slots["ankle"].params
