@@ -279,7 +279,7 @@ class KneeAnkleIdClfQpConfig(IdClfQpConfig):
     barrier_heel_rise: bool = Field(False, description=(
         "contact-aware dorsiflexion barrier: flat foot -> toe roll also while the heel is loaded when "
         "the ankle's upper barrier row bound on the last tick (the planned heel rise gets the toe "
-        "contact model); measured, docs/decisions/knee-ankle.md, fourth session"))
+        "contact model); measured, not adopted: docs/decisions/knee-ankle.md, fourth session"))
 
     @model_validator(mode="after")
     def _ordered(self) -> KneeAnkleIdClfQpConfig:
