@@ -128,6 +128,11 @@ class GaitDomain:
     qd: FloatArray         # (9, n)
     torque: FloatArray     # (6, n): actuated order of the report
     duration_s: float
+    #: (leg, point) held on the ground in this domain (a four-domain report's ``contacts``;
+    #: empty for a two-domain report, whose stance foot is flat)
+    contacts: tuple[tuple[str, str], ...] = ()
+    #: both legs on the ground (a four-domain report's ``ph`` and ``pt``)
+    double_support: bool = False
 
     def at(self, s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         s = min(max(s, 0.0), 1.0)
@@ -139,9 +144,24 @@ class GaitDomain:
                 self.torque[:, i] * (1 - w) + self.torque[:, i + 1] * w)
 
 
+#: The four-domain (multi-contact) report's cycle (docs/decisions/gaitopt.md "Multi-contact
+#: gait"): each domain's contacts as the optimiser holds them, and the leg whose ankle the
+#: domain's phase is measured over (the leg that carries the body into the next single
+#: support: the prosthesis from its heel strike, the human from its heel strike).
+FOUR_DOMAINS: dict[str, tuple[tuple[tuple[str, str], ...], str]] = {
+    "ph": ((("prosthesis", "heel"), ("human", "toe")), "prosthesis"),
+    "ps": ((("prosthesis", "flat"),), "prosthesis"),
+    "pt": ((("prosthesis", "toe"), ("human", "heel")), "human"),
+    "hs": ((("human", "flat"),), "human"),
+}
+#: the four-domain cycle order (each domain ends in the next one)
+FOUR_NEXT = {"ph": "ps", "ps": "pt", "pt": "hs", "hs": "ph"}
+
+
 def load_gait_report(name: str) -> tuple[dict[str, GaitDomain], dict[str, Any]]:
     """The ``trajectory`` of a gait report (``configs/gaits/<name>.report.json`` or a path):
-    its two domains ``ps`` (prosthesis stance) and ``hs`` (human stance), and the report."""
+    its two domains ``ps`` (prosthesis stance) and ``hs`` (human stance), or the multi-contact
+    report's four (``ph``, ``ps``, ``pt``, ``hs``: :data:`FOUR_DOMAINS`), and the report."""
     path = Path(name)
     if not path.is_file():
         path = PROJECT_ROOT / "configs" / "gaits" / f"{name}.report.json"
@@ -149,22 +169,26 @@ def load_gait_report(name: str) -> tuple[dict[str, GaitDomain], dict[str, Any]]:
         raise HumanConfigError(f"sim.human.params.gait_report: no gait report '{name}' (looked at {path})")
     report = json.loads(path.read_text())
     traj = report.get("trajectory")
-    if not isinstance(traj, dict) or set(traj.get("domains", {})) != {"ps", "hs"}:
-        raise HumanConfigError(f"gait report {path}: no 'trajectory' with domains ps and hs")
+    keys = set(traj.get("domains", {})) if isinstance(traj, dict) and isinstance(traj.get("domains"), dict) else None
+    if keys not in ({"ps", "hs"}, set(FOUR_DOMAINS)):
+        raise HumanConfigError(f"gait report {path}: no 'trajectory' with domains ps and hs "
+                               f"(or ph, ps, pt and hs); found {sorted(keys) if keys else None}")
+    assert isinstance(traj, dict)
     if list(traj.get("coordinates", [])) != list(COORDINATES):
         raise HumanConfigError(f"gait report {path}: trajectory coordinates {traj.get('coordinates')} are not "
                                f"the biped's {list(COORDINATES)}")
     domains = {}
+    four = keys == set(FOUR_DOMAINS)
     for key, d in traj["domains"].items():
-        domains[key] = _gait_domain(path, key, d)
+        domains[key] = _gait_domain4(path, key, d) if four else _gait_domain(path, key, d)
     return domains, report
 
 
-def _gait_domain(path: Path, key: str, d: Any) -> GaitDomain:
+def _gait_domain(path: Path, key: str, d: Any, expected_foot: str | None = None) -> GaitDomain:
     """One checked domain of a report: a wrong or hand-edited file names what is wrong instead
     of failing later with an index error or NaN deep inside the walk."""
     where = f"gait report {path}, domain {key}"
-    expected_foot = {"ps": "prosthesis", "hs": "human"}[key]
+    expected_foot = expected_foot or {"ps": "prosthesis", "hs": "human"}[key]
     try:
         t = np.asarray(d["t_s"], dtype=float)
         q, qd = np.asarray(d["q"], dtype=float), np.asarray(d["qd"], dtype=float)
@@ -184,6 +208,21 @@ def _gait_domain(path: Path, key: str, d: Any) -> GaitDomain:
             raise HumanConfigError(f"{where}: {name} holds non-finite values")
     duration = float(t[-1] - t[0])
     return GaitDomain(foot, (t - t[0]) / duration, q, qd, torque, duration)
+
+
+def _gait_domain4(path: Path, key: str, d: Any) -> GaitDomain:
+    """One checked domain of a four-domain report: its contacts must be the cycle's
+    (:data:`FOUR_DOMAINS`); the stance foot (the phase's leg) follows from them."""
+    contacts, foot = FOUR_DOMAINS[key]
+    try:
+        found = tuple(tuple(c) for c in d["contacts"])
+    except (KeyError, TypeError) as exc:
+        raise HumanConfigError(f"gait report {path}, domain {key}: missing or malformed field ({exc})") from exc
+    if found != contacts:
+        raise HumanConfigError(f"gait report {path}, domain {key}: contacts are {[list(c) for c in found]}, "
+                               f"expected {[list(c) for c in contacts]}")
+    dom = _gait_domain(path, key, {**d, "stance_foot": foot}, foot)
+    return dataclasses.replace(dom, contacts=contacts, double_support=len(contacts) == 2)
 
 
 # ---------------------------------------------------------------------------- config
@@ -585,12 +624,20 @@ class BipedController:
         stance = _HIP if support == "human" else _RES
         swing = _RES if stance == _HIP else _HIP
         u = c.feedforward * tau_r
-        if c.push_off and loaded["human"] and c.feedforward < 1.0:
+        # a four-domain report's double support: the gait itself is the weight transfer and
+        # the trailing leg's roll (dynamically consistent with both contacts), so the
+        # two-domain patches for a missing double support (push-off hold, the held transfer
+        # pose) stay off, and the swing-only shaping (clearance, IK, vaulting, step bound)
+        # waits for the single support; the loaded intact ankle applies the gait's torque
+        single = not dom.double_support
+        if dom.double_support and c.push_off and loaded["human"] and c.feedforward < 1.0:
+            u[_ANKLE - 3] = float(tau_r[_ANKLE - 3])
+        elif c.push_off and loaded["human"] and c.feedforward < 1.0:
             if dom.stance_foot == "human" and s >= 0.5:
                 u[_ANKLE - 3] = float(tau_r[_ANKLE - 3])
             elif transferring and dom.stance_foot == "prosthesis":
                 u[_ANKLE - 3] = self.push_off_nm
-        if dom.stance_foot == "prosthesis" and loaded["human"] and c.push_off_hold:
+        if single and dom.stance_foot == "prosthesis" and loaded["human"] and c.push_off_hold:
             # trailing leg still on the ground: the knee stays at its toe-off angle (the gait
             # flexes it at once, which with the foot planted buckled the leg under the body)
             # while the ankle pushes off; swing flexion starts when the foot unloads
@@ -606,7 +653,7 @@ class BipedController:
             qr[_HIP:_ANKLE + 1] = self.transfer_q
             qdr = qdr.copy()
             qdr[_HIP:_ANKLE + 1] = 0.0
-        if dom.stance_foot == "prosthesis" and c.swing_clearance_m > 0.0 and not transfer:
+        if single and dom.stance_foot == "prosthesis" and c.swing_clearance_m > 0.0 and not transfer:
             # swing foot lifted by about swing_clearance_m at mid-swing, knee and ankle each
             # half of it (biped.md: the body walks lower than the gait, whose toe clearance is
             # the optimisation's bound)
@@ -616,7 +663,7 @@ class BipedController:
             qr[_ANKLE] += 0.5 * c.swing_clearance_m / self.toe_length * bump
             if c.clearance_feedback and not loaded["human"] and 0.05 < s < 0.95:
                 qr[_KNEE] += self._clearance_knee(s, c.swing_clearance_m * bump)
-        if dom.stance_foot == "human" and c.vaulting_m > 0.0 and not loaded["prosthesis"]:
+        if single and dom.stance_foot == "human" and c.vaulting_m > 0.0 and not loaded["prosthesis"]:
             window = min(max((s - 0.2) / 0.6, 0.0), 1.0)
             qr = qr.copy()
             qr[_ANKLE] -= c.vaulting_m / self.toe_length * math.sin(math.pi * window)
@@ -626,7 +673,7 @@ class BipedController:
         # held upright), ramped in over the swing so it is whole at the landing
         shift = c.capture_gain * ((d - d_ref) + (vel - v_ref) / self.omega) * min(max(s, 0.0), 1.0) \
             if capture else 0.0
-        place = c.swing_ik or capture
+        place = (c.swing_ik or capture) and single
         swing_ik = dom.stance_foot == "prosthesis" and place and not loaded["human"] and not transfer
         prosthesis_ik = dom.stance_foot == "human" and place and not loaded["prosthesis"]
         if prosthesis_ik:
@@ -646,7 +693,8 @@ class BipedController:
         torso_ref = q[2] if swing_ik else qr[2]
         c_d, c_v = (0.0, 0.0) if capture else (c.c_d, c.c_v)
         thigh_ref = torso_ref - qr[swing] - c_d * (d - d_ref) - c_v * (vel - v_ref)
-        if c.prosthesis_step_bound and swing == _RES and dom.stance_foot == "human" and not loaded["prosthesis"]:
+        if c.prosthesis_step_bound and single and swing == _RES and dom.stance_foot == "human" \
+                and not loaded["prosthesis"]:
             # the thigh no further forward than the extended prosthesis landing d_max ahead
             thigh_ref = max(thigh_ref, -math.asin(min(self.step_bound(float(v[0])) / self.prosthesis_leg, 1.0)))
         thigh_dot_ref = qdr[2] - qdr[swing]
@@ -816,6 +864,13 @@ class BipedHuman(Human):
     def __init__(self, config: BipedConfig, ctx: HumanContext) -> None:
         super().__init__(config, ctx)
         self.domains, self.report = load_gait_report(config.gait_report)
+        #: a four-domain (multi-contact) report: switches on its guards (:meth:`_domain_switch4`)
+        self.four_domain = set(self.domains) == set(FOUR_DOMAINS)
+        # the prosthesis stance domains' start and length (in_stance: its stance fraction)
+        stance = ("ph", "ps", "pt") if self.four_domain else ("ps",)
+        total = sum(self.domains[k].duration_s for k in stance)
+        self._stance_span = {k: (sum(self.domains[j].duration_s for j in stance[:i]) / total,
+                                 self.domains[k].duration_s / total) for i, k in enumerate(stance)}
         self.body = BipedBody(ctx, config)
         links = ctx.device.links
         self._ls, self._lk = links.socket.length_m, links.shank.length_m
@@ -906,6 +961,12 @@ class BipedHuman(Human):
 
     # -- the world's hooks ------------------------------------------------------
     def in_stance(self, t: float) -> float:
+        if self.four_domain:
+            # the prosthesis' stance is ph, ps and pt: the fraction over their durations
+            if self.domain not in self._stance_span:
+                return -1.0
+            start, span = self._stance_span[self.domain]
+            return min(max(start + span * min(max(self.phase(t), 0.0), 1.0), 0.0), 0.999)
         if self.domain != "ps":
             return -1.0
         return min(max(self.phase(t), 0.0), 0.999)
@@ -1094,9 +1155,45 @@ class BipedHuman(Human):
             ctrl.implicit_damping[3] = 0.0
         return tau
 
+    def _enter(self, key: str, t: float) -> None:
+        self.domain, self.t_domain, self._s = key, t, 0.0
+        self._d_offset = None if self.config.controller.normalise_step else 0.0
+
+    def _domain_switch4(self, t: float) -> None:
+        """A four-domain report's switches, on the contact events its guards define
+        (gaitopt.md "Multi-contact gait"): ph -> ps when the human toe's load is gone (its
+        toe-off), ps -> pt at the human heel strike, pt -> hs when the prosthesis toe's load is
+        gone, hs -> ph at the prosthesis heel strike (a stride). A strike ends a single support
+        no earlier than ``min_domain_fraction`` of it, as in the two-domain switches; a toe-off
+        ends a double support at once (its guard is the load reaching zero)."""
+        fz = self.body.fz
+        s = self.phase(t)
+        min_s = self.config.controller.min_domain_fraction
+        strike = False
+        if not self._human_loaded and fz > CONTACT_ON_N:
+            self._human_loaded = True
+            self.human_strikes += 1
+            strike = True
+        elif self._human_loaded and fz < CONTACT_OFF_N:
+            self._human_loaded = False
+        key = self.domain
+        if key == "ph" and not self._human_loaded:
+            self._enter("ps", t)
+        elif key == "ps" and strike and s >= min_s:
+            self._enter("pt", t)
+        elif key == "pt" and self._prosthesis_fz < CONTACT_OFF_N:
+            self._enter("hs", t)
+        elif key == "hs" and s >= min_s and self._prosthesis_fz > CONTACT_ON_N:
+            self._enter("ph", t)
+            self.strides += 1
+            self.stride_t.append(t)
+
     def _domain_switch(self, t: float) -> None:
         """Human stance starts when its foot takes load late in its swing; prosthesis stance
         when the prosthesis foot does (the load the human feels through the socket)."""
+        if self.four_domain:
+            self._domain_switch4(t)
+            return
         fz = self.body.fz
         s = self.phase(t)
         min_s = self.config.controller.min_domain_fraction

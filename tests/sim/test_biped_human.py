@@ -769,3 +769,129 @@ def test_prosthesis_step_bound_is_the_pendulums_orbital_energy() -> None:
     np.testing.assert_allclose(u_on[1:3], u_off[1:3], atol=1e-9)
     for key, loaded in (("hs", {"human": True, "prosthesis": True}), ("ps", {"human": False, "prosthesis": True})):
         np.testing.assert_allclose(_torques(on, key, 0.9, loaded), _torques(off, key, 0.9, loaded), atol=1e-9)
+
+
+# ---------------------------------------------------------------- the four-domain report (biped5)
+MULTICONTACT = ["gait=optimized_subject1_multicontact", "sim.human.params.gait_report=optimized_subject1_multicontact"]
+
+
+def test_four_domain_report_loads_its_domains_contacts_and_double_supports() -> None:
+    world = _world(MULTICONTACT)
+    human = world.human
+    assert isinstance(human, BipedHuman) and human.four_domain
+    doms = human.domains
+    assert list(doms) == ["ph", "ps", "pt", "hs"]
+    assert doms["ph"].contacts == (("prosthesis", "heel"), ("human", "toe"))
+    assert doms["pt"].contacts == (("prosthesis", "toe"), ("human", "heel"))
+    assert [doms[k].double_support for k in doms] == [True, False, True, False]
+    assert [doms[k].stance_foot for k in doms] == ["prosthesis", "prosthesis", "human", "human"]
+    # 60:40: each double support 1/6 of the prosthesis stance (ph + ps + pt)
+    ph, ps, pt = (doms[k].duration_s for k in ("ph", "ps", "pt"))
+    assert ph / (ph + ps + pt) == pytest.approx(1.0 / 6.0, abs=1e-6)
+    assert (ph + ps + pt) / sum(d.duration_s for d in doms.values()) == pytest.approx(0.6, abs=1e-6)
+    # the phase variable (hip over the domain's stance ankle) rises through every domain
+    for key, (_, d, _) in human.controller._hip_table.items():
+        assert np.all(np.diff(d) > 0.0), key
+    # a two-domain report is unchanged: no contacts listed, no double support
+    two = _world().human
+    assert isinstance(two, BipedHuman) and not two.four_domain
+    assert all(d.contacts == () and not d.double_support for d in two.domains.values())
+
+
+@pytest.mark.parametrize(("edit", "words"), [
+    (lambda d: d["domains"]["pt"].update(contacts=[["prosthesis", "toe"]]),
+     "domain pt: contacts are [['prosthesis', 'toe']], expected [['prosthesis', 'toe'], ['human', 'heel']]"),
+    (lambda d: d["domains"]["ph"].pop("contacts"), "domain ph: missing or malformed field"),
+    (lambda d: d["domains"].pop("pt"), "found ['hs', 'ph', 'ps']"),
+    (lambda d: d["domains"]["hs"]["q"].pop(), "domain hs: q has shape (8,"),
+])
+def test_a_malformed_four_domain_report_names_what_is_wrong(tmp_path: Path, edit: Any, words: str) -> None:
+    report = json.loads((REPO / "configs/gaits/optimized_subject1_multicontact.report.json").read_text())
+    edit(report["trajectory"])
+    path = tmp_path / "edited.report.json"
+    path.write_text(json.dumps(report))
+    world = _world()
+    with pytest.raises(HumanConfigError, match=re.escape(words)):
+        _human(world, gait_report=str(path))
+
+
+def test_four_domain_switches_follow_the_contact_guards() -> None:
+    """ph -> ps at the human toe-off, ps -> pt at the human strike (not before
+    min_domain_fraction), pt -> hs at the prosthesis toe-off, hs -> ph at the prosthesis
+    strike (one stride); the prosthesis stance fraction runs through ph, ps, pt."""
+    human = _world(MULTICONTACT).human
+    assert isinstance(human, BipedHuman)
+    human._d_offset = 0.0
+    human.domain, human._s, human._human_loaded, human._prosthesis_fz = "ps", 0.5, False, 800.0
+    human.body.fz = 200.0              # a human strike too early in the swing: no switch
+    human._domain_switch(1.0)
+    assert human.domain == "ps" and human.human_strikes == 1
+    human.body.fz = 0.0
+    human._domain_switch(1.01)
+    human._s = 0.8
+    human.body.fz = 200.0              # the strike late in the swing: pre-swing double support
+    human._domain_switch(1.02)
+    assert human.domain == "pt" and human.t_domain == 1.02 and human._s == 0.0
+    human._domain_switch(1.03)         # both feet loaded: stays
+    assert human.domain == "pt"
+    assert human.in_stance(1.03) == pytest.approx(5.0 / 6.0, abs=1e-6)
+    human._prosthesis_fz = 0.0         # prosthesis toe-off
+    human._domain_switch(1.10)
+    assert human.domain == "hs" and human.in_stance(1.10) == -1.0
+    human._s = 0.5
+    human._prosthesis_fz = 300.0       # a prosthesis strike early in its swing: no switch
+    human._domain_switch(1.2)
+    assert human.domain == "hs" and human.strides == 0
+    human._s = 0.75
+    human._domain_switch(1.5)          # the prosthesis heel strike: loading response
+    assert human.domain == "ph" and human.strides == 1 and human.stride_t == [1.5]
+    assert not human._transferring     # the double support is the gait's transfer, not the hold
+    human._s = 0.5
+    assert human.in_stance(1.5) == pytest.approx(0.5 / 6.0, abs=1e-6)
+    human.body.fz = 0.0                # the human toe-off ends it at once
+    human._domain_switch(1.55)
+    assert human.domain == "ps" and human.in_stance(1.55) == pytest.approx(1.0 / 6.0, abs=1e-6)
+
+
+def test_two_domain_runs_are_bit_identical_to_before_the_four_domain_change() -> None:
+    """The digest of the 2 s state (plant, body, coupling) on the shipped two-domain config,
+    taken on main before biped5's change (seed 1 and 2): the four-domain path changes nothing
+    for a two-domain report."""
+    import hashlib
+    pinned = {1: "4f32dc6ecd1b257a1193981fd063b7b882a6552035589921f774d4a220ac6a08",
+              2: "a45d456b5958aa76e5745ce46e246746ad5e4623105252abd0d6d4f2fd45361d"}
+    for seed, digest in pinned.items():
+        _, world, falls = _run(2.0, [f"sim.seed={seed}"])
+        human = world.human
+        assert isinstance(human, BipedHuman) and not falls
+        got = hashlib.sha256(b"".join(a.tobytes() for a in (world.plant.state, human.body.q, human.body.v,
+                                                               human.coupling))).hexdigest()
+        assert got == digest, seed
+
+
+def test_four_domain_double_support_plays_the_gait_not_the_two_domain_patches() -> None:
+    """In ph the loaded trailing intact ankle applies the gait's torque (its roll off the toe,
+    the push-off's place) and the swing clearance bump is off; in ps (single support) the bump
+    acts on the swinging knee."""
+    world = _world(MULTICONTACT)
+    gait = "optimized_subject1_multicontact"
+    humans = {name: _human(world, gait_report=gait, controller=params) for name, params in (
+        ("base", {}), ("no_push", {"push_off": False}), ("no_bump", {"swing_clearance_m": 0.0}))}
+
+    def torques(h: BipedHuman, key: str, loaded: dict[str, bool]) -> np.ndarray:
+        q, qd, _ = h.domains[key].at(0.5)
+        h.body.q[:], h.body.v[:] = q[:NH], qd[:NH]
+        h.body.update()
+        ankles = {"human": h.body.ankle_x(), "prosthesis": h._gait_prosthesis_ankle(q, qd)}
+        return np.asarray(h.controller.torques(key, 0.5, loaded, ankles, 5e-4, float(q[7])))
+
+    both = {"human": True, "prosthesis": True}
+    tau = humans["base"].domains["ph"].at(0.5)[2][humans["base"].controller.rows]
+    diff = torques(humans["base"], "ph", both) - torques(humans["no_push"], "ph", both)
+    assert abs(float(tau[2])) > 0.1                      # there is a gait ankle torque to apply
+    np.testing.assert_allclose(diff, [0.0, 0.0, float(tau[2]), 0.0], atol=1e-9)
+    np.testing.assert_allclose(torques(humans["base"], "ph", both), torques(humans["no_bump"], "ph", both),
+                               atol=1e-9)
+    swing = {"human": False, "prosthesis": True}
+    bump = torques(humans["base"], "ps", swing) - torques(humans["no_bump"], "ps", swing)
+    assert abs(float(bump[1])) > 1.0                     # the swing knee lifted by the bump
