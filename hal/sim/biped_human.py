@@ -331,6 +331,10 @@ class BipedControllerConfig(StrictModel):
     #: swing-side gains (the weight is on the prosthesis; its knee flexes passively in
     #: pre-swing, Perry & Burnfield 2010) [verify]. The default since biped4 (biped.md "Fourth step").
     preswing_gains: bool = True
+    #: A four-domain report's double support: the loaded trailing intact leg keeps the stance
+    #: gains on the gait's pose (its toe carries load in the optimum's ``ph``) instead of the
+    #: pre-swing release (biped.md, "Second candidate"); no effect on a two-domain report.
+    double_support_stance_gains: bool = False
     #: A time floor on the state phase (biped.md, "The swing at its own pace"): in the domains
     #: named, the phase is the later of the state phase and the time in the domain over the
     #: gait's duration (swing time changes little with speed, Grieve & Gear 1966 [verify];
@@ -609,7 +613,8 @@ class BipedController:
         human_stance = loaded["human"]
         # pre-swing: the weight is on the prosthesis, the loaded trailing leg gets swing gains
         leg_stance = human_stance and not (c.preswing_gains and dom.stance_foot == "prosthesis"
-                                           and not transferring)
+                                           and not transferring
+                                           and not (dom.double_support and c.double_support_stance_gains))
         # the stance ankle tracks its angle only with c.stance_ankle_tracking; else its foot on
         # the ground sets the angle and the ankle applies the gait's torque (the CoP) with
         # the light swing-side PD

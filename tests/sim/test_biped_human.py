@@ -895,3 +895,33 @@ def test_four_domain_double_support_plays_the_gait_not_the_two_domain_patches() 
     swing = {"human": False, "prosthesis": True}
     bump = torques(humans["base"], "ps", swing) - torques(humans["no_bump"], "ps", swing)
     assert abs(float(bump[1])) > 1.0                     # the swing knee lifted by the bump
+
+
+def test_double_support_stance_gains_keep_the_loaded_trailing_leg_a_stance_leg() -> None:
+    """``double_support_stance_gains``: in ph the loaded intact knee answers a deflection with
+    the human-stance gain; without it (and in the single support ps either way) with the
+    pre-swing release's swing-side gain."""
+    world = _world(MULTICONTACT)
+    gait = "optimized_subject1_multicontact"
+    on = _human(world, gait_report=gait, controller={"double_support_stance_gains": True})
+    off = _human(world, gait_report=gait)
+    both = {"human": True, "prosthesis": True}
+
+    def knee_gain(h: BipedHuman, key: str) -> float:
+        q, qd, _ = h.domains[key].at(0.5)
+        out = []
+        for dq in (0.0, 0.01):
+            h.body.q[:], h.body.v[:] = q[:NH], qd[:NH]
+            h.body.q[4] += dq
+            h.body.update()
+            ankles = {"human": h.body.ankle_x(), "prosthesis": h._gait_prosthesis_ankle(q, qd)}
+            h.body.q[4] = q[4] + dq
+            h.body.update()
+            out.append(float(h.controller.torques(key, 0.5, both, ankles, 5e-4, float(q[7]))[1]))
+        return (out[0] - out[1]) / 0.01
+
+    kp_stance, kp_swing = on.controller.gains["hs"][0][1], on.controller.gains["ps"][0][1]
+    assert kp_stance > 2.0 * kp_swing
+    assert knee_gain(on, "ph") == pytest.approx(kp_stance, rel=1e-6)
+    assert knee_gain(off, "ph") == pytest.approx(kp_swing, rel=1e-6)
+    assert knee_gain(on, "ps") == pytest.approx(kp_swing, rel=1e-6)
