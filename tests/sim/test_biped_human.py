@@ -925,3 +925,37 @@ def test_double_support_stance_gains_keep_the_loaded_trailing_leg_a_stance_leg()
     assert knee_gain(on, "ph") == pytest.approx(kp_stance, rel=1e-6)
     assert knee_gain(off, "ph") == pytest.approx(kp_swing, rel=1e-6)
     assert knee_gain(on, "ps") == pytest.approx(kp_swing, rel=1e-6)
+
+
+def test_four_domain_walk_cycles_the_domains_in_order_in_the_loop() -> None:
+    """The shipped config on the multi-contact files for 1.2 s (seed 1): every switch is to the
+    cycle's next domain, all four are entered, and the stride is counted at the prosthesis
+    strike (hs -> ph; biped.md "Measured: the multi-contact gait": 0.826 s)."""
+    from hal.sim.biped_human import FOUR_NEXT
+
+    config = load_config(CONFIG, ["duration_s=1.2", *MULTICONTACT])
+    loop = ControlLoop.from_config(config, telemetry=False)
+    human = loop.services.get("sim").world.human  # type: ignore[union-attr]
+    assert isinstance(human, BipedHuman)
+    switches: list[tuple[str, str, float]] = []
+    enter = human._enter
+
+    def logged(key: str, t: float) -> None:
+        switches.append((human.domain, key, t))
+        enter(key, t)
+
+    human._enter = logged  # type: ignore[method-assign]
+    loop.services.start()
+    loop.hal.start()
+    try:
+        for i in range(round(1.2 / loop.dt)):
+            if not loop.tick(i, i * loop.dt, 0.0):
+                break
+    finally:
+        loop.hal.stop()
+        loop.services.stop()
+    assert all(FOUR_NEXT[a] == b for a, b, _ in switches), switches
+    assert [b for _, b, _ in switches[:4]] == ["pt", "hs", "ph", "ps"], switches
+    strike = next(t for a, b, t in switches if (a, b) == ("hs", "ph"))
+    assert human.strides >= 1 and human.stride_t[0] == strike
+    assert 0.7 < strike < 0.95
