@@ -12,10 +12,12 @@ for the normative-data fit).
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -79,6 +81,93 @@ class Bezier:
         return np.asarray(bernstein_basis(self.degree, np.asarray(tau, dtype=float)) @ self.alpha)
 
 
+class PiecewiseBezier:
+    """A curve on [0, 1] made of Bezier pieces between breakpoints, with :class:`Bezier`'s API
+    (value, d1, d2, evaluate, values), so controllers and the estimator read it unchanged.
+
+    Piece ``i`` covers ``[b_i, b_{i+1}]`` (``b_0 = 0``, the interior ``breaks``, ``b_n = 1``)
+    in its own local phase ``s = (tau - b_i) / (b_{i+1} - b_i)``. The value is continuous at a
+    break (checked); the velocity may jump there (an impact inside a domain: the multi-contact
+    optimum's foot flat and human heel strike). At a break the right-hand piece answers.
+    It has no single Horner form, so a compiled path that needs one must test
+    ``isinstance(curve, Bezier)`` (plugins/id_clf_qp.py does) and take the Python path.
+    """
+
+    #: value mismatch allowed at a break (the coefficients are stored to 12 decimals)
+    CONTINUITY_TOL = 1e-9
+
+    def __init__(self, breaks: list[float] | FloatArray, pieces: list[list[float]] | list[FloatArray]) -> None:
+        b = [float(x) for x in breaks]
+        if len(pieces) != len(b) + 1:
+            raise ValueError(f"piecewise curve: {len(b)} breaks need {len(b) + 1} pieces, got {len(pieces)}")
+        edges = [0.0, *b, 1.0]
+        if not all(math.isfinite(x) for x in b) or any(hi <= lo for lo, hi in itertools.pairwise(edges)):
+            raise ValueError(f"piecewise curve: breaks must increase strictly inside (0, 1), got {b}")
+        self.pieces = [Bezier(c) for c in pieces]
+        for i in range(len(b)):
+            left, right = self.pieces[i].value(1.0), self.pieces[i + 1].value(0.0)
+            if abs(left - right) > self.CONTINUITY_TOL:
+                raise ValueError(f"piecewise curve: value jumps at break {i} (tau {b[i]}): "
+                                 f"{left} -> {right}")
+        self.breaks = b
+        self._lo = edges[:-1]
+        self._inv = [1.0 / (hi - lo) for lo, hi in itertools.pairwise(edges)]
+        self.degree = max(p.degree for p in self.pieces)
+
+    def _piece(self, tau: float) -> tuple[Bezier, float, float]:
+        i = bisect.bisect_right(self.breaks, tau)
+        inv = self._inv[i]
+        return self.pieces[i], (tau - self._lo[i]) * inv, inv
+
+    def value(self, tau: float) -> float:
+        piece, s, _ = self._piece(tau)
+        return piece.value(s)
+
+    def d1(self, tau: float) -> float:
+        """d/dtau."""
+        piece, s, inv = self._piece(tau)
+        return piece.d1(s) * inv
+
+    def d2(self, tau: float) -> float:
+        """d^2/dtau^2."""
+        piece, s, inv = self._piece(tau)
+        return piece.d2(s) * inv * inv
+
+    def evaluate(self, tau: float) -> tuple[float, float, float]:
+        piece, s, inv = self._piece(tau)
+        v, d1, d2 = piece.evaluate(s)
+        return v, d1 * inv, d2 * inv * inv
+
+    def values(self, tau: FloatArray) -> FloatArray:
+        """Vectorised value (for plots and fits)."""
+        t = np.atleast_1d(np.asarray(tau, dtype=float))
+        idx = np.searchsorted(np.asarray(self.breaks), t, side="right")
+        out = np.empty(t.shape)
+        for i, piece in enumerate(self.pieces):
+            m = idx == i
+            if m.any():
+                out[m] = piece.values((t[m] - self._lo[i]) * self._inv[i])
+        return out
+
+    # Bezier's Horner-form attributes, for code typed against Bezier: a piecewise curve has
+    # no single one, so reading them is an error, never a silent wrong curve.
+    @property
+    def _c0(self) -> list[float]:
+        raise TypeError("a PiecewiseBezier has no single Horner form (test isinstance(curve, Bezier))")
+
+    @property
+    def _c1(self) -> list[float]:
+        raise TypeError("a PiecewiseBezier has no single Horner form (test isinstance(curve, Bezier))")
+
+    @property
+    def _c2(self) -> list[float]:
+        raise TypeError("a PiecewiseBezier has no single Horner form (test isinstance(curve, Bezier))")
+
+
+#: A gait curve: one Bezier over the domain, or Bezier pieces between breakpoints.
+Curve = Bezier | PiecewiseBezier
+
+
 def bernstein_basis(degree: int, tau: FloatArray) -> FloatArray:
     """Matrix (len(tau), degree+1) of Bernstein polynomials."""
     t = np.atleast_1d(tau)[:, None]
@@ -113,9 +202,29 @@ def bernstein_to_power(degree: int) -> FloatArray:
 
 # --------------------------------------------------------------------------- file format
 
+class PiecewiseCurve(StrictModel):
+    """A joint's curve in pieces: interior ``breaks`` in tau (increasing, inside (0, 1)) and
+    one Bezier coefficient list per piece (len(breaks) + 1), continuous in value at the breaks."""
+
+    breaks: list[float] = Field(min_length=1)
+    pieces: list[list[float]] = Field(min_length=2)
+
+    @model_validator(mode="after")
+    def _valid(self) -> PiecewiseCurve:
+        if any(len(p) < 2 for p in self.pieces):
+            raise ValueError("every piece needs at least 2 Bezier coefficients")
+        PiecewiseBezier(self.breaks, self.pieces)  # breaks, piece count, finiteness, continuity
+        return self
+
+
+#: A joint's curve in a gait file: one Bezier coefficient list (every file before the
+#: piecewise format), or pieces.
+CurveSpec = Annotated[list[float], Field(min_length=2)] | PiecewiseCurve
+
+
 class JointCurves(StrictModel):
-    knee: list[float] = Field(min_length=2)
-    ankle: list[float] = Field(min_length=2)
+    knee: CurveSpec
+    ankle: CurveSpec
 
 
 PhaseVariable = Literal["hip_x", "socket_x"]
@@ -185,30 +294,38 @@ class GaitFile(StrictModel):
 
 @dataclass(frozen=True)
 class Gait:
-    """Loaded gait: Bezier curves per (domain, joint) and the phase data."""
+    """Loaded gait: curves (Bezier or piecewise Bezier) per (domain, joint) and the phase data."""
 
     spec: GaitFile
-    curves: dict[tuple[Domain, str], Bezier]
+    curves: dict[tuple[Domain, str], Curve]
 
     @classmethod
     def from_spec(cls, spec: GaitFile) -> Gait:
-        curves: dict[tuple[Domain, str], Bezier] = {}
+        curves: dict[tuple[Domain, str], Curve] = {}
         for domain, key in DOMAIN_KEYS.items():
             joints: JointCurves = getattr(spec, key)
             for joint in JOINT_NAMES:
-                curves[(domain, joint)] = Bezier(getattr(joints, joint))
+                curves[(domain, joint)] = make_curve(getattr(joints, joint))
         return cls(spec, curves)
 
     @property
     def phase(self) -> PhaseSpec:
         return self.spec.phase
 
-    def curve(self, domain: Domain, joint: str) -> Bezier:
+    def curve(self, domain: Domain, joint: str) -> Curve:
         return self.curves[(domain, joint)]
 
     def desired(self, domain: Domain, joint: str, tau: float) -> tuple[float, float, float]:
         """(y_d, dy_d/dtau, d2y_d/dtau2) of ``joint`` at ``tau``."""
         return self.curves[(domain, joint)].evaluate(tau)
+
+
+def make_curve(spec: CurveSpec) -> Curve:
+    """The curve of a file entry: a coefficient list is a :class:`Bezier` (as before the
+    piecewise format), pieces a :class:`PiecewiseBezier`."""
+    if isinstance(spec, PiecewiseCurve):
+        return PiecewiseBezier(spec.breaks, spec.pieces)
+    return Bezier(spec)
 
 
 def load_gait(path: str | Path) -> Gait:

@@ -17,10 +17,12 @@ The human side is the mirror image, so the cycle is symmetric and periodic throu
 impacts. Both double supports last ``(stance_fraction - 1/2)`` of the stride (the normative
 data's 60 % stance: 10 % each), the single supports the rest of the subject's step time.
 Transcription, bounds and cost as the two-domain problem (:mod:`framework.gaitopt.nlp`); the
-prosthesis curves are fitted afterwards with invariant ends (one stance curve over the hip
-position through the three stance sub-domains; the hip over the prosthesis sole point is kept
-increasing through them); ``virtual_constraints`` makes them NLP variables instead (tried once,
-did not converge). The start is the normative guess or a stored report (``--warm-start``).
+prosthesis curves are fitted afterwards with invariant ends: the stance over the hip position in
+three Bezier pieces, one per stance sub-domain (breaks at the foot flat and the human heel strike,
+continuous in value, each piece's end velocities the optimum's on that side of the impact: the
+velocity jumps with the optimum's), the hip over the prosthesis sole point kept increasing through
+them; ``virtual_constraints`` makes one curve per domain NLP variables instead (tried once, did not
+converge). :func:`refit_report` rewrites a committed file's curves from its stored optimum. The start is the normative guess or a stored report (``--warm-start``).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 import casadi as ca
 import numpy as np
 
-from framework.gait import bernstein_basis
+from framework.gait import PiecewiseBezier, bernstein_basis, bernstein_derivative_rows
 from framework.gaitfit import NORMATIVE_STANCE_FRACTION, subject_thigh_scale, thigh_angle
 from framework.gaitopt.body import COORDINATES, IDX, NQ
 from framework.gaitopt.dynamics import SIDES, BipedDynamics, actuation_matrix
@@ -596,8 +598,75 @@ def fitted_curves(problem: Problem, sol: Solution) -> tuple[dict[str, FloatArray
     return {k: np.array(v) for k, v in out.items()}, tau_st, x0, x1
 
 
+def fit_bezier_ends(s: FloatArray, y: FloatArray, degree: int, rate0: float, rate1: float,
+                    y0: float, y1: float, yd0: float, yd1: float,
+                    pinned: tuple[tuple[float, float], ...] = ()) -> FloatArray:
+    """Least-squares Bezier of ``y(s)`` on [0, 1] with given end values ``y0, y1`` and end
+    velocities ``yd0, yd1`` (``dB/ds * ds/dt``): :func:`nlp.fit_bezier` with the end values
+    passed in, so two pieces meeting at a break share one value exactly. ``pinned``: more
+    (s, value) equalities, if any."""
+    a = bernstein_basis(degree, s)
+    v0, v1, d0, d1 = bernstein_derivative_rows(degree)
+    rows = [v0, v1, rate0 * d0, rate1 * d1]
+    d = [y0, y1, yd0, yd1]
+    for s_k, y_k in pinned:
+        rows.append(bernstein_basis(degree, np.array([s_k]))[0])
+        d.append(y_k)
+    c = np.vstack(rows)
+    n = degree + 1
+    m = c.shape[0]
+    kkt = np.zeros((n + m, n + m))
+    kkt[:n, :n] = 2.0 * a.T @ a
+    kkt[:n, n:] = c.T
+    kkt[n:, :n] = c
+    rhs = np.concatenate([2.0 * a.T @ y, np.array(d)])
+    return np.asarray(np.linalg.solve(kkt, rhs)[:n])
+
+
+def piecewise_stance(problem: Problem, sol: Solution) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, float]]]:
+    """Per joint the stance as one Bezier piece per sub-domain (ph, ps, pt) fitted to the
+    optimum with invariant ends (gait-file ``{breaks, pieces}``), and each joint's fit error
+    over the stance points (every point scored by its own sub-domain's piece)."""
+    deg = problem.options.bezier_degree
+    x, rate, x0, x1 = stance_phase(problem, sol)
+    span = x1 - x0
+    tau = (x - x0) / span
+    sizes = [sol.q[d].shape[1] for d in PROSTHESIS_STANCE]
+    cuts = np.cumsum([0, *sizes])
+    edges = [0.0, float(tau[cuts[1] - 1]), float(tau[cuts[2] - 1]), 1.0]
+    curves: dict[str, dict[str, Any]] = {}
+    fit: dict[str, dict[str, float]] = {}
+    for joint in ("knee", "ankle"):
+        i = IDX[f"prosthesis_{joint}"]
+        q = np.hstack([sol.q[d][i] for d in PROSTHESIS_STANCE])
+        qd = np.hstack([sol.qd[d][i] for d in PROSTHESIS_STANCE])
+        # the value at a break: the pre-impact point's (the post-impact one equals it to the
+        # impact constraint's residual); shared by both pieces so the curve is continuous
+        ends = [float(q[0]), float(q[cuts[1] - 1]), float(q[cuts[2] - 1]), float(q[-1])]
+        pieces, errs = [], []
+        for k in range(3):
+            lo, hi = int(cuts[k]), int(cuts[k + 1])
+            width = edges[k + 1] - edges[k]
+            s_loc = np.clip((tau[lo:hi] - edges[k]) / width, 0.0, 1.0)
+            r = rate[lo:hi] / span / width
+            alpha = fit_bezier_ends(s_loc, q[lo:hi], deg, float(r[0]), float(r[-1]), ends[k], ends[k + 1],
+                                    float(qd[lo]), float(qd[hi - 1]))
+            alpha = np.round(alpha, 12)
+            alpha[0], alpha[-1] = round(ends[k], 12), round(ends[k + 1], 12)
+            pieces.append([float(c) for c in alpha])
+            errs.append(bernstein_basis(deg, s_loc) @ alpha - q[lo:hi])
+        err = np.concatenate(errs)
+        curves[joint] = {"breaks": [round(edges[1], 12), round(edges[2], 12)], "pieces": pieces}
+        PiecewiseBezier(curves[joint]["breaks"], pieces)  # continuity and breaks, before writing
+        fit[joint] = {"rms_rad": float(np.sqrt(np.mean(err**2))), "max_rad": float(np.abs(err).max())}
+    return curves, fit
+
+
 def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, key: str,
-                     wall_s: float) -> tuple[dict[str, Any], dict[str, Any]]:
+                     wall_s: float, stance_pieces: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Gait file and report of a four-domain solution. ``stance_pieces``: the stance as one
+    piece per sub-domain (the default); False writes one stance curve over all three (the
+    files before the piecewise format; kept to re-run their acceptance rows)."""
     from framework.gaitopt.command import code_version
 
     o = problem.options
@@ -617,6 +686,10 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
             err = bernstein_basis(deg, tau) @ alpha - y
             curves[key_d][joint] = [round(float(c), 12) for c in alpha]
             fit[key_d][joint] = {"rms_rad": float(np.sqrt(np.mean(err**2))), "max_rad": float(np.abs(err).max())}
+    fit_single = {k: dict(v) for k, v in fit["stance"].items()}
+    stance_curves: dict[str, Any] = dict(curves["stance"])
+    if stance_pieces and not sol.alpha:  # the fitted optimum: one piece per stance sub-domain
+        stance_curves, fit["stance"] = piecewise_stance(problem, sol)
     n_ph, n_ps = sol.q["ph"].shape[1], sol.q["ps"].shape[1]
     boundaries = {"foot_flat": float(tau_st[n_ph - 1]), "human_heel_strike": float(tau_st[n_ph + n_ps - 1])}
     residual_max = max(sol.residuals.values())
@@ -631,14 +704,16 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
                         f"support, flat foot, toe roll with double support, swing; {o.intervals} / "
                         f"{o.double_support_intervals} Hermite-Simpson intervals per single / double "
                         f"support), degree-{deg} Bezier "
-                        + ("as virtual constraints (the curves are the optimum)" if o.virtual_constraints
-                           else "fitted to the optimum with invariant ends")
+                        + ("as virtual constraints (the curves are the optimum)" if sol.alpha
+                           else "fitted to the optimum with invariant ends (one stance curve)" if not stance_pieces
+                           else "fitted to the optimum with invariant ends (stance: one piece per "
+                                "sub-domain, breaks at the foot flat and the human heel strike)")
                         + ", stance over the forward hip position"),
         "source": "prosthesis gait optimize --contact multicontact (framework/gaitopt; docs/decisions/gaitopt.md)",
         "subject": inputs.subject.name,
         "device": inputs.device.name,
         "phase": phase,
-        "stance": curves["stance"],
+        "stance": stance_curves,
         "non_stance": curves["non_stance"],
     }
     # stance-foot drift and speed per contact
@@ -673,6 +748,7 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
         "stance_foot_speed_max": speed,
         "cost_terms": sol.cost_terms,
         "bezier_fit": fit,
+        "bezier_fit_single_stance_curve": fit_single,
         "phase": phase,
         "stance_sub_domains": {"tau_at": boundaries, "durations_s": dur,
                                "order": ["ph (heel rocker, human toe)", "ps (flat foot)",
@@ -773,7 +849,8 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
     report["warm_start"] = None if warm_start is None else {
         "report": str(warm_start), "code_version": report_in.get("code_version"),
         "cost_terms": report_in.get("cost_terms"), "resampled": "in time onto the four domains"}
-    if not all(math.isfinite(c) for d in ("stance", "non_stance") for j in gait[d].values() for c in j):
+    if not all(math.isfinite(c) for d in ("stance", "non_stance") for j in gait[d].values()
+               for c in (j if isinstance(j, list) else [x for p in j["pieces"] for x in p])):
         raise GaitOptError(f"IPOPT ended with {sol.status} and non-finite coefficients: nothing written")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     write_gait_yaml(gait, out_path, _header(report))
@@ -783,3 +860,33 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
         shutil.copyfile(out_path, cached_gait)
         shutil.copyfile(report_path(out_path), cached_report)
     return OptimizeResult(gait, report, cache_hit=False)
+
+
+def refit_report(report_file: str | Path, out: str | Path,
+                 stance_pieces: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Rewrite a multicontact gait file's curves from the optimum its report stores (the same
+    NLP and optimum: no solve). The report keeps the solver's record (status, residuals,
+    costs, trajectory) and gets the new fit errors, the single-curve ones beside them."""
+    from framework.gaitopt.command import _header, load_inputs, report_path, write_gait_yaml
+
+    rpath = Path(report_file)
+    stored = json.loads(rpath.read_text())
+    if stored.get("contact_model") != "multicontact":
+        raise ValueError(f"{rpath}: not a multicontact report (contact_model {stored.get('contact_model')!r})")
+    options = GaitOptOptions.model_validate(stored["options"])
+    # by name (configs/): the stored paths are those of the checkout that solved it
+    inputs = load_inputs(stored["subject"]["name"], stored["device"]["name"], options.terrain)
+    problem = make_problem(inputs.subject, inputs.device, inputs.friction, options)
+    sol = solution_from_mc_trajectory(stored["trajectory"], options)
+    sol.residuals = dict(stored["residuals"])
+    out_path = Path(out)
+    gait, fresh = build_mc_outputs(problem, sol, inputs, out_path.stem, stored["cache_key"], stored["wall_time_s"],
+                                    stance_pieces)
+    report = dict(stored)
+    report["gait"] = out_path.stem
+    for k in ("bezier_fit", "bezier_fit_single_stance_curve", "phase"):
+        report[k] = fresh[k]
+    report["refit"] = {"from": rpath.name, "what": "curves refitted to the stored optimum (no solve)"}
+    write_gait_yaml(gait, out_path, _header(report))
+    report_path(out_path).write_text(json.dumps(report, indent=1))
+    return gait, report

@@ -16,7 +16,7 @@ import yaml
 from framework.config.device import DeviceSpec
 from framework.config.loader import load_data_file
 from framework.config.subject import SubjectSpec
-from framework.gait import Bezier, StancePhase, load_gait
+from framework.gait import Bezier, PiecewiseBezier, StancePhase, load_gait
 from framework.gaitopt.body import IDX, NQ, Segments, biped_segments
 from framework.gaitopt.command import OptimizeResult, optimize
 from framework.gaitopt.dynamics import (
@@ -35,6 +35,7 @@ from framework.gaitopt.multicontact import (
     contact_functions,
     impact_map_contacts,
     points_of,
+    refit_report,
     rows,
     stacked,
 )
@@ -225,17 +226,27 @@ def test_committed_multicontact_gait_loads_converged_and_in_the_soft_range(subje
     assert report["residual_max"] <= 1e-6
     assert report["options"]["contact_model"] == "multicontact"
     loaded = load_gait(path)
-    for domain, key in ((Domain.STANCE, "stance"), (Domain.NON_STANCE, "non_stance")):
-        for joint in ("knee", "ankle"):
-            assert np.array_equal(loaded.curve(domain, joint).alpha, np.array(gait[key][joint]))
+    for joint in ("knee", "ankle"):
+        stance = loaded.curve(Domain.STANCE, joint)  # one piece per stance sub-domain
+        assert isinstance(stance, PiecewiseBezier)
+        assert stance.breaks == gait["stance"][joint]["breaks"]
+        for piece, coeffs in zip(stance.pieces, gait["stance"][joint]["pieces"], strict=True):
+            assert np.array_equal(piece.alpha, np.array(coeffs))
+        swing = loaded.curve(Domain.NON_STANCE, joint)
+        assert isinstance(swing, Bezier) and np.array_equal(swing.alpha, np.array(gait["non_stance"][joint]))
     margin = report["options"]["joint_limit_margin_rad"]
     tau = np.linspace(0.0, 1.0, 2001)
     for joint in ("knee", "ankle"):
         spec = getattr(ampro3.joints, joint)
-        for key in ("stance", "non_stance"):
-            y = Bezier(gait[key][joint]).values(tau)
-            assert y.min() >= spec.position_min_rad + margin - 2e-3, (joint, key, y.min())
-            assert y.max() <= spec.position_max_rad - margin + 2e-3, (joint, key, y.max())
+        for domain in (Domain.STANCE, Domain.NON_STANCE):
+            y = loaded.curve(domain, joint).values(tau)
+            key = domain.name
+            # the stance pieces follow the optimum, which rides the ankle bound just after the
+            # human heel strike: its own Hermite interpolant reaches 0.3208 between points, the
+            # piece 0.3242 (gaitopt.md "exact stance curves"); still 0.026 rad inside the stop
+            tol = 5e-3 if domain == Domain.STANCE else 2e-3
+            assert y.min() >= spec.position_min_rad + margin - tol, (joint, key, y.min())
+            assert y.max() <= spec.position_max_rad - margin + tol, (joint, key, y.max())
     # stance : swing is the normative 60 : 40 and the stance ankle has a loading response, so main's
     # default (quasi-stiffness) ankle law accepts the file
     ph = loaded.phase
@@ -301,3 +312,23 @@ def test_coarse_multicontact_problem_converges_from_the_normative_guess(tmp_path
     assert r["residual_max"] <= 1e-6
     # the same problem as the warm-started coarse run: a cost of the same size
     assert 0.0 < r["cost_terms"]["total"] < 0.1
+
+
+@pytest.mark.parametrize("subject", SUBJECTS)
+def test_committed_multicontact_stance_pieces_fit_the_optimum(subject: str, tmp_path: Path) -> None:
+    """The committed stance is one piece per sub-domain, breaks at the report's foot flat and
+    human heel strike, fitted to the stored optimum: refitting it reproduces the file, the fit
+    error is a tenth of the single curve's, and the single-curve refit is the file before."""
+    path, gait, report = _mc_files(subject)
+    at = report["stance_sub_domains"]["tau_at"]
+    for joint in ("knee", "ankle"):
+        assert gait["stance"][joint]["breaks"] == [round(at["foot_flat"], 12), round(at["human_heel_strike"], 12)]
+        new, old = report["bezier_fit"]["stance"][joint], report["bezier_fit_single_stance_curve"][joint]
+        assert new["max_rad"] < 0.02 and new["rms_rad"] < 0.2 * old["rms_rad"]
+    assert report["bezier_fit_single_stance_curve"]["knee"]["max_rad"] > 0.1
+    again, _ = refit_report(path.with_suffix(".report.json"), tmp_path / path.name)
+    assert again["stance"] == gait["stance"] and again["non_stance"] == gait["non_stance"]
+    single, rep = refit_report(path.with_suffix(".report.json"), tmp_path / "single.yaml", stance_pieces=False)
+    assert all(isinstance(single["stance"][j], list) for j in ("knee", "ankle"))
+    assert rep["bezier_fit"]["stance"] == report["bezier_fit_single_stance_curve"]
+    assert isinstance(load_gait(tmp_path / "single.yaml").curve(Domain.STANCE, "knee"), Bezier)

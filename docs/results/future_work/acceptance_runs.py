@@ -11,7 +11,9 @@ knee-ankle runs the heel-strike / flat-foot / toe-roll durations per stance from
 
 ``--knee-ankle`` runs item 2 only. ``--multicontact [row ...]`` runs
 the multi-contact optimised gait against its baselines (MULTICONTACT_ROWS; default the three
-subject-1 rows; docs/decisions/gaitopt.md). Safety actions include ``torque_saturated`` (a QP at its
+subject-1 rows; docs/decisions/gaitopt.md). ``multicontact_single*`` rows walk the single-stance-curve
+files, regenerated into a temporary directory from the committed reports' optimum; every multicontact
+row also scores the knee against the optimum (``knee_rmse_vs_optimum_rad``). Safety actions include ``torque_saturated`` (a QP at its
 own torque box; the flag fires on the solver's 1e-10 overshoot of the bound).
 """
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import tempfile
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -27,8 +30,10 @@ from typing import Any
 import numpy as np
 
 from framework.config.loader import load_config
+from framework.gait import load_gait
+from framework.signals import Domain
 from framework.trial.executors import REPORTED_KINDS, simulate
-from framework.trial.scoring import falls_in, min_run_ticks, step_cycles
+from framework.trial.scoring import falls_in, min_run_ticks, score_arrays, step_cycles
 
 ROOT = Path(__file__).resolve().parents[3]
 TERRAINS = ("rubber_floor", "track", "grass", "sidewalk")
@@ -78,10 +83,30 @@ def contact_durations(ticks: np.ndarray) -> dict[str, Any]:
     return out
 
 
-def run(config_file: str, overrides: list[str], knee_ankle: bool) -> dict[str, Any]:
+def optimum_knee(subject: str) -> tuple[Any, np.ndarray, np.ndarray]:
+    """The multicontact optimum's knee reference of ``subject``: the committed file's stance curve
+    (one piece per sub-domain, within its report's fit error of the optimum) and the optimum's
+    swing points over time-phase."""
+    f = ROOT / "configs" / "gaits" / f"optimized_{subject}_multicontact.yaml"
+    report = json.loads(f.with_suffix(".report.json").read_text())
+    traj = report["trajectory"]
+    knee = traj["coordinates"].index("prosthesis_knee")
+    swing = np.asarray(traj["domains"]["hs"]["q"], dtype=np.float64)[knee]
+    return load_gait(f).curve(Domain.STANCE, "knee"), np.linspace(0.0, 1.0, swing.size), swing
+
+
+def rmse_vs_optimum(ticks: np.ndarray, subject: str) -> dict[str, float | None]:
+    stance_curve, tau_sw, q_sw = optimum_knee(subject)
+    tau, dom = np.asarray(ticks["phase"], dtype=np.float64), np.asarray(ticks["domain"])
+    ref = np.where(dom == int(Domain.STANCE), stance_curve.values(tau), np.interp(tau, tau_sw, q_sw))
+    score = score_arrays(ticks["t_s"], dom, ticks["joint_pos_rad"][:, 0], ref, n_cycles=1 << 30)
+    return {"stance": float(score.stance_rmse_rad), "swing": float(score.swing_rmse_rad)}
+
+
+def run(config_file: str, overrides: list[str], knee_ankle: bool, optimum_of: str = "") -> dict[str, Any]:
     name = f"acc{os.getpid()}_{Path(config_file).stem}"
     config = load_config(ROOT / "configs" / config_file, [
-        *overrides, f"duration_s={DURATION_S}", "scheduler.realtime=false", "dashboard.enabled=false",
+        *(o.format(**SINGLE_FILES) for o in overrides), f"duration_s={DURATION_S}", "scheduler.realtime=false", "dashboard.enabled=false",
         "recording.enabled=false", f"telemetry.name={name}", "telemetry.capacity=16384"])
     ticks, events, summary = simulate(config)
     t = np.asarray(ticks["t_s"], dtype=np.float64)
@@ -95,6 +120,8 @@ def run(config_file: str, overrides: list[str], knee_ankle: bool) -> dict[str, A
         "safety_actions": {k: n for k, n in sorted(kinds.items()) if k in REPORTED_KINDS},
         "events_by_kind": dict(sorted(kinds.items())),
     }
+    if optimum_of:
+        result["knee_rmse_vs_optimum_rad"] = rmse_vs_optimum(ticks, optimum_of)
     if knee_ankle:
         result["contact_domains"] = contact_durations(ticks)
     return result
@@ -117,15 +144,30 @@ MULTICONTACT_ROWS = {"multicontact": ["gait=optimized_subject1_multicontact"],
                      # subject 2 (not in the default set: name the rows to run them)
                      "multicontact_subject2": ["subject=subject2", "gait=optimized_subject2_multicontact"],
                      "two_domain_subject2": ["subject=subject2", "gait=optimized_subject2", *PREVIOUS_ANKLE],
-                     "normative_subject2": ["subject=subject2"]}
+                     "normative_subject2": ["subject=subject2"],
+                     # the single-stance-curve files (before the piecewise stance; gaitopt.md
+                     # "exact stance curves"), written by main_multicontact into a temporary directory
+                     "multicontact_single": ["gait={single_subject1}"],
+                     "multicontact_single_subject2": ["subject=subject2", "gait={single_subject2}"]}
 DEFAULT_MULTICONTACT_ROWS = ["multicontact", "two_domain", "normative"]
+#: paths of the single-curve files (filled by main_multicontact)
+SINGLE_FILES: dict[str, str] = {}
 
 
 def main_multicontact(rows: list[str]) -> None:
+    from framework.gaitopt.multicontact import refit_report
+
+    tmp = Path(tempfile.mkdtemp(prefix="acc_single_"))
+    for subject in ("subject1", "subject2"):
+        single = tmp / f"optimized_{subject}_multicontact_single.yaml"
+        refit_report(ROOT / "configs" / "gaits" / f"optimized_{subject}_multicontact.report.json", single,
+                     stance_pieces=False)
+        SINGLE_FILES[f"single_{subject}"] = str(single)
     out: dict[str, Any] = {"duration_s": DURATION_S, "rows": {r: [] for r in rows}}
     for terrain in TERRAINS:
         for row in rows:
-            out["rows"][row].append(run(f"sim_{terrain}.yaml", MULTICONTACT_ROWS[row], False))
+            optimum_of = ("subject2" if row.endswith("subject2") else "subject1") if row.startswith("multicontact") else ""
+            out["rows"][row].append(run(f"sim_{terrain}.yaml", MULTICONTACT_ROWS[row], False, optimum_of))
             print(terrain, row, "done", file=sys.stderr)
     print(json.dumps(out, indent=2))
 
