@@ -17,11 +17,12 @@ The human side is the mirror image, so the cycle is symmetric and periodic throu
 impacts. Both double supports last ``(stance_fraction - 1/2)`` of the stride (the normative
 data's 60 % stance: 10 % each), the single supports the rest of the subject's step time.
 Transcription, bounds and cost as the two-domain problem (:mod:`framework.gaitopt.nlp`); the
-prosthesis curves are fitted afterwards with invariant ends: the stance over the hip position in
-three Bezier pieces, one per stance sub-domain (breaks at the foot flat and the human heel strike,
-continuous in value, each piece's end velocities the optimum's on that side of the impact: the
-velocity jumps with the optimum's), the hip over the prosthesis sole point kept increasing through
-them; ``virtual_constraints`` makes one curve per domain NLP variables instead (tried once, did not
+prosthesis curves are fitted afterwards with invariant ends: one stance curve over the hip position
+through the three stance sub-domains (the committed files), or with ``stance_pieces`` one Bezier
+piece per stance sub-domain (breaks at the foot flat and the human heel strike, continuous in value,
+each piece's end velocities the optimum's on that side of the impact: the *_exact_multicontact
+files, not adopted: docs/decisions/gaitopt.md "exact stance curves"); the hip over the prosthesis
+sole point kept increasing through them; ``virtual_constraints`` makes one curve per domain NLP variables instead (tried once, did not
 converge). :func:`refit_report` rewrites a committed file's curves from its stored optimum. The start is the normative guess or a stored report (``--warm-start``).
 """
 
@@ -663,10 +664,11 @@ def piecewise_stance(problem: Problem, sol: Solution) -> tuple[dict[str, dict[st
 
 
 def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, key: str,
-                     wall_s: float, stance_pieces: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+                     wall_s: float, stance_pieces: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
     """Gait file and report of a four-domain solution. ``stance_pieces``: the stance as one
-    piece per sub-domain (the default); False writes one stance curve over all three (the
-    files before the piecewise format; kept to re-run their acceptance rows)."""
+    piece per sub-domain (the exact files); the default is one stance curve over all three,
+    the committed files' format (the exact curves were not adopted: docs/decisions/gaitopt.md,
+    "exact stance curves")."""
     from framework.gaitopt.command import code_version
 
     o = problem.options
@@ -704,8 +706,8 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
                         f"support, flat foot, toe roll with double support, swing; {o.intervals} / "
                         f"{o.double_support_intervals} Hermite-Simpson intervals per single / double "
                         f"support), degree-{deg} Bezier "
-                        + ("as virtual constraints (the curves are the optimum)" if sol.alpha
-                           else "fitted to the optimum with invariant ends (one stance curve)" if not stance_pieces
+                        + ("as virtual constraints (the curves are the optimum)" if o.virtual_constraints
+                           else "fitted to the optimum with invariant ends" if not stance_pieces
                            else "fitted to the optimum with invariant ends (stance: one piece per "
                                 "sub-domain, breaks at the foot flat and the human heel strike)")
                         + ", stance over the forward hip position"),
@@ -801,10 +803,10 @@ def solution_from_mc_trajectory(traj: dict[str, Any], options: GaitOptOptions) -
 
 def optimize_multicontact(subject: str | Path, out: str | Path, device: str, options: GaitOptOptions,
                           cache_dir: Path | None, use_cache: bool, print_level: int,
-                          warm_start: Path | None) -> OptimizeResult:
+                          warm_start: Path | None, stance_pieces: bool = False) -> OptimizeResult:
     """As :func:`command.optimize`, for the four-domain problem. The start: the normative guess,
     or a stored report's trajectory (``warm_start``: a two-domain one resampled in time, or a
-    four-domain one of this layout)."""
+    four-domain one of this layout). ``stance_pieces``: see :func:`build_mc_outputs`."""
     import yaml
 
     from framework.gaitopt.command import (
@@ -832,7 +834,7 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
                            f"nor a multicontact one with this layout ({exc})") from exc
     out_path = Path(out)
     inputs = load_inputs(subject, device, options.terrain)
-    key = cache_key(inputs, options, warm_start)
+    key = cache_key(inputs, options, warm_start) + ("-pieces" if stance_pieces else "")
     cdir = cache_dir or default_cache_dir()
     cached_gait, cached_report = cdir / f"{key}.yaml", cdir / f"{key}.report.json"
     if use_cache and cached_gait.is_file() and cached_report.is_file():
@@ -845,7 +847,8 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
     t0 = time.perf_counter()
     problem = make_problem(inputs.subject, inputs.device, inputs.friction, options)
     sol = solve_multicontact(problem, warm, print_level)
-    gait, report = build_mc_outputs(problem, sol, inputs, out_path.stem, key, time.perf_counter() - t0)
+    gait, report = build_mc_outputs(problem, sol, inputs, out_path.stem, key, time.perf_counter() - t0,
+                                    stance_pieces)
     report["warm_start"] = None if warm_start is None else {
         "report": str(warm_start), "code_version": report_in.get("code_version"),
         "cost_terms": report_in.get("cost_terms"), "resampled": "in time onto the four domains"}

@@ -93,7 +93,7 @@ def test_piecewise_refuses_a_jump_bad_breaks_and_wrong_piece_count() -> None:
 
 
 def test_gait_file_with_a_jump_names_the_field(tmp_path: Path) -> None:
-    data = yaml.safe_load((GAITS / "optimized_subject1_multicontact.yaml").read_text())
+    data = yaml.safe_load((GAITS / "optimized_subject1_exact_multicontact.yaml").read_text())
     data["stance"]["knee"]["pieces"][1][0] += 0.01
     f = tmp_path / "bad.yaml"
     f.write_text(yaml.safe_dump(data))
@@ -133,7 +133,7 @@ def test_id_clf_qp_takes_its_python_path_for_a_piecewise_gait() -> None:
     off (``isinstance(c, Bezier)`` fails) and the set-point it tracks is the piecewise curve's
     on both sides of the foot-flat break."""
     device = load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
-    path = str(GAITS / "optimized_subject1_multicontact.yaml")
+    path = str(GAITS / "optimized_subject1_exact_multicontact.yaml")
     gait = load_gait(path)
     stance = gait.curve(Domain.STANCE, "knee")
     assert isinstance(stance, PiecewiseBezier)

@@ -226,27 +226,17 @@ def test_committed_multicontact_gait_loads_converged_and_in_the_soft_range(subje
     assert report["residual_max"] <= 1e-6
     assert report["options"]["contact_model"] == "multicontact"
     loaded = load_gait(path)
-    for joint in ("knee", "ankle"):
-        stance = loaded.curve(Domain.STANCE, joint)  # one piece per stance sub-domain
-        assert isinstance(stance, PiecewiseBezier)
-        assert stance.breaks == gait["stance"][joint]["breaks"]
-        for piece, coeffs in zip(stance.pieces, gait["stance"][joint]["pieces"], strict=True):
-            assert np.array_equal(piece.alpha, np.array(coeffs))
-        swing = loaded.curve(Domain.NON_STANCE, joint)
-        assert isinstance(swing, Bezier) and np.array_equal(swing.alpha, np.array(gait["non_stance"][joint]))
+    for domain, key in ((Domain.STANCE, "stance"), (Domain.NON_STANCE, "non_stance")):
+        for joint in ("knee", "ankle"):
+            assert np.array_equal(loaded.curve(domain, joint).alpha, np.array(gait[key][joint]))
     margin = report["options"]["joint_limit_margin_rad"]
     tau = np.linspace(0.0, 1.0, 2001)
     for joint in ("knee", "ankle"):
         spec = getattr(ampro3.joints, joint)
-        for domain in (Domain.STANCE, Domain.NON_STANCE):
-            y = loaded.curve(domain, joint).values(tau)
-            key = domain.name
-            # the stance pieces follow the optimum, which rides the ankle bound just after the
-            # human heel strike: its own Hermite interpolant reaches 0.3208 between points, the
-            # piece 0.3242 (gaitopt.md "exact stance curves"); still 0.026 rad inside the stop
-            tol = 5e-3 if domain == Domain.STANCE else 2e-3
-            assert y.min() >= spec.position_min_rad + margin - tol, (joint, key, y.min())
-            assert y.max() <= spec.position_max_rad - margin + tol, (joint, key, y.max())
+        for key in ("stance", "non_stance"):
+            y = Bezier(gait[key][joint]).values(tau)
+            assert y.min() >= spec.position_min_rad + margin - 2e-3, (joint, key, y.min())
+            assert y.max() <= spec.position_max_rad - margin + 2e-3, (joint, key, y.max())
     # stance : swing is the normative 60 : 40 and the stance ankle has a loading response, so main's
     # default (quasi-stiffness) ankle law accepts the file
     ph = loaded.phase
@@ -314,21 +304,60 @@ def test_coarse_multicontact_problem_converges_from_the_normative_guess(tmp_path
     assert 0.0 < r["cost_terms"]["total"] < 0.1
 
 
+def _exact_files(subject: str) -> tuple[Path, dict, dict]:
+    path = CONFIGS / "gaits" / f"optimized_{subject}_exact_multicontact.yaml"
+    return path, yaml.safe_load(path.read_text()), json.loads(path.with_suffix(".report.json").read_text())
+
+
 @pytest.mark.parametrize("subject", SUBJECTS)
-def test_committed_multicontact_stance_pieces_fit_the_optimum(subject: str, tmp_path: Path) -> None:
-    """The committed stance is one piece per sub-domain, breaks at the report's foot flat and
-    human heel strike, fitted to the stored optimum: refitting it reproduces the file, the fit
-    error is a tenth of the single curve's, and the single-curve refit is the file before."""
-    path, gait, report = _mc_files(subject)
+def test_exact_multicontact_gait_loads_in_pieces_and_in_the_soft_range(subject: str, ampro3: DeviceSpec) -> None:
+    """The piecewise-stance file (the same optimum as the committed one, gaitopt.md "exact
+    stance curves"): its stance loads as one piece per sub-domain, its swing as the committed
+    file's, and every curve stays in the soft range at 2001 points."""
+    path, gait, report = _exact_files(subject)
+    _, committed, committed_report = _mc_files(subject)
+    assert report["trajectory"] == committed_report["trajectory"]  # the same optimum, no solve
+    loaded = load_gait(path)
+    for joint in ("knee", "ankle"):
+        stance = loaded.curve(Domain.STANCE, joint)
+        assert isinstance(stance, PiecewiseBezier)
+        assert stance.breaks == gait["stance"][joint]["breaks"] and len(stance.pieces) == 3
+        for piece, coeffs in zip(stance.pieces, gait["stance"][joint]["pieces"], strict=True):
+            assert np.array_equal(piece.alpha, np.array(coeffs))
+        assert gait["non_stance"][joint] == committed["non_stance"][joint]
+    margin = report["options"]["joint_limit_margin_rad"]
+    tau = np.linspace(0.0, 1.0, 2001)
+    for joint in ("knee", "ankle"):
+        spec = getattr(ampro3.joints, joint)
+        for domain in (Domain.STANCE, Domain.NON_STANCE):
+            y = loaded.curve(domain, joint).values(tau)
+            # the stance pieces follow the optimum, which rides the ankle bound just after the
+            # human heel strike: its own Hermite interpolant reaches 0.3208 between points,
+            # subject 1's piece 0.3242 (gaitopt.md); still 0.026 rad inside the stop
+            tol = 5e-3 if domain == Domain.STANCE else 2e-3
+            assert y.min() >= spec.position_min_rad + margin - tol, (joint, domain.name, y.min())
+            assert y.max() <= spec.position_max_rad - margin + tol, (joint, domain.name, y.max())
+    onset_tau, _ = controlled_dorsiflexion_onset(loaded)
+    assert onset_tau > 0.0  # the default ankle law accepts it
+
+
+@pytest.mark.parametrize("subject", SUBJECTS)
+def test_exact_stance_pieces_fit_the_optimum_and_refit_reproduces_both_files(subject: str,
+                                                                             tmp_path: Path) -> None:
+    """Breaks at the report's foot flat and human heel strike; the fit error a fifth of the
+    single curve's at most; refitting the stored optimum gives the exact file again, and with
+    ``stance_pieces=False`` the committed single-curve file, coefficient for coefficient."""
+    path, gait, report = _exact_files(subject)
+    _, committed, committed_report = _mc_files(subject)
     at = report["stance_sub_domains"]["tau_at"]
     for joint in ("knee", "ankle"):
         assert gait["stance"][joint]["breaks"] == [round(at["foot_flat"], 12), round(at["human_heel_strike"], 12)]
         new, old = report["bezier_fit"]["stance"][joint], report["bezier_fit_single_stance_curve"][joint]
         assert new["max_rad"] < 0.02 and new["rms_rad"] < 0.2 * old["rms_rad"]
-    assert report["bezier_fit_single_stance_curve"]["knee"]["max_rad"] > 0.1
+        for k, v in committed_report["bezier_fit"]["stance"][joint].items():
+            assert old[k] == pytest.approx(v, rel=1e-12)  # the same fit (last-bit summation order)
     again, _ = refit_report(path.with_suffix(".report.json"), tmp_path / path.name)
     assert again["stance"] == gait["stance"] and again["non_stance"] == gait["non_stance"]
-    single, rep = refit_report(path.with_suffix(".report.json"), tmp_path / "single.yaml", stance_pieces=False)
-    assert all(isinstance(single["stance"][j], list) for j in ("knee", "ankle"))
-    assert rep["bezier_fit"]["stance"] == report["bezier_fit_single_stance_curve"]
+    single, _ = refit_report(path.with_suffix(".report.json"), tmp_path / "single.yaml", stance_pieces=False)
+    assert single["stance"] == committed["stance"] and single["non_stance"] == committed["non_stance"]
     assert isinstance(load_gait(tmp_path / "single.yaml").curve(Domain.STANCE, "knee"), Bezier)

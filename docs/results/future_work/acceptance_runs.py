@@ -11,9 +11,10 @@ knee-ankle runs the heel-strike / flat-foot / toe-roll durations per stance from
 
 ``--knee-ankle`` runs item 2 only. ``--multicontact [row ...]`` runs
 the multi-contact optimised gait against its baselines (MULTICONTACT_ROWS; default the three
-subject-1 rows; docs/decisions/gaitopt.md). ``multicontact_single*`` rows walk the single-stance-curve
-files, regenerated into a temporary directory from the committed reports' optimum; every multicontact
-row also scores the knee against the optimum (``knee_rmse_vs_optimum_rad``). Safety actions include ``torque_saturated`` (a QP at its
+subject-1 rows; docs/decisions/gaitopt.md). ``multicontact_exact*`` rows walk the piecewise-stance
+files (optimized_subjectN_exact_multicontact: one piece per stance sub-domain, gaitopt.md "exact stance
+curves"); every multicontact row also scores the knee against the optimum
+(``knee_rmse_vs_optimum_rad``: the exact file's stance curve, the optimum's swing points). Safety actions include ``torque_saturated`` (a QP at its
 own torque box; the flag fires on the solver's 1e-10 overshoot of the bound).
 """
 
@@ -22,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -87,7 +87,7 @@ def optimum_knee(subject: str) -> tuple[Any, np.ndarray, np.ndarray]:
     """The multicontact optimum's knee reference of ``subject``: the committed file's stance curve
     (one piece per sub-domain, within its report's fit error of the optimum) and the optimum's
     swing points over time-phase."""
-    f = ROOT / "configs" / "gaits" / f"optimized_{subject}_multicontact.yaml"
+    f = ROOT / "configs" / "gaits" / f"optimized_{subject}_exact_multicontact.yaml"
     report = json.loads(f.with_suffix(".report.json").read_text())
     traj = report["trajectory"]
     knee = traj["coordinates"].index("prosthesis_knee")
@@ -106,7 +106,7 @@ def rmse_vs_optimum(ticks: np.ndarray, subject: str) -> dict[str, float | None]:
 def run(config_file: str, overrides: list[str], knee_ankle: bool, optimum_of: str = "") -> dict[str, Any]:
     name = f"acc{os.getpid()}_{Path(config_file).stem}"
     config = load_config(ROOT / "configs" / config_file, [
-        *(o.format(**SINGLE_FILES) for o in overrides), f"duration_s={DURATION_S}", "scheduler.realtime=false", "dashboard.enabled=false",
+        *overrides, f"duration_s={DURATION_S}", "scheduler.realtime=false", "dashboard.enabled=false",
         "recording.enabled=false", f"telemetry.name={name}", "telemetry.capacity=16384"])
     ticks, events, summary = simulate(config)
     t = np.asarray(ticks["t_s"], dtype=np.float64)
@@ -145,24 +145,13 @@ MULTICONTACT_ROWS = {"multicontact": ["gait=optimized_subject1_multicontact"],
                      "multicontact_subject2": ["subject=subject2", "gait=optimized_subject2_multicontact"],
                      "two_domain_subject2": ["subject=subject2", "gait=optimized_subject2", *PREVIOUS_ANKLE],
                      "normative_subject2": ["subject=subject2"],
-                     # the single-stance-curve files (before the piecewise stance; gaitopt.md
-                     # "exact stance curves"), written by main_multicontact into a temporary directory
-                     "multicontact_single": ["gait={single_subject1}"],
-                     "multicontact_single_subject2": ["subject=subject2", "gait={single_subject2}"]}
+                     # the same optimum, stance in one piece per sub-domain (gaitopt.md "exact stance curves")
+                     "multicontact_exact": ["gait=optimized_subject1_exact_multicontact"],
+                     "multicontact_exact_subject2": ["subject=subject2", "gait=optimized_subject2_exact_multicontact"]}
 DEFAULT_MULTICONTACT_ROWS = ["multicontact", "two_domain", "normative"]
-#: paths of the single-curve files (filled by main_multicontact)
-SINGLE_FILES: dict[str, str] = {}
 
 
 def main_multicontact(rows: list[str]) -> None:
-    from framework.gaitopt.multicontact import refit_report
-
-    tmp = Path(tempfile.mkdtemp(prefix="acc_single_"))
-    for subject in ("subject1", "subject2"):
-        single = tmp / f"optimized_{subject}_multicontact_single.yaml"
-        refit_report(ROOT / "configs" / "gaits" / f"optimized_{subject}_multicontact.report.json", single,
-                     stance_pieces=False)
-        SINGLE_FILES[f"single_{subject}"] = str(single)
     out: dict[str, Any] = {"duration_s": DURATION_S, "rows": {r: [] for r in rows}}
     for terrain in TERRAINS:
         for row in rows:
