@@ -17,10 +17,13 @@ The human side is the mirror image, so the cycle is symmetric and periodic throu
 impacts. Both double supports last ``(stance_fraction - 1/2)`` of the stride (the normative
 data's 60 % stance: 10 % each), the single supports the rest of the subject's step time.
 Transcription, bounds and cost as the two-domain problem (:mod:`framework.gaitopt.nlp`); the
-prosthesis curves are fitted afterwards with invariant ends (one stance curve over the hip
-position through the three stance sub-domains; the hip over the prosthesis sole point is kept
-increasing through them); ``virtual_constraints`` makes them NLP variables instead (tried once,
-did not converge). The start is the normative guess or a stored report (``--warm-start``).
+prosthesis curves are fitted afterwards with invariant ends: one stance curve over the hip position
+through the three stance sub-domains (the committed files), or with ``stance_pieces`` one Bezier
+piece per stance sub-domain (breaks at the foot flat and the human heel strike, continuous in value,
+each piece's end velocities the optimum's on that side of the impact: the *_exact_multicontact
+files, not adopted: docs/decisions/gaitopt.md "exact stance curves"); the hip over the prosthesis
+sole point kept increasing through them; ``virtual_constraints`` makes one curve per domain NLP variables instead (tried once, did not
+converge). :func:`refit_report` rewrites a committed file's curves from its stored optimum. The start is the normative guess or a stored report (``--warm-start``).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 import casadi as ca
 import numpy as np
 
-from framework.gait import bernstein_basis
+from framework.gait import PiecewiseBezier, bernstein_basis, bernstein_derivative_rows
 from framework.gaitfit import NORMATIVE_STANCE_FRACTION, subject_thigh_scale, thigh_angle
 from framework.gaitopt.body import COORDINATES, IDX, NQ
 from framework.gaitopt.dynamics import SIDES, BipedDynamics, actuation_matrix
@@ -596,8 +599,76 @@ def fitted_curves(problem: Problem, sol: Solution) -> tuple[dict[str, FloatArray
     return {k: np.array(v) for k, v in out.items()}, tau_st, x0, x1
 
 
+def fit_bezier_ends(s: FloatArray, y: FloatArray, degree: int, rate0: float, rate1: float,
+                    y0: float, y1: float, yd0: float, yd1: float,
+                    pinned: tuple[tuple[float, float], ...] = ()) -> FloatArray:
+    """Least-squares Bezier of ``y(s)`` on [0, 1] with given end values ``y0, y1`` and end
+    velocities ``yd0, yd1`` (``dB/ds * ds/dt``): :func:`nlp.fit_bezier` with the end values
+    passed in, so two pieces meeting at a break share one value exactly. ``pinned``: more
+    (s, value) equalities, if any."""
+    a = bernstein_basis(degree, s)
+    v0, v1, d0, d1 = bernstein_derivative_rows(degree)
+    rows = [v0, v1, rate0 * d0, rate1 * d1]
+    d = [y0, y1, yd0, yd1]
+    for s_k, y_k in pinned:
+        rows.append(bernstein_basis(degree, np.array([s_k]))[0])
+        d.append(y_k)
+    c = np.vstack(rows)
+    n = degree + 1
+    m = c.shape[0]
+    kkt = np.zeros((n + m, n + m))
+    kkt[:n, :n] = 2.0 * a.T @ a
+    kkt[:n, n:] = c.T
+    kkt[n:, :n] = c
+    rhs = np.concatenate([2.0 * a.T @ y, np.array(d)])
+    return np.asarray(np.linalg.solve(kkt, rhs)[:n])
+
+
+def piecewise_stance(problem: Problem, sol: Solution) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, float]]]:
+    """Per joint the stance as one Bezier piece per sub-domain (ph, ps, pt) fitted to the
+    optimum with invariant ends (gait-file ``{breaks, pieces}``), and each joint's fit error
+    over the stance points (every point scored by its own sub-domain's piece)."""
+    deg = problem.options.bezier_degree
+    x, rate, x0, x1 = stance_phase(problem, sol)
+    span = x1 - x0
+    tau = (x - x0) / span
+    sizes = [sol.q[d].shape[1] for d in PROSTHESIS_STANCE]
+    cuts = np.cumsum([0, *sizes])
+    edges = [0.0, float(tau[cuts[1] - 1]), float(tau[cuts[2] - 1]), 1.0]
+    curves: dict[str, dict[str, Any]] = {}
+    fit: dict[str, dict[str, float]] = {}
+    for joint in ("knee", "ankle"):
+        i = IDX[f"prosthesis_{joint}"]
+        q = np.hstack([sol.q[d][i] for d in PROSTHESIS_STANCE])
+        qd = np.hstack([sol.qd[d][i] for d in PROSTHESIS_STANCE])
+        # the value at a break: the pre-impact point's (the post-impact one equals it to the
+        # impact constraint's residual); shared by both pieces so the curve is continuous
+        ends = [float(q[0]), float(q[cuts[1] - 1]), float(q[cuts[2] - 1]), float(q[-1])]
+        pieces, errs = [], []
+        for k in range(3):
+            lo, hi = int(cuts[k]), int(cuts[k + 1])
+            width = edges[k + 1] - edges[k]
+            s_loc = np.clip((tau[lo:hi] - edges[k]) / width, 0.0, 1.0)
+            r = rate[lo:hi] / span / width
+            alpha = fit_bezier_ends(s_loc, q[lo:hi], deg, float(r[0]), float(r[-1]), ends[k], ends[k + 1],
+                                    float(qd[lo]), float(qd[hi - 1]))
+            alpha = np.round(alpha, 12)
+            alpha[0], alpha[-1] = round(ends[k], 12), round(ends[k + 1], 12)
+            pieces.append([float(c) for c in alpha])
+            errs.append(bernstein_basis(deg, s_loc) @ alpha - q[lo:hi])
+        err = np.concatenate(errs)
+        curves[joint] = {"breaks": [round(edges[1], 12), round(edges[2], 12)], "pieces": pieces}
+        PiecewiseBezier(curves[joint]["breaks"], pieces)  # continuity and breaks, before writing
+        fit[joint] = {"rms_rad": float(np.sqrt(np.mean(err**2))), "max_rad": float(np.abs(err).max())}
+    return curves, fit
+
+
 def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, key: str,
-                     wall_s: float) -> tuple[dict[str, Any], dict[str, Any]]:
+                     wall_s: float, stance_pieces: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Gait file and report of a four-domain solution. ``stance_pieces``: the stance as one
+    piece per sub-domain (the exact files); the default is one stance curve over all three,
+    the committed files' format (the exact curves were not adopted: docs/decisions/gaitopt.md,
+    "exact stance curves")."""
     from framework.gaitopt.command import code_version
 
     o = problem.options
@@ -617,6 +688,10 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
             err = bernstein_basis(deg, tau) @ alpha - y
             curves[key_d][joint] = [round(float(c), 12) for c in alpha]
             fit[key_d][joint] = {"rms_rad": float(np.sqrt(np.mean(err**2))), "max_rad": float(np.abs(err).max())}
+    fit_single = {k: dict(v) for k, v in fit["stance"].items()}
+    stance_curves: dict[str, Any] = dict(curves["stance"])
+    if stance_pieces and not sol.alpha:  # the fitted optimum: one piece per stance sub-domain
+        stance_curves, fit["stance"] = piecewise_stance(problem, sol)
     n_ph, n_ps = sol.q["ph"].shape[1], sol.q["ps"].shape[1]
     boundaries = {"foot_flat": float(tau_st[n_ph - 1]), "human_heel_strike": float(tau_st[n_ph + n_ps - 1])}
     residual_max = max(sol.residuals.values())
@@ -632,13 +707,15 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
                         f"{o.double_support_intervals} Hermite-Simpson intervals per single / double "
                         f"support), degree-{deg} Bezier "
                         + ("as virtual constraints (the curves are the optimum)" if o.virtual_constraints
-                           else "fitted to the optimum with invariant ends")
+                           else "fitted to the optimum with invariant ends" if not stance_pieces
+                           else "fitted to the optimum with invariant ends (stance: one piece per "
+                                "sub-domain, breaks at the foot flat and the human heel strike)")
                         + ", stance over the forward hip position"),
         "source": "prosthesis gait optimize --contact multicontact (framework/gaitopt; docs/decisions/gaitopt.md)",
         "subject": inputs.subject.name,
         "device": inputs.device.name,
         "phase": phase,
-        "stance": curves["stance"],
+        "stance": stance_curves,
         "non_stance": curves["non_stance"],
     }
     # stance-foot drift and speed per contact
@@ -673,6 +750,7 @@ def build_mc_outputs(problem: Problem, sol: Solution, inputs: Any, name: str, ke
         "stance_foot_speed_max": speed,
         "cost_terms": sol.cost_terms,
         "bezier_fit": fit,
+        "bezier_fit_single_stance_curve": fit_single,
         "phase": phase,
         "stance_sub_domains": {"tau_at": boundaries, "durations_s": dur,
                                "order": ["ph (heel rocker, human toe)", "ps (flat foot)",
@@ -725,10 +803,10 @@ def solution_from_mc_trajectory(traj: dict[str, Any], options: GaitOptOptions) -
 
 def optimize_multicontact(subject: str | Path, out: str | Path, device: str, options: GaitOptOptions,
                           cache_dir: Path | None, use_cache: bool, print_level: int,
-                          warm_start: Path | None) -> OptimizeResult:
+                          warm_start: Path | None, stance_pieces: bool = False) -> OptimizeResult:
     """As :func:`command.optimize`, for the four-domain problem. The start: the normative guess,
     or a stored report's trajectory (``warm_start``: a two-domain one resampled in time, or a
-    four-domain one of this layout)."""
+    four-domain one of this layout). ``stance_pieces``: see :func:`build_mc_outputs`."""
     import yaml
 
     from framework.gaitopt.command import (
@@ -756,7 +834,7 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
                            f"nor a multicontact one with this layout ({exc})") from exc
     out_path = Path(out)
     inputs = load_inputs(subject, device, options.terrain)
-    key = cache_key(inputs, options, warm_start)
+    key = cache_key(inputs, options, warm_start) + ("-pieces" if stance_pieces else "")
     cdir = cache_dir or default_cache_dir()
     cached_gait, cached_report = cdir / f"{key}.yaml", cdir / f"{key}.report.json"
     if use_cache and cached_gait.is_file() and cached_report.is_file():
@@ -769,11 +847,13 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
     t0 = time.perf_counter()
     problem = make_problem(inputs.subject, inputs.device, inputs.friction, options)
     sol = solve_multicontact(problem, warm, print_level)
-    gait, report = build_mc_outputs(problem, sol, inputs, out_path.stem, key, time.perf_counter() - t0)
+    gait, report = build_mc_outputs(problem, sol, inputs, out_path.stem, key, time.perf_counter() - t0,
+                                    stance_pieces)
     report["warm_start"] = None if warm_start is None else {
         "report": str(warm_start), "code_version": report_in.get("code_version"),
         "cost_terms": report_in.get("cost_terms"), "resampled": "in time onto the four domains"}
-    if not all(math.isfinite(c) for d in ("stance", "non_stance") for j in gait[d].values() for c in j):
+    if not all(math.isfinite(c) for d in ("stance", "non_stance") for j in gait[d].values()
+               for c in (j if isinstance(j, list) else [x for p in j["pieces"] for x in p])):
         raise GaitOptError(f"IPOPT ended with {sol.status} and non-finite coefficients: nothing written")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     write_gait_yaml(gait, out_path, _header(report))
@@ -783,3 +863,33 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
         shutil.copyfile(out_path, cached_gait)
         shutil.copyfile(report_path(out_path), cached_report)
     return OptimizeResult(gait, report, cache_hit=False)
+
+
+def refit_report(report_file: str | Path, out: str | Path,
+                 stance_pieces: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Rewrite a multicontact gait file's curves from the optimum its report stores (the same
+    NLP and optimum: no solve). The report keeps the solver's record (status, residuals,
+    costs, trajectory) and gets the new fit errors, the single-curve ones beside them."""
+    from framework.gaitopt.command import _header, load_inputs, report_path, write_gait_yaml
+
+    rpath = Path(report_file)
+    stored = json.loads(rpath.read_text())
+    if stored.get("contact_model") != "multicontact":
+        raise ValueError(f"{rpath}: not a multicontact report (contact_model {stored.get('contact_model')!r})")
+    options = GaitOptOptions.model_validate(stored["options"])
+    # by name (configs/): the stored paths are those of the checkout that solved it
+    inputs = load_inputs(stored["subject"]["name"], stored["device"]["name"], options.terrain)
+    problem = make_problem(inputs.subject, inputs.device, inputs.friction, options)
+    sol = solution_from_mc_trajectory(stored["trajectory"], options)
+    sol.residuals = dict(stored["residuals"])
+    out_path = Path(out)
+    gait, fresh = build_mc_outputs(problem, sol, inputs, out_path.stem, stored["cache_key"], stored["wall_time_s"],
+                                    stance_pieces)
+    report = dict(stored)
+    report["gait"] = out_path.stem
+    for k in ("bezier_fit", "bezier_fit_single_stance_curve", "phase"):
+        report[k] = fresh[k]
+    report["refit"] = {"from": rpath.name, "what": "curves refitted to the stored optimum (no solve)"}
+    write_gait_yaml(gait, out_path, _header(report))
+    report_path(out_path).write_text(json.dumps(report, indent=1))
+    return gait, report

@@ -11,7 +11,10 @@ knee-ankle runs the heel-strike / flat-foot / toe-roll durations per stance from
 
 ``--knee-ankle`` runs item 2 only. ``--multicontact [row ...]`` runs
 the multi-contact optimised gait against its baselines (MULTICONTACT_ROWS; default the three
-subject-1 rows; docs/decisions/gaitopt.md). Safety actions include ``torque_saturated`` (a QP at its
+subject-1 rows; docs/decisions/gaitopt.md). ``multicontact_exact*`` rows walk the piecewise-stance
+files (optimized_subjectN_exact_multicontact: one piece per stance sub-domain, gaitopt.md "exact stance
+curves"); every multicontact row also scores the knee against the optimum
+(``knee_rmse_vs_optimum_rad``: the exact file's stance curve, the optimum's swing points). Safety actions include ``torque_saturated`` (a QP at its
 own torque box; the flag fires on the solver's 1e-10 overshoot of the bound).
 """
 
@@ -27,8 +30,10 @@ from typing import Any
 import numpy as np
 
 from framework.config.loader import load_config
+from framework.gait import load_gait
+from framework.signals import Domain
 from framework.trial.executors import REPORTED_KINDS, simulate
-from framework.trial.scoring import falls_in, min_run_ticks, step_cycles
+from framework.trial.scoring import falls_in, min_run_ticks, score_arrays, step_cycles
 
 ROOT = Path(__file__).resolve().parents[3]
 TERRAINS = ("rubber_floor", "track", "grass", "sidewalk")
@@ -78,7 +83,27 @@ def contact_durations(ticks: np.ndarray) -> dict[str, Any]:
     return out
 
 
-def run(config_file: str, overrides: list[str], knee_ankle: bool) -> dict[str, Any]:
+def optimum_knee(subject: str) -> tuple[Any, np.ndarray, np.ndarray]:
+    """The multicontact optimum's knee reference of ``subject``: the committed file's stance curve
+    (one piece per sub-domain, within its report's fit error of the optimum) and the optimum's
+    swing points over time-phase."""
+    f = ROOT / "configs" / "gaits" / f"optimized_{subject}_exact_multicontact.yaml"
+    report = json.loads(f.with_suffix(".report.json").read_text())
+    traj = report["trajectory"]
+    knee = traj["coordinates"].index("prosthesis_knee")
+    swing = np.asarray(traj["domains"]["hs"]["q"], dtype=np.float64)[knee]
+    return load_gait(f).curve(Domain.STANCE, "knee"), np.linspace(0.0, 1.0, swing.size), swing
+
+
+def rmse_vs_optimum(ticks: np.ndarray, subject: str) -> dict[str, float | None]:
+    stance_curve, tau_sw, q_sw = optimum_knee(subject)
+    tau, dom = np.asarray(ticks["phase"], dtype=np.float64), np.asarray(ticks["domain"])
+    ref = np.where(dom == int(Domain.STANCE), stance_curve.values(tau), np.interp(tau, tau_sw, q_sw))
+    score = score_arrays(ticks["t_s"], dom, ticks["joint_pos_rad"][:, 0], ref, n_cycles=1 << 30)
+    return {"stance": float(score.stance_rmse_rad), "swing": float(score.swing_rmse_rad)}
+
+
+def run(config_file: str, overrides: list[str], knee_ankle: bool, optimum_of: str = "") -> dict[str, Any]:
     name = f"acc{os.getpid()}_{Path(config_file).stem}"
     config = load_config(ROOT / "configs" / config_file, [
         *overrides, f"duration_s={DURATION_S}", "scheduler.realtime=false", "dashboard.enabled=false",
@@ -95,6 +120,8 @@ def run(config_file: str, overrides: list[str], knee_ankle: bool) -> dict[str, A
         "safety_actions": {k: n for k, n in sorted(kinds.items()) if k in REPORTED_KINDS},
         "events_by_kind": dict(sorted(kinds.items())),
     }
+    if optimum_of:
+        result["knee_rmse_vs_optimum_rad"] = rmse_vs_optimum(ticks, optimum_of)
     if knee_ankle:
         result["contact_domains"] = contact_durations(ticks)
     return result
@@ -117,7 +144,10 @@ MULTICONTACT_ROWS = {"multicontact": ["gait=optimized_subject1_multicontact"],
                      # subject 2 (not in the default set: name the rows to run them)
                      "multicontact_subject2": ["subject=subject2", "gait=optimized_subject2_multicontact"],
                      "two_domain_subject2": ["subject=subject2", "gait=optimized_subject2", *PREVIOUS_ANKLE],
-                     "normative_subject2": ["subject=subject2"]}
+                     "normative_subject2": ["subject=subject2"],
+                     # the same optimum, stance in one piece per sub-domain (gaitopt.md "exact stance curves")
+                     "multicontact_exact": ["gait=optimized_subject1_exact_multicontact"],
+                     "multicontact_exact_subject2": ["subject=subject2", "gait=optimized_subject2_exact_multicontact"]}
 DEFAULT_MULTICONTACT_ROWS = ["multicontact", "two_domain", "normative"]
 
 
@@ -125,7 +155,8 @@ def main_multicontact(rows: list[str]) -> None:
     out: dict[str, Any] = {"duration_s": DURATION_S, "rows": {r: [] for r in rows}}
     for terrain in TERRAINS:
         for row in rows:
-            out["rows"][row].append(run(f"sim_{terrain}.yaml", MULTICONTACT_ROWS[row], False))
+            optimum_of = ("subject2" if row.endswith("subject2") else "subject1") if row.startswith("multicontact") else ""
+            out["rows"][row].append(run(f"sim_{terrain}.yaml", MULTICONTACT_ROWS[row], False, optimum_of))
             print(terrain, row, "done", file=sys.stderr)
     print(json.dumps(out, indent=2))
 
