@@ -27,7 +27,8 @@ KNEE = TorqueScale(330.0, 120.0, 0.8, 8000)
 
 
 def rig(world: LockedWorld, plan: FaultPlan, auto_recover: bool = True,
-        joints: tuple[str, ...] = ("knee",)) -> tuple[list[Cia402DriveEmulator], list[ElmoDrive]]:
+        joints: tuple[str, ...] = ("knee",), **overrides: object) -> tuple[list[Cia402DriveEmulator],
+                                                                           list[ElmoDrive]]:
     channel = f"elmo-test-{next(_channels)}"
     emulators, drives = [], []
     for node_id, joint in enumerate(joints, start=1):
@@ -38,7 +39,7 @@ def rig(world: LockedWorld, plan: FaultPlan, auto_recover: bool = True,
         params = {"can": can, "node_id": node_id, "joint": joint, "rated_torque_mnm": 330.0,
                   "gear_ratio": 120.0, "efficiency": 0.8, "counts_per_rev": 8000,
                   "auto_recover": auto_recover, "consumer_timeout_ms": 60,
-                  "drive_heartbeat_ms": 20, "recover_interval_s": 0.02}
+                  "drive_heartbeat_ms": 20, "recover_interval_s": 0.02, **overrides}
         drive = ElmoDrive.from_config(joint, params, DeviceContext(stale_after_s=0.02))
         drive.start()
         drive.enable()
@@ -244,7 +245,10 @@ def test_drives_lost_then_back_are_re_enabled_not_disabled_again_every_other_tic
     from framework.signals import JointCommand
     from hal.interfaces import HardwareLayer
 
-    emulators, drives = rig(world, FaultPlan(), joints=("knee", "ankle"))
+    # timeouts far above a loaded machine's stalls (60 ms seen): a heartbeat lost or a consumer
+    # quick stop under load is a real fault, and would add a transition this test does not count
+    emulators, drives = rig(world, FaultPlan(), joints=("knee", "ankle"), drive_heartbeat_ms=500,
+                            consumer_timeout_ms=3000)
     layer = HardwareLayer(joints={d.config.joint: d for d in drives})
     for d in drives:
         d.enter_loop()  # as HardwareLayer.start does: from here the ticks receive
