@@ -39,6 +39,7 @@ from framework.signals import (
     JointCommand,
     QpStatus,
     SensorFrame,
+    make_estimated_state,
 )
 from framework.telemetry import STAGES, MailboxServer, TelemetryWriter, empty_tick
 from framework.telemetry import commands as cmds
@@ -107,8 +108,8 @@ class JointOnlyEstimator:
             # struct refuses, e.g. a numeric string, sends the tick to pack_tick)
             record[3:16] = [0.0, 0.0, 0.0, kp, ap, 0.0, 0.0, 0.0, kv, av, *_JOINT_ONLY_SCALARS]
             record[74:80] = _JOINT_ONLY_WRENCHES
-        return EstimatedState(frame.t_s, q, qd, _NON_STANCE, 0.0, np.zeros(3), _NAN3.copy(), False,
-                              bool(joints))
+        return make_estimated_state(frame.t_s, q, qd, _NON_STANCE, 0.0, np.zeros(3), _NAN3.copy(), False,
+                                    bool(joints))
 
 
 def build_estimator(config: RunConfig) -> Estimator:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -65,6 +66,47 @@ def _fast_init(cls: type[_T]) -> type[_T]:
     init.__annotations__ = dict(cls.__init__.__annotations__)
     cls.__init__ = init  # type: ignore[method-assign]
     return cls
+
+
+def _maker(cls: type[_T]) -> Callable[..., _T]:
+    """A constructor of ``cls`` for the tick's hot sites, without the class call.
+
+    Why: a frozen class's own ``__setattr__`` keeps CPython from specialising slot stores
+    (every ``_fast_init`` store is a descriptor call), and ``cls(...)`` adds the type call.
+    The maker stores the fields into a plain twin with the same slots (specialised
+    ``STORE_ATTR_SLOT``) and then makes it an instance of ``cls`` (``__class__`` assignment,
+    allowed because the layouts are the same: CPython checks that and raises otherwise).
+    The result is an ordinary ``cls`` instance: same fields, defaults, default factories,
+    frozen (assigning a field raises ``FrozenInstanceError``), equal and hashing as one made
+    by ``cls(...)``; ``tests/foundation/test_signals_maker.py`` pins that. SampleMeta
+    0.49 -> 0.2 us, DeviceHealth 1.4 -> 0.35 (warm, this machine).
+    """
+    fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+    slots = tuple(getattr(cls, "__slots__", ()))
+    if cls.__bases__ != (object,) or slots != tuple(f.name for f in fields):
+        raise TypeError(f"_maker needs a slotted dataclass of object only: {cls.__name__}")
+    twin = type(f"_{cls.__name__}Twin", (), {"__slots__": slots})
+    params, body = [], ["    o = _twin()"]
+    ns: dict[str, Any] = {"_NOF": _NO_FACTORY_VALUE, "_twin": twin, "_cls": cls}
+    for f in fields:
+        if f.default is not dataclasses.MISSING:
+            ns[f"_d_{f.name}"] = f.default
+            params.append(f"{f.name}=_d_{f.name}")
+            body.append(f"    o.{f.name} = {f.name}")
+        elif f.default_factory is not dataclasses.MISSING:
+            ns[f"_f_{f.name}"] = f.default_factory
+            params.append(f"{f.name}=_NOF")
+            body.append(f"    o.{f.name} = _f_{f.name}() if {f.name} is _NOF else {f.name}")
+        else:
+            params.append(f.name)
+            body.append(f"    o.{f.name} = {f.name}")
+    body += ["    o.__class__ = _cls", "    return o"]
+    src = f"def make_{cls.__name__}({', '.join(params)}):\n" + "\n".join(body) + "\n"
+    exec(src, ns)  # the source is built above from the class's own field names
+    make: Callable[..., _T] = ns[f"make_{cls.__name__}"]
+    make.__qualname__ = make.__name__
+    make.__module__ = cls.__module__
+    return make
 
 #: Joint names of the prosthesis subsystem, in model order after the base.
 JOINT_NAMES: tuple[str, ...] = ("knee", "ankle")
@@ -281,3 +323,13 @@ class ControllerOutput:
     reason: str = ""
     #: stance sub-domain of a multi-contact controller (plugins/knee_ankle_id_clf_qp.ContactDomain), -1 = none
     contact_domain: int = -1
+
+
+# Makers for the sites that build frames every tick (the HAL's reads, the loop's estimate, the
+# joint controllers): see _maker. Everything else calls the classes.
+make_sample_meta: Callable[..., SampleMeta] = _maker(SampleMeta)
+make_joint_state: Callable[..., JointState] = _maker(JointState)
+make_device_health: Callable[..., DeviceHealth] = _maker(DeviceHealth)
+make_sensor_frame: Callable[..., SensorFrame] = _maker(SensorFrame)
+make_estimated_state: Callable[..., EstimatedState] = _maker(EstimatedState)
+make_controller_output: Callable[..., ControllerOutput] = _maker(ControllerOutput)

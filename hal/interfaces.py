@@ -31,6 +31,7 @@ from framework.signals import (
     JointState,
     SensorFrame,
     Wrench,
+    make_sensor_frame,
 )
 
 
@@ -175,7 +176,7 @@ class HardwareLayer:
             if sample is not None:
                 joints[name] = sample
         load_cell, insole, imu = self.load_cell, self.insole, self.imu
-        frame = SensorFrame(
+        frame = make_sensor_frame(  # the maker: the same frozen frame without the class call
             t_s=now_s,
             joints=joints,
             load_cell=load_cell.latest() if load_cell is not None else None,

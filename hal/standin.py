@@ -15,7 +15,14 @@ from typing import TYPE_CHECKING
 
 from framework.config.device import DeviceSpec, JointSpec
 from framework.services import ServiceBase, ServiceSet
-from framework.signals import DeviceHealth, Health, JointState, SampleMeta
+from framework.signals import (
+    DeviceHealth,
+    Health,
+    JointState,
+    make_device_health,
+    make_joint_state,
+    make_sample_meta,
+)
 from hal.interfaces import HardwareLayer, JointActuator
 
 if TYPE_CHECKING:
@@ -97,7 +104,8 @@ class StandJoint(JointActuator):
         joint = self.pendulum
         self.seq = seq = self.seq + 1
         t = self.stand.t
-        return JointState(self.name, joint.q, joint.qd, joint.torque, SampleMeta(t, t, seq))
+        # the makers, not the class calls: the same frozen frames, ~0.6 us less a joint (framework/signals._maker)
+        return make_joint_state(self.name, joint.q, joint.qd, joint.torque, make_sample_meta(t, t, seq))
 
     def command_torque(self, torque_nm: float, now_s: float) -> None:
         if not self.enabled:
@@ -110,7 +118,7 @@ class StandJoint(JointActuator):
         self.pendulum.torque = clipped if clipped > -limit else -limit
 
     def health(self, now_s: float) -> DeviceHealth:
-        return DeviceHealth(self.name, _OK, 0.0, now_s - self.stand.t, self.seq, 0, 0)
+        return make_device_health(self.name, _OK, 0.0, now_s - self.stand.t, self.seq, 0, 0)
 
 
 class BenchStandService(ServiceBase):

@@ -11,7 +11,12 @@ from pydantic import Field
 
 from framework.config.base import StrictModel, bounded
 from framework.controller import ControlInputs, Controller
-from framework.signals import SUBSYSTEM_COORDINATES, ControllerOutput, EstimatedState
+from framework.signals import (
+    SUBSYSTEM_COORDINATES,
+    ControllerOutput,
+    EstimatedState,
+    make_controller_output,
+)
 
 
 class JointSelection(StrictModel):
@@ -79,4 +84,5 @@ class JointPD(Controller[JointPDConfig]):
         target_vel = amplitude * omega * math.cos(omega * t)
         tau = self._kp * (target - q) + self._kd * (target_vel - qd)
         joint = self.joint
-        return ControllerOutput({joint: tau}, desired_rad={joint: target}, desired_vel_rad_s={joint: target_vel})
+        # the maker: the same frozen output without the class call (framework/signals._maker)
+        return make_controller_output({joint: tau}, desired_rad={joint: target}, desired_vel_rad_s={joint: target_vel})
