@@ -16,7 +16,7 @@ within the same tick. Controllers keep no global state.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Generic, TypeVar
 
@@ -25,7 +25,7 @@ from framework.config.device import DeviceSpec
 from framework.config.estimation import EstimationConfig
 from framework.config.subject import SubjectSpec
 from framework.limits import JointLimits
-from framework.signals import ControllerOutput, EstimatedState, SensorFrame, _fast_init
+from framework.signals import ControllerOutput, EstimatedState, SensorFrame, _fast_init, _maker
 
 #: Input names a controller may declare in ``needs``.
 INPUT_KINDS: frozenset[str] = frozenset({"joints", "load_cell", "insole", "imu"})
@@ -69,6 +69,10 @@ class ControlInputs:
     sensors: SensorFrame
     known_torques_nm: dict[str, float]
     applied_nm: Mapping[str, float] = field(default_factory=dict)
+
+
+#: ControlInputs without the class call (the manager's per-slot inputs; framework/signals._maker)
+make_control_inputs: Callable[..., ControlInputs] = _maker(ControlInputs)
 
 
 class Controller(ABC, Generic[ConfigT]):

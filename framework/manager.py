@@ -21,6 +21,7 @@ from typing import Any, ClassVar
 from framework.config.base import PluginSpec
 from framework.config.models import RunConfig
 from framework.controller import ControlInputs, Controller, ControllerContext
+from framework.controller import make_control_inputs as _make_inputs
 from framework.limits import joint_limits
 from framework.registry import CONTROLLERS, Registry
 from framework.safety import SafetyEvent
@@ -271,8 +272,11 @@ class ControllerManager:
         # without a take-over candidate no slot stands by and no partner steps in (only
         # _fallback_with_standby sets partner flags): the per-slot bookkeeping is skipped
         takeover = self._takeover
-        standby = self._standby() if takeover else _NO_SLOTS
         slots = self.slots
+        if not takeover:
+            self._update_plain(t_s, dt_s, state, sensors, applied, unusable, decision)
+            return decision
+        standby = self._standby()
         for slot_name in self.order:
             if takeover and slot_name in standby:
                 slots[slot_name].standing_by = True
@@ -298,6 +302,51 @@ class ControllerManager:
             if failed:
                 decision.failed_slots.add(slot_name)
         return decision
+
+    def _update_plain(self, t_s: float, dt_s: float, state: EstimatedState, sensors: SensorFrame,
+                      applied: Mapping[str, float], unusable: frozenset[str], decision: TickDecision) -> None:
+        """:meth:`update_from` without a take-over candidate (no slot stands by, no partner
+        flags): :meth:`_run_slot` inlined, the inputs from their maker, and the active
+        controller's ``commanded_joints()`` asked once a slot (it is fixed per instance: the
+        loader checks the claims once). Each branch is _run_slot's, in its order."""
+        torques, outputs = decision.torques, decision.outputs
+        slots = self.slots
+        for slot_name in self.order:
+            slot = slots[slot_name]
+            active = slot.candidates[slot.active_name]
+            joints = active.commanded_joints()
+            inputs = _make_inputs(t_s, dt_s, state, sensors, dict(torques), applied)
+            if unusable and active.needs & unusable:  # _run_slot's "inputs unusable" path
+                output, used_fallback, failed = self._run_slot(slot, inputs, unusable)
+            else:
+                reason = ""
+                used_fallback = failed = False
+                try:
+                    output = active.update(inputs)
+                    if not output.ok:
+                        reason = output.reason or f"controller reported failure (qp status {QpStatus(output.qp_status).name})"
+                        failed = True
+                    elif not _finite(output.torque_nm, joints):
+                        reason = "non-finite torque"
+                        failed = True
+                    elif slot.fallback_active:
+                        self._leave_fallback(slot, t_s)
+                except Exception as exc:
+                    reason = f"{type(exc).__name__}: {exc}"
+                    failed = True
+                if failed:
+                    output, used_fallback, failed = self._fallback_output(slot, inputs, reason, joints, True)
+            if slot.ramp is not None:
+                output = self._blend(slot, inputs, output)
+            if slot.candidates[slot.active_name] is not active:  # never in a tick today; as update_from asks
+                joints = slot.active.commanded_joints()
+            for joint in joints:
+                torques[joint] = output.torque_nm.get(joint, 0.0)
+            outputs[slot_name] = output
+            if used_fallback:
+                decision.fallback_slots.add(slot_name)
+            if failed:
+                decision.failed_slots.add(slot_name)
 
     def _run_slot(self, slot: SlotRuntime, inputs: ControlInputs, unusable: frozenset[str],
                   standby: set[str] | frozenset[str] = frozenset()) -> tuple[ControllerOutput, bool, bool]:
