@@ -36,10 +36,10 @@ from framework.signals import (
     Domain,
     EstimatedState,
     Health,
-    JointCommand,
     QpStatus,
     SensorFrame,
     make_estimated_state,
+    make_joint_command,
 )
 from framework.telemetry import STAGES, MailboxServer, TelemetryWriter, empty_tick
 from framework.telemetry import commands as cmds
@@ -364,7 +364,7 @@ class ControlLoop:
             flags = SafetyFlag(extra | _DRIVES_LOST)
         t4 = clock()
         try:
-            self.hal.write(JointCommand(t, torques, enabled))
+            self.hal.write(make_joint_command(t, torques, enabled))  # signals._maker: the class's frame
         except Exception as exc:
             failed.append(self._stage_failed(t, "write", exc))
         t5 = clock()

@@ -31,6 +31,7 @@ from framework.signals import (
     JointState,
     SensorFrame,
     Wrench,
+    make_device_health,
     make_sensor_frame,
 )
 
@@ -236,7 +237,7 @@ def ok_health(name: str, rate_hz: float, age_s: float, received: int, lost: int 
     """Health from counters, marking the device stale when its sample is too old."""
     health = Health.OK if age_s <= stale_after_s else Health.STALE
     reason = "" if health is Health.OK else f"last sample {age_s * 1e3:.1f} ms old"
-    return DeviceHealth(name, health, rate_hz, age_s, received, lost, errors, reason)
+    return make_device_health(name, health, rate_hz, age_s, received, lost, errors, reason)  # signals._maker
 
 
 class WorldSensors(Protocol):

@@ -23,6 +23,7 @@ from framework.signals import (
     DeviceHealth,
     EstimatedState,
     Health,
+    JointCommand,
     JointState,
     SampleMeta,
     SensorFrame,
@@ -35,6 +36,7 @@ MAKERS: list[tuple[type, Any]] = [
     (SensorFrame, signals.make_sensor_frame),
     (EstimatedState, signals.make_estimated_state),
     (ControllerOutput, signals.make_controller_output),
+    (JointCommand, signals.make_joint_command),
 ]
 IDS = [cls.__name__ for cls, _ in MAKERS]
 ROOT = Path(__file__).resolve().parents[2]
