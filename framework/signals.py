@@ -85,6 +85,8 @@ def _maker(cls: type[_T]) -> Callable[..., _T]:
     slots = tuple(getattr(cls, "__slots__", ()))
     if cls.__bases__ != (object,) or slots != tuple(f.name for f in fields):
         raise TypeError(f"_maker needs a slotted dataclass of object only: {cls.__name__}")
+    if hasattr(cls, "__post_init__"):  # the maker does not call __init__, so it would be skipped
+        raise TypeError(f"_maker cannot build {cls.__name__}: it has a __post_init__")
     twin = type(f"_{cls.__name__}Twin", (), {"__slots__": slots})
     params, body = [], ["    o = _twin()"]
     ns: dict[str, Any] = {"_NOF": _NO_FACTORY_VALUE, "_twin": twin, "_cls": cls}

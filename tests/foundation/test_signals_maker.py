@@ -131,6 +131,17 @@ def test_maker_refuses_a_class_it_cannot_swap() -> None:
     with pytest.raises(TypeError, match="NoSlots"):
         signals._maker(NoSlots)
 
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Checked:  # its __post_init__ would be skipped by a maker
+        a: float
+
+        def __post_init__(self) -> None:
+            if self.a < 0:
+                raise ValueError("a < 0")
+
+    with pytest.raises(TypeError, match="__post_init__"):
+        signals._maker(Checked)
+
 
 def test_a_plugin_assigning_a_frame_field_gets_an_error() -> None:
     """The frames a plugin sees on the bench stand (made by the makers) refuse writes."""
