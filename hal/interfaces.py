@@ -31,6 +31,8 @@ from framework.signals import (
     JointState,
     SensorFrame,
     Wrench,
+    make_device_health,
+    make_sensor_frame,
 )
 
 
@@ -175,7 +177,7 @@ class HardwareLayer:
             if sample is not None:
                 joints[name] = sample
         load_cell, insole, imu = self.load_cell, self.insole, self.imu
-        frame = SensorFrame(
+        frame = make_sensor_frame(  # the maker: the same frozen frame without the class call
             t_s=now_s,
             joints=joints,
             load_cell=load_cell.latest() if load_cell is not None else None,
@@ -235,7 +237,7 @@ def ok_health(name: str, rate_hz: float, age_s: float, received: int, lost: int 
     """Health from counters, marking the device stale when its sample is too old."""
     health = Health.OK if age_s <= stale_after_s else Health.STALE
     reason = "" if health is Health.OK else f"last sample {age_s * 1e3:.1f} ms old"
-    return DeviceHealth(name, health, rate_hz, age_s, received, lost, errors, reason)
+    return make_device_health(name, health, rate_hz, age_s, received, lost, errors, reason)  # signals._maker
 
 
 class WorldSensors(Protocol):
