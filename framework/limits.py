@@ -11,6 +11,7 @@ walking, and a safety action then means something was outside the plan
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from framework.config.device import DeviceSpec
@@ -44,6 +45,27 @@ class JointLimits:
         if low > high:  # last tick's torque is beyond ``peak_nm``: one slew step toward it
             low = high = applied_nm - self.step_nm if applied_nm > peak else applied_nm + self.step_nm
         return low, high
+
+    def window_within(self, peak_nm: float | None = None) -> Callable[[float | None], tuple[float, float]]:
+        """:meth:`torque_window` with ``peak_nm`` fixed: ``window_within(p)(a) == torque_window(a, p)``
+        bit for bit, for a controller's per-tick call (the peak and the step bound once; the
+        same comparisons as ``max`` / ``min``, which return their first argument on a tie)."""
+        peak = self.torque_nm if peak_nm is None else min(self.torque_nm, peak_nm)
+        neg, step = -peak, self.step_nm
+
+        def window(applied_nm: float | None, _isfinite: Callable[[float], bool] = math.isfinite
+                   ) -> tuple[float, float]:
+            if applied_nm is None or not _isfinite(applied_nm):
+                return neg, peak
+            low = applied_nm - step
+            high = applied_nm + step
+            low = low if low > neg else neg  # max(-peak, low)
+            high = high if high < peak else peak  # min(peak, high)
+            if low > high:  # as torque_window: beyond the peak, one slew step toward it
+                low = high = applied_nm - step if applied_nm > peak else applied_nm + step
+            return low, high
+
+        return window
 
     def shape(self, torque_nm: float, applied_nm: float | None, peak_nm: float | None = None) -> float:
         """``torque_nm`` clamped into :meth:`torque_window` (a non-finite torque passes through:

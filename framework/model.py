@@ -35,6 +35,11 @@ KNEE_INDEX = SUBSYSTEM_COORDINATES.index("knee")
 ANKLE_INDEX = SUBSYSTEM_COORDINATES.index("ankle")
 BASE_SLICE = slice(0, 3)
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+# compute's calls bound once (a module attribute lookup each, ~20-40 ns, nine per tick)
+_crba, _nle, _jac_tv = pin.crba, pin.nonLinearEffects, pin.computeJointJacobiansTimeVariation
+_placements, _frame_jac, _frame_jac_tv = (pin.updateFramePlacements, pin.getFrameJacobian,
+                                          pin.getFrameJacobianTimeVariation)
+_add, _dot = np.add, np.dot
 
 
 @dataclass(frozen=True, slots=True)
@@ -219,19 +224,19 @@ class DeviceModel:
         vv[:] = qd
         d = self.D
         if self.include_armature:
-            np.add(pin.crba(model, data, qv), self._armature_add, out=d)
+            _add(_crba(model, data, qv), self._armature_add, out=d)
         else:
-            d[:] = pin.crba(model, data, qv)
+            d[:] = _crba(model, data, qv)
         if not self._crba_fills_lower:
             d[self._lower] = d.T[self._lower]  # crba filled the upper triangle only
-        self.H[:] = pin.nonLinearEffects(model, data, qv, vv)
-        pin.computeJointJacobiansTimeVariation(model, data, qv, vv)
-        pin.updateFramePlacements(model, data)
+        self.H[:] = _nle(model, data, qv, vv)
+        _jac_tv(model, data, qv, vv)
+        _placements(model, data)
+        sole = self._sole_id
         if not self._jf_constant:
-            self.J_f[:] = pin.getFrameJacobian(model, data, self._socket_id, _LWA)[PLANAR_ROWS]
-        self.J_h[:] = pin.getFrameJacobian(model, data, self._sole_id, _LWA)[PLANAR_ROWS]
-        dj = pin.getFrameJacobianTimeVariation(model, data, self._sole_id, _LWA)[PLANAR_ROWS]
-        np.dot(dj, vv, out=self.Jdot_h_qd)
+            self.J_f[:] = _frame_jac(model, data, self._socket_id, _LWA)[PLANAR_ROWS]
+        self.J_h[:] = _frame_jac(model, data, sole, _LWA)[PLANAR_ROWS]
+        _dot(_frame_jac_tv(model, data, sole, _LWA)[PLANAR_ROWS], vv, out=self.Jdot_h_qd)
 
     def pose(self, frame: str) -> tuple[float, float, float]:
         """(x, z, pitch) of a frame in the world, from the last :meth:`compute`."""

@@ -23,6 +23,7 @@ gives the reasons for each choice.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from math import isfinite
 from pathlib import Path
 from typing import ClassVar, Literal
@@ -158,6 +159,9 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self.model: DeviceModel | None = None
         self.u_max = 0.0
         self.limits: JointLimits | None = None  # the knee's, from the context (plan_within_limits)
+        # limits.window_within(u_max), rebuilt when either changes (tests set u_max directly)
+        self._window_of: tuple[JointLimits | None, float, Callable[[float | None], tuple[float, float]] | None] \
+            = (None, 0.0, None)
         self.window_retries = 0  # windowed QPs the solver refused, solved again on the full box
         self.force_estimator: SocketWrenchObserver | None = None
         self._u_prev = np.zeros(2)
@@ -647,12 +651,16 @@ class IdClfQp(Controller[IdClfQpConfig]):
                 self.last_ff[:] = self._estimate_ff(inputs, model)
         u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
         # _window without its writes of the box: the kernel writes [u_lo, u_hi]
-        limits, window = self.limits, None
+        limits, u_max, window = self.limits, self.u_max, None
         if limits is not None:
             applied = inputs.applied_nm.get("knee")
             if applied is not None:
-                window = limits.torque_window(applied, self.u_max)
-        u_lo, u_hi = (-self.u_max, self.u_max) if window is None else window
+                of_limits, of_u_max, window_of = self._window_of
+                if window_of is None or of_limits is not limits or of_u_max != u_max:
+                    window_of = limits.window_within(u_max)
+                    self._window_of = (limits, u_max, window_of)
+                window = window_of(applied)  # = limits.torque_window(applied, u_max), bit for bit
+        u_lo, u_hi = (-u_max, u_max) if window is None else window
         a, bu, bl, sense = self._daqp
         q, qd = state.q, state.qd
         if not (_native_vector(q) and _native_vector(qd)):  # another estimator's arrays: copied
