@@ -666,7 +666,7 @@ class Estimator:
         if imu is not None and imu.meta.health == _OK:
             m_ok = 1.0
             w, x, y, z = imu.quat_wxyz.tolist()
-            gy = float(imu.gyro_rad_s[1])
+            gy = imu.gyro_rad_s.item(1)  # = float(gyro[1]), without the numpy scalar
         else:
             m_ok = w = x = y = z = gy = 0.0
         lc = frame.load_cell
@@ -687,7 +687,7 @@ class Estimator:
         # tests/foundation/test_estimation_kernel.py)
         return EstimatedState(t, self._es_q.copy(), self._es_qd.copy(), _STANCE if stance else _NON_STANCE, tau,
                               self._es_socket.copy(), self._es_ground.copy(), stance, not reasons,
-                              "; ".join(reasons), expected)
+                              "; ".join(reasons) if reasons else "", expected)
 
     def _trailing_toe(self, fz: float, t: float) -> bool:
         """True while a load that rose in pre-swing is ignored: the trailing toe pushing off,

@@ -124,7 +124,9 @@ class DaqpC:
                 return None
             quadprog = ctypes.CDLL(daqp.__file__).daqp_quadprog
             quadprog.restype = None
-            quadprog.argtypes = [ctypes.c_void_p] * 3
+            # argtypes left unset (this CDLL's own function object): the three arguments are
+            # always the byref() objects built in __init__, passed as the pointers they are,
+            # and ctypes then skips a per-call conversion of each (~0.2-0.3 us a solve)
             fast = cls(quadprog, a, bu, bl, sense, n)
         except (OSError, AttributeError, TypeError, ValueError, KeyError, metadata.PackageNotFoundError):
             return None
