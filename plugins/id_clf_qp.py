@@ -663,7 +663,10 @@ class IdClfQp(Controller[IdClfQpConfig]):
         u_lo, u_hi = (-u_max, u_max) if window is None else window
         a, bu, bl, sense = self._daqp
         q, qd = state.q, state.qd
-        if not (_native_vector(q) and _native_vector(qd)):  # another estimator's arrays: copied
+        # _native_vector(q) and _native_vector(qd), written out (two Python calls less per tick)
+        if not (q.shape == _Q_SHAPE and q.dtype is _F64 and q.strides == _X_STRIDES
+                and qd.shape == _Q_SHAPE and qd.dtype is _F64 and qd.strides == _X_STRIDES):
+            # another estimator's arrays: copied
             # (a wrong length never gets here: model.compute refused it)
             q, qd = np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(qd, dtype=np.float64)
         tick = ctrl_tick_entry
