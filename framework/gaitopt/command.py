@@ -262,6 +262,19 @@ def build_outputs(problem: Problem, sol: Solution, inputs: Inputs, name: str,
     return gait, report
 
 
+def from_cache(cdir: Path, key: str, out_path: Path) -> OptimizeResult | None:
+    """The cached result under ``key``, written to ``out_path`` under its name, or None."""
+    cached_gait, cached_report = cdir / f"{key}.yaml", cdir / f"{key}.report.json"
+    if not (cached_gait.is_file() and cached_report.is_file()):
+        return None
+    report = json.loads(cached_report.read_text())
+    gait = yaml.safe_load(cached_gait.read_text())
+    gait["name"] = report["gait"] = out_path.stem
+    write_gait_yaml(gait, out_path, _header(report))
+    report_path(out_path).write_text(json.dumps(report, indent=1))
+    return OptimizeResult(gait, report, cache_hit=True)
+
+
 def write_gait_yaml(gait: dict[str, Any], path: Path, header: str) -> None:
     text = yaml.safe_dump(gait, sort_keys=False, default_flow_style=None, width=100)
     path.write_text("".join(f"# {line}\n" for line in header.splitlines()) + text)
@@ -313,14 +326,9 @@ def optimize(subject: str | Path, out: str | Path, device: str = "ampro3",
     warm = load_warm_start(warm_start, opts) if warm_start is not None else None
     key = cache_key(inputs, opts, warm_start)
     cdir = cache_dir or default_cache_dir()
-    cached_gait, cached_report = cdir / f"{key}.yaml", cdir / f"{key}.report.json"
-    if use_cache and cached_gait.is_file() and cached_report.is_file():
-        report = json.loads(cached_report.read_text())
-        gait = yaml.safe_load(cached_gait.read_text())
-        gait["name"] = report["gait"] = out_path.stem
-        write_gait_yaml(gait, out_path, _header(report))
-        report_path(out_path).write_text(json.dumps(report, indent=1))
-        return OptimizeResult(gait, report, cache_hit=True)
+    hit = from_cache(cdir, key, out_path) if use_cache else None
+    if hit is not None:
+        return hit
     t0 = time.perf_counter()
     problem = make_problem(inputs.subject, inputs.device, inputs.friction, opts)
     sol = solve(problem, print_level=print_level, warm=None if warm is None else warm[0])
@@ -333,6 +341,6 @@ def optimize(subject: str | Path, out: str | Path, device: str = "ampro3",
     report_path(out_path).write_text(json.dumps(report, indent=1))
     if report["converged"] and use_cache:  # only a converged result is worth reusing
         cdir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(out_path, cached_gait)
-        shutil.copyfile(report_path(out_path), cached_report)
+        shutil.copyfile(out_path, cdir / f"{key}.yaml")
+        shutil.copyfile(report_path(out_path), cdir / f"{key}.report.json")
     return OptimizeResult(gait, report, cache_hit=False)

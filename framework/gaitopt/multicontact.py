@@ -54,6 +54,7 @@ from framework.gaitopt.nlp import (
     _solver,
     fit_bezier,
     make_problem,
+    put_domain_start,
     tracked,
 )
 from framework.normative import normative_angle
@@ -504,16 +505,8 @@ def warm_from_multicontact(problem: Problem, lay: _Layout, base: Solution) -> Fl
     """A stored four-domain optimum (same layout) as the start, the curves' coefficients by the
     invariant-ends fit of :func:`build_mc_outputs` (virtual constraints from the post-hoc optimum)."""
     x0 = np.zeros(lay.size)
-    u_max = problem.torque_limits()
-    wn = problem.weight_n
     for d in MC_DOMAINS:
-        lay.put(x0, f"{d}_q", base.q[d])
-        lay.put(x0, f"{d}_v", base.qd[d])
-        lay.put(x0, f"{d}_a", base.qdd[d])
-        lay.put(x0, f"{d}_u", base.u[d] / u_max[:, None])
-        lay.put(x0, f"{d}_lam", base.wrench[d] / wn)
-        lay.put(x0, f"{d}_vplus", base.post_impact_qd[d])
-        lay.put(x0, f"{d}_impulse", base.impulse[d] / wn)
+        put_domain_start(problem, lay, x0, d, base)
     if problem.options.virtual_constraints:
         alphas = fitted_curves(problem, base)[0]
         lay.put(x0, "stance_alpha", alphas["stance"])
@@ -807,14 +800,13 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
     """As :func:`command.optimize`, for the four-domain problem. The start: the normative guess,
     or a stored report's trajectory (``warm_start``: a two-domain one resampled in time, or a
     four-domain one of this layout). ``stance_pieces``: see :func:`build_mc_outputs`."""
-    import yaml
-
     from framework.gaitopt.command import (
         GaitOptError,
         OptimizeResult,
         _header,
         cache_key,
         default_cache_dir,
+        from_cache,
         load_inputs,
         report_path,
         solution_from_trajectory,
@@ -836,14 +828,9 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
     inputs = load_inputs(subject, device, options.terrain)
     key = cache_key(inputs, options, warm_start) + ("-pieces" if stance_pieces else "")
     cdir = cache_dir or default_cache_dir()
-    cached_gait, cached_report = cdir / f"{key}.yaml", cdir / f"{key}.report.json"
-    if use_cache and cached_gait.is_file() and cached_report.is_file():
-        report = json.loads(cached_report.read_text())
-        gait = yaml.safe_load(cached_gait.read_text())
-        gait["name"] = report["gait"] = out_path.stem
-        write_gait_yaml(gait, out_path, _header(report))
-        report_path(out_path).write_text(json.dumps(report, indent=1))
-        return OptimizeResult(gait, report, cache_hit=True)
+    hit = from_cache(cdir, key, out_path) if use_cache else None
+    if hit is not None:
+        return hit
     t0 = time.perf_counter()
     problem = make_problem(inputs.subject, inputs.device, inputs.friction, options)
     sol = solve_multicontact(problem, warm, print_level)
@@ -860,8 +847,8 @@ def optimize_multicontact(subject: str | Path, out: str | Path, device: str, opt
     report_path(out_path).write_text(json.dumps(report, indent=1))
     if report["converged"] and use_cache:
         cdir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(out_path, cached_gait)
-        shutil.copyfile(report_path(out_path), cached_report)
+        shutil.copyfile(out_path, cdir / f"{key}.yaml")
+        shutil.copyfile(report_path(out_path), cdir / f"{key}.report.json")
     return OptimizeResult(gait, report, cache_hit=False)
 
 

@@ -670,20 +670,24 @@ def solution_from_trajectory(trajectory: dict[str, Any]) -> Solution:
                     post_impact_qd={d: np.asarray(after[d]["qd_plus"], dtype=np.float64) for d in DOMAINS})
 
 
+def put_domain_start(problem: Problem, lay: _Layout, x0: FloatArray, domain: str, base: Solution) -> None:
+    """One domain of a stored solution into ``x0``, scaled as the NLP's variables are."""
+    d, wn = domain, problem.weight_n
+    lay.put(x0, f"{d}_q", base.q[d])
+    lay.put(x0, f"{d}_v", base.qd[d])
+    lay.put(x0, f"{d}_a", base.qdd[d])
+    lay.put(x0, f"{d}_u", base.u[d] / problem.torque_limits()[:, None])
+    lay.put(x0, f"{d}_lam", base.wrench[d] / wn)
+    lay.put(x0, f"{d}_vplus", base.post_impact_qd[d])
+    lay.put(x0, f"{d}_impulse", base.impulse[d] / wn)
+
+
 def _warm_start(problem: Problem, lay: _Layout, base: Solution) -> FloatArray:
     """The post-hoc solution in the virtual-constraint layout, coefficients by the invariant-ends
     fit (scaled variables as the NLP has them)."""
     x0 = np.zeros(lay.size)
-    u_max = problem.torque_limits()
-    wn = problem.weight_n
     for d in DOMAINS:
-        lay.put(x0, f"{d}_q", base.q[d])
-        lay.put(x0, f"{d}_v", base.qd[d])
-        lay.put(x0, f"{d}_a", base.qdd[d])
-        lay.put(x0, f"{d}_u", base.u[d] / u_max[:, None])
-        lay.put(x0, f"{d}_lam", base.wrench[d] / wn)
-        lay.put(x0, f"{d}_vplus", base.post_impact_qd[d])
-        lay.put(x0, f"{d}_impulse", base.impulse[d] / wn)
+        put_domain_start(problem, lay, x0, d, base)
         if problem.options.virtual_constraints:
             lay.put(x0, f"{d}_alpha", fitted_alpha(problem, d, base.q[d], base.qd[d]))
     return x0
