@@ -291,6 +291,12 @@ class BipedControllerConfig(StrictModel):
     #: (biped.md, "A held-out check of hip extension").
     hip_extension_nm_per_rad: float = Field(400.0, ge=0.0, le=2000.0)
     hip_extension_max_nm_per_kg: float = Field(1.0, ge=0.0, le=3.0)
+    #: Speed held by the residual hip in prosthesis single support (biped.md, "Sixth step"):
+    #: the horizontal virtual force m w (v_gait - v) of ``stance_speed_feedback`` on the hip,
+    #: through the prosthesis leg as a strut (moment = force x the gait's hip height); with
+    #: the knee-keyed hip extension at most ``hip_extension_max_nm_per_kg`` either way. It
+    #: reads the body's speed, not the prosthesis knee, so it is the same for any partner.
+    prosthesis_speed_feedback: bool = False
     knee_tolerance_rad: float = Field(0.12, ge=0.0, le=1.0)
     #: Wait for the prosthesis (biped.md, "Waiting for the knee"): in human stance, while the
     #: swinging prosthesis knee is flexed beyond the gait's at this phase by more than the
@@ -719,14 +725,24 @@ class BipedController:
         tau_torso = float(kt[0] * (qr[2] - q[2]) + dt[0] * (qdr[2] - v[2]))
         if torso_law:
             u[stance - 3] = tau_torso + c.feedforward * (tau_r[0] + tau_r[3]) - u[swing - 3]
+        extension = 0.0
         if c.hip_extension_nm_per_rad > 0.0 and dom.stance_foot == "prosthesis" and loaded["prosthesis"]:
             # a flexing prosthesis knee under load: the residual hip extends (pushes the thigh
             # back, which with the foot planted extends the knee); a positive hip angle is
             # flexion (hip = torso - thigh pitch), so extension is -u (Seroussi et al. 1996)
             excess = prosthesis_knee - float(qr[IDX["prosthesis_knee"]]) - c.knee_tolerance_rad
             if excess > 0.0:
-                u[_RES - 3] -= min(c.hip_extension_nm_per_rad * excess,
-                                   c.hip_extension_max_nm_per_kg * self.subject_mass_kg)
+                extension = c.hip_extension_nm_per_rad * excess
+        if c.prosthesis_speed_feedback and dom.stance_foot == "prosthesis" and loaded["prosthesis"] \
+                and not loaded["human"]:
+            # the residual hip pushes the body over the planted prosthesis foot at the gait's
+            # speed (extension pushes the foot back, the ground the hip forward): F times the
+            # strut's height (the gait's hip height); negative (flexion) brakes a body faster
+            # than the gait
+            extension += self.speed_force(v_ref - vel) * float(qr[1])
+        if extension != 0.0:
+            cap = c.hip_extension_max_nm_per_kg * self.subject_mass_kg
+            u[_RES - 3] -= min(max(extension, -cap), cap)
         # d(-u)/d(v) of each joint's own PD for the linearly implicit step (0 for the stance
         # hip, whose torque is the torso's and not its own); the limits are applied in the step
         self.implicit_damping[:] = kd + kp * dt_step
@@ -739,14 +755,17 @@ class BipedController:
         the gait's lowest prosthesis-stance speed or faster: sqrt(v^2 - v_min^2) / omega."""
         return math.sqrt(max(speed * speed - self.v_min_ps ** 2, 0.0)) / self.omega
 
+    def speed_force(self, dv: float) -> float:
+        """The speed task's horizontal force on the hip [N]: m w dv, w the PD bandwidth."""
+        return self.total_mass * 2.0 * math.pi * self.config.bandwidth_hz * dv
+
     def speed_torques(self, dv: float) -> FloatArray:
         """(hip, knee, ankle) torques pushing the hip forward with m w dv, the foot planted:
         tau = T_x^T F, T = d(base)/d(joints) with the sole fixed (virtual model control)."""
         body = self.body
         jac = body.jacobian(body.sole_frame)
         t = -np.linalg.solve(jac[:, :3], jac[:, 3:])
-        force = self.total_mass * 2.0 * math.pi * self.config.bandwidth_hz * dv
-        return np.asarray(t[0, :3] * force)
+        return np.asarray(t[0, :3] * self.speed_force(dv))
 
     def hold(self, dt_step: float) -> FloatArray:
         """Joint torques holding the pose of the first call (``hold_pose``)."""

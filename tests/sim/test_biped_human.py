@@ -959,3 +959,56 @@ def test_four_domain_walk_cycles_the_domains_in_order_in_the_loop() -> None:
     strike = next(t for a, b, t in switches if (a, b) == ("hs", "ph"))
     assert human.strides >= 1 and human.stride_t[0] == strike
     assert 0.7 < strike < 0.95
+
+
+def test_prosthesis_speed_feedback_is_the_speed_force_through_the_strut_within_the_cap() -> None:
+    """``prosthesis_speed_feedback`` (biped.md, "Sixth step"): in prosthesis single support the
+    residual hip adds -F h, F = m w (v_gait - v), h the gait's hip height, at most 1 N m/kg
+    either way with the knee-keyed extension; nothing while the intact foot is loaded, nothing
+    on the other joints, and off by default."""
+    assert BipedConfig().controller.prosthesis_speed_feedback is False
+    world = _world()
+    on = _human(world, controller={"prosthesis_speed_feedback": True, "hip_extension_nm_per_rad": 0.0})
+    off = _human(world, controller={"hip_extension_nm_per_rad": 0.0})
+    ctrl = on.controller
+    mass = world.human.ctx.subject.mass_kg
+    s = 0.5
+    q, qd, _ = on.domains["ps"].at(s)
+    d_ref, v_ref = ctrl.hip_over_ankle("ps", s)
+    for dv in (0.0, 0.02, -0.02, 0.5):
+        # the body moving slower than the gait by dv over the prosthesis ankle
+        ankles = {"human": (0.0, 0.0), "prosthesis": (float(q[0]) - d_ref, float(qd[0]) - v_ref + dv)}
+        for loaded, active in (({"human": False, "prosthesis": True}, True),
+                               ({"human": True, "prosthesis": True}, False)):
+            u = {}
+            for name, human in (("on", on), ("off", off)):
+                body = human.body
+                body.q[:], body.v[:] = q[:NH], qd[:NH]
+                body.update()
+                u[name] = human.controller.torques("ps", s, loaded, ankles, 5e-4, float(q[7])).copy()
+            np.testing.assert_allclose(u["on"][:3], u["off"][:3], atol=1e-9)
+            force = ctrl.total_mass * 2.0 * math.pi * 2.0 * dv
+            expected = -min(max(force * float(q[1]), -mass), mass) if active else 0.0
+            assert u["on"][3] - u["off"][3] == pytest.approx(expected, abs=1e-6), (dv, loaded)
+    assert ctrl.total_mass * 2.0 * math.pi * 2.0 * 0.5 * float(q[1]) > mass   # 0.5 m/s: at the cap
+
+
+def test_the_protocols_epsilon_tracks_the_stance_knee_and_the_body_falls_in_its_second_stance() -> None:
+    """biped.md "Sixth step", seed 1: at epsilon 0.025 the knee follows the gait in the first
+    prosthesis stance (mean error under 0.03 rad against over 0.08 at 0.1); in the second the
+    prosthesis unloads (under 50 N) before the hip goes down; the fall comes in that stance,
+    while at 0.1 the body walks through it."""
+    from hal.sim.biped_trace import COLUMNS, stances, trace
+
+    c = {name: k for k, name in enumerate(COLUMNS)}
+    stiff, fall = trace(2.0, ["controllers.knee.params.epsilon=0.025", "sim.seed=1"])
+    soft, fall_soft = trace(2.0, ["controllers.knee.params.epsilon=0.1", "sim.seed=1"])
+    assert "biped human hip" in fall and fall_soft == ""
+    a, b = stances(stiff), stances(soft)
+    assert a[0]["knee_err_mean_rad"] < 0.03 < 0.08 < b[0]["knee_err_mean_rad"]
+    assert len(a) == 2 and 1.0 < a[1]["start_s"] < 1.2
+    second = stiff[stiff[:, c["t"]] >= a[1]["start_s"]]
+    unloaded = np.flatnonzero(second[:, c["prosthesis_fz"]] < 50.0)
+    down = np.flatnonzero(second[:, c["hip_h"]] < 0.80)
+    assert unloaded.size and down.size and unloaded[0] < down[0]
+    assert float(soft[-1, c["t"]]) > 1.99
