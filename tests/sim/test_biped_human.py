@@ -1012,3 +1012,24 @@ def test_the_protocols_epsilon_tracks_the_stance_knee_and_the_body_falls_in_its_
     down = np.flatnonzero(second[:, c["hip_h"]] < 0.80)
     assert unloaded.size and down.size and unloaded[0] < down[0]
     assert float(soft[-1, c["t"]]) > 1.99
+
+
+def test_trace_summaries_split_the_prosthesis_stances_and_find_the_first_departure() -> None:
+    """``biped_trace.stances`` cuts one summary per run of prosthesis-stance ticks and
+    ``first_departures`` names the first tick outside the first 0.5 s range widened by the band."""
+    from hal.sim.biped_trace import COLUMNS, first_departures, stances
+
+    c = {name: k for k, name in enumerate(COLUMNS)}
+    t = np.arange(200) * 0.01
+    data = np.zeros((t.size, len(COLUMNS)))
+    data[:, c["t"]] = t
+    data[:, c["ps"]] = ((t < 0.5) | ((t >= 1.0) & (t < 1.5))).astype(float)
+    data[:, c["knee_des"]] = 0.3
+    data[:, c["knee"]] = np.where(t >= 1.0, 0.5, 0.31)
+    data[:, c["hip_h"]] = 0.85 + np.where(t < 0.5, 0.01 * np.sin(20 * t), 0.0) - np.where(t > 1.2, t - 1.2, 0.0)
+    out = stances(data)
+    assert [s["start_s"] for s in out] == [0.0, 1.0] and [s["length_s"] for s in out] == [0.49, 0.49]
+    assert out[0]["knee_err_mean_rad"] == pytest.approx(0.01) and out[1]["knee_err_max_rad"] == pytest.approx(0.2)
+    # hip 0.84-0.86 in the first 0.5 s, band 0.03: below 0.81 once t - 1.2 > 0.04 (t = 1.25 s)
+    dep = first_departures(data, {"hip_h": 0.03, "torso": 0.1})
+    assert dep["hip_h"] == pytest.approx(1.25, abs=0.011) and dep["torso"] is None
