@@ -21,7 +21,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Discriminator, Field, Tag, ValidationError, model_validator
 
 from framework.config.base import StrictModel
 from framework.config.device import DeviceSpec
@@ -219,7 +219,13 @@ class PiecewiseCurve(StrictModel):
 
 #: A joint's curve in a gait file: one Bezier coefficient list (every file before the
 #: piecewise format), or pieces.
-CurveSpec = Annotated[list[float], Field(min_length=2)] | PiecewiseCurve
+def _curve_kind(value: Any) -> str:
+    # a mapping is pieces, anything else one coefficient list: only that branch's error is reported
+    return "pieces" if isinstance(value, dict | PiecewiseCurve) else "bezier"
+
+
+CurveSpec = Annotated[Annotated[Annotated[list[float], Field(min_length=2)], Tag("bezier")]
+                      | Annotated[PiecewiseCurve, Tag("pieces")], Discriminator(_curve_kind)]
 
 
 class JointCurves(StrictModel):

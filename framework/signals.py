@@ -40,6 +40,8 @@ def _fast_init(cls: type[_T]) -> type[_T]:
     ``__setattr__`` still raises), with the same parameters, defaults and default
     factories; ``tests/control/test_signals_fast_init.py`` pins that.
     """
+    if hasattr(cls, "__post_init__"):  # the generated __init__ would skip it
+        raise TypeError(f"_fast_init cannot build {cls.__name__}: it has a __post_init__")
     fields = [f for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
     params, body = [], []
     ns: dict[str, Any] = {"_NOF": _NO_FACTORY_VALUE}
@@ -68,6 +70,9 @@ def _fast_init(cls: type[_T]) -> type[_T]:
     return cls
 
 
+_MAKER_NAMES = frozenset({"o", "_twin", "_cls", "_NOF"})
+
+
 def _maker(cls: type[_T]) -> Callable[..., _T]:
     """A constructor of ``cls`` for the tick's hot sites, without the class call.
 
@@ -87,6 +92,13 @@ def _maker(cls: type[_T]) -> Callable[..., _T]:
         raise TypeError(f"_maker needs a slotted dataclass of object only: {cls.__name__}")
     if hasattr(cls, "__post_init__"):  # the maker does not call __init__, so it would be skipped
         raise TypeError(f"_maker cannot build {cls.__name__}: it has a __post_init__")
+    if cls.__new__ is not object.__new__:  # nor __new__
+        raise TypeError(f"_maker cannot build {cls.__name__}: it has its own __new__")
+    for f in fields:
+        if not f.init or f.kw_only:
+            raise TypeError(f"_maker does not handle field {cls.__name__}.{f.name} (init/kw_only)")
+        if f.name in _MAKER_NAMES or f.name.startswith(("_d_", "_f_")):  # the generated code's own names
+            raise TypeError(f"_maker cannot build {cls.__name__}: field name {f.name!r} is reserved")
     twin = type(f"_{cls.__name__}Twin", (), {"__slots__": slots})
     params, body = [], ["    o = _twin()"]
     ns: dict[str, Any] = {"_NOF": _NO_FACTORY_VALUE, "_twin": twin, "_cls": cls}

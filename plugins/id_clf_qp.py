@@ -666,9 +666,11 @@ class IdClfQp(Controller[IdClfQpConfig]):
         # _native_vector(q) and _native_vector(qd), written out (two Python calls less per tick)
         if not (q.shape == _Q_SHAPE and q.dtype is _F64 and q.strides == _X_STRIDES
                 and qd.shape == _Q_SHAPE and qd.dtype is _F64 and qd.strides == _X_STRIDES):
-            # another estimator's arrays: copied
-            # (a wrong length never gets here: model.compute refused it)
+            # another estimator's arrays: copied; a wrong shape refused here, because
+            # model.compute broadcasts (1,) and () and the kernel does not check bounds
             q, qd = np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(qd, dtype=np.float64)
+            if q.shape != _Q_SHAPE or qd.shape != _Q_SHAPE:
+                raise ValueError(f"state q / qd have shapes {q.shape} / {qd.shape}, the model needs {_Q_SHAPE}")
         tick = ctrl_tick_entry
         qp = (self._ws, a, bu, bl, sense, model.H, model.Jdot_h_qd, q, qd,
               1.0 if stance else 0.0, state.phase, state.non_stance_duration_s, u_ankle, g1, g2)

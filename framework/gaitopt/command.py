@@ -270,6 +270,7 @@ def from_cache(cdir: Path, key: str, out_path: Path) -> OptimizeResult | None:
     report = json.loads(cached_report.read_text())
     gait = yaml.safe_load(cached_gait.read_text())
     gait["name"] = report["gait"] = out_path.stem
+    out_path.parent.mkdir(parents=True, exist_ok=True)  # as a run that misses the cache does
     write_gait_yaml(gait, out_path, _header(report))
     report_path(out_path).write_text(json.dumps(report, indent=1))
     return OptimizeResult(gait, report, cache_hit=True)

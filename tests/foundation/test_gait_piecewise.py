@@ -97,8 +97,14 @@ def test_gait_file_with_a_jump_names_the_field(tmp_path: Path) -> None:
     data["stance"]["knee"]["pieces"][1][0] += 0.01
     f = tmp_path / "bad.yaml"
     f.write_text(yaml.safe_dump(data))
-    with pytest.raises(ConfigError, match=r"stance\.knee.*value jumps at break 0"):
+    with pytest.raises(ConfigError, match=r"stance\.knee.*value jumps at break 0") as err:
         load_gait(f)
+    assert "valid list" not in str(err.value)  # only the pieces branch speaks for a mapping
+    data["stance"]["knee"] = [0.1]  # a one-coefficient list: only the list branch speaks
+    f.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"stance\.knee\.bezier: List should have at least 2 items") as err:
+        load_gait(f)
+    assert "PiecewiseCurve" not in str(err.value) and "dictionary" not in str(err.value)
 
 
 #: sha256 of every (domain, joint) curve's ``evaluate`` at 2001 taus and of the validated spec,

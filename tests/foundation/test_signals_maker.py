@@ -141,6 +141,41 @@ def test_maker_refuses_a_class_it_cannot_swap() -> None:
 
     with pytest.raises(TypeError, match="__post_init__"):
         signals._maker(Checked)
+    with pytest.raises(TypeError, match="__post_init__"):  # nor may the fast __init__ skip it
+        signals._fast_init(Checked)
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Shadowing:  # a field named as the generated code's own local would read itself
+        o: float
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Prefixed:
+        _f_a: float
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class KeywordOnly:
+        a: float
+        b: float = dataclasses.field(default=0.0, kw_only=True)
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Hidden:
+        a: float
+        b: float = dataclasses.field(default=0.0, init=False)
+
+    for cls, words in ((Shadowing, "'o' is reserved"), (Prefixed, "'_f_a' is reserved"),
+                       (KeywordOnly, "KeywordOnly.b (init/kw_only)"), (Hidden, "Hidden.b (init/kw_only)")):
+        with pytest.raises(TypeError, match=words.replace("(", r"\(").replace(")", r"\)")):
+            signals._maker(cls)
+
+    class WithNew:
+        __slots__ = ("a",)
+        a: float
+
+        def __new__(cls, *args: Any) -> WithNew:
+            raise RuntimeError("never built")
+
+    with pytest.raises(TypeError, match="own __new__"):
+        signals._maker(dataclasses.dataclass(frozen=True)(WithNew))
 
 
 def test_a_plugin_assigning_a_frame_field_gets_an_error() -> None:

@@ -128,13 +128,14 @@ def test_gait_file_curves_follow_the_trajectory(coarse: tuple[OptimizeResult, Pa
 
 def test_repeated_run_comes_from_the_cache(coarse: tuple[OptimizeResult, Path, Path], tmp_path: Path) -> None:
     first, _, cache = coarse
-    again = optimize(CONFIGS / "subjects" / "subject1.yaml", tmp_path / "again.yaml", options=COARSE,
+    # into a directory that does not exist yet, as a run that misses the cache may
+    again = optimize(CONFIGS / "subjects" / "subject1.yaml", tmp_path / "new" / "again.yaml", options=COARSE,
                      cache_dir=cache)
-    assert again.cache_hit
+    assert again.cache_hit and (tmp_path / "new" / "again.report.json").is_file()
     assert again.report["cache_key"] == first.report["cache_key"]
     assert again.gait["stance"] == first.gait["stance"]
     assert again.report["gait"] == "again"
-    assert yaml.safe_load((tmp_path / "again.yaml").read_text())["name"] == "again"
+    assert yaml.safe_load((tmp_path / "new" / "again.yaml").read_text())["name"] == "again"
     # another option is another key (checked without solving: the key only)
     inputs = load_inputs(CONFIGS / "subjects" / "subject1.yaml")
     assert cache_key(inputs, COARSE) == first.report["cache_key"]

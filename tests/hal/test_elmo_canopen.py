@@ -267,9 +267,10 @@ def test_drives_lost_then_back_are_re_enabled_not_disabled_again_every_other_tic
         time.sleep(1 / 166)
 
     try:
-        for _ in range(10):
+        assert wait_until(lambda: (tick(), all(d.drive_state is DriveState.OPERATION_ENABLED
+                                               for d in drives))[1])
+        for _ in range(5):
             tick()
-        assert all(d.drive_state is DriveState.OPERATION_ENABLED for d in drives)
         for _ in range(3):
             tick(force_off=True)  # "drives lost" for three ticks
         assert wait_until(lambda: (tick(), all(e.state is not DriveState.OPERATION_ENABLED

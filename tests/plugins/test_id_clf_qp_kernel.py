@@ -373,7 +373,8 @@ def test_outputs_built_positionally() -> None:
 def test_another_estimators_arrays_are_copied_not_misread(device: DeviceSpec, gait: Gait) -> None:
     """The compiled entry point reads an int64 array as float64 bits without an error; a state
     carrying int64 or strided q / qd (another estimator's, a replay's views) gets the same bits
-    as its contiguous float64 copy; a wrong length raises before the kernel."""
+    as its contiguous float64 copy; a wrong shape raises before the kernel, also the (1,), () and
+    (1, 5) that model.compute broadcasts without an error."""
     st = _states(device, gait, 3, seed=11)[1]
     whole_q, whole_qd = np.round(st.q * 4.0) / 4.0, np.round(st.qd)  # values an int64 array holds exactly
     as_float = EstimatedState(st.t_s, whole_q, whole_qd, st.domain, st.phase, st.socket_wrench, st.ground, True)
@@ -394,3 +395,8 @@ def test_another_estimators_arrays_are_copied_not_misread(device: DeviceSpec, ga
     short = EstimatedState(st.t_s, st.q[:4].copy(), st.qd, st.domain, st.phase, st.socket_wrench, st.ground, True)
     with pytest.raises(ValueError, match=r"shape \(4,\)"):  # the manager's fallback names it
         _compiled(IdClfQp, device, "ctrl_tick").update(_inputs(short, 0.5))
+    # shapes model.compute broadcasts without an error: refused before the kernel reads past them
+    for bad in (np.array([0.1]), np.array(0.1), st.q[None, :].copy()):
+        odd = EstimatedState(st.t_s, bad, st.qd, st.domain, st.phase, st.socket_wrench, st.ground, True)
+        with pytest.raises(ValueError, match=r"shapes"):
+            _compiled(IdClfQp, device, "ctrl_tick").update(_inputs(odd, 0.5))

@@ -68,7 +68,12 @@ def test_solve_prepared_takes_other_arrays() -> None:
     h, f = _write(backend, rng, INF)
     ref = backend.solve_prepared(h, f)
     assert ref.x is not None
-    strided = np.asfortranarray(h.copy())  # same values, other layout: copied
+    # same values in a strided view of a wider array: read through its pointer as C-contiguous
+    # it would be another matrix (a Fortran copy of a symmetric H would not show that)
+    wide = np.zeros((h.shape[0], 2 * h.shape[1]))
+    wide[:, ::2] = h
+    strided = wide[:, ::2]
+    assert not strided.flags.c_contiguous
     again = backend.solve_prepared(strided, f.copy())
     assert again.x is not None and again.x.tobytes() == ref.x.tobytes()
     h2, f2 = h.copy(), -f
