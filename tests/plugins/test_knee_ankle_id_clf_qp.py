@@ -581,3 +581,33 @@ def test_shipped_configs_load(terrain: str) -> None:
     assert slots["ankle"].type == "knee_ankle_id_clf_qp" and slots["knee"].type == "id_clf_qp"
     assert slots["ankle"].params["epsilon"] == slots["knee"].params["epsilon"] == 0.025
     assert config.sim.terrain == terrain
+
+
+def test_an_infeasible_qp_the_retry_cannot_rescue_falls_to_the_pair(device: DeviceSpec, gait: Gait,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Reduction reports infeasible, the retry without the reduction finds nothing either:
+    the controller fails the tick and the pair takes over in it (the retry counted once)."""
+    from plugins import knee_ankle_id_clf_qp as module
+
+    manager, main, state = _manager_and_state(gait)
+    base = _inputs(state)
+    assert manager.update(base, frozenset()).fallback_slots == set()
+
+    def infeasible(h: object, f: object, x0: object) -> QpResult:
+        return QpResult(None, QpStatus.INFEASIBLE, 3, 0.0)
+
+    retried: list[int] = []
+
+    def retry_fails(buf: object, h: object, f: object) -> tuple[None, int]:
+        retried.append(1)
+        return None, 2
+
+    main.backend.solve_buffers = infeasible  # type: ignore[method-assign]
+    monkeypatch.setattr(module, "daqp_without_reduction", retry_fails)
+    before = main.numeric_retries
+    dec = manager.update(base, frozenset())
+    assert retried == [1] and main.numeric_retries == before + 1
+    assert dec.fallback_slots == {"ankle"} and dec.failed_slots == {"ankle"}
+    u_knee, u_ankle = _pair(device, base)
+    assert dec.torques["ankle"] == pytest.approx(u_ankle, abs=1e-9)
+    assert dec.torques["knee"] == pytest.approx(u_knee, abs=1e-6)
