@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from framework.config.device import DeviceSpec
 from framework.config.models import HalConfig, SafetyConfig
 from framework.limits import ACTION_TOLERANCE_NM, joint_limits
-from framework.signals import Health, SampleMeta, SensorFrame, _fast_init
+from framework.signals import Health, JointState, SampleMeta, SensorFrame, _fast_init
 
 
 class SafetyFlag(enum.IntFlag):
@@ -137,6 +137,8 @@ class SafetyLayer:
         self._estop_damping = config.estop_mode == "damping"
         self._damping_gain = config.estop_damping_nm_s_rad
         self._joints_after = self.stale_after.get("joints", 0.02)
+        self._checked_frame: SensorFrame | None = None  # the frame check_inputs saw last
+        self._checked_joints: dict[str, JointState] = {}
         self._optional_after = tuple((n, self.stale_after.get(n, 0.02)) for n in self._optional_inputs)
 
     # ----- inputs -------------------------------------------------------
@@ -149,6 +151,10 @@ class SafetyLayer:
         """
         now = frame.t_s
         joints = frame.joints
+        # the joint states apply() guards are the ones checked here: the controllers run in
+        # between with the frame, and a plugin that popped or replaced an entry of its joints
+        # dict (a dict, shared) must not take a joint out of the soft-limit guard
+        self._checked_frame, self._checked_joints = frame, dict(joints)
         joints_after = self._joints_after
         ok = _OK
         isfinite = math.isfinite
@@ -232,7 +238,7 @@ class SafetyLayer:
             self.gentle_until_s = t + self.config.restart_ramp_s
         gentle = t < self.gentle_until_s
         estopped = self.estopped
-        joints = frame.joints
+        joints = self._checked_joints if frame is self._checked_frame else frame.joints
         previous = self.previous
         isfinite, copysign = math.isfinite, math.copysign
         # per joint: beyond the soft limit remove torque into the limit and add a restoring

@@ -155,3 +155,27 @@ def test_data_files_come_only_from_the_configs_dir_or_the_project(tmp_path: Path
     own.mkdir()
     shutil.copy(planted / "ampro3.yaml", own / "ampro3.yaml")
     assert load_config(_write(trial_dir, BASE)).device.name == "planted"
+
+
+def test_a_controller_editing_the_frames_joints_cannot_take_a_joint_out_of_the_limit_guard() -> None:
+    """The controllers run between check_inputs and apply with the same frame, whose joints are
+    a plain dict: popping the knee or swapping in a state inside its range must not switch off
+    the soft-limit guard for a knee that is beyond it (the guard acts on the checked states)."""
+    q_max = layer().limits["knee"].position_max_rad
+    beyond = q_max + 0.05
+    reference = layer()
+    f = frame(0.0, knee_q=beyond)
+    want, _, want_flags = reference.apply(0.0, {"knee": 5.0, "ankle": 0.0}, f, reference.check_inputs(f))
+    assert want_flags & SafetyFlag.JOINT_LIMIT and want["knee"] < 0.0  # restoring, not the asked +5
+    meta = SampleMeta(0.0, 0.0, 1)
+    for edit in ("pop", "replace"):
+        safety = layer()
+        f = frame(0.0, knee_q=beyond)
+        checked = safety.check_inputs(f)
+        if edit == "pop":  # what a buggy or hostile plugin could do with inputs.sensors.joints
+            f.joints.pop("knee")
+        else:
+            f.joints["knee"] = JointState("knee", 0.5, 0.0, 0.0, meta)
+        got, _, flags = safety.apply(0.0, {"knee": 5.0, "ankle": 0.0}, f, checked)
+        assert flags & SafetyFlag.JOINT_LIMIT, edit
+        assert got["knee"] == want["knee"], edit
