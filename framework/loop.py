@@ -85,9 +85,11 @@ class JointOnlyEstimator:
 
     def bind_record(self, values: list[Any] | None) -> bool:
         """Opt in to the tick record buffer: :meth:`update` stores the estimate's record
-        values (``q`` ... ``socket_wrench``) into ``values`` as it makes them."""
-        self._record = values
-        return True
+        values (``q`` ... ``socket_wrench``) into ``values`` as it makes them. A subclass
+        that makes its estimate its own way does not store: not bound."""
+        bound = values is not None and type(self).update is JointOnlyEstimator.update
+        self._record = values if bound else None
+        return bound
 
     def update(self, frame: SensorFrame) -> EstimatedState:
         q = np.zeros(5)

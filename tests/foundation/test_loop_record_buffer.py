@@ -31,6 +31,7 @@ from framework.manager import TickDecision
 from framework.signals import (
     ControllerOutput,
     DeviceHealth,
+    EstimatedState,
     Health,
     JointState,
     QpStatus,
@@ -210,6 +211,12 @@ def test_who_takes_the_buffer() -> None:
     layer = HardwareLayer(joints={}, load_cell=loop.hal.joints["knee"])  # any device: only its presence counts
     assert layer.bind_record(values) is False and layer._record is None
     assert HardwareLayer(joints={}).bind_record(values) is True
+
+    class OwnEstimate(JointOnlyEstimator):  # would leave the estimate's record values blank
+        def update(self, frame: SensorFrame) -> EstimatedState:
+            return super().update(frame)
+
+    assert OwnEstimate().bind_record(values) is False and JointOnlyEstimator().bind_record(values) is True
     # a sim trial (load cell, insole, IMU, truth) packs as before
     sim = stand_loop(0.01, "sim_rubber_floor.yaml")
     try:
