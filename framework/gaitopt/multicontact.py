@@ -55,6 +55,7 @@ from framework.gaitopt.nlp import (
     fit_bezier,
     make_problem,
     put_domain_start,
+    put_state_bounds,
     tracked,
 )
 from framework.normative import normative_angle
@@ -390,14 +391,7 @@ def _mc_box(problem: Problem, lay: _Layout) -> tuple[FloatArray, FloatArray]:
     nint = intervals(problem.options)
     for d in MC_DOMAINS:
         pts = 2 * nint[d] + 1
-        lay.put(lo, f"{d}_q", np.repeat(qb[0][:, None], pts, 1))
-        lay.put(hi, f"{d}_q", np.repeat(qb[1][:, None], pts, 1))
-        lay.put(lo, f"{d}_v", np.repeat(-vb[:, None], pts, 1))
-        lay.put(hi, f"{d}_v", np.repeat(vb[:, None], pts, 1))
-        lay.put(lo, f"{d}_a", np.repeat(-ab[:, None], pts, 1))
-        lay.put(hi, f"{d}_a", np.repeat(ab[:, None], pts, 1))
-        lay.put(lo, f"{d}_u", -np.ones((NU, pts)))
-        lay.put(hi, f"{d}_u", np.ones((NU, pts)))
+        put_state_bounds(lay, lo, hi, d, pts, (qb, vb, ab))
         wl, wh = _wrench_bounds(CONTACTS[d], 4.0)
         lay.put(lo, f"{d}_lam", np.repeat(wl[:, None], pts, 1))
         lay.put(hi, f"{d}_lam", np.repeat(wh[:, None], pts, 1))

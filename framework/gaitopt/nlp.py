@@ -428,14 +428,7 @@ def _box(problem: Problem, lay: _Layout) -> tuple[FloatArray, FloatArray]:
     hi = np.full(lay.size, np.inf)
     qb, vb, ab = _bounds(problem)
     for d in DOMAINS:
-        lay.put(lo, f"{d}_q", np.repeat(qb[0][:, None], pts, 1))
-        lay.put(hi, f"{d}_q", np.repeat(qb[1][:, None], pts, 1))
-        lay.put(lo, f"{d}_v", np.repeat(-vb[:, None], pts, 1))
-        lay.put(hi, f"{d}_v", np.repeat(vb[:, None], pts, 1))
-        lay.put(lo, f"{d}_a", np.repeat(-ab[:, None], pts, 1))
-        lay.put(hi, f"{d}_a", np.repeat(ab[:, None], pts, 1))
-        lay.put(lo, f"{d}_u", -np.ones((NU, pts)))
-        lay.put(hi, f"{d}_u", np.ones((NU, pts)))
+        put_state_bounds(lay, lo, hi, d, pts, (qb, vb, ab))
         lay.put(lo, f"{d}_lam", np.repeat(np.array([[-2.0], [0.0], [-1.0]]), pts, 1))
         lay.put(hi, f"{d}_lam", np.repeat(np.array([[2.0], [4.0], [1.0]]), pts, 1))
         lay.put(lo, f"{d}_vplus", -vb)
@@ -668,6 +661,22 @@ def solution_from_trajectory(trajectory: dict[str, Any]) -> Solution:
                     wrench={d: arr(d, "ground_wrench") for d in DOMAINS},
                     impulse={d: np.asarray(after[d]["impulse"], dtype=np.float64) for d in DOMAINS},
                     post_impact_qd={d: np.asarray(after[d]["qd_plus"], dtype=np.float64) for d in DOMAINS})
+
+
+def put_state_bounds(lay: _Layout, lo: FloatArray, hi: FloatArray, domain: str, pts: int,
+                     bounds: tuple[FloatArray, FloatArray, FloatArray]) -> None:
+    """One domain's joint, velocity, acceleration and (scaled) torque bounds on its ``pts``
+    collocation points; ``bounds`` as :func:`_bounds` returns them."""
+    qb, vb, ab = bounds
+    d = domain
+    lay.put(lo, f"{d}_q", np.repeat(qb[0][:, None], pts, 1))
+    lay.put(hi, f"{d}_q", np.repeat(qb[1][:, None], pts, 1))
+    lay.put(lo, f"{d}_v", np.repeat(-vb[:, None], pts, 1))
+    lay.put(hi, f"{d}_v", np.repeat(vb[:, None], pts, 1))
+    lay.put(lo, f"{d}_a", np.repeat(-ab[:, None], pts, 1))
+    lay.put(hi, f"{d}_a", np.repeat(ab[:, None], pts, 1))
+    lay.put(lo, f"{d}_u", -np.ones((NU, pts)))
+    lay.put(hi, f"{d}_u", np.ones((NU, pts)))
 
 
 def put_domain_start(problem: Problem, lay: _Layout, x0: FloatArray, domain: str, base: Solution) -> None:
