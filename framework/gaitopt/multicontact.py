@@ -56,6 +56,7 @@ from framework.gaitopt.nlp import (
     make_problem,
     put_domain_start,
     put_state_bounds,
+    stored_solution,
     tracked,
 )
 from framework.normative import normative_angle
@@ -774,18 +775,7 @@ def solution_from_mc_trajectory(traj: dict[str, Any], options: GaitOptOptions) -
     for d in MC_DOMAINS:
         if len(doms[d]["t_s"]) != 2 * n[d] + 1:
             raise ValueError(f"domain {d} has {len(doms[d]['t_s'])} points, this problem {2 * n[d] + 1}")
-
-    def arr(d: str, k: str) -> FloatArray:
-        return np.asarray(doms[d][k], dtype=np.float64)
-
-    imp = traj["impacts"]
-    return Solution(status="stored", success=True, iterations=0, solve_time_s=0.0, build_time_s=0.0,
-                    cost_terms={}, residuals={}, times={d: arr(d, "t_s") for d in MC_DOMAINS},
-                    q={d: arr(d, "q") for d in MC_DOMAINS}, qd={d: arr(d, "qd") for d in MC_DOMAINS},
-                    qdd={d: arr(d, "qdd") for d in MC_DOMAINS}, u={d: arr(d, "torque_nm") for d in MC_DOMAINS},
-                    wrench={d: arr(d, "ground_wrench") for d in MC_DOMAINS},
-                    impulse={d: np.asarray(imp[d]["impulse"], dtype=np.float64) for d in MC_DOMAINS},
-                    post_impact_qd={d: np.asarray(imp[d]["qd_plus"], dtype=np.float64) for d in MC_DOMAINS})
+    return stored_solution(doms, traj["impacts"], MC_DOMAINS)
 
 
 def optimize_multicontact(subject: str | Path, out: str | Path, device: str, options: GaitOptOptions,

@@ -647,20 +647,24 @@ def solution_from_trajectory(trajectory: dict[str, Any]) -> Solution:
     from; its layout must be this problem's (same coordinates and points per domain)."""
     if list(trajectory.get("coordinates", [])) != list(COORDINATES):
         raise ValueError(f"trajectory coordinates {trajectory.get('coordinates')} are not {list(COORDINATES)}")
-    doms = trajectory["domains"]
-    imp = trajectory["impacts"]
-    after = {v["after"]: v for v in imp.values()}
+    after = {v["after"]: v for v in trajectory["impacts"].values()}
+    return stored_solution(trajectory["domains"], after, DOMAINS)
+
+
+def stored_solution(domains: dict[str, Any], impacts: dict[str, Any], order: tuple[str, ...]) -> Solution:
+    """A stored trajectory's points (``domains``) and the impact at the end of each domain
+    (``impacts``, by the domain it ends) as a :class:`Solution`, for the domains in ``order``."""
 
     def arr(d: str, k: str) -> FloatArray:
-        return np.asarray(doms[d][k], dtype=np.float64)
+        return np.asarray(domains[d][k], dtype=np.float64)
 
     return Solution(status="stored", success=True, iterations=0, solve_time_s=0.0, build_time_s=0.0,
-                    cost_terms={}, residuals={}, times={d: arr(d, "t_s") for d in DOMAINS},
-                    q={d: arr(d, "q") for d in DOMAINS}, qd={d: arr(d, "qd") for d in DOMAINS},
-                    qdd={d: arr(d, "qdd") for d in DOMAINS}, u={d: arr(d, "torque_nm") for d in DOMAINS},
-                    wrench={d: arr(d, "ground_wrench") for d in DOMAINS},
-                    impulse={d: np.asarray(after[d]["impulse"], dtype=np.float64) for d in DOMAINS},
-                    post_impact_qd={d: np.asarray(after[d]["qd_plus"], dtype=np.float64) for d in DOMAINS})
+                    cost_terms={}, residuals={}, times={d: arr(d, "t_s") for d in order},
+                    q={d: arr(d, "q") for d in order}, qd={d: arr(d, "qd") for d in order},
+                    qdd={d: arr(d, "qdd") for d in order}, u={d: arr(d, "torque_nm") for d in order},
+                    wrench={d: arr(d, "ground_wrench") for d in order},
+                    impulse={d: np.asarray(impacts[d]["impulse"], dtype=np.float64) for d in order},
+                    post_impact_qd={d: np.asarray(impacts[d]["qd_plus"], dtype=np.float64) for d in order})
 
 
 def put_state_bounds(lay: _Layout, lo: FloatArray, hi: FloatArray, domain: str, pts: int,
