@@ -17,9 +17,9 @@ import pytest
 
 from framework.config.loader import load_config
 from framework.gait import load_gait
-from framework.loop import ControlLoop
 from framework.signals import Domain
 from plugins.knee_ankle_id_clf_qp import ContactDomain, HeelToeGuard, KneeAnkleIdClfQpConfig
+from tests.plugins.test_knee_ankle_walking import run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 TERRAINS = ("rubber_floor", "track", "grass", "sidewalk")
@@ -33,28 +33,9 @@ def test_configs_keep_the_normative_gait(terrain: str) -> None:
     assert config.controllers.slots["ankle"].type == "knee_ankle_id_clf_qp"
 
 
-def run(overrides: list[str], duration_s: float) -> tuple[np.ndarray, list[dict[str, object]], int]:
-    config = load_config(CONFIGS / "sim_knee_ankle_rubber_floor.yaml", [
-        *overrides, "scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false"])
-    loop = ControlLoop.from_config(config, telemetry=False)
-    loop.services.start()
-    loop.hal.start()
-    ticks: list[np.ndarray] = []
-    try:
-        for i in range(int(duration_s / loop.dt)):
-            keep = loop.tick(i, i * loop.dt, 0.0)
-            ticks.append(loop.rec.copy())
-            if not keep:
-                break
-    finally:
-        loop.hal.stop()
-        loop.services.stop()
-    return np.array(ticks), list(loop.events), loop.walking.steps
-
-
 @pytest.mark.slow
 def test_multicontact_gait_drives_the_two_joint_qp() -> None:
-    record, events, steps = run([f"gait={MULTICONTACT}"], 8.0)
+    record, events, steps, _dt = run([f"gait={MULTICONTACT}"], 8.0)
     assert not [e for e in events if e["kind"] in ("fall", "fallback")]
     assert len(record) >= int(7.9 * 166) and steps >= 8  # ran the whole 8 s
     multicontact = load_gait(CONFIGS / "gaits" / f"{MULTICONTACT}.yaml")

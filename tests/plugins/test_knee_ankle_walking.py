@@ -22,16 +22,17 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 DURATION_S = 40.0
 
 
-@pytest.mark.slow
-def test_rubber_floor_40_s_walks_with_heel_flat_toe(tmp_path: Path) -> None:
-    config = load_config(CONFIGS / "sim_knee_ankle_rubber_floor.yaml",
-                         ["scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false"])
+def run(overrides: list[str], duration_s: float) -> tuple[np.ndarray, list[dict[str, object]], int, float]:
+    """configs/sim_knee_ankle_rubber_floor.yaml in lockstep for ``duration_s`` (or to a stop):
+    every tick record, the loop's events, its step count and its tick."""
+    config = load_config(CONFIGS / "sim_knee_ankle_rubber_floor.yaml", [
+        *overrides, "scheduler.realtime=false", "dashboard.enabled=false", "recording.enabled=false"])
     loop = ControlLoop.from_config(config, telemetry=False)
     loop.services.start()
     loop.hal.start()
     ticks: list[np.ndarray] = []
     try:
-        for i in range(int(DURATION_S / loop.dt)):
+        for i in range(int(duration_s / loop.dt)):
             keep = loop.tick(i, i * loop.dt, 0.0)
             ticks.append(loop.rec.copy())
             if not keep:
@@ -39,9 +40,15 @@ def test_rubber_floor_40_s_walks_with_heel_flat_toe(tmp_path: Path) -> None:
     finally:
         loop.hal.stop()
         loop.services.stop()
+    return np.array(ticks), list(loop.events), loop.walking.steps, loop.dt
+
+
+@pytest.mark.slow
+def test_rubber_floor_40_s_walks_with_heel_flat_toe(tmp_path: Path) -> None:
+    ticks, events, steps, dt = run([], DURATION_S)
     # the trial record: the ticks written to a real MCAP file and read back
     writer = TrialWriter(tmp_path / "trial.mcap")
-    writer.write_ticks(np.array(ticks))
+    writer.write_ticks(ticks)
     writer.finish()
     record = read_record(tmp_path / "trial.mcap").ticks
     sub = [int(v) for v in record["contact_domain"]]
@@ -52,10 +59,10 @@ def test_rubber_floor_40_s_walks_with_heel_flat_toe(tmp_path: Path) -> None:
                 if channel.message_encoding == "json"]
     assert gait == sub and {1, 2, 3} <= set(gait)
     fallback = record["fallback_active"].max(axis=1)  # either slot on its fallback
-    falls = [e for e in loop.events if e["kind"] == "fall"]
+    falls = [e for e in events if e["kind"] == "fall"]
     assert not falls, falls
-    assert len(sub) == int(DURATION_S / loop.dt)  # ran the whole 40 s
-    assert loop.walking.steps >= 30
+    assert len(sub) == int(DURATION_S / dt)  # ran the whole 40 s
+    assert steps >= 30
     # every stance sub-domain is in the record, each in many stances
     runs = [d for i, d in enumerate(sub) if i == 0 or d != sub[i - 1]]
     counts = {d: runs.count(d) for d in (1, 2, 3)}
@@ -72,5 +79,5 @@ def test_rubber_floor_40_s_walks_with_heel_flat_toe(tmp_path: Path) -> None:
     assert np.mean(fallback) < 0.01
     # it plans within the safety layer's limits: no safety action in the 40 s (seed 1;
     # docs/decisions/knee-ankle.md, "Third session")
-    actions = [e for e in loop.events if e["kind"] in ("joint_limit", "rate_limited", "torque_saturated")]
+    actions = [e for e in events if e["kind"] in ("joint_limit", "rate_limited", "torque_saturated")]
     assert actions == []
