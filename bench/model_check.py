@@ -211,9 +211,18 @@ SWITCHES: dict[str, tuple[str, ...]] = {
 }
 
 
-def tick_inputs(T: Arrays, S: Arrays, k: int, source: str) -> tuple[Inputs, Inputs, Inputs]:
+#: the cumulative decomposition's order: sensors first, then what the model omits
+SEQUENCE: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("state q, qd", ("q", "qd")), ("socket wrench F_f", ("socket",)), ("ground fz", ("ground_fz",)),
+    ("ground my", ("ground_my",)), ("ground fx", ("ground_fx",)), ("motor torque", ("motor",)),
+    ("friction + gear losses + stops", ("passive",)),
+    ("ground wrench (the holonomic rows, or zero in non-stance, replaced)", ("ground",)))
+
+
+def tick_inputs(T: Arrays, S: Arrays, k: int, source: str, heel: float,
+                toe: float) -> tuple[Inputs, Inputs, Inputs]:
     """(the QP's inputs, the true inputs as the tick's sub-step means, the true inputs held at
-    the first sub-step (zero-order hold)) of tick k."""
+    the first sub-step (zero-order hold)) of tick k; ``heel``, ``toe``: the foot's (device file)."""
     s0, s1 = int(T["sub0"][k]), int(T["sub0"][k + 1])
     stance = bool(T["stance"][k])
     qp: Inputs = {"q": T["q"][k], "qd": T["qd"][k], "motor": np.array([T["u_qp"][k], T["u_ankle"][k]]),
@@ -229,12 +238,20 @@ def tick_inputs(T: Arrays, S: Arrays, k: int, source: str) -> tuple[Inputs, Inpu
                     "ground": ("full", S["ground_sole"][sl].mean(0))}
     held = dict(true, motor=S["applied"][s0], passive=S["passive"][s0], socket=S["socket"][s0],
                 ground=("full", S["ground_sole"][s0]))
+    q = true["q"]
+    foot = float(q[2] + q[3] - q[4])
+    px = 0.0 if abs(foot) <= FLAT_FOOT_RAD else (heel if foot < 0.0 else toe)
+    qp["rz"] = true["rz"] = held["rz"] = -px * math.sin(foot)  # the pivot below the sole point
     return qp, true, held
 
 
 def switch(a: Inputs, b: Inputs, keys: tuple[str, ...]) -> Inputs:
     """``a`` with ``keys`` taken from ``b``; ``ground_f*``: one component of the ground wrench
-    between the measured (fz, my) form and a full wrench (no-op for the holonomic variants)."""
+    between the measured (fz, my) form and a full wrench (no-op for the holonomic variants).
+
+    The insole's moment is that of the normal pressures only; the horizontal force acts at the
+    pivot, r_z below the sole point when the foot is rolled, so the full wrench's moment about
+    the sole point is ``my_insole + r_z fx`` (``r_z``: the truth's pivot, ``tick_inputs``)."""
     out = dict(a)
     for key in keys:
         if not key.startswith("ground_"):
@@ -246,19 +263,20 @@ def switch(a: Inputs, b: Inputs, keys: tuple[str, ...]) -> Inputs:
         meas, full = (ga, gb) if ka == "fz_my" else (gb, ga)
         fx, fz, my = full
         mfz, mmy = meas
+        rz = float(a["rz"])
         if ka == "fz_my":  # the QP's inputs with one true component
             if key == "ground_fx":
-                out["ground"] = ("full", (fx, mfz, mmy))
+                out["ground"] = ("full", (fx, mfz, mmy + rz * fx))
             elif key == "ground_fz":
                 out["ground"] = ("fz_my", (fz, mmy))
             else:
-                out["ground"] = ("fz_my", (mfz, my))
+                out["ground"] = ("fz_my", (mfz, my - rz * fx))
         elif key == "ground_fx":  # the truth with fx held by the x row
-            out["ground"] = ("fz_my", (fz, my))
+            out["ground"] = ("fz_my", (fz, my - rz * fx))
         elif key == "ground_fz":
             out["ground"] = ("full", (fx, mfz, my))
         else:
-            out["ground"] = ("full", (fx, fz, mmy))
+            out["ground"] = ("full", (fx, fz, mmy + rz * fx))
     return out
 
 
@@ -298,7 +316,7 @@ def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf) -> dict[s
         if T["domain"][k + 1] != T["domain"][k]:
             continue  # a domain switch between the plan and the answer
         a = true_qdd(T, S, k)
-        qp, true, held = tick_inputs(T, S, k, cap.source)
+        qp, true, held = tick_inputs(T, S, k, cap.source, heel, toe)
         plan = T["x"][k][:5]
         dom.append(int(T["stance"][k]))
         put("QP plan (decision vector)", plan - a)
@@ -310,6 +328,10 @@ def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf) -> dict[s
         for name, keys in SWITCHES.items():
             put(f"QP's inputs, true {name}", forward(nominal, switch(qp, true, keys), heel, toe) - a)
             put(f"true inputs, QP's {name}", forward(nominal, switch(true, qp, keys), heel, toe) - a)
+        step = qp  # cumulative: the QP's inputs made true one after another (SEQUENCE order)
+        for name, keys in SEQUENCE:
+            step = switch(step, true, keys)
+            put(f"cumulative: + true {name}", forward(nominal, step, heel, toe) - a)
         jy = T["jy"][k]
         out_err.append(jy * (plan - a))  # the output acceleration's error, per coordinate
         _y, _ydot, _yd, _ydv, by, _v, lf, lg = T["out8"][k]

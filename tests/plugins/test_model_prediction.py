@@ -46,7 +46,7 @@ def test_nominal_model_predicts_with_true_inputs_within_its_parameter_error(walk
     for k in range(len(T["t"]) - 1):
         if T["ok"][k] and T["domain"][k + 1] == T["domain"][k]:
             a = true_qdd(T, S, k)
-            _, true, _ = tick_inputs(T, S, k, walk.source)
+            _, true, _ = tick_inputs(T, S, k, walk.source, heel, toe)
             errs.append(forward(model, true, heel, toe) - a)
             signal.append(a)
     e, s = np.array(errs), np.array(signal)
@@ -75,7 +75,8 @@ def test_friction_is_the_swing_knee_error_and_the_phase_term_carries_stance_pitc
 def test_switch_replaces_one_input_only(walk: Capture) -> None:
     T, S = walk.arrays()
     k = next(k for k in range(len(T["t"]) - 1) if T["stance"][k] and T["ok"][k])
-    qp, true, _ = tick_inputs(T, S, k, "sensed")
+    foot = walk.world.device.foot
+    qp, true, _ = tick_inputs(T, S, k, "sensed", foot.heel_x_m, foot.toe_x_m)
     out = switch(qp, true, ("ground_fz",))
     assert out["ground"] == ("fz_my", (true["ground"][1][1], qp["ground"][1][1]))
     assert out["socket"] is qp["socket"] and out["q"] is qp["q"]

@@ -35,6 +35,9 @@ def case_table(name: str, e: dict) -> str:
     for s in SOURCES:
         out.append(f"| true inputs, only {s} as the QP had it | {cell('stance', 'true inputs, QP' + chr(39) + 's ' + s)} | "
                    f"{cell('non_stance', 'true inputs, QP' + chr(39) + 's ' + s)} |")
+    for key in next((list(e[d]) for d in ("stance", "non_stance") if e[d].get("ticks")), []):
+        if key.startswith("cumulative: "):
+            out.append(f"| {key} | {cell('stance', key)} | {cell('non_stance', key)} |")
     for dom in ("stance", "non_stance"):
         if not e[dom].get("ticks"):
             continue
