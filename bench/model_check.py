@@ -293,10 +293,18 @@ def _rms(e: np.ndarray) -> dict[str, float]:
     return dict(zip(COORDS, (round(float(v), 2) for v in np.sqrt(np.mean(e * e, axis=0))), strict=True))
 
 
-def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf) -> dict[str, Any]:
+def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf,
+            after_lift_off: tuple[float, float] | None = None) -> dict[str, Any]:
     """Per domain: RMS prediction errors of every row (rad/s^2, m/s^2), the output
-    acceleration's error split by coordinate (J_y (plan - plant)), and Vdot."""
+    acceleration's error split by coordinate (J_y (plan - plant)), and Vdot. ``after_lift_off``
+    (a, b): non-stance ticks a to b seconds after the lift-off only (stance ticks dropped)."""
     T, S = cap.arrays()
+    since = np.full(len(T["t"]), math.inf)
+    last = -math.inf
+    for k in range(len(T["t"])):
+        if k and T["domain"][k] != T["domain"][k - 1] and not T["stance"][k]:
+            last = T["t"][k]
+        since[k] = T["t"][k] - last
     world = cap.world
     nominal = DeviceModel(world.device, include_armature=True)
     plant_model = DeviceModel(world.plant_device, include_armature=True)
@@ -315,6 +323,8 @@ def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf) -> dict[s
             continue
         if T["domain"][k + 1] != T["domain"][k]:
             continue  # a domain switch between the plan and the answer
+        if after_lift_off is not None and (T["stance"][k] or not after_lift_off[0] <= since[k] < after_lift_off[1]):
+            continue
         a = true_qdd(T, S, k)
         qp, true, held = tick_inputs(T, S, k, cap.source, heel, toe)
         plan = T["x"][k][:5]
@@ -374,6 +384,8 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--set", action="append", default=[], help="a config override: the experiment")
     ap.add_argument("--window", nargs=2, type=float, default=None, help="analyse t in [a, b) only")
+    ap.add_argument("--after-lift-off", nargs=2, type=float, default=None,
+                    help="analyse non-stance ticks a to b s after lift-off only")
     ap.add_argument("--quick", action="store_true", help="rubber floor, force-sensing QP, 6 s")
     args = ap.parse_args()
     cases = ["rubber_sensed"] if args.quick else (args.case or sorted(CASES))
@@ -384,7 +396,8 @@ def main() -> None:
         cfg, over = CASES[name]
         cap = capture(cfg, [*over, *args.set], duration)
         lo, hi = args.window if args.window else (0.0, math.inf)
-        result["cases"][name] = {**outcome(cap), **analyse(cap, lo, hi)}
+        after = (args.after_lift_off[0], args.after_lift_off[1]) if args.after_lift_off else None
+        result["cases"][name] = {**outcome(cap), **analyse(cap, lo, hi, after)}
     result["wall_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(result))
 
