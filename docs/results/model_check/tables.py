@@ -82,6 +82,10 @@ def main() -> None:
     if win.exists():
         parts.append(case_table("case 1 window t = 23.70-23.96 s (sidewalk, optimized gait, sensed)",
                                 json.loads(win.read_text())["cases"]["sidewalk_opt_sensed"]))
+    for f in sorted(HERE.glob("case2_after_lift_off_*.json")):
+        window = f.stem.split("_")[-1]
+        parts.append(case_table(f"case 2: non-stance {window} s after lift-off (sidewalk, optimized gait, sensed)",
+                                json.loads(f.read_text())["cases"]["sidewalk_opt_sensed"]))
     parts.append(experiments())
     sys.stdout.write("\n".join(parts))
 
