@@ -290,7 +290,7 @@ def true_qdd(T: Arrays, S: Arrays, k: int) -> np.ndarray:
 # ---------------------------------------------------------------------------- tables
 
 def _rms(e: np.ndarray) -> dict[str, float]:
-    return dict(zip(COORDS, (round(float(v), 2) for v in np.sqrt(np.mean(e * e, axis=0))), strict=True))
+    return dict(zip(COORDS, (round(float(v), 2) for v in np.sqrt(np.nanmean(e * e, axis=0))), strict=True))
 
 
 def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf,
@@ -344,6 +344,19 @@ def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf,
             put(f"cumulative: + true {name}", forward(nominal, step, heel, toe) - a)
         jy = T["jy"][k]
         out_err.append(jy * (plan - a))  # the output acceleration's error, per coordinate
+        if T["stance"][k]:
+            # an alternative stance model, not the QP's: its inputs with the foot held by all three
+            # rows (the measured F_z, M_y dropped), to see what a rigid-foot row would predict
+            rigid = forward(nominal, dict(qp, ground=("holonomic", None)), heel, toe) - a
+            put("alternative: QP's inputs, rigid foot (3 rows)", rigid)
+            put("alternative: rigid foot, output accel error J_y (alt - plant)", np.full(5, float(jy @ rigid)))
+            put("alternative: rigid foot, true friction", forward(
+                nominal, dict(switch(qp, true, ("passive",)), ground=("holonomic", None)), heel, toe) - a)
+        else:
+            for name in ("alternative: QP's inputs, rigid foot (3 rows)",
+                         "alternative: rigid foot, output accel error J_y (alt - plant)",
+                         "alternative: rigid foot, true friction"):
+                put(name, np.full(5, math.nan))
         _y, _ydot, _yd, _ydv, by, _v, lf, lg = T["out8"][k]
         vdot.append((T["clf_vdot"][k], lf + lg * (float(jy @ a) + by), T["clf_bound"][k], T["delta"][k]))
     d = np.array(dom)
@@ -352,7 +365,9 @@ def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf,
         res: dict[str, Any] = {"ticks": int(mask.sum())}
         if mask.sum():
             for name, e in rows.items():
-                res[name] = _rms(np.array(e)[mask])
+                sel = np.array(e)[mask]
+                if np.isfinite(sel).any():
+                    res[name] = _rms(sel)
             oe = np.array(out_err)[mask]
             res["output accel error J_y (plan - plant) per coordinate"] = _rms(oe)
             res["output accel error total"] = round(float(np.sqrt(np.mean(oe.sum(1) ** 2))), 2)
