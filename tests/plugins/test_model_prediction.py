@@ -13,7 +13,10 @@ import numpy as np
 import pytest
 
 from bench.model_check import Capture, analyse, capture, forward, switch, tick_inputs, true_qdd
+from framework.estimation import FLAT_FOOT_RAD, socket_wrench_world
 from framework.model import DeviceModel
+from framework.signals import Domain, EstimatedState, SampleMeta, Wrench
+from hal.sim.sensors import LoadCellModel
 
 
 @pytest.fixture(scope="module")
@@ -82,3 +85,38 @@ def test_switch_replaces_one_input_only(walk: Capture) -> None:
     assert out["socket"] is qp["socket"] and out["q"] is qp["q"]
     back = switch(true, qp, ("ground_fx",))
     assert back["ground"][0] == "fz_my"
+
+
+@pytest.mark.parametrize("foot_pitch", [-0.25, -0.05, 0.0, 0.05, 0.3])
+def test_qp_contact_point_is_the_heel_or_toe_frame_it_rests_on(walk: Capture, foot_pitch: float) -> None:
+    """The QP's rolled-foot contact rows (J_c, Jdot_c qd) are the model's heel / toe frame's (the
+    point the ground wrench then acts at), and the sole point's within FLAT_FOOT_RAD of flat."""
+    ctrl = walk.controller
+    model = ctrl.model
+    assert model is not None
+    knee, ankle = 0.3, 0.1
+    q = np.array([0.1, 0.9, foot_pitch - knee + ankle, knee, ankle])  # foot = pitch + knee - ankle
+    qd = np.array([0.4, -0.2, 1.5, -2.0, 3.0])
+    model.compute(q, qd)
+    state = EstimatedState(0.0, q, qd, Domain.STANCE, 0.5, np.zeros(3), np.zeros(3), True)
+    jc, jdc = ctrl._contact(state, model, True)
+    frame = "sole" if abs(foot_pitch) <= FLAT_FOOT_RAD else ("heel" if foot_pitch < 0 else "toe")
+    np.testing.assert_allclose(jc, model.frame_jacobian(frame), atol=1e-12)
+    np.testing.assert_allclose(jdc, model.frame_jdot_qd(frame), atol=1e-10)
+
+
+def test_load_cell_reading_maps_back_to_the_wrench_at_the_socket_origin(walk: Capture) -> None:
+    """The simulated load cell (sensor frame, at its mount) and the estimator's conversion are
+    inverses at any socket pitch: F_f reaches the QP about the model's base origin."""
+    world = walk.world
+    # AMPRO3's cell sits at the socket origin; an offset, pitched mount tests the lever arms too
+    mount = world.device.load_cell.model_copy(update={"x_m": 0.03, "z_m": -0.05, "pitch_rad": 0.2})
+    device = world.device.model_copy(update={"load_cell": mount})
+    sensor = LoadCellModel(world.sim.sensors.load_cell, mount, True, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        wrench = rng.normal(0.0, [100.0, 600.0, 30.0])
+        pitch = float(rng.uniform(-0.8, 0.8))
+        fx, fy, fz, mx, my, mz = sensor.sample(0.0, wrench, pitch).tolist()
+        back = socket_wrench_world(Wrench(fx, fy, fz, mx, my, mz, SampleMeta(0.0, 0.0, 0)), pitch, device)
+        np.testing.assert_allclose(back, wrench, atol=1e-9)
