@@ -31,6 +31,8 @@ KEY_FIELDS: dict[str, tuple[str, ...]] = {
     "estop_latency": ("p99_ms.idle", "p99_ms.flooded", "baseline_p99_ms.idle", "period_ms", "target_ms",
                       "refused.flooded", "flood_sent"),
     "hal_latency": ("bench", "rate_hz", "health_at_end"),
+    "model_check": ("bench", "duration_s", "cases.rubber_sensed.stance.ticks",
+                    "cases.rubber_sensed.knee_rmse_rad.stance", "cases.rubber_sensed.safety_actions"),
     "loop_jitter": ("machine_floor.lateness_us.p99", "idle.lateness_us.p99", "idle.rate_hz",
                     "with_reader.reader.read", "p99_ratio_reader_vs_idle"),
     "sim_speed": ("real_time_factor", "cpu_real_time_factor", "plant_step_us.p50",
