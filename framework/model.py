@@ -17,6 +17,7 @@ axes. Reflected rotor inertia is not part of the rigid-body model; see
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -268,3 +269,61 @@ class DeviceModel:
         """qdd = D^-1 (tau - H) for a generalised force ``tau`` (5,), armature included if set."""
         self.compute(q, qd)
         return np.asarray(np.linalg.solve(self.D, tau - self.H))
+
+
+#: The drive's velocity estimate: position difference over this window (a drive setting; 1 ms
+#: is the encoder model's, framework/config/sim.py EncoderModelConfig); with the encoder's
+#: resolution it gives the velocity quantum that sets :class:`JointFriction`'s smooth sign.
+DRIVE_VELOCITY_WINDOW_S = 0.001
+
+
+@dataclass(frozen=True, slots=True)
+class JointFriction:
+    """Joint friction and gear losses as a controller may model them (``friction_model:
+    device``, docs/decisions/control.md "Friction in the QP's model"): per joint (knee, ankle)
+    the device file's no-load Coulomb ``c`` and viscous ``b`` friction and the load-dependent
+    loss ``(1 - efficiency) |u|``, the form the bench stand identifies. The resistance is
+
+        tau_f = b qd + (c + (1 - eta) |u|) tanh(qd / v_s)
+
+    (it enters the dynamics as ``D qdd + H + tau_f = B u + ...``, so it is added to H). The
+    smooth sign's width ``v_s`` is the joint's velocity quantum: one motor encoder count per
+    drive velocity window, 2 pi / (counts x gear) / window. Below it the measured velocity's
+    sign is noise, and in the stick regime the friction is undetermined within +-c (Karnopp
+    1985; Olsson et al. 1998, "Friction models and friction compensation"): a hard sign there
+    switches the compensation on quantisation noise, a boundary layer of the measurement's
+    resolution does not. Not fitted to the plant."""
+
+    coulomb_nm: tuple[float, float]
+    viscous_nm_s_rad: tuple[float, float]
+    load_loss: tuple[float, float]  # 1 - efficiency
+    sign_scale_rad_s: tuple[float, float]
+
+    @classmethod
+    def from_device(cls, device: DeviceSpec,
+                    velocity_window_s: float = DRIVE_VELOCITY_WINDOW_S) -> JointFriction:
+        if not velocity_window_s > 0.0:
+            raise ValueError(f"velocity_window_s must be > 0, got {velocity_window_s}")
+        joints = (device.joints.knee, device.joints.ankle)
+        return cls(
+            tuple(j.coulomb_friction_nm for j in joints),  # type: ignore[arg-type]
+            tuple(j.viscous_friction_nm_s_rad for j in joints),  # type: ignore[arg-type]
+            tuple(1.0 - j.efficiency for j in joints),  # type: ignore[arg-type]
+            tuple(2.0 * math.pi / (j.encoder_counts_per_rev * j.gear_ratio) / velocity_window_s
+                  for j in joints))  # type: ignore[arg-type]
+
+    def resistance(self, qd_knee: float, qd_ankle: float, u_knee: float,
+                   u_ankle: float) -> tuple[float, float]:
+        """(knee, ankle) friction torque opposing the motion, as a term of H [N m]."""
+        (ck, ca), (bk, ba) = self.coulomb_nm, self.viscous_nm_s_rad
+        (lk, la), (sk, sa) = self.load_loss, self.sign_scale_rad_s
+        knee = bk * qd_knee + (ck + lk * abs(u_knee)) * math.tanh(qd_knee / sk)
+        ankle = ba * qd_ankle + (ca + la * abs(u_ankle)) * math.tanh(qd_ankle / sa)
+        return knee, ankle
+
+    def add_to(self, h: FloatArray, qd: FloatArray, u_knee: float, u_ankle: float) -> tuple[float, float]:
+        """Add the resistance at the velocities ``qd`` to the model's ``h`` in place; returns it."""
+        fk, fa = self.resistance(qd.item(KNEE_INDEX), qd.item(ANKLE_INDEX), u_knee, u_ankle)
+        h[KNEE_INDEX] += fk
+        h[ANKLE_INDEX] += fa
+        return fk, fa

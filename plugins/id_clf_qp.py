@@ -46,7 +46,7 @@ from framework.gait import (
     resolve_gait_path,
 )
 from framework.limits import JointLimits
-from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
+from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel, JointFriction
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins import _kernels
 from plugins._kernels import assemble_small, ctrl_tick, post_tick, qp_tick
@@ -115,6 +115,13 @@ class IdClfQpConfig(StrictModel):
         "with switch_blend_s > 0: keep the output's acceleration continuous too (the blend's "
         "c''(0) takes the jump of the reference acceleration); false: y and y' only, the blend "
         "as first built (docs/decisions/walking.md, fourth pass)"))
+    friction_model: Literal["none", "device"] = Field("none", description=(
+        "none: the paper's model (no joint friction, no gear losses); device: the device file's "
+        "Coulomb, viscous and (1 - efficiency) |u| losses (framework.model.JointFriction) added to "
+        "H at the measured velocity, the load loss at the torque written last tick "
+        "(docs/decisions/control.md, 'Friction in the QP's model')"))
+    friction_velocity_window_s: float = bounded(0.001, ge=1e-4, le=0.05, description=(
+        "the drive's velocity window: with the encoder's resolution the friction's smooth-sign width"))
     kernel: bool = Field(True, description=(
         "true: the tick from the model terms to the solver's input in one compiled call "
         "(plugins/_kernels.qp_tick, native daqp's C entry point; the same bits as the numpy path, "
@@ -173,6 +180,9 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self._jdp = np.zeros(3)
         self._pivot_rx = 0.0  # pivot minus sole point, world x, of this tick's contact
         self._heel_x = self._toe_x = 0.0
+        self.friction: JointFriction | None = None  # set in configure with friction_model: device
+        #: (knee, ankle) friction torque the last tick's model had in H (zeros without it)
+        self.last_friction_nm = (0.0, 0.0)
         self._init_fast_path(config)
 
     def _init_fast_path(self, p: IdClfQpConfig) -> None:
@@ -249,6 +259,9 @@ class IdClfQp(Controller[IdClfQpConfig]):
         self._jh_stacked = self.model.J_h
         self.u_max = context.device.joints.knee.torque_limit_nm * self.config.torque_limit_scale
         self.limits = context.limits.get("knee") if self.config.plan_within_limits else None
+        # the controller's device file, as every other model parameter (the plant's is perturbed)
+        self.friction = (JointFriction.from_device(context.device, self.config.friction_velocity_window_s)
+                         if self.config.friction_model == "device" else None)
         self._dt = 1.0 / context.rate_hz
         window = self.config.force_window
         if window is None:
@@ -518,6 +531,19 @@ class IdClfQp(Controller[IdClfQpConfig]):
             np.multiply(jy, lg, self._a_in_q)
             self._b_in[0] = -self._rate * v - lf - lg * by
 
+    def _add_friction(self, inputs: ControlInputs, model: DeviceModel) -> None:
+        """Friction and gear losses into the model's H (every path reads H: the numpy assembly,
+        the compiled ticks and the force observer, whose residual then leaves them out of F_f).
+        The load loss (1 - eta) |u| needs this tick's knee torque, a decision variable: the
+        torque written last tick stands in for it (the plan moves it by at most the slew
+        window, framework/limits.py), which keeps the row linear and the QP's size fixed. The
+        ankle's torque is known this tick."""
+        assert self.friction is not None
+        applied = inputs.applied_nm.get("knee")
+        u_knee = applied if applied is not None and isfinite(applied) else self.x_prev.item(U)
+        u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
+        self.last_friction_nm = self.friction.add_to(model.H, inputs.state.qd, u_knee, u_ankle)
+
     def _window(self, inputs: ControlInputs) -> tuple[float, float] | None:
         """Narrow the torque box to what the safety layer passes this tick (None: not planning
         within the limits, or no written torque given, as in a hand-built ControlInputs)."""
@@ -541,6 +567,8 @@ class IdClfQp(Controller[IdClfQpConfig]):
         if not state.valid:
             return self._fail(QpStatus.NOT_APPLICABLE, f"state invalid: {state.reason}")
         model.compute(state.q, state.qd)
+        if self.friction is not None:
+            self._add_friction(inputs, model)
         stance = state.domain == _STANCE
         if self._fused_output:
             return self._update_fused_output(inputs, state, model, stance)

@@ -45,7 +45,7 @@ from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.gait import Gait, StancePhase, SwitchBlend, load_gait, resolve_gait_path
 from framework.insole import insole_layout
 from framework.limits import JointLimits
-from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
+from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel, JointFriction
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins.id_clf_qp import IdClfQpConfig
 from plugins.qp_backends import INF, QpBuffers, QpResult, make_backend
@@ -326,6 +326,9 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
         self._fore_w = np.zeros(0)
         self._heel_x, self._toe_x, self._sole_length = 0.0, 1.0, 1.0
         self.model: DeviceModel | None = None
+        self.friction: JointFriction | None = None  # friction_model: device (set in configure)
+        #: (knee, ankle) friction torque the last tick's model had in H (zeros without it)
+        self.last_friction_nm = (0.0, 0.0)
         self.gait: Gait | None = None
         self.u_max = np.zeros(N_OUT)
         #: per joint (knee, ankle), the safety layer's limits (plan_within_limits) or None
@@ -359,6 +362,9 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
             raise ValueError("knee_ankle_id_clf_qp needs a gait file (run config 'gait:')")
         self.gait = load_gait(resolve_gait_path(context.gait_file, context.base_dir or Path.cwd()))
         self.model = DeviceModel(context.device, include_armature=self.config.include_armature)
+        # id_clf_qp's friction option: the controller's device file, not the plant's
+        self.friction = (JointFriction.from_device(context.device, self.config.friction_velocity_window_s)
+                         if self.config.friction_model == "device" else None)
         joints = context.device.joints
         scale = self.config.torque_limit_scale
         self.u_max = np.array([joints.knee.torque_limit_nm, joints.ankle.torque_limit_nm]) * scale
@@ -582,6 +588,12 @@ class KneeAnkleIdClfQp(Controller[KneeAnkleIdClfQpConfig]):
             return self._fail(QpStatus.NOT_APPLICABLE, f"insole cell map missing ({got}, the heel-toe guard "
                               f"needs {self._heel_w.size}): the region loads decide the contact domain")
         model.compute(state.q, state.qd)
+        if self.friction is not None:
+            # both torques are decision variables: the load losses at the torques written last
+            # tick (id_clf_qp's _add_friction: the slew window bounds the change), H stays linear
+            written = [inputs.applied_nm.get(name, math.nan) for name in JOINTS]
+            uk, ua = (v if math.isfinite(v) else float(self.x_prev[NQ + i]) for i, v in enumerate(written))
+            self.last_friction_nm = self.friction.add_to(model.H, state.qd, uk, ua)
         y, ydot, yd, yd_dot, jy, by = self.outputs(state, model)
         nu = -self.kp * y - self.kd * ydot
         p = self.config
