@@ -8,7 +8,7 @@ ground, motor, passive = friction + gear losses + stops with the linearly-implic
 
 The QP's plan for a tick is its decision vector's qdd; the plant's answer is its mean
 acceleration over the tick, (qd(t + dt) - qd(t)) / dt. The QP's model is
-D qdd + H = B u + J_c^T lambda + J_f^T F_f with lambda fixed to the measured (F_z, M_y) and
+D qdd + H (+ its friction with ``friction_model: device``) = B u + J_c^T lambda + J_f^T F_f with lambda fixed to the measured (F_z, M_y) and
 the horizontal force held by the soft x row (force-sensing variant, stance), all three held
 (holonomic variants, stance), or zero (non-stance). Given the torque the QP chose, its qdd is
 that model's forward dynamics under those rows (checked per tick: ``reconstruction - plan``).
@@ -130,6 +130,7 @@ def capture(config_name: str, overrides: list[str], duration_s: float) -> Captur
                 clf_v=out.clf_v, clf_vdot=out.clf_vdot, clf_bound=out.clf_bound, delta=out.delta,
                 true_q=truth["q"], true_qd=truth["qd"], true_fz=truth["ground"][1],
                 ff_used=np.array(ctrl.last_ff), jy=np.array(ctrl._jy), out8=np.array(ctrl._ws_out),
+                friction_qp=np.array(ctrl.last_friction_nm),
                 fused=float(ctrl._fused_output))
         return out
 
@@ -225,8 +226,9 @@ def tick_inputs(T: Arrays, S: Arrays, k: int, source: str, heel: float,
     the first sub-step (zero-order hold)) of tick k; ``heel``, ``toe``: the foot's (device file)."""
     s0, s1 = int(T["sub0"][k]), int(T["sub0"][k + 1])
     stance = bool(T["stance"][k])
+    # the QP's passive torque: none in the paper's model, its friction with friction_model: device
     qp: Inputs = {"q": T["q"][k], "qd": T["qd"][k], "motor": np.array([T["u_qp"][k], T["u_ankle"][k]]),
-                  "passive": np.zeros(2)}
+                  "passive": -T["friction_qp"][k]}
     if source == "sensed":
         g = T["ground_meas"][k]
         qp["socket"], qp["ground"] = T["socket_meas"][k], ("fz_my", (g[1], g[2])) if stance else ("zero", None)
