@@ -380,6 +380,21 @@ def profile(frames: list[SensorFrame], est: Estimator, ctrl: IdClfQp, rate: floa
             "top_cumtime": sorted(rows, key=lambda r: -r["cumulative_us"])[:top]}
 
 
+def friction_cost(ctrl: IdClfQp, frames: list[SensorFrame], est: Estimator) -> dict[str, float]:
+    """The option's own per-tick work (``_add_friction``: the friction into H), timed alone on
+    the run's states; its share of the update is the difference of two runs with and without."""
+    est.reset()
+    assert ctrl.model is not None
+    model, times = ctrl.model, []
+    for frame in frames:
+        state = est.update(frame)
+        inputs = ControlInputs(frame.t_s, 0.006, state, frame, {"ankle": 10.0}, {"knee": 5.0})
+        t0 = time.perf_counter()
+        ctrl._add_friction(inputs, model)
+        times.append(time.perf_counter() - t0)
+    return pct(times)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--strides", type=int, default=30, help="30 strides at 166 Hz: ~5500 updates")
@@ -389,6 +404,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a few seconds: 3 strides")
     parser.add_argument("--profile", action="store_true", help="add a cProfile pass (top entries)")
     parser.add_argument("--numpy", action="store_true", help="without the compiled tick and insole scan")
+    parser.add_argument("--friction-model", choices=("none", "device"), default="none",
+                        help="the QP's friction option (docs/decisions/control.md, 'Friction in the QP's model')")
     parser.add_argument("--floor", choices=("c", "python"), default="c",
                         help="the floor's daqp call: the C entry point (default) or daqp.solve")
     args = parser.parse_args()
@@ -405,6 +422,7 @@ def main() -> None:
         est.insole.compiled = False
         if hasattr(est, "compiled"):  # the estimator's compiled tick (third step)
             est.compiled = False
+    params["friction_model"] = args.friction_model
     ctrl = IdClfQp.from_params(params, "knee")
     assert isinstance(ctrl, IdClfQp)
     # the run's limits (the safety layer's defaults), as the loop passes them
@@ -453,6 +471,8 @@ def main() -> None:
                 1.0 - math.exp(-stalls["gaps_per_s"] * full_p["p50"] * 1e-6), 4),
         },
         "backends": backends,
+        "friction_model": args.friction_model,
+        **({"friction_term_us": friction_cost(ctrl, frames, est)} if ctrl.friction is not None else {}),
         "reference": "quadprog",
         "ticks": len(frames),
         "failed_updates": r["failures"],

@@ -180,3 +180,35 @@ def test_observer_counts_friction_once(device: DeviceSpec) -> None:
     # to the hold rows' pull toward the previous tick's value (HOLD = 1e-3): 0.1 N of 600
     assert np.allclose(counted_once, ff_true, atol=0.1)
     assert np.max(np.abs(absorbed - ff_true)) > 10.0  # the friction (~5-9 N m) went into F_f
+
+
+def test_knee_ankle_qp_plans_with_the_friction(device: DeviceSpec, gait: Gait) -> None:
+    """knee_ankle_id_clf_qp with the option: in swing its plan is the forward dynamics of the
+    model with the friction at the previous solution's torques (no torque written: a hand-built
+    input), and not that of the frictionless model."""
+    from plugins.knee_ankle_id_clf_qp import U as KA_U
+    from tests.control.states import swing_state
+    from tests.plugins.test_knee_ankle_id_clf_qp import _inputs as ka_inputs
+    from tests.plugins.test_knee_ankle_id_clf_qp import make as make_ka
+
+    ctrl = make_ka(device, friction_model="device")
+    assert ctrl.friction == JointFriction.from_device(device)
+    rng = np.random.default_rng(4)
+    far = 0
+    for tau in np.linspace(0.05, 0.95, 8):
+        st = swing_state(gait, float(tau), rng, noise=0.05)
+        uk, ua = (float(v) for v in ctrl.x_prev[KA_U])
+        out = ctrl.update(ka_inputs(st, device))
+        assert out.ok, out.reason
+        x = ctrl.last_x
+        assert x is not None and ctrl.model is not None
+        fk, fa = ctrl.friction.resistance(float(st.qd[KNEE_INDEX]), float(st.qd[ANKLE_INDEX]), uk, ua)
+        assert ctrl.last_friction_nm == (fk, fa)
+        model = ctrl.model
+        model.compute(st.q, st.qd)
+        gen = model.B @ x[KA_U] + model.J_f.T @ st.socket_wrench - model.H
+        tau_f = np.zeros(NQ)
+        tau_f[KNEE_INDEX], tau_f[ANKLE_INDEX] = fk, fa
+        np.testing.assert_allclose(np.linalg.solve(model.D, gen - tau_f), x[:NQ], atol=1e-6)
+        far += float(np.max(np.abs(np.linalg.solve(model.D, gen) - x[:NQ]))) > 1.0
+    assert far >= 6  # the friction moves the plan by more than 1 rad/s^2 on most ticks
