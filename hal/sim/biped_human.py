@@ -351,6 +351,14 @@ class BipedControllerConfig(StrictModel):
     #: ahead of the hip than sqrt(v^2 - v_min^2) / omega (linear inverted pendulum's orbital
     #: energy, Kajita et al. 2001: the body then passes over the foot at v_min or faster).
     prosthesis_step_bound: bool = False
+    #: Foot placement from the prosthesis's own landing point (biped.md, "Seventh step"): in
+    #: human stance, once a landing may end it (``min_domain_fraction`` of the domain) and while
+    #: the prosthesis swings, the residual hip's thigh target is kept at or behind the pitch that
+    #: puts the prosthesis ankle, at the knee angle the person sees, no further ahead of the hip
+    #: than v / omega - b: the extrapolated centre of mass (Hof et al. 2005) less the gait's own
+    #: margin b at its prosthesis strike (foot placement at a constant offset from it, Hof 2008)
+    #: [verify]. It reads the body's speed and the knee as worn, not the prosthesis controller.
+    prosthesis_landing_placement: bool = False
     #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
     #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
     #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
@@ -708,6 +716,10 @@ class BipedController:
                 and not loaded["prosthesis"]:
             # the thigh no further forward than the extended prosthesis landing d_max ahead
             thigh_ref = max(thigh_ref, -math.asin(min(self.step_bound(float(v[0])) / self.prosthesis_leg, 1.0)))
+        if c.prosthesis_landing_placement and single and swing == _RES and dom.stance_foot == "human" \
+                and not loaded["prosthesis"] and s >= c.min_domain_fraction:
+            # the prosthesis ankle, at the knee it has now, no further ahead than v / omega - b
+            thigh_ref = max(thigh_ref, self.prosthesis_thigh_for(self.landing_reach(float(v[0])), prosthesis_knee))
         thigh_dot_ref = qdr[2] - qdr[swing]
         err[swing - 3] = q[2] - thigh_ref - q[swing]      # hip target = torso - thigh target
         derr[swing - 3] = v[2] - thigh_dot_ref - v[swing]
@@ -754,6 +766,21 @@ class BipedController:
         """How far ahead of the hip a foot may land for a body at ``speed`` to pass over it at
         the gait's lowest prosthesis-stance speed or faster: sqrt(v^2 - v_min^2) / omega."""
         return math.sqrt(max(speed * speed - self.v_min_ps ** 2, 0.0)) / self.omega
+
+    def landing_reach(self, speed: float) -> float:
+        """How far ahead of the hip the landing prosthesis ankle may be for a body at ``speed``
+        (``prosthesis_landing_placement``): the extrapolated centre of mass v / omega less the
+        gait's own margin at its prosthesis strike (the gait's landing at the gait's speed)."""
+        return speed / self.omega - self.landing_margin
+
+    def prosthesis_thigh_for(self, dx: float, knee: float) -> float:
+        """The residual thigh's world pitch that puts the prosthesis ankle ``dx`` ahead of the hip
+        at prosthesis knee angle ``knee``: -L1 sin(phi) - L2 sin(phi + knee) = dx (L1 hip -> knee,
+        L2 the shank; the reach clipped to the leg's)."""
+        l1, l2 = self.residual_length + self.socket_length, self.prosthesis_shank_length
+        a, b = l1 + l2 * math.cos(knee), l2 * math.sin(knee)
+        r = math.hypot(a, b)
+        return math.asin(min(max(-dx / r, -1.0), 1.0)) - math.atan2(b, a)
 
     def speed_force(self, dv: float) -> float:
         """The speed task's horizontal force on the hip [N]: m w dv, w the PD bandwidth."""
@@ -825,10 +852,7 @@ class BipedController:
         g, table = self._gait_prosthesis_dx
         dx = float(np.interp(s, g, table)) + shift
         l1, l2 = self.residual_length + self.socket_length, self.prosthesis_shank_length
-        a, b = l1 + l2 * math.cos(knee), l2 * math.sin(knee)
-        r = math.hypot(a, b)
-        phi = math.asin(min(max(-dx / r, -1.0), 1.0)) - math.atan2(b, a)
-        return float(self.body.q[2]) - phi
+        return float(self.body.q[2]) - self.prosthesis_thigh_for(dx, knee)
 
     def state_phase(self, key: str, d: float) -> float:
         """Phase of domain ``key`` from the hip's forward position over the stance ankle (the
@@ -877,6 +901,10 @@ class BipedController:
         dom = self.domains["hs"]
         self._gait_prosthesis_dx = (dom.s, np.array([prosthesis_ankle(dom.q[:, i], dom.qd[:, i])[0] - dom.q[0, i]
                                                      for i in range(dom.s.size)]))
+        # the gait's margin at its prosthesis strike: extrapolated hip x + v / omega over the
+        # landing ankle (prosthesis_landing_placement; ~0.04 m on the second-pass gait)
+        d0, v0 = self.hip_over_ankle("ps", 0.0)
+        self.landing_margin = d0 + v0 / self.omega
 
 
 # ---------------------------------------------------------------------------- the human

@@ -771,6 +771,41 @@ def test_prosthesis_step_bound_is_the_pendulums_orbital_energy() -> None:
         np.testing.assert_allclose(_torques(on, key, 0.9, loaded), _torques(off, key, 0.9, loaded), atol=1e-9)
 
 
+def test_prosthesis_landing_placement_puts_the_worn_ankle_at_the_extrapolated_com_less_the_gaits_margin() -> None:
+    """``prosthesis_landing_placement`` (biped.md, "Seventh step"): the reach v / omega - b is
+    the gait's own landing (0.256 m) at the gait's landing speed and shorter for a slower body;
+    the thigh pitch it gives puts the prosthesis ankle, through the device geometry at the knee
+    the person sees, exactly that far ahead; in the landing window a slow body's swinging
+    prosthesis is held back (the torso law takes the reaction), before it and with the
+    prosthesis loaded nothing changes."""
+    world = _world()
+    gait = "optimized_subject1_second_pass"
+    on = _human(world, gait_report=gait, controller={"prosthesis_landing_placement": True})
+    off = _human(world, gait_report=gait)
+    ctrl = on.controller
+    d0, v0 = ctrl.hip_over_ankle("ps", 0.0)
+    assert ctrl.landing_margin == pytest.approx(0.0397, abs=1e-3)
+    assert ctrl.landing_reach(v0) == pytest.approx(-d0, abs=1e-9) and -d0 > 0.25
+    assert ctrl.landing_reach(0.6) == pytest.approx(0.6 / ctrl.omega - ctrl.landing_margin)
+    assert ctrl.landing_reach(0.6) < 0.15
+    for dx, knee in ((0.256, 0.32), (0.14, 0.45), (0.05, 1.0), (-0.04, 0.0)):
+        phi = ctrl.prosthesis_thigh_for(dx, knee)
+        # the ankle from the socket the person wears: socket at the thigh's end, pitch phi
+        socket_x = -ctrl.residual_length * math.sin(phi)
+        ankle_x, _ = on._ankle_from_socket(socket_x, phi, knee, 0.0, 0.0, 0.0)
+        assert ankle_x == pytest.approx(dx, abs=1e-9)
+    swinging = {"human": True, "prosthesis": False}
+    # at rest (the helper's body) the reach is -b: behind the hip, the residual hip extends
+    u_on, u_off = _torques(on, "hs", 0.9, swinging), _torques(off, "hs", 0.9, swinging)
+    assert u_on[3] < u_off[3] - 10.0
+    assert u_on[0] - u_off[0] == pytest.approx(-(u_on[3] - u_off[3]), abs=1e-6)
+    np.testing.assert_allclose(u_on[1:3], u_off[1:3], atol=1e-9)
+    before = ctrl.config.min_domain_fraction - 0.05
+    np.testing.assert_allclose(_torques(on, "hs", before, swinging), _torques(off, "hs", before, swinging), atol=1e-9)
+    for key, loaded in (("hs", {"human": True, "prosthesis": True}), ("ps", {"human": False, "prosthesis": True})):
+        np.testing.assert_allclose(_torques(on, key, 0.9, loaded), _torques(off, key, 0.9, loaded), atol=1e-9)
+
+
 # ---------------------------------------------------------------- the four-domain report (biped5)
 MULTICONTACT = ["gait=optimized_subject1_multicontact", "sim.human.params.gait_report=optimized_subject1_multicontact"]
 
