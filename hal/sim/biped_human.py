@@ -851,7 +851,6 @@ class BipedController:
         shank)."""
         g, table = self._gait_prosthesis_dx
         dx = float(np.interp(s, g, table)) + shift
-        l1, l2 = self.residual_length + self.socket_length, self.prosthesis_shank_length
         return float(self.body.q[2]) - self.prosthesis_thigh_for(dx, knee)
 
     def state_phase(self, key: str, d: float) -> float:

@@ -2,15 +2,17 @@
 the protocol's epsilon does to the first stride"): for comparing two prosthesis controllers on
 the same body, seed and start, nothing tuned.
 
-``python -m hal.sim.biped_trace seconds [--set path=value ...]`` runs
+``python -m hal.sim.biped_trace seconds [--set path=value ...] [--landings]`` runs
 configs/sim_biped_rubber_floor.yaml in lockstep and prints one JSON object: per prosthesis
 stance (the human's ``ps`` domain) its start, length, knee angle against the gait's, the knee
 command, the socket wrench, and the balance quantities at its end; and the first tick at which
-each balance quantity leaves its band (:data:`BANDS`, from the first 0.5 s of the run).
+each balance quantity leaves its band (:data:`BANDS`, from the first 0.5 s of the run); with
+``--landings`` one row per prosthesis landing (:func:`landings`, biped.md "Seventh step").
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -100,6 +102,40 @@ def stances(data: np.ndarray) -> list[dict[str, Any]]:
     return out
 
 
+def landings(data: np.ndarray) -> list[dict[str, Any]]:
+    """One row per prosthesis landing after the run's first stance (biped.md, "Seventh step"):
+    the knee, the prosthesis ankle ahead of the hip, the hip's speed and the extrapolated hip
+    over that ankle at the strike; of the human stance before it the speed lost from its
+    mid-stance peak (phase 0.5-0.8) to the strike and the most the prosthesis foot carried
+    after its first 0.12 s (a mid-swing strike); ``last``: the run ended in that stance."""
+    c = {name: k for k, name in enumerate(COLUMNS)}
+    ps = data[:, c["ps"]] > 0.5
+    edges = np.flatnonzero(np.diff(ps.astype(int))) + 1
+    bounds = np.concatenate([[0], edges, [len(data)]])
+    runs = list(itertools.pairwise(bounds.tolist()))
+    out = []
+    for i in range(1, len(runs)):
+        a, _ = runs[i]
+        if not ps[a]:
+            continue
+        h0, h1 = runs[i - 1]
+        row, hs = data[a], data[h0:h1]
+        omega = float(np.sqrt(GRAVITY / max(float(row[c["hip_h"]]), 0.1)))
+        xcom = float(row[c["xcom_minus_stance_ankle"]])
+        mid = hs[(hs[:, c["s"]] > 0.5) & (hs[:, c["s"]] < 0.8), c["vx"]]
+        late = hs[hs[:, c["t"]] > hs[0, c["t"]] + 0.12, c["prosthesis_fz"]]
+        out.append({
+            "t_s": round(float(row[c["t"]]), 3), "knee_rad": round(float(row[c["knee"]]), 3),
+            "ankle_ahead_m": round(float(row[c["vx"]]) / omega - xcom, 3),
+            "vx_m_s": round(float(row[c["vx"]]), 3), "xcom_over_ankle_m": round(xcom, 3),
+            "human_stance_s": round(float(hs[-1, c["t"]] - hs[0, c["t"]]), 3),
+            "speed_drop_m_s": round(float(mid.max()) - float(row[c["vx"]]), 3) if mid.size else None,
+            "prosthesis_fz_in_swing_n": round(float(late.max()), 1) if late.size else 0.0,
+            "last": i == len(runs) - 1,
+        })
+    return out
+
+
 def first_departures(data: np.ndarray, bands: dict[str, float]) -> dict[str, float | None]:
     """When each balance quantity first leaves its first-0.5 s range by more than its band."""
     c = {name: k for k, name in enumerate(COLUMNS)}
@@ -125,6 +161,8 @@ def main(argv: list[str]) -> None:
     data, fall = trace(seconds, sets)
     out = {"fall": fall, "reached_s": round(float(data[-1, 0]), 3), "stances": stances(data),
            "first_departure_s": first_departures(data, BANDS)}
+    if "--landings" in argv:
+        out["landings"] = landings(data)
     if "--dump" in argv:
         path = argv[argv.index("--dump") + 1]
         np.save(path, data)

@@ -1068,3 +1068,31 @@ def test_trace_summaries_split_the_prosthesis_stances_and_find_the_first_departu
     # hip 0.84-0.86 in the first 0.5 s, band 0.03: below 0.81 once t - 1.2 > 0.04 (t = 1.25 s)
     dep = first_departures(data, {"hip_h": 0.03, "torso": 0.1})
     assert dep["hip_h"] == pytest.approx(1.25, abs=0.011) and dep["torso"] is None
+
+
+def test_trace_landings_give_the_strike_geometry_and_the_stance_before_it() -> None:
+    """``biped_trace.landings``: one row per prosthesis landing after the first stance, with the
+    ankle ahead of the hip recovered from the extrapolated hip (x + v / omega over the ankle),
+    the speed lost since mid-stance, the prosthesis load in the swing, and the last one marked."""
+    from hal.sim.biped_trace import COLUMNS, landings
+
+    c = {name: k for k, name in enumerate(COLUMNS)}
+    t = np.arange(300) * 0.01
+    data = np.zeros((t.size, len(COLUMNS)))
+    data[:, c["t"]] = t
+    ps = (t < 0.5) | ((t >= 1.0) & (t < 1.5)) | (t >= 2.0)
+    data[:, c["ps"]] = ps.astype(float)
+    data[:, c["s"]] = np.where(ps, 0.0, (t % 1.0 - 0.5) / 0.5)
+    data[:, c["hip_h"]] = 0.85
+    data[:, c["vx"]] = np.where(ps, 0.6, 1.1)
+    data[:, c["knee"]] = np.where(t >= 2.0, 0.45, 1.0)
+    omega = math.sqrt(GRAVITY / 0.85)
+    data[:, c["xcom_minus_stance_ankle"]] = 0.6 / omega - np.where(t >= 2.0, 0.25, 0.05)
+    data[(t > 1.8) & (t < 1.85), c["prosthesis_fz"]] = 500.0   # a mid-swing strike before the last
+    out = landings(data)
+    assert [r["t_s"] for r in out] == [1.0, 2.0] and [r["last"] for r in out] == [False, True]
+    assert [r["ankle_ahead_m"] for r in out] == [pytest.approx(0.05, abs=1e-3), pytest.approx(0.25, abs=1e-3)]
+    assert out[1]["xcom_over_ankle_m"] == pytest.approx(0.6 / omega - 0.25, abs=1e-3)
+    assert [r["speed_drop_m_s"] for r in out] == [pytest.approx(0.5), pytest.approx(0.5)]
+    assert [r["prosthesis_fz_in_swing_n"] for r in out] == [0.0, 500.0]
+    assert out[1]["knee_rad"] == 0.45 and out[0]["human_stance_s"] == pytest.approx(0.49)
