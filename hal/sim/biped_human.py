@@ -359,6 +359,13 @@ class BipedControllerConfig(StrictModel):
     #: margin b at its prosthesis strike (foot placement at a constant offset from it, Hof 2008)
     #: [verify]. It reads the body's speed and the knee as worn, not the prosthesis controller.
     prosthesis_landing_placement: bool = False
+    #: The person's sense of which foot carries them (biped.md, "Seventh step"): a foot is felt
+    #: loaded at once (leg muscles are active before contact) and unloaded only once it has
+    #: carried nothing for this long, the latency of the automatic postural responses of leg
+    #: muscles (90-100 ms; Nashner 1977, Horak & Nashner 1986) [verify]; every load rule of the
+    #: controller (gains, torso support, push-off, the weight transfer) reads it; the domain
+    #: switches keep the plant-rate strikes. 0: the plant-rate load, as before.
+    load_release_s: float = Field(0.0, ge=0.0, le=0.5)
     #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
     #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
     #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
@@ -949,6 +956,7 @@ class BipedHuman(Human):
         self._accepting_since: float | None = None   # the prosthesis has held the share since
         self._stride_s = sum(d.duration_s for d in self.domains.values())
         self._prosthesis_fz = 0.0
+        self._last_loaded = {"human": -math.inf, "prosthesis": -math.inf}   # load_release_s
         self._prosthesis_ankle = (0.0, 0.0)
         self._prosthesis_knee = 0.0
         self._s = 0.0
@@ -1158,7 +1166,8 @@ class BipedHuman(Human):
     def _control(self, t: float, dt: float) -> FloatArray:
         if self.config.controller.hold_pose:
             return self.controller.hold(dt)
-        loaded = {"human": self.body.fz > CONTACT_OFF_N, "prosthesis": self._prosthesis_fz > CONTACT_OFF_N}
+        loaded = self._sensed_load({"human": self.body.fz > CONTACT_OFF_N,
+                                    "prosthesis": self._prosthesis_fz > CONTACT_OFF_N}, t)
         ankles = {"human": self.body.ankle_x(), "prosthesis": self._prosthesis_ankle}
         s = self.phase(t)
         c = self.config.controller
@@ -1178,6 +1187,19 @@ class BipedHuman(Human):
         if self.wbc is not None and loaded["human"]:
             u = self._wbc_torques(s, u, loaded["prosthesis"])
         return u
+
+    def _sensed_load(self, raw: dict[str, bool], t: float) -> dict[str, bool]:
+        """Each foot's load as the person senses it (``load_release_s``): on at once, off once the
+        foot has carried nothing for the release time."""
+        release = self.config.controller.load_release_s
+        if release <= 0.0:
+            return raw
+        sensed = {}
+        for foot, on in raw.items():
+            if on:
+                self._last_loaded[foot] = t
+            sensed[foot] = on or t - self._last_loaded[foot] < release
+        return sensed
 
     def _wbc_torques(self, s: float, u_pd: FloatArray, prosthesis_loaded: bool) -> FloatArray:
         """The intact leg's torques from the whole-body QP (the residual hip: its PD's torque

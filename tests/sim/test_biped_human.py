@@ -806,6 +806,37 @@ def test_prosthesis_landing_placement_puts_the_worn_ankle_at_the_extrapolated_co
         np.testing.assert_allclose(_torques(on, key, 0.9, loaded), _torques(off, key, 0.9, loaded), atol=1e-9)
 
 
+def test_load_release_keeps_a_foot_felt_loaded_through_a_short_lift() -> None:
+    """``load_release_s`` (biped.md, "Seventh step"): the intact foot that leaves the floor is
+    still the stance foot to the controller for the release time (the torques are those of the
+    loaded foot), and a swing foot after it; a load is felt at once; 0 is the plant-rate load."""
+    world = _world()
+    gait = "optimized_subject1_second_pass"
+    sensing = _human(world, gait_report=gait, controller={"load_release_s": 0.1})
+    plain = _human(world, gait_report=gait)
+    for h in (sensing, plain):
+        q, qd, _ = h.domains["hs"].at(0.6)
+        h.body.q[:], h.body.v[:] = q[:NH], qd[:NH]
+        h.body.update()
+        h.domain, h._s = "hs", 0.6
+        h._prosthesis_fz = 0.0
+        h._prosthesis_ankle = h._gait_prosthesis_ankle(q, qd)
+
+    def u(h: BipedHuman, fz: float, t: float) -> np.ndarray:
+        h.body.fz = fz
+        return h._control(t, 5e-4).copy()
+
+    loaded = u(plain, 600.0, 1.0)
+    np.testing.assert_allclose(u(sensing, 600.0, 1.0), loaded, atol=1e-9)
+    lifted = u(plain, 0.0, 1.05)
+    assert np.max(np.abs(lifted - loaded)) > 1.0          # the plant-rate rule: swing gains at once
+    np.testing.assert_allclose(u(sensing, 0.0, 1.05), loaded, atol=1e-9)   # 50 ms off: still stance
+    np.testing.assert_allclose(u(sensing, 0.0, 1.099), loaded, atol=1e-9)
+    np.testing.assert_allclose(u(sensing, 0.0, 1.101), lifted, atol=1e-9)  # past 0.1 s: a swing leg
+    np.testing.assert_allclose(u(sensing, 600.0, 1.102), loaded, atol=1e-9)  # a load at once
+    assert sensing._sensed_load({"human": False, "prosthesis": False}, 1.15) == {"human": True, "prosthesis": False}
+
+
 # ---------------------------------------------------------------- the four-domain report (biped5)
 MULTICONTACT = ["gait=optimized_subject1_multicontact", "sim.human.params.gait_report=optimized_subject1_multicontact"]
 
