@@ -30,7 +30,7 @@ CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim_biped_rubber_flo
 COLUMNS: tuple[str, ...] = (
     "t", "ps", "s", "knee", "knee_des", "knee_cmd", "ankle", "fx", "fz", "my",
     "prosthesis_fz", "human_fz", "hip_h", "torso", "vx", "xcom_minus_stance_ankle",
-    "tau_res_hip", "tau_hip", "tau_knee", "tau_ankle", "res_hip", "hip", "human_knee")
+    "tau_res_hip", "tau_hip", "tau_knee", "tau_ankle", "res_hip", "hip", "human_knee", "human_fx")
 
 
 def trace(seconds: float, overrides: list[str] | None = None) -> tuple[np.ndarray, str]:
@@ -61,7 +61,7 @@ def trace(seconds: float, overrides: list[str] | None = None) -> tuple[np.ndarra
                 float(rec["true_q"][4]), *[float(x) for x in human.coupling],
                 float(human._prosthesis_fz), float(body.fz), hip_h, float(q[2]), float(v[0]),
                 xcom - stance_x, *[float(x) for x in human.torque[[3, 0, 1, 2]]],
-                float(q[_RES]), float(q[_HIP]), float(q[_KNEE])])
+                float(q[_RES]), float(q[_HIP]), float(q[_KNEE]), float(body.forces[:, 0].sum())])
             _ = _ANKLE
             for event in loop.events[seen:]:
                 if event["kind"] == "fall" and not fall:
@@ -106,8 +106,10 @@ def landings(data: np.ndarray) -> list[dict[str, Any]]:
     """One row per prosthesis landing after the run's first stance (biped.md, "Seventh step"):
     the knee, the prosthesis ankle ahead of the hip, the hip's speed and the extrapolated hip
     over that ankle at the strike; of the human stance before it the speed lost from its
-    mid-stance peak (phase 0.5-0.8) to the strike and the most the prosthesis foot carried
-    after its first 0.12 s (a mid-swing strike); ``last``: the run ended in that stance."""
+    mid-stance peak (phase 0.5-0.8) to the strike, the most the prosthesis foot carried after
+    its first 0.12 s (a mid-swing strike), and the control ticks of phase 0.3-0.9 in which its
+    stance foot was off the floor (under 10 N) and where that began; ``last``: the run ended in
+    that stance."""
     c = {name: k for k, name in enumerate(COLUMNS)}
     ps = data[:, c["ps"]] > 0.5
     edges = np.flatnonzero(np.diff(ps.astype(int))) + 1
@@ -124,6 +126,8 @@ def landings(data: np.ndarray) -> list[dict[str, Any]]:
         xcom = float(row[c["xcom_minus_stance_ankle"]])
         mid = hs[(hs[:, c["s"]] > 0.5) & (hs[:, c["s"]] < 0.8), c["vx"]]
         late = hs[hs[:, c["t"]] > hs[0, c["t"]] + 0.12, c["prosthesis_fz"]]
+        body = (hs[:, c["s"]] > 0.3) & (hs[:, c["s"]] < 0.9)
+        lifted = body & (hs[:, c["human_fz"]] < 10.0)   # the world's lift-off threshold
         out.append({
             "t_s": round(float(row[c["t"]]), 3), "knee_rad": round(float(row[c["knee"]]), 3),
             "ankle_ahead_m": round(float(row[c["vx"]]) / omega - xcom, 3),
@@ -131,6 +135,8 @@ def landings(data: np.ndarray) -> list[dict[str, Any]]:
             "human_stance_s": round(float(hs[-1, c["t"]] - hs[0, c["t"]]), 3),
             "speed_drop_m_s": round(float(mid.max()) - float(row[c["vx"]]), 3) if mid.size else None,
             "prosthesis_fz_in_swing_n": round(float(late.max()), 1) if late.size else 0.0,
+            "stance_foot_off_ticks": int(lifted.sum()),
+            "stance_foot_off_at_s": round(float(hs[lifted, c["s"]][0]), 3) if lifted.any() else None,
             "last": i == len(runs) - 1,
         })
     return out

@@ -1120,7 +1120,11 @@ def test_trace_landings_give_the_strike_geometry_and_the_stance_before_it() -> N
     omega = math.sqrt(GRAVITY / 0.85)
     data[:, c["xcom_minus_stance_ankle"]] = 0.6 / omega - np.where(t >= 2.0, 0.25, 0.05)
     data[(t > 1.8) & (t < 1.85), c["prosthesis_fz"]] = 500.0   # a mid-swing strike before the last
+    data[:, c["human_fz"]] = np.where(ps, 0.0, 600.0)
+    data[(t > 1.805) & (t < 1.835), c["human_fz"]] = 0.0        # its stance foot off for 3 ticks
     out = landings(data)
+    assert [r["stance_foot_off_ticks"] for r in out] == [0, 3]
+    assert out[0]["stance_foot_off_at_s"] is None and out[1]["stance_foot_off_at_s"] == pytest.approx(0.62)
     assert [r["t_s"] for r in out] == [1.0, 2.0] and [r["last"] for r in out] == [False, True]
     assert [r["ankle_ahead_m"] for r in out] == [pytest.approx(0.05, abs=1e-3), pytest.approx(0.25, abs=1e-3)]
     assert out[1]["xcom_over_ankle_m"] == pytest.approx(0.6 / omega - 0.25, abs=1e-3)
