@@ -366,6 +366,10 @@ class BipedControllerConfig(StrictModel):
     #: controller (gains, torso support, push-off, the weight transfer) reads it; the domain
     #: switches keep the plant-rate strikes. 0: the plant-rate load, as before.
     load_release_s: float = Field(0.0, ge=0.0, le=0.5)
+    #: Which feet the release applies to: "both", or "stance": only the foot the person expects
+    #: to carry them (the domain's stance foot); the other foot's lift (a planned toe-off) and
+    #: load are felt at once (biped.md, "Third candidate").
+    load_release_feet: Literal["both", "stance"] = "both"
     #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
     #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
     #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
@@ -1191,14 +1195,16 @@ class BipedHuman(Human):
     def _sensed_load(self, raw: dict[str, bool], t: float) -> dict[str, bool]:
         """Each foot's load as the person senses it (``load_release_s``): on at once, off once the
         foot has carried nothing for the release time."""
-        release = self.config.controller.load_release_s
-        if release <= 0.0:
+        c = self.config.controller
+        if c.load_release_s <= 0.0:
             return raw
+        expected = self.domains[self.domain].stance_foot
         sensed = {}
         for foot, on in raw.items():
             if on:
                 self._last_loaded[foot] = t
-            sensed[foot] = on or t - self._last_loaded[foot] < release
+            held = c.load_release_feet == "both" or foot == expected
+            sensed[foot] = on or (held and t - self._last_loaded[foot] < c.load_release_s)
         return sensed
 
     def _wbc_torques(self, s: float, u_pd: FloatArray, prosthesis_loaded: bool) -> FloatArray:

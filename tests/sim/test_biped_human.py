@@ -835,6 +835,14 @@ def test_load_release_keeps_a_foot_felt_loaded_through_a_short_lift() -> None:
     np.testing.assert_allclose(u(sensing, 0.0, 1.101), lifted, atol=1e-9)  # past 0.1 s: a swing leg
     np.testing.assert_allclose(u(sensing, 600.0, 1.102), loaded, atol=1e-9)  # a load at once
     assert sensing._sensed_load({"human": False, "prosthesis": False}, 1.15) == {"human": True, "prosthesis": False}
+    # "stance": only the domain's stance foot is held; the other foot's lift is felt at once
+    stance_only = _human(world, gait_report=gait, controller={"load_release_s": 0.1, "load_release_feet": "stance"})
+    for domain, held in (("hs", "human"), ("ps", "prosthesis")):
+        stance_only.domain = domain
+        stance_only._sensed_load({"human": True, "prosthesis": True}, 2.0)
+        felt = stance_only._sensed_load({"human": False, "prosthesis": False}, 2.05)
+        assert felt == {"human": held == "human", "prosthesis": held == "prosthesis"}
+        assert stance_only._sensed_load({"human": False, "prosthesis": False}, 2.11) == {"human": False, "prosthesis": False}
 
 
 # ---------------------------------------------------------------- the four-domain report (biped5)
