@@ -297,6 +297,12 @@ class BipedControllerConfig(StrictModel):
     #: the knee-keyed hip extension at most ``hip_extension_max_nm_per_kg`` either way. It
     #: reads the body's speed, not the prosthesis knee, so it is the same for any partner.
     prosthesis_speed_feedback: bool = False
+    #: Where the speed law's reaction on the pelvis goes (biped.md, "Fourth candidate"):
+    #: "torso" (as the sixth step ran it: the residual hip alone, the torso takes it) or
+    #: "swing_hip": the intact swing hip applies the opposite moment, so the two hip moments
+    #: on the pelvis cancel and the torso law is left as it is (a stance-hip push paired with a
+    #: swing-hip pull, the scissor of the legs in walking).
+    prosthesis_speed_reaction: Literal["torso", "swing_hip"] = "torso"
     knee_tolerance_rad: float = Field(0.12, ge=0.0, le=1.0)
     #: Wait for the prosthesis (biped.md, "Waiting for the knee"): in human stance, while the
     #: swinging prosthesis knee is flexed beyond the gait's at this phase by more than the
@@ -749,6 +755,7 @@ class BipedController:
         if torso_law:
             u[stance - 3] = tau_torso + c.feedforward * (tau_r[0] + tau_r[3]) - u[swing - 3]
         extension = 0.0
+        speed_law = False
         if c.hip_extension_nm_per_rad > 0.0 and dom.stance_foot == "prosthesis" and loaded["prosthesis"]:
             # a flexing prosthesis knee under load: the residual hip extends (pushes the thigh
             # back, which with the foot planted extends the knee); a positive hip angle is
@@ -762,10 +769,16 @@ class BipedController:
             # speed (extension pushes the foot back, the ground the hip forward): F times the
             # strut's height (the gait's hip height); negative (flexion) brakes a body faster
             # than the gait
+            knee_part = extension
             extension += self.speed_force(v_ref - vel) * float(qr[1])
+            speed_law = True
         if extension != 0.0:
             cap = c.hip_extension_max_nm_per_kg * self.subject_mass_kg
-            u[_RES - 3] -= min(max(extension, -cap), cap)
+            applied = min(max(extension, -cap), cap)
+            u[_RES - 3] -= applied
+            if speed_law and c.prosthesis_speed_reaction == "swing_hip":
+                # the speed law's share of the moment, its reaction taken by the swing hip
+                u[_HIP - 3] += applied - min(knee_part, cap)
         # d(-u)/d(v) of each joint's own PD for the linearly implicit step (0 for the stance
         # hip, whose torque is the torso's and not its own); the limits are applied in the step
         self.implicit_damping[:] = kd + kp * dt_step

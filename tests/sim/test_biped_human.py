@@ -1067,6 +1067,39 @@ def test_prosthesis_speed_feedback_is_the_speed_force_through_the_strut_within_t
     assert ctrl.total_mass * 2.0 * math.pi * 2.0 * 0.5 * float(q[1]) > mass   # 0.5 m/s: at the cap
 
 
+def test_prosthesis_speed_reaction_on_the_swing_hip_leaves_the_torso_law_as_it_is() -> None:
+    """``prosthesis_speed_reaction: swing_hip`` (biped.md, "Fourth candidate"): the residual hip
+    gets the speed law's moment as before and the intact swing hip its opposite, so the moment
+    the two hips put on the torso is the speed law off's; the knee-keyed share is not mirrored."""
+    world = _world()
+    on = _human(world, controller={"prosthesis_speed_feedback": True, "prosthesis_speed_reaction": "swing_hip"})
+    torso = _human(world, controller={"prosthesis_speed_feedback": True})
+    off = _human(world)
+    s = 0.5
+    q, qd, _ = on.domains["ps"].at(s)
+    d_ref, v_ref = on.controller.hip_over_ankle("ps", s)
+    single = {"human": False, "prosthesis": True}
+    for dv, knee in ((0.1, float(q[7])), (-0.1, float(q[7])), (0.1, float(q[7]) + 0.2)):
+        ankles = {"human": (0.0, 0.0), "prosthesis": (float(q[0]) - d_ref, float(qd[0]) - v_ref + dv)}
+        u = {}
+        for name, human in (("on", on), ("torso", torso), ("off", off)):
+            body = human.body
+            body.q[:], body.v[:] = q[:NH], qd[:NH]
+            body.update()
+            u[name] = human.controller.torques("ps", s, single, ankles, 5e-4, knee).copy()
+        assert u["on"][3] == pytest.approx(u["torso"][3], abs=1e-9)       # the same residual hip
+        assert abs(u["on"][3] - u["off"][3]) > 1.0
+        # the speed share (the whole difference when the knee is within its tolerance) mirrored
+        mirrored = -(u["on"][3] - u["off"][3])
+        if knee == float(q[7]):
+            assert u["on"][0] + u["on"][3] == pytest.approx(u["off"][0] + u["off"][3], abs=1e-6)
+            assert u["on"][0] - u["torso"][0] == pytest.approx(mirrored, abs=1e-6)
+        else:   # a flexed knee: only the speed share is mirrored, the knee-keyed share is not
+            assert u["on"][0] - u["torso"][0] == pytest.approx(
+                -(u["torso"][3] - u["off"][3]), abs=1e-6)
+        np.testing.assert_allclose(u["on"][1:3], u["off"][1:3], atol=1e-9)
+
+
 def test_the_protocols_epsilon_tracks_the_stance_knee_and_the_body_falls_in_its_second_stance() -> None:
     """biped.md "Sixth step", seed 1: at epsilon 0.025 the knee follows the gait in the first
     prosthesis stance (mean error under 0.03 rad against over 0.08 at 0.1); in the second the
