@@ -303,6 +303,11 @@ class BipedControllerConfig(StrictModel):
     #: on the pelvis cancel and the torso law is left as it is (a stance-hip push paired with a
     #: swing-hip pull, the scissor of the legs in walking).
     prosthesis_speed_reaction: Literal["torso", "swing_hip"] = "torso"
+    #: The torso law's target (biped.md, "Fifth candidate"): "gait", the gait's torso pitch at
+    #: the phase (its 0.27 rad swing per stride), or "mean": the gait's stride-mean pitch, held
+    #: fixed in the world frame as SIMBICON holds the torso (Yin et al. 2007; the human trunk's
+    #: sagittal pitch moves a few degrees over a stride, Thorstensson et al. 1984) [verify].
+    torso_target: Literal["gait", "mean"] = "gait"
     knee_tolerance_rad: float = Field(0.12, ge=0.0, le=1.0)
     #: Wait for the prosthesis (biped.md, "Waiting for the knee"): in human stance, while the
     #: swinging prosthesis knee is flexed beyond the gait's at this phase by more than the
@@ -546,6 +551,9 @@ class BipedController:
         self.omega = math.sqrt(GRAVITY / hip_z)
         # the gait's lowest forward hip speed in prosthesis stance, the prosthesis leg extended
         self.v_min_ps = float(np.min(domains["ps"].qd[0]))
+        # the gait's torso pitch averaged over the stride in time (torso_target: mean)
+        self.torso_mean = float(sum(np.trapezoid(d.q[2], d.s) * d.duration_s for d in domains.values())
+                                / sum(d.duration_s for d in domains.values()))
         self.prosthesis_leg = self.residual_length + links.socket.length_m + links.shank.length_m
         self.config = config
         self.rows = _actuated_rows(report)
@@ -751,7 +759,10 @@ class BipedController:
         # (both turn about -y), so stance hip = torso torque - swing hip (Yin et al. 2007).
         torso_law = loaded[support] or not c.torso_needs_load
         kt, dt = self.gains["torso"]
-        tau_torso = float(kt[0] * (qr[2] - q[2]) + dt[0] * (qdr[2] - v[2]))
+        if c.torso_target == "mean":
+            tau_torso = float(kt[0] * (self.torso_mean - q[2]) - dt[0] * v[2])
+        else:
+            tau_torso = float(kt[0] * (qr[2] - q[2]) + dt[0] * (qdr[2] - v[2]))
         if torso_law:
             u[stance - 3] = tau_torso + c.feedforward * (tau_r[0] + tau_r[3]) - u[swing - 3]
         extension = 0.0

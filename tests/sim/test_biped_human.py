@@ -1100,6 +1100,29 @@ def test_prosthesis_speed_reaction_on_the_swing_hip_leaves_the_torso_law_as_it_i
         np.testing.assert_allclose(u["on"][1:3], u["off"][1:3], atol=1e-9)
 
 
+def test_torso_target_mean_holds_the_gaits_stride_mean_pitch_through_the_stance_hip() -> None:
+    """``torso_target: mean`` (biped.md, "Fifth candidate"): the torso law's target is the gait's
+    torso pitch averaged over the stride in time, held still; only the stance hip (the torso
+    law's joint) changes, by the torso PD on the difference; the swing thigh keeps the gait's."""
+    world = _world()
+    gait = "optimized_subject1_second_pass"
+    mean = _human(world, gait_report=gait, controller={"torso_target": "mean"})
+    plain = _human(world, gait_report=gait)
+    doms = mean.domains
+    expected = sum(float(np.mean((d.q[2, 1:] + d.q[2, :-1]) / 2.0)) * d.duration_s for d in doms.values()) \
+        / sum(d.duration_s for d in doms.values())
+    assert mean.controller.torso_mean == pytest.approx(expected, abs=1e-3)   # uniform samples
+    assert 0.05 < mean.controller.torso_mean < 0.1
+    kt = mean.controller.gains["torso"][0][0]
+    for key, s, loaded, stance in (("hs", 0.3, {"human": True, "prosthesis": False}, 0),
+                                   ("ps", 0.5, {"human": False, "prosthesis": True}, 3)):
+        u_mean, u_gait = _torques(mean, key, s, loaded), _torques(plain, key, s, loaded)
+        gait_torso = float(doms[key].at(s)[0][2])
+        assert u_mean[stance] - u_gait[stance] == pytest.approx(kt * (mean.controller.torso_mean - gait_torso), abs=1e-6)
+        others = [k for k in range(4) if k != stance]
+        np.testing.assert_allclose(u_mean[others], u_gait[others], atol=1e-9)
+
+
 def test_the_protocols_epsilon_tracks_the_stance_knee_and_the_body_falls_in_its_second_stance() -> None:
     """biped.md "Sixth step", seed 1: at epsilon 0.025 the knee follows the gait in the first
     prosthesis stance (mean error under 0.03 rad against over 0.08 at 0.1); in the second the
