@@ -771,6 +771,80 @@ def test_prosthesis_step_bound_is_the_pendulums_orbital_energy() -> None:
         np.testing.assert_allclose(_torques(on, key, 0.9, loaded), _torques(off, key, 0.9, loaded), atol=1e-9)
 
 
+def test_prosthesis_landing_placement_puts_the_worn_ankle_at_the_extrapolated_com_less_the_gaits_margin() -> None:
+    """``prosthesis_landing_placement`` (biped.md, "Seventh step"): the reach v / omega - b is
+    the gait's own landing (0.256 m) at the gait's landing speed and shorter for a slower body;
+    the thigh pitch it gives puts the prosthesis ankle, through the device geometry at the knee
+    the person sees, exactly that far ahead; in the landing window a slow body's swinging
+    prosthesis is held back (the torso law takes the reaction), before it and with the
+    prosthesis loaded nothing changes."""
+    world = _world()
+    gait = "optimized_subject1_second_pass"
+    on = _human(world, gait_report=gait, controller={"prosthesis_landing_placement": True})
+    off = _human(world, gait_report=gait)
+    ctrl = on.controller
+    d0, v0 = ctrl.hip_over_ankle("ps", 0.0)
+    assert ctrl.landing_margin == pytest.approx(0.0397, abs=1e-3)
+    assert ctrl.landing_reach(v0) == pytest.approx(-d0, abs=1e-9) and -d0 > 0.25
+    assert ctrl.landing_reach(0.6) == pytest.approx(0.6 / ctrl.omega - ctrl.landing_margin)
+    assert ctrl.landing_reach(0.6) < 0.15
+    for dx, knee in ((0.256, 0.32), (0.14, 0.45), (0.05, 1.0), (-0.04, 0.0)):
+        phi = ctrl.prosthesis_thigh_for(dx, knee)
+        # the ankle from the socket the person wears: socket at the thigh's end, pitch phi
+        socket_x = -ctrl.residual_length * math.sin(phi)
+        ankle_x, _ = on._ankle_from_socket(socket_x, phi, knee, 0.0, 0.0, 0.0)
+        assert ankle_x == pytest.approx(dx, abs=1e-9)
+    swinging = {"human": True, "prosthesis": False}
+    # at rest (the helper's body) the reach is -b: behind the hip, the residual hip extends
+    u_on, u_off = _torques(on, "hs", 0.9, swinging), _torques(off, "hs", 0.9, swinging)
+    assert u_on[3] < u_off[3] - 10.0
+    assert u_on[0] - u_off[0] == pytest.approx(-(u_on[3] - u_off[3]), abs=1e-6)
+    np.testing.assert_allclose(u_on[1:3], u_off[1:3], atol=1e-9)
+    before = ctrl.config.min_domain_fraction - 0.05
+    np.testing.assert_allclose(_torques(on, "hs", before, swinging), _torques(off, "hs", before, swinging), atol=1e-9)
+    for key, loaded in (("hs", {"human": True, "prosthesis": True}), ("ps", {"human": False, "prosthesis": True})):
+        np.testing.assert_allclose(_torques(on, key, 0.9, loaded), _torques(off, key, 0.9, loaded), atol=1e-9)
+
+
+def test_load_release_keeps_a_foot_felt_loaded_through_a_short_lift() -> None:
+    """``load_release_s`` (biped.md, "Seventh step"): the intact foot that leaves the floor is
+    still the stance foot to the controller for the release time (the torques are those of the
+    loaded foot), and a swing foot after it; a load is felt at once; 0 is the plant-rate load."""
+    world = _world()
+    gait = "optimized_subject1_second_pass"
+    sensing = _human(world, gait_report=gait, controller={"load_release_s": 0.1})
+    plain = _human(world, gait_report=gait)
+    for h in (sensing, plain):
+        q, qd, _ = h.domains["hs"].at(0.6)
+        h.body.q[:], h.body.v[:] = q[:NH], qd[:NH]
+        h.body.update()
+        h.domain, h._s = "hs", 0.6
+        h._prosthesis_fz = 0.0
+        h._prosthesis_ankle = h._gait_prosthesis_ankle(q, qd)
+
+    def u(h: BipedHuman, fz: float, t: float) -> np.ndarray:
+        h.body.fz = fz
+        return h._control(t, 5e-4).copy()
+
+    loaded = u(plain, 600.0, 1.0)
+    np.testing.assert_allclose(u(sensing, 600.0, 1.0), loaded, atol=1e-9)
+    lifted = u(plain, 0.0, 1.05)
+    assert np.max(np.abs(lifted - loaded)) > 1.0          # the plant-rate rule: swing gains at once
+    np.testing.assert_allclose(u(sensing, 0.0, 1.05), loaded, atol=1e-9)   # 50 ms off: still stance
+    np.testing.assert_allclose(u(sensing, 0.0, 1.099), loaded, atol=1e-9)
+    np.testing.assert_allclose(u(sensing, 0.0, 1.101), lifted, atol=1e-9)  # past 0.1 s: a swing leg
+    np.testing.assert_allclose(u(sensing, 600.0, 1.102), loaded, atol=1e-9)  # a load at once
+    assert sensing._sensed_load({"human": False, "prosthesis": False}, 1.15) == {"human": True, "prosthesis": False}
+    # "stance": only the domain's stance foot is held; the other foot's lift is felt at once
+    stance_only = _human(world, gait_report=gait, controller={"load_release_s": 0.1, "load_release_feet": "stance"})
+    for domain, held in (("hs", "human"), ("ps", "prosthesis")):
+        stance_only.domain = domain
+        stance_only._sensed_load({"human": True, "prosthesis": True}, 2.0)
+        felt = stance_only._sensed_load({"human": False, "prosthesis": False}, 2.05)
+        assert felt == {"human": held == "human", "prosthesis": held == "prosthesis"}
+        assert stance_only._sensed_load({"human": False, "prosthesis": False}, 2.11) == {"human": False, "prosthesis": False}
+
+
 # ---------------------------------------------------------------- the four-domain report (biped5)
 MULTICONTACT = ["gait=optimized_subject1_multicontact", "sim.human.params.gait_report=optimized_subject1_multicontact"]
 
@@ -993,6 +1067,62 @@ def test_prosthesis_speed_feedback_is_the_speed_force_through_the_strut_within_t
     assert ctrl.total_mass * 2.0 * math.pi * 2.0 * 0.5 * float(q[1]) > mass   # 0.5 m/s: at the cap
 
 
+def test_prosthesis_speed_reaction_on_the_swing_hip_leaves_the_torso_law_as_it_is() -> None:
+    """``prosthesis_speed_reaction: swing_hip`` (biped.md, "Fourth candidate"): the residual hip
+    gets the speed law's moment as before and the intact swing hip its opposite, so the moment
+    the two hips put on the torso is the speed law off's; the knee-keyed share is not mirrored."""
+    world = _world()
+    on = _human(world, controller={"prosthesis_speed_feedback": True, "prosthesis_speed_reaction": "swing_hip"})
+    torso = _human(world, controller={"prosthesis_speed_feedback": True})
+    off = _human(world)
+    s = 0.5
+    q, qd, _ = on.domains["ps"].at(s)
+    d_ref, v_ref = on.controller.hip_over_ankle("ps", s)
+    single = {"human": False, "prosthesis": True}
+    for dv, knee in ((0.1, float(q[7])), (-0.1, float(q[7])), (0.1, float(q[7]) + 0.2)):
+        ankles = {"human": (0.0, 0.0), "prosthesis": (float(q[0]) - d_ref, float(qd[0]) - v_ref + dv)}
+        u = {}
+        for name, human in (("on", on), ("torso", torso), ("off", off)):
+            body = human.body
+            body.q[:], body.v[:] = q[:NH], qd[:NH]
+            body.update()
+            u[name] = human.controller.torques("ps", s, single, ankles, 5e-4, knee).copy()
+        assert u["on"][3] == pytest.approx(u["torso"][3], abs=1e-9)       # the same residual hip
+        assert abs(u["on"][3] - u["off"][3]) > 1.0
+        # the speed share (the whole difference when the knee is within its tolerance) mirrored
+        mirrored = -(u["on"][3] - u["off"][3])
+        if knee == float(q[7]):
+            assert u["on"][0] + u["on"][3] == pytest.approx(u["off"][0] + u["off"][3], abs=1e-6)
+            assert u["on"][0] - u["torso"][0] == pytest.approx(mirrored, abs=1e-6)
+        else:   # a flexed knee: only the speed share is mirrored, the knee-keyed share is not
+            assert u["on"][0] - u["torso"][0] == pytest.approx(
+                -(u["torso"][3] - u["off"][3]), abs=1e-6)
+        np.testing.assert_allclose(u["on"][1:3], u["off"][1:3], atol=1e-9)
+
+
+def test_torso_target_mean_holds_the_gaits_stride_mean_pitch_through_the_stance_hip() -> None:
+    """``torso_target: mean`` (biped.md, "Fifth candidate"): the torso law's target is the gait's
+    torso pitch averaged over the stride in time, held still; only the stance hip (the torso
+    law's joint) changes, by the torso PD on the difference; the swing thigh keeps the gait's."""
+    world = _world()
+    gait = "optimized_subject1_second_pass"
+    mean = _human(world, gait_report=gait, controller={"torso_target": "mean"})
+    plain = _human(world, gait_report=gait)
+    doms = mean.domains
+    expected = sum(float(np.mean((d.q[2, 1:] + d.q[2, :-1]) / 2.0)) * d.duration_s for d in doms.values()) \
+        / sum(d.duration_s for d in doms.values())
+    assert mean.controller.torso_mean == pytest.approx(expected, abs=1e-3)   # uniform samples
+    assert 0.05 < mean.controller.torso_mean < 0.1
+    kt = mean.controller.gains["torso"][0][0]
+    for key, s, loaded, stance in (("hs", 0.3, {"human": True, "prosthesis": False}, 0),
+                                   ("ps", 0.5, {"human": False, "prosthesis": True}, 3)):
+        u_mean, u_gait = _torques(mean, key, s, loaded), _torques(plain, key, s, loaded)
+        gait_torso = float(doms[key].at(s)[0][2])
+        assert u_mean[stance] - u_gait[stance] == pytest.approx(kt * (mean.controller.torso_mean - gait_torso), abs=1e-6)
+        others = [k for k in range(4) if k != stance]
+        np.testing.assert_allclose(u_mean[others], u_gait[others], atol=1e-9)
+
+
 def test_the_protocols_epsilon_tracks_the_stance_knee_and_the_body_falls_in_its_second_stance() -> None:
     """biped.md "Sixth step", seed 1: at epsilon 0.025 the knee follows the gait in the first
     prosthesis stance (mean error under 0.03 rad against over 0.08 at 0.1); in the second the
@@ -1033,3 +1163,35 @@ def test_trace_summaries_split_the_prosthesis_stances_and_find_the_first_departu
     # hip 0.84-0.86 in the first 0.5 s, band 0.03: below 0.81 once t - 1.2 > 0.04 (t = 1.25 s)
     dep = first_departures(data, {"hip_h": 0.03, "torso": 0.1})
     assert dep["hip_h"] == pytest.approx(1.25, abs=0.011) and dep["torso"] is None
+
+
+def test_trace_landings_give_the_strike_geometry_and_the_stance_before_it() -> None:
+    """``biped_trace.landings``: one row per prosthesis landing after the first stance, with the
+    ankle ahead of the hip recovered from the extrapolated hip (x + v / omega over the ankle),
+    the speed lost since mid-stance, the prosthesis load in the swing, and the last one marked."""
+    from hal.sim.biped_trace import COLUMNS, landings
+
+    c = {name: k for k, name in enumerate(COLUMNS)}
+    t = np.arange(300) * 0.01
+    data = np.zeros((t.size, len(COLUMNS)))
+    data[:, c["t"]] = t
+    ps = (t < 0.5) | ((t >= 1.0) & (t < 1.5)) | (t >= 2.0)
+    data[:, c["ps"]] = ps.astype(float)
+    data[:, c["s"]] = np.where(ps, 0.0, (t % 1.0 - 0.5) / 0.5)
+    data[:, c["hip_h"]] = 0.85
+    data[:, c["vx"]] = np.where(ps, 0.6, 1.1)
+    data[:, c["knee"]] = np.where(t >= 2.0, 0.45, 1.0)
+    omega = math.sqrt(GRAVITY / 0.85)
+    data[:, c["xcom_minus_stance_ankle"]] = 0.6 / omega - np.where(t >= 2.0, 0.25, 0.05)
+    data[(t > 1.8) & (t < 1.85), c["prosthesis_fz"]] = 500.0   # a mid-swing strike before the last
+    data[:, c["human_fz"]] = np.where(ps, 0.0, 600.0)
+    data[(t > 1.805) & (t < 1.835), c["human_fz"]] = 0.0        # its stance foot off for 3 ticks
+    out = landings(data)
+    assert [r["stance_foot_off_ticks"] for r in out] == [0, 3]
+    assert out[0]["stance_foot_off_at_s"] is None and out[1]["stance_foot_off_at_s"] == pytest.approx(0.62)
+    assert [r["t_s"] for r in out] == [1.0, 2.0] and [r["last"] for r in out] == [False, True]
+    assert [r["ankle_ahead_m"] for r in out] == [pytest.approx(0.05, abs=1e-3), pytest.approx(0.25, abs=1e-3)]
+    assert out[1]["xcom_over_ankle_m"] == pytest.approx(0.6 / omega - 0.25, abs=1e-3)
+    assert [r["speed_drop_m_s"] for r in out] == [pytest.approx(0.5), pytest.approx(0.5)]
+    assert [r["prosthesis_fz_in_swing_n"] for r in out] == [0.0, 500.0]
+    assert out[1]["knee_rad"] == 0.45 and out[0]["human_stance_s"] == pytest.approx(0.49)
