@@ -17,7 +17,9 @@ decided earlier in the tick enters as known. Cost:
 w_out |J_y qdd + b_y - nu_pd|^2 + sum_i w_i |J_c,i qdd + Jdot_c,i qd|^2
 + rho delta^2 + sigma |x - x_prev|^2, subject to the dynamics, the CLF row
 relaxed by delta >= 0, and the knee torque box. ``docs/decisions/control.md``
-gives the reasons for each choice.
+gives the reasons for each choice. ``friction_model: device`` (off by default: the paper's
+model) adds the joints' friction and gear losses to the model's H
+(:class:`framework.model.JointFriction`).
 """
 
 from __future__ import annotations
