@@ -102,6 +102,14 @@ def main() -> None:
     print("\n### criterion\n")
     for k, v in ok.items():
         print(f"- {k}: {'holds' if v else 'FAILS'}")
+    ka = HERE / "friction_runs_knee_ankle_40s.json"
+    if ka.exists():
+        table, ok = runs_tables(json.loads(ka.read_text())["runs"])
+        print("\n### knee_ankle_id_clf_qp, friction_model none vs device: 40 s, seeds 1-3\n")
+        print(table)
+        print("\n### knee-ankle criterion (1-3)\n")
+        for k, v in ok.items():
+            print(f"- {k}: {'holds' if v else 'FAILS'}")
 
 
 if __name__ == "__main__":
