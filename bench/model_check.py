@@ -129,9 +129,10 @@ def capture(config_name: str, overrides: list[str], duration_s: float) -> Captur
                 u_ankle=float(inputs.known_torques_nm.get("ankle", 0.0)), x=x, ok=float(out.ok),
                 clf_v=out.clf_v, clf_vdot=out.clf_vdot, clf_bound=out.clf_bound, delta=out.delta,
                 true_q=truth["q"], true_qd=truth["qd"], true_fz=truth["ground"][1],
-                ff_used=np.array(ctrl.last_ff), jy=np.array(ctrl._jy), out8=np.array(ctrl._ws_out),
-                friction_qp=np.array(ctrl.last_friction_nm),
-                fused=float(ctrl._fused_output))
+                ff_used=np.array(ctrl.last_ff), jy=np.array(ctrl._jy),
+                # only the compiled ctrl_tick writes _ws_out: off it, NaN rather than stale zeros
+                out8=(np.array(ctrl._ws_out) if ctrl._fused_output else np.full(8, math.nan)),
+                friction_qp=np.array(ctrl.last_friction_nm))
         return out
 
     def drain() -> list[tuple[str, str]]:
@@ -374,14 +375,20 @@ def analyse(cap: Capture, t_from: float = 0.0, t_to: float = math.inf,
             res["output accel error J_y (plan - plant) per coordinate"] = _rms(oe)
             res["output accel error total"] = round(float(np.sqrt(np.mean(oe.sum(1) ** 2))), 2)
             v = np.array(vdot)[mask]
-            res["vdot"] = {
-                "predicted_mean": round(float(v[:, 0].mean()), 2),
-                "plant_mean": round(float(v[:, 1].mean()), 2),
-                "rms_error": round(float(np.sqrt(np.mean((v[:, 0] - v[:, 1]) ** 2))), 2),
-                "predicted_meets_bound": round(float(np.mean(v[:, 0] <= v[:, 2] + 1e-6)), 3),
-                "plant_meets_bound": round(float(np.mean(v[:, 1] <= v[:, 2])), 3),
-                "plant_meets_bound_when_delta_0": round(float(np.mean(v[v[:, 3] < 1e-9, 1]
-                                                                      <= v[v[:, 3] < 1e-9, 2])), 3)}
+            if np.isfinite(v[:, 1]).all():
+                zero = v[:, 3] < 1e-9
+                res["vdot"] = {
+                    "predicted_mean": round(float(v[:, 0].mean()), 2),
+                    "plant_mean": round(float(v[:, 1].mean()), 2),
+                    "rms_error": round(float(np.sqrt(np.mean((v[:, 0] - v[:, 1]) ** 2))), 2),
+                    "predicted_meets_bound": round(float(np.mean(v[:, 0] <= v[:, 2] + 1e-6)), 3),
+                    "plant_meets_bound": round(float(np.mean(v[:, 1] <= v[:, 2])), 3),
+                    "plant_meets_bound_when_delta_0": (round(float(np.mean(v[zero, 1] <= v[zero, 2])), 3)
+                                                       if zero.any() else None)}
+            else:
+                # the plant's Vdot needs the compiled tick's output terms (ctrl_tick's _ws_out)
+                res["vdot"] = {"unavailable": "the knee QP ran off its compiled path (kernel off, "
+                                              "switch blend, non-Bezier curves or warm start)"}
         result[label] = res
     return result
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import pinocchio as pin
 
-from framework.config.device import DeviceSpec, LinkSpec, MountSpec
+from framework.config.device import DeviceSpec, JointSpec, LinkSpec, MountSpec
 from framework.signals import SUBSYSTEM_COORDINATES, FloatArray
 
 #: Operational frames every model has, in this order.
@@ -291,8 +291,9 @@ class JointFriction:
     drive velocity window, 2 pi / (counts x gear) / window. Below it the measured velocity's
     sign is noise, and in the stick regime the friction is undetermined within +-c (Karnopp
     1985; Olsson et al. 1998, "Friction models and friction compensation"): a hard sign there
-    switches the compensation on quantisation noise, a boundary layer of the measurement's
-    resolution does not. Not fitted to the plant."""
+    switches the compensation on every quantisation flip, a boundary layer of the measurement's
+    resolution softens it (a one-count reading still gives tanh(1) = 0.76 of the friction, so
+    it reduces the switching, it does not remove it). Not fitted to the plant."""
 
     coulomb_nm: tuple[float, float]
     viscous_nm_s_rad: tuple[float, float]
@@ -304,13 +305,23 @@ class JointFriction:
                     velocity_window_s: float = DRIVE_VELOCITY_WINDOW_S) -> JointFriction:
         if not velocity_window_s > 0.0:
             raise ValueError(f"velocity_window_s must be > 0, got {velocity_window_s}")
-        joints = (device.joints.knee, device.joints.ankle)
-        return cls(
-            tuple(j.coulomb_friction_nm for j in joints),  # type: ignore[arg-type]
-            tuple(j.viscous_friction_nm_s_rad for j in joints),  # type: ignore[arg-type]
-            tuple(1.0 - j.efficiency for j in joints),  # type: ignore[arg-type]
-            tuple(2.0 * math.pi / (j.encoder_counts_per_rev * j.gear_ratio) / velocity_window_s
-                  for j in joints))  # type: ignore[arg-type]
+        knee, ankle = device.joints.knee, device.joints.ankle
+        # The device schema defaults these fields (0 friction, efficiency 0.8) so a file without
+        # them still loads; a friction model built from defaults would be a silent guess.
+        required = ("coulomb_friction_nm", "viscous_friction_nm_s_rad", "efficiency")
+        missing = [f"{name}.{field}" for name, j in (("knee", knee), ("ankle", ankle))
+                   for field in required if field not in j.model_fields_set]
+        if missing:
+            raise ValueError(f"friction_model 'device' needs the device file's {', '.join(missing)} "
+                             f"(identified on the bench stand); device '{device.name}' does not give them")
+
+        def quantum(j: JointSpec) -> float:
+            return 2.0 * math.pi / (j.encoder_counts_per_rev * j.gear_ratio) / velocity_window_s
+
+        return cls((knee.coulomb_friction_nm, ankle.coulomb_friction_nm),
+                   (knee.viscous_friction_nm_s_rad, ankle.viscous_friction_nm_s_rad),
+                   (1.0 - knee.efficiency, 1.0 - ankle.efficiency),
+                   (quantum(knee), quantum(ankle)))
 
     def resistance(self, qd_knee: float, qd_ankle: float, u_knee: float,
                    u_ankle: float) -> tuple[float, float]:

@@ -53,6 +53,25 @@ def test_parameters_are_the_device_files(device: DeviceSpec) -> None:
         JointFriction.from_device(device, 0.0)
 
 
+def test_a_device_file_without_friction_data_is_refused_by_name(device: DeviceSpec) -> None:
+    # The schema defaults friction to 0 and efficiency to 0.8 so such a file still loads; the
+    # friction model must not silently build on those guesses.
+    raw = device.model_dump()
+    for joint in ("knee", "ankle"):
+        for field in ("coulomb_friction_nm", "viscous_friction_nm_s_rad"):
+            del raw["joints"][joint][field]
+    del raw["joints"]["ankle"]["efficiency"]
+    bare = DeviceSpec.model_validate(raw)
+    with pytest.raises(ValueError) as err:
+        JointFriction.from_device(bare)
+    text = str(err.value)
+    for name in ("knee.coulomb_friction_nm", "knee.viscous_friction_nm_s_rad", "ankle.coulomb_friction_nm",
+                 "ankle.viscous_friction_nm_s_rad", "ankle.efficiency"):
+        assert name in text
+    assert "knee.efficiency" not in text  # given in this file
+    assert JointFriction.from_device(device).coulomb_nm == (1.0, 1.5)
+
+
 def test_resistance_values(device: DeviceSpec) -> None:
     f = JointFriction.from_device(device)
     knee, ankle = f.resistance(1.0, -0.5, 10.0, -20.0)
