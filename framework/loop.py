@@ -619,6 +619,8 @@ class ControlLoop:
         finally:
             try:
                 self.manager.deactivate()
+                with contextlib.suppress(Exception):  # a plugin's failed deactivate is in the summary
+                    self._publish_events(self.t)
             finally:
                 self.hal.stop()
                 self.services.stop()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, ClassVar
@@ -65,6 +65,7 @@ class SlotRuntime:
     fallback_active: bool = False
     fallback_reason: str = ""
     fallback_failed: bool = False  # the fallback failed too (events on the edge only)
+    fallback_live: bool = False  # the fallback's activate() succeeded (and deactivate() is owed)
     ramp: Ramp | None = None
     pending: tuple[str, Controller[Any], str] | None = None  # (name, instance, who)
     standing_by: bool = False  # another slot's controller commands this joint (activate on stepping in)
@@ -96,6 +97,17 @@ def _finite(torque: dict[str, float], joints: tuple[str, ...]) -> bool:
         if not math.isfinite(torque.get(joint, math.nan)):
             return False
     return True
+
+
+def _lifecycle(call: Callable[..., object], *args: Any) -> str:
+    """Run a plugin's ``activate`` / ``deactivate``; the error as text, or "" when it
+    returned. A plugin's lifecycle hook that raises must not fail the whole control stage
+    (every joint at zero torque) or, raising every tick, stop the run."""
+    try:
+        call(*args)
+    except Exception as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return ""
 
 
 class ControllerManager:
@@ -186,10 +198,22 @@ class ControllerManager:
             slot.active.activate(state)
 
     def deactivate(self) -> None:
+        """At the end of the run: every controller that is active is told, and one that
+        raises is an event, never an exception (the run's summary must still be written)."""
         for slot in self.slots.values():
-            slot.active.deactivate()
-            if slot.fallback_active and slot.fallback is not None:
-                slot.fallback.deactivate()
+            owed = [slot.active] + ([slot.ramp.previous] if slot.ramp is not None else [])
+            if slot.fallback_live and slot.fallback is not None:
+                owed.append(slot.fallback)
+                slot.fallback_live = False
+            slot.ramp = None
+            for ctrl in owed:
+                self._deactivate(slot, ctrl, math.nan)
+
+    def _deactivate(self, slot: SlotRuntime, ctrl: Controller[Any], t: float) -> None:
+        error = _lifecycle(ctrl.deactivate)
+        if error:
+            self._events.append(SafetyEvent(t, "deactivate_failed",
+                                            f"{slot.name}: {type(ctrl).__name__}.deactivate raised {error}"))
 
     # ----- swaps (requested off the loop or from a command) -------------
     def request_swap(self, slot_name: str, type_name: str, who: str) -> str | None:
@@ -247,14 +271,21 @@ class ControllerManager:
             assert item is not None
             name, ctrl, who = item
             previous = slot.active
-            ctrl.activate(state)
-            slot.candidates[name] = ctrl
             old_name = slot.active_name
+            error = _lifecycle(ctrl.activate, state)
+            if error:  # the slot keeps the controller it has; the other slots are untouched
+                kind = "swap_failed" if old_name != name else "params_rejected"
+                self._events.append(SafetyEvent(t, kind, f"{slot.name}: {name} could not be activated "
+                                                f"({error}); {old_name} stays in control"[:192], who))
+                continue
+            slot.candidates[name] = ctrl
             slot.active_name = name
             if previous is not ctrl and self.ramp_s > 0:
+                if slot.ramp is not None and slot.ramp.previous is not ctrl:
+                    self._deactivate(slot, slot.ramp.previous, t)  # a swap during a ramp: that one is out now
                 slot.ramp = Ramp(previous, t, self.ramp_s)
-            else:
-                previous.deactivate()
+            elif previous is not ctrl:
+                self._deactivate(slot, previous, t)
             kind = "swap" if old_name != name else "params_applied"
             self._events.append(SafetyEvent(t, kind, f"{slot.name}: {old_name} -> {name}", who))
 
@@ -397,11 +428,16 @@ class ControllerManager:
                 out, ran = result[0], own
             elif name in standby and name in joints and name not in own:
                 partner = self.slots[name]
-                if partner.standing_by:  # steps in: start from the measured state (bumpless)
-                    partner.active.activate(inputs.state)
-                    partner.standing_by = False
                 sub = ControlInputs(inputs.t_s, inputs.dt_s, inputs.state, inputs.sensors, dict(known), inputs.applied_nm)
-                out, used, bad = self._run_slot(partner, sub, unusable)
+                error = ""
+                if partner.standing_by:  # steps in: start from the measured state (bumpless)
+                    error = _lifecycle(partner.active.activate, inputs.state)
+                    partner.standing_by = bool(error)  # not started: tried again next tick
+                if error:
+                    out, used, bad = self._fallback_output(
+                        partner, sub, f"could not be activated: {error}", partner.active.commanded_joints(), True)
+                else:
+                    out, used, bad = self._run_slot(partner, sub, unusable)
                 self._partner_flags[name] = (used, bad)
                 ran = set(partner.active.commanded_joints())
             else:
@@ -421,13 +457,20 @@ class ControllerManager:
         if not slot.fallback_active or slot.fallback_reason != reason:
             self._events.append(SafetyEvent(inputs.t_s, "fallback",
                                             f"{slot.name}: {slot.active_name} -> fallback ({reason})"))
-        if not slot.fallback_active and slot.fallback is not None:
-            slot.fallback.activate(inputs.state)
         slot.fallback_active = True
         slot.fallback_reason = reason
-        if slot.fallback is not None:
+        fallback = slot.fallback
+        if fallback is not None and not slot.fallback_live:
+            # a fallback whose activate raises is not run (it never started from the measured
+            # state): zero torque for this slot, and activation is tried again next tick
+            error = _lifecycle(fallback.activate, inputs.state)
+            if error:
+                reason = f"fallback could not be activated: {error}"
+            else:
+                slot.fallback_live = True
+        if fallback is not None and slot.fallback_live:
             try:
-                output = slot.fallback.update(inputs)
+                output = fallback.update(inputs)
                 if output.ok and _finite(output.torque_nm, joints):
                     slot.fallback_failed = False
                     return output, True, failed
@@ -443,17 +486,20 @@ class ControllerManager:
             slot.fallback_active = False
             slot.fallback_failed = False
             slot.fallback_reason = ""
-            if slot.fallback is not None:
-                slot.fallback.deactivate()
             self._events.append(SafetyEvent(t, "fallback_cleared", f"{slot.name}: {slot.active_name} back in control"))
+            if slot.fallback is not None and slot.fallback_live:
+                slot.fallback_live = False
+                # guarded: raising here would discard the active controller's good output and
+                # send the slot back to its fallback, every tick
+                self._deactivate(slot, slot.fallback, t)
 
     def _blend(self, slot: SlotRuntime, inputs: ControlInputs, new: ControllerOutput) -> ControllerOutput:
         ramp = slot.ramp
         assert ramp is not None
         alpha = min(1.0, (inputs.t_s - ramp.start_t) / ramp.duration_s) if ramp.duration_s > 0 else 1.0
         if alpha >= 1.0:
-            ramp.previous.deactivate()
-            slot.ramp = None
+            slot.ramp = None  # first: a deactivate that raises must not leave the ramp (and fail every tick)
+            self._deactivate(slot, ramp.previous, inputs.t_s)
             return new
         try:
             old = ramp.previous.update(inputs)
