@@ -244,10 +244,15 @@ class TelemetrySource:
         if not reader.ticks.producer_alive:
             reader.close()  # a segment left by a dead run
             return
+        try:
+            metadata = reader.metadata
+        except RingError as exc:  # written over by another process: the ticks still count
+            log.warning("%s; showing the run without its metadata", exc)
+            metadata = {}
         self._reset_buffers()
         self._reader = reader
         self._ever_attached = True
-        self._metadata = reader.metadata
+        self._metadata = metadata
         if self._blind_code:  # a blinded study block: the loop's names never reach a view
             from framework.clinic.blinding import blind_ring
 

@@ -114,9 +114,14 @@ class _RingBase:
         return int(self._header[3])
 
     def metadata(self) -> dict[str, Any]:
-        length = int(self._header[4])
+        length = min(int(self._header[4]), META_BYTES)
         raw = bytes(self._buf[HEADER_BYTES:HEADER_BYTES + length])
-        result: dict[str, Any] = json.loads(raw.decode()) if raw else {}
+        try:
+            result = json.loads(raw.decode()) if raw else {}
+        except ValueError as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+            raise RingError(f"ring '{self.name}' has corrupt metadata: {exc}") from None
+        if not isinstance(result, dict):
+            raise RingError(f"ring '{self.name}' has corrupt metadata: not a JSON object")
         return result
 
 
@@ -155,6 +160,9 @@ class RingWriter(_RingBase):
         self._header[1] = capacity
         self._header[2] = dtype.itemsize
         self._header[3] = 0
+        # the producer's own count: it never reads the shared header back, so another process
+        # that writes the header (a reader's bug, a stray write) cannot make publish fail
+        self._seq = 0
         self._header[5] = os.getpid()
         self.set_metadata(metadata or {})
         self._buf[0:8] = MAGIC
@@ -167,13 +175,18 @@ class RingWriter(_RingBase):
         self._buf[HEADER_BYTES:HEADER_BYTES + len(raw)] = raw
         self._header[4] = len(raw)
 
+    @property
+    def write_seq(self) -> int:
+        return self._seq
+
     def publish(self, record: np.ndarray) -> int:
         """Append one record; returns its sequence number. Never blocks."""
-        seq = int(self._header[3])
+        seq = self._seq
         slot = seq % self.capacity
         self._stamps[slot] = BUSY
         self._data[slot] = record
         self._stamps[slot] = seq
+        self._seq = seq + 1
         self._header[3] = seq + 1
         return seq
 
@@ -224,11 +237,18 @@ class RingReader(_RingBase):
             shm.close()
             raise RingError(f"shared memory '{name}' is not a telemetry ring")
         header = np.ndarray((8,), dtype="<u8", buffer=shm.buf, offset=0)
-        capacity, itemsize = int(header[1]), int(header[2])
+        capacity, itemsize, meta_len = int(header[1]), int(header[2]), int(header[4])
         del header
         if itemsize != dtype.itemsize:
             shm.close()
             raise RingError(f"ring '{name}' holds {itemsize}-byte records, expected {dtype.itemsize}")
+        # a header another process wrote must be a clear refusal, not a numpy error (or a
+        # reader that maps past the segment)
+        if not 2 <= capacity <= shm.size or _layout(capacity, dtype)[2] > shm.size or meta_len > META_BYTES:
+            size = shm.size
+            shm.close()
+            raise RingError(f"ring '{name}' has a corrupt header (capacity {capacity}, metadata "
+                            f"{meta_len} bytes, segment {size} bytes): refusing it")
         super().__init__(shm, capacity, dtype)
 
     @property
@@ -255,10 +275,20 @@ class RingReader(_RingBase):
                 return rec
         return None
 
+    def _head_plausible(self, head: int) -> bool:
+        """The producer stamps a record before it moves the head: the slot of ``head - 1``
+        holds that sequence number or a later one of the same slot. A head some other process
+        wrote is not believed (it would report up to 2**64 records lost); the producer writes
+        its own count again on its next publish."""
+        stamp = int(self._stamps[(head - 1) % self.capacity])
+        return stamp != int(BUSY) and stamp >= head - 1 and (stamp - (head - 1)) % self.capacity == 0
+
     def read(self, next_seq: int, max_records: int = 4096) -> ReadResult:
         """Records ``next_seq ...`` up to the head (at most ``max_records``)."""
         head = self.write_seq
         lost: list[int] = []
+        if head > next_seq and not self._head_plausible(head):
+            return ReadResult(np.empty(0, dtype=self.dtype), lost, next_seq)
         if head - next_seq > self.capacity:
             oldest = head - self.capacity
             lost.extend(range(next_seq, oldest))

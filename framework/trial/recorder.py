@@ -122,7 +122,12 @@ class Recorder:
         writer = TrialWriter(self.trial_dir / RECORD_FILE, self.config.recording.flush_interval_s,
                              device=self.config.device)
         # normalised through the one typed contract, so every record names the same fields
-        self.info.ring = RunMetadata.from_dict(reader.metadata).to_dict()
+        try:
+            ring_metadata = reader.metadata
+        except RingError as exc:  # the ticks are still worth recording; the record says why it has none
+            log.warning("%s; recording without the ring's metadata", exc)
+            ring_metadata = {}
+        self.info.ring = RunMetadata.from_dict(ring_metadata).to_dict()
         if self.code:
             self.info = blind_info(self.info, self.code)
             self.registration.info = self.info
