@@ -236,8 +236,9 @@ def create_app(dash: Dashboard) -> FastAPI:
         _refuse_blinded(dash, slot)
         dash.commands.validate_swap(slot, slot_type := _active_type(dash, slot))
         params = dash.commands.validate_params(slot, slot_type, dict(body.params))
-        return await send(who, "set_params", wait_s, track={"type": slot_type},
-                          slot=slot, params=params)
+        # the type goes to the loop too: if the slot was swapped since the page looked, the
+        # loop refuses gains that were checked against another controller's bounds
+        return await send(who, "set_params", wait_s, slot=slot, params=params, type=slot_type)
 
     @app.post("/api/trial/start", status_code=202, response_model=CommandStatus,
               responses=OPERATOR, tags=["trial"])

@@ -529,7 +529,7 @@ class ControlLoop:
         return self.manager.request_swap(command.slot, command.type, who)
 
     def _on_set_params(self, t: float, command: cmds.SetParams, who: str) -> str | None:
-        return self.manager.request_params(command.slot, dict(command.params), who)
+        return self.manager.request_params(command.slot, dict(command.params), who, command.type)
 
     def _on_mark(self, t: float, command: cmds.Mark, who: str) -> str | None:
         self._event(t, "mark", command.note, who)

@@ -67,7 +67,9 @@ class SlotRuntime:
     fallback_failed: bool = False  # the fallback failed too (events on the edge only)
     fallback_live: bool = False  # the fallback's activate() succeeded (and deactivate() is owed)
     ramp: Ramp | None = None
-    pending: tuple[str, Controller[Any], str] | None = None  # (name, instance, who)
+    pending: tuple[str, Controller[Any], str] | None = None  # a swap: (name, instance, who)
+    #: a gain change built off the loop: (the controller name it is for, new instance, who)
+    pending_params: tuple[str, Controller[Any], str] | None = None
     standing_by: bool = False  # another slot's controller commands this joint (activate on stepping in)
     #: how many times any slot's recorded state (``active_name``, ``fallback_active``) changed
     #: value: the loop rebuilds the record's slot states when this moved (one int compare a tick)
@@ -121,6 +123,11 @@ class ControllerManager:
         self._partner_flags: dict[str, tuple[bool, bool]] = {}  # this tick: standby slots' (fallback, failed)
         self._lock = threading.Lock()
         self._has_pending = False  # set under the lock with a slot's pending; read per tick without it
+        #: per slot, the newest gain change asked for: (version, controller name, its class, config, who);
+        #: one worker per slot builds it (``_builders``), so a flood of gain changes is one build at a
+        #: time and the last one wins, never a thread per command in the control process
+        self._wanted: dict[str, tuple[int, str, type[Controller[Any]], Any, str]] = {}
+        self._builders: set[str] = set()
         # the safety layer's limits for both joints (a controller may command either)
         # read-only: one mapping is shared by every slot's context (and swaps reuse it)
         limits = MappingProxyType(joint_limits(config.safety, config.device, ("knee", "ankle"),
@@ -230,48 +237,84 @@ class ControllerManager:
             self._has_pending = True
         return None
 
-    def request_params(self, slot_name: str, params: dict[str, Any], who: str) -> str | None:
-        """Validate new parameters now; build the instance in a worker thread; swap when ready."""
+    def request_params(self, slot_name: str, params: dict[str, Any], who: str, type_name: str = "") -> str | None:
+        """Validate new parameters now; build the instance in a worker thread; apply when ready.
+
+        ``type_name`` (optional) is the controller the parameters were chosen for: a slot that
+        runs another one refuses them (a swap may have happened since the sender looked).
+        Changes asked for while one is being built are merged into the next build, newest
+        value per field."""
         slot = self.slots.get(slot_name)
         if slot is None:
             return f"no controller slot '{slot_name}'"
+        active_name = slot.active_name
+        if type_name and type_name != active_name:
+            return f"parameters for '{type_name}', but slot '{slot_name}' runs '{active_name}'"
         current = slot.active
-        merged = {**current.config.model_dump(), **params}
+        with self._lock:
+            wanted = self._wanted.get(slot_name)
+        # asked for but not active yet: the next change adds to that one
+        base = wanted[3] if wanted is not None and wanted[1] == active_name else current.config
+        merged = {**base.model_dump(), **params}
         try:
             new_config = type(current).Config.model_validate(merged)
         except Exception as exc:
-            return f"invalid parameters for {slot.active_name}: {exc}"
-        active_name = slot.active_name
+            return f"invalid parameters for {active_name}: {exc}"
+        with self._lock:
+            version = (wanted[0] if wanted is not None else 0) + 1
+            self._wanted[slot_name] = (version, active_name, type(current), new_config, who)
+            if slot_name in self._builders:
+                return None  # the running worker builds this one next
+            self._builders.add(slot_name)
+        threading.Thread(target=self._build_params, args=(slot_name,), name=f"prepare-{slot_name}",
+                         daemon=True).start()
+        return None
 
-        def prepare() -> None:
+    def _build_params(self, slot_name: str) -> None:
+        """The slot's gain-change worker: builds the newest wanted change until none is newer."""
+        slot = self.slots[slot_name]
+        built = 0
+        while True:
+            with self._lock:
+                wanted = self._wanted.get(slot_name)
+                if wanted is None or wanted[0] == built:
+                    self._builders.discard(slot_name)
+                    return
+            version, name, cls, config, who = wanted
+            built = version
             try:
-                ctrl = type(current)(new_config, slot_name)
+                ctrl = cls(config, slot_name)
                 ctrl.configure(self._context[slot_name])
             except Exception as exc:
                 with self._lock:
-                    self._events.append(SafetyEvent(math.nan, "params_rejected", f"{slot_name}: {exc}", who))
-                return
+                    self._events.append(SafetyEvent(math.nan, "params_rejected", f"{slot_name}: {exc}"[:192], who))
+                    if self._wanted.get(slot_name, (0,))[0] == version:
+                        del self._wanted[slot_name]  # nothing newer: the next change starts from the active one
+                continue
             with self._lock:
-                slot.pending = (active_name, ctrl, who)
+                slot.pending_params = (name, ctrl, who)
                 self._has_pending = True
-
-        threading.Thread(target=prepare, name=f"prepare-{slot_name}", daemon=True).start()
-        return None
 
     def apply_pending(self, t: float, state: EstimatedState) -> None:
         """Between ticks: activate queued controllers atomically."""
         if not self._has_pending:  # the common tick; a request racing this is applied next tick
             return
         with self._lock:
-            pending = [(s, s.pending) for s in self.slots.values() if s.pending is not None]
-            for slot, _ in pending:
-                slot.pending = None
+            # swaps first: a gain change for the controller swapped out is then refused
+            pending = [(s, s.pending, False) for s in self.slots.values() if s.pending is not None]
+            pending += [(s, s.pending_params, True) for s in self.slots.values() if s.pending_params is not None]
+            for slot in self.slots.values():
+                slot.pending = slot.pending_params = None
             self._has_pending = False
-        for slot, item in pending:
+        for slot, item, is_params in pending:
             assert item is not None
             name, ctrl, who = item
             previous = slot.active
             old_name = slot.active_name
+            if is_params and name != old_name:
+                self._events.append(SafetyEvent(t, "params_rejected", f"{slot.name}: the change was for {name}, "
+                                                f"which was swapped out for {old_name}", who))
+                continue
             error = _lifecycle(ctrl.activate, state)
             if error:  # the slot keeps the controller it has; the other slots are untouched
                 kind = "swap_failed" if old_name != name else "params_rejected"
