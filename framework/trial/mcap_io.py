@@ -13,6 +13,7 @@ summary and footer in a crash still reads up to its last complete chunk.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import struct
@@ -162,6 +163,13 @@ class TrialWriter:
     def flush(self) -> None:
         self._writer.flush()
         self._last_flush = time.monotonic()
+
+    def abandon(self) -> None:
+        """Close the file as it is, after a write failed (no footer: a cut record, which
+        ``repair_record`` makes whole). Never raises."""
+        self._finished = True
+        with contextlib.suppress(OSError, ValueError):
+            self._file.close()
 
     def finish(self) -> None:
         """Write the summary and footer (a complete, indexed file) and close."""

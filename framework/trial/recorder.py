@@ -16,6 +16,7 @@ It never runs in the control process and never slows the loop: it only reads.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import logging
@@ -36,7 +37,7 @@ from framework.config.models import RunConfig
 from framework.telemetry import RingError, TelemetryReader, decode_event
 from framework.telemetry.metadata import RunMetadata
 from framework.telemetry.ring import pid_alive
-from framework.trial.mcap_io import TrialWriter
+from framework.trial.mcap_io import TrialWriter, read_record
 from framework.trial.model import (
     RECORD_FILE,
     TrialInfo,
@@ -137,12 +138,19 @@ class Recorder:
         writer.add_metadata("ring", {"json": json.dumps(self.info.ring)})
         writer.add_metadata("config", {"json": json.dumps(self.info.config)})
         write_trial_info(self.trial_dir, self.info)
+        write_error: OSError | None = None
         try:
-            reason = self._record(reader, writer)
+            try:
+                reason = self._record(reader, writer)
+            finally:
+                self._drain(reader, writer)
+                writer.finish()
+        except OSError as exc:  # disk full, a file size limit, the disk gone
+            write_error = exc
         finally:
-            self._drain(reader, writer)
-            writer.finish()
             reader.close()
+        if write_error is not None:
+            self._write_failed(writer, write_error)
         self.info.stop_utc = utc_now()
         self.info.stop_reason = reason
         self.info.ticks_recorded = writer.ticks_written
@@ -157,6 +165,24 @@ class Recorder:
                                loss.ticks_lost, loss.events_lost, reason,
                                database=db.url if db is not None else "",
                                database_error=self.registration.error)
+
+    def _write_failed(self, writer: TrialWriter, exc: OSError) -> None:
+        """The record cannot be written: say so in trial.json (if it still can be written)
+        and raise :class:`RecorderError` naming the file, the cause and how many ticks are
+        on disk, instead of a traceback. The cut record keeps every complete chunk."""
+        writer.abandon()
+        on_disk = 0
+        with contextlib.suppress(Exception):  # read back: exactly what a reader will find
+            on_disk = int(read_record(writer.path).ticks.shape[0])
+        cause = f"[Errno {exc.errno}] {exc.strerror}" if exc.errno else str(exc)
+        self.info.stop_utc = utc_now()
+        self.info.stop_reason = (f"record write failed after {on_disk} ticks on disk: {cause} "
+                                 "(disk full or a file size limit)")
+        self.info.ticks_recorded = on_disk
+        with contextlib.suppress(OSError):
+            write_trial_info(self.trial_dir, self.info)
+        raise RecorderError(f"cannot write {writer.path}: {cause}; {on_disk} ticks are on disk; once there is "
+                            f"space, `prosthesis trials repair {self.trial_dir}` makes the record whole")
 
     def _record(self, reader: TelemetryReader, writer: TrialWriter) -> str:
         stop_since: float | None = None
