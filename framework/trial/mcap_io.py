@@ -26,8 +26,8 @@ from typing import IO, TYPE_CHECKING, Any
 import msgspec
 import numpy as np
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from framework.config.device import DeviceSpec
@@ -248,28 +248,48 @@ def read_record(path: Path) -> RecordData:
     complete = False
     error = ""
     specs = channel_by_topic()
+    skipped = 0  # chunks whose bytes are damaged (their CRC or their compression fails)
+
+    def take(record: Any, body: Any = None) -> None:
+        # the first copy: the summary section repeats schemas and channels, and a damaged
+        # repeat must not replace the good one the messages were read with
+        if isinstance(record, Schema):
+            schemas.setdefault(record.id, record)
+        elif isinstance(record, Channel):
+            channels.setdefault(record.id, record)
+        elif isinstance(record, Metadata):
+            metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Message):
+            topic = channels[record.channel_id].topic
+            if body is None:
+                body = msgspec.json.decode(record.data)
+            if topic == EVENT_TOPIC:
+                events.append(body)
+            elif topic in specs:
+                seq = int(body[SEQ_KEY])
+                if seq in messages[topic]:
+                    duplicates[topic] += 1
+                messages[topic][seq] = body
+
     with path.open("rb") as stream:
-        reader = StreamReader(stream, validate_crcs=True)
+        # chunks are opened here, one by one: a damaged chunk (a flipped bit on the disk) costs
+        # its own ticks only, and every chunk after it is still read
+        reader = StreamReader(stream, emit_chunks=True, validate_crcs=True)
         try:
             for record in reader.records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Metadata):
-                    metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Footer):
+                if isinstance(record, Footer):
                     complete = True
-                elif isinstance(record, Message):
-                    topic = channels[record.channel_id].topic
-                    if topic == EVENT_TOPIC:
-                        events.append(msgspec.json.decode(record.data))
-                    elif topic in specs:
-                        body = msgspec.json.decode(record.data)
-                        seq = int(body[SEQ_KEY])
-                        if seq in messages[topic]:
-                            duplicates[topic] += 1
-                        messages[topic][seq] = body
+                elif isinstance(record, Chunk):
+                    try:
+                        decoded = [(r, msgspec.json.decode(r.data) if isinstance(r, Message) else None)
+                                   for r in breakup_chunk(record, validate_crc=True)]
+                    except Exception:  # any decoding error of damaged bytes (zstd, CRC, JSON)
+                        skipped += 1
+                        continue
+                    for r, body in decoded:
+                        take(r, body)
+                else:
+                    take(record)
         except (EndOfFile, CRCValidationError, struct.error) as exc:
             # A crash cut the file: keep what the complete chunks hold.
             error = f"{type(exc).__name__}: record ends early (the recorder was killed?)"
@@ -277,9 +297,19 @@ def read_record(path: Path) -> RecordData:
             if not channels:
                 raise RecordError(f"{path} is not a readable MCAP file: {exc}") from exc
             error = f"{type(exc).__name__}: {exc}"
+        except Exception as exc:  # damaged bytes outside a chunk (a metadata record, the summary)
+            if not channels:
+                raise RecordError(f"{path} is not a readable MCAP file: {type(exc).__name__}: {exc}") from exc
+            error = f"{type(exc).__name__}: the record is damaged after this point: {exc}"[:300]
+    if skipped:
+        complete = False  # what a reader finds is not what was written: repair rewrites it
+        error = f"{skipped} damaged chunk(s) skipped" + (f"; {error}" if error else "")
     ticks, incomplete = _assemble(messages)
-    schema_json = {channels[c].topic: json.loads(schemas[channels[c].schema_id].data)
-                   for c in channels if channels[c].schema_id in schemas}
+    schema_json: dict[str, dict[str, Any]] = {}
+    for channel in channels.values():
+        if channel.schema_id in schemas:
+            with contextlib.suppress(ValueError):  # a damaged schema: its topic has none
+                schema_json[channel.topic] = json.loads(schemas[channel.schema_id].data)
     return RecordData(ticks=ticks, events=events, metadata=metadata, complete=complete,
                       duplicates=dict(duplicates), incomplete_ticks=incomplete,
                       schemas=schema_json, error=error)

@@ -203,6 +203,9 @@ def replay_trial(trial_dir: Path, controller: str, overrides: list[str] | None =
         raise ReplayError(f"trial {trial_dir} has no recorded ticks")
     config = replay_config(info.config, controller, overrides or [], registry)
     notes = []
+    if not data.complete:
+        notes.append(f"the record is cut or damaged ({data.error or 'no footer'}): "
+                     f"replayed the {len(ticks)} ticks it holds")
     gaps = int(np.count_nonzero(np.diff(ticks["seq"].astype(np.int64)) != 1))
     if gaps or int(ticks["seq"][0]) != 0:
         notes.append("the record has gaps or starts late: estimator and controller state may differ")
