@@ -509,7 +509,7 @@ class ControlLoop:
         for command in self.mailbox.poll():
             name = cmds.command_name(command)
             who = f"operator:{command.who}"[:32]
-            error = self._handlers[type(command)](t, command, who)
+            error = self.mailbox.refusal(command) or self._handlers[type(command)](t, command, who)
             kind = "command_rejected" if error else "command_applied"
             self._event(t, kind, f"{command.id} {name}{': ' + error if error else ''}", command.who,
                         ref=command.id)

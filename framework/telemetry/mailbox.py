@@ -31,6 +31,7 @@ from framework.telemetry.commands import (
     Command,
     CommandError,
     Estop,
+    Reset,
     build_command,
     decode_command,
     encode_command,
@@ -71,6 +72,13 @@ def estop_path(name: str) -> Path:
 
 
 _UCRED = struct.Struct("3i")  # pid, uid, gid (SCM_CREDENTIALS)
+#: SO_TIMESTAMPNS / SCM_TIMESTAMPNS (Linux, asm-generic and x86: 35; the socket module has no
+#: name for it): the kernel stamps each datagram's arrival, the one order both sockets share
+_SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("qq")
+_ANCILLARY = socket.CMSG_SPACE(_UCRED.size) + socket.CMSG_SPACE(_TIMESPEC.size)
+RESET_BEFORE_ESTOP = ("reset refused: it was sent {ago_ms:.3f} ms before the latest e-stop; only a reset "
+                      "sent after an e-stop clears it")
 #: At most this many datagrams per socket and tick: the whole kernel queue (10 by
 #: default) many times over, yet bounded so a flood cannot stretch a tick.
 DRAIN_MAX = 64
@@ -95,6 +103,8 @@ def _bind_private(path: Path) -> socket.socket:
         os.umask(old)
     os.chmod(path, 0o600)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
+    with contextlib.suppress(OSError):  # without it, a reset never clears an e-stop of the same poll
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
     sock.setblocking(False)
     return sock
 
@@ -114,6 +124,11 @@ class MailboxServer:
         self._estop = _bind_private(self.estop_path)
         self.rejected: list[tuple[bytes, str]] = []
         self._allowed = {0, os.getuid()}
+        #: arrival (kernel, ns) of the newest e-stop read; a reset that arrived before it was
+        #: sent before it, and must not clear it: the command queue is read after the e-stop
+        #: socket and may lag it by ticks under a flood, so the read order is not the send order
+        self.last_estop_ns = -1
+        self._refused: dict[int, str] = {}  # id() of a command poll returned -> why it is refused
         # One poll(2) with a zero timeout tells whether either socket holds a datagram: the
         # common tick (nothing sent) costs one syscall instead of two recvmsg calls that
         # each raise BlockingIOError (about 4 us a tick together).
@@ -125,13 +140,17 @@ class MailboxServer:
         commands: list[Command] = []
         for _ in range(limit):
             try:
-                raw, ancillary, _flags, _addr = sock.recvmsg(MAX_DATAGRAM + 1, socket.CMSG_SPACE(_UCRED.size))
+                raw, ancillary, _flags, _addr = sock.recvmsg(MAX_DATAGRAM + 1, _ANCILLARY)
             except (BlockingIOError, InterruptedError):
                 break
             uid = None
+            arrival = -1
             for level, kind, data in ancillary:
                 if level == socket.SOL_SOCKET and kind == socket.SCM_CREDENTIALS and len(data) >= _UCRED.size:
                     uid = _UCRED.unpack(data[:_UCRED.size])[1]
+                elif level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack(data[:_TIMESPEC.size])
+                    arrival = sec * 1_000_000_000 + nsec
             if uid not in self._allowed:
                 self.rejected.append((raw[:64], f"sender uid {uid} is not this user: ignored"))
                 continue
@@ -143,11 +162,25 @@ class MailboxServer:
             if only_estop and not isinstance(command, Estop):
                 self.rejected.append((raw[:64], "only estop is accepted on the e-stop socket"))
                 continue
+            if arrival < 0:  # no kernel stamp: the read time (the order of reading, as before)
+                arrival = time.time_ns()
+            if only_estop:
+                self.last_estop_ns = max(self.last_estop_ns, arrival)
+            elif isinstance(command, Reset) and arrival < self.last_estop_ns:
+                ago = (self.last_estop_ns - arrival) / 1e6
+                self._refused[id(command)] = RESET_BEFORE_ESTOP.format(ago_ms=ago)
             commands.append(command)
         return commands
 
+    def refusal(self, command: Command) -> str | None:
+        """Why the mailbox refuses ``command`` of the last :meth:`poll` (a reset sent before
+        an e-stop), or None: the loop answers it as rejected instead of handling it."""
+        return self._refused.get(id(command)) if self._refused else None
+
     def poll(self, max_commands: int = DRAIN_MAX) -> list[Command]:
         """E-stops first (their own socket), then the command queue, both drained."""
+        if self._refused:
+            self._refused.clear()
         ready = self._poller.poll(0)
         if not ready:
             return []
