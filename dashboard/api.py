@@ -114,7 +114,12 @@ def create_app(dash: Dashboard) -> FastAPI:
 
     async def send(who: Principal, cmd: str, wait_s: float, track: dict[str, Any] | None = None,
                    **args: Any) -> CommandStatus:
-        pending = dash.commands.send(cmd, who.who, track=track, **args)
+        if cmd == "estop":  # its own socket, never full behind other commands: sent at once
+            pending = dash.commands.send(cmd, who.who, track=track, **args)
+        else:
+            # a full queue is retried (MailboxClient.RETRY_S) with sleeps: in a worker thread,
+            # so a flood of requests waiting for room never stops the server (and the e-stop)
+            pending = await asyncio.to_thread(dash.commands.send, cmd, who.who, track=track, **args)
         if wait_s > 0:
             await asyncio.to_thread(pending.done.wait, wait_s)
         return _status(pending)

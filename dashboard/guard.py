@@ -32,6 +32,11 @@ from urllib.parse import parse_qsl
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+#: The largest request body the API takes: every body it has is a few hundred bytes (a login,
+#: gains, a note). FastAPI reads and parses a body before any route's dependency (so before
+#: authentication): without a bound, anyone who reaches the port could fill the dashboard's
+#: memory or hold its event loop parsing, the process that serves the e-stop button.
+MAX_BODY_BYTES = 64 * 1024
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 TOKEN_IN_URL = ("tokens in URLs are refused: send 'Authorization: Bearer <token>' "
                 "or log in at /login for the session cookie")
@@ -123,7 +128,37 @@ class Guard:
         if kind == "websocket":
             await self.app(scope, receive, send)
             return
+        if scope.get("method", "GET") in STATE_CHANGING or "content-length" in headers \
+                or "transfer-encoding" in headers:
+            body = await self._bounded_body(headers, receive)
+            if body is None:
+                await self._refuse(scope, receive, send, 413,
+                                   f"request body is larger than {MAX_BODY_BYTES} bytes: refused")
+                return
+            receive = _replay(body, receive)
         await self.app(scope, receive, self._with_headers(scope, send))
+
+    @staticmethod
+    async def _bounded_body(headers: dict[str, str], receive: Receive) -> bytes | None:
+        """The whole request body, or None once it is known to be over the bound (from its
+        ``Content-Length`` before reading anything, or while reading a chunked one)."""
+        declared = headers.get("content-length", "")
+        if declared.strip().isdigit() and int(declared) > MAX_BODY_BYTES:
+            return None
+        parts: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # the client went away: the app sees an empty body
+                break
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > MAX_BODY_BYTES:
+                return None
+            parts.append(chunk)
+            if not message.get("more_body", False):
+                break
+        return b"".join(parts)
 
     def _headers(self, scope: Scope) -> list[tuple[bytes, bytes]]:
         path = str(scope.get("path", ""))
@@ -162,3 +197,16 @@ class Guard:
             await send({"type": "websocket.http.response.body", "body": body})
         else:
             await send({"type": "websocket.close", "code": 4000 + status, "reason": detail[:120]})
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    """A ``receive`` that gives the app the body already read, then the connection's own."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+    return replay

@@ -1,0 +1,71 @@
+"""Request bodies are bounded before anything reads them (red team, session 22).
+
+Found: FastAPI reads and parses a request's body before the route's dependencies run, so
+before authentication: anyone who reached the port could make the dashboard (the process that
+serves the e-stop button) buffer and parse a body of any size. Now the guard refuses a body
+over ``MAX_BODY_BYTES`` with 413: from its ``Content-Length`` before a byte of it is read, or
+while reading a chunked one. A real uvicorn server on 127.0.0.1, raw sockets and httpx.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from collections.abc import Iterator
+
+import httpx
+import pytest
+
+from dashboard.guard import MAX_BODY_BYTES
+from dashboard.server import Dashboard
+from tests.dashboard.conftest import OP
+from tests.dashboard.test_security import Served
+from tests.waiting import DEFAULT_TIMEOUT_S
+
+
+@pytest.fixture
+def server(dash: Dashboard) -> Iterator[Served]:
+    with Served(dash) as running:
+        yield running
+
+
+def _response_head(sock: socket.socket) -> bytes:
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = sock.recv(4096)
+        if not chunk:
+            break
+        data += chunk
+    return data
+
+
+def test_a_declared_huge_body_is_413_before_it_is_sent_and_without_credentials(server: Served) -> None:
+    with socket.create_connection(("127.0.0.1", server.port), timeout=DEFAULT_TIMEOUT_S) as sock:
+        # headers only: the body is never sent; before, the server waited to read 1 GB of it
+        sock.sendall(b"POST /api/trial/mark HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                     b"Content-Length: 1000000000\r\n\r\n")
+        head = _response_head(sock)
+    assert head.startswith(b"HTTP/1.1 413"), head[:200]
+    body = head.split(b"\r\n\r\n", 1)[1]
+    assert f"larger than {MAX_BODY_BYTES} bytes".encode() in body or body == b""  # the detail may follow
+
+
+def test_a_chunked_body_over_the_bound_is_413(server: Served) -> None:
+    def chunks() -> Iterator[bytes]:
+        yield b'{"note": "'
+        for _ in range(MAX_BODY_BYTES // 1024 + 2):
+            yield b"x" * 1024
+        yield b'"}'
+
+    resp = httpx.post(f"{server.base}/api/trial/mark", content=chunks(),
+                      headers={**OP, "Content-Type": "application/json"}, timeout=DEFAULT_TIMEOUT_S)
+    assert resp.status_code == 413  # before: the whole body read, then 422 from the model
+    assert f"larger than {MAX_BODY_BYTES} bytes" in resp.json()["detail"]
+
+
+def test_a_body_within_the_bound_still_reaches_its_route(server: Served) -> None:
+    note = "y" * 100
+    resp = httpx.post(f"{server.base}/api/trial/mark", content=json.dumps({"note": note}).encode(),
+                      headers={**OP, "Content-Type": "application/json"}, timeout=DEFAULT_TIMEOUT_S)
+    assert resp.status_code == 409  # the route ran: no loop is listening in this test
+    assert "control loop" in resp.json()["detail"]
