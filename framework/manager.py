@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -99,6 +100,64 @@ def _finite(torque: dict[str, float], joints: tuple[str, ...]) -> bool:
         if not math.isfinite(torque.get(joint, math.nan)):
             return False
     return True
+
+
+_U8, _U32 = 255, 2**32 - 1
+_QP_STATUSES = frozenset(int(status) for status in QpStatus)  # what readers decode (QpStatus(value))
+#: QpStatus values are 0..n: a range compare on the fast path (an IntEnum's hash is Python code)
+_QP_MAX = max(_QP_STATUSES) if _QP_STATUSES == set(range(len(_QP_STATUSES))) else -1
+
+
+def _unrecordable(output: ControllerOutput) -> str:
+    """Why the tick record cannot hold this output's own fields, or "" (the common case is
+    type checks only, ~0.5 us). A plugin that returned, say, ``qp_iterations=2**70`` or a
+    string CLF value passed the torque checks and then failed the publish stage every tick: 25
+    ticks later the run stopped. Such an output is a failed update (the fallback takes over)."""
+    o = output
+    if (type(o.clf_v) is float and type(o.clf_vdot) is float and type(o.clf_bound) is float
+            and type(o.delta) is float and type(o.solve_time_s) is float and 0 <= o.qp_status <= _QP_MAX
+            and type(o.qp_iterations) is int and 0 <= o.qp_iterations <= _U32
+            and type(o.contact_domain) is int and -1 <= o.contact_domain <= _U8):
+        for value in o.desired_rad.values():
+            if type(value) is not float:
+                return _unrecordable_checked(o)
+        for value in o.desired_vel_rad_s.values():
+            if type(value) is not float:
+                return _unrecordable_checked(o)
+        return ""
+    return _unrecordable_checked(o)
+
+
+def _unrecordable_checked(output: ControllerOutput) -> str:
+    """:func:`_unrecordable` off its fast path: every field converted as the record will."""
+    for name in ("clf_v", "clf_vdot", "clf_bound", "delta", "solve_time_s"):
+        value = getattr(output, name)
+        try:
+            float(value)
+        except (TypeError, ValueError, OverflowError):
+            return f"output field {name}={value!r:.40} is not a number"
+    try:
+        known = output.qp_status in _QP_STATUSES
+    except TypeError:  # unhashable
+        known = False
+    if not known:
+        return f"output field qp_status={output.qp_status!r:.40} is not a QpStatus"
+    for name, low, high in (("qp_iterations", 0, _U32), ("contact_domain", -1, _U8)):
+        value = getattr(output, name)
+        try:
+            number = operator.index(value)
+        except TypeError:
+            return f"output field {name}={value!r:.40} is not an integer"
+        if not low <= number <= high:
+            return f"output field {name}={number:.3g} is outside {low}..{high}"
+    for values in (output.desired_rad, output.desired_vel_rad_s):
+        for joint in ("knee", "ankle"):  # the record's joints; other keys are not recorded
+            value = values.get(joint, 0.0)
+            try:
+                float(value)
+            except (TypeError, ValueError, OverflowError):
+                return f"output {joint} set-point {value!r:.40} is not a number"
+    return ""
 
 
 def _lifecycle(call: Callable[..., object], *args: Any) -> str:
@@ -403,6 +462,9 @@ class ControllerManager:
                     elif not _finite(output.torque_nm, joints):
                         reason = "non-finite torque"
                         failed = True
+                    elif why := _unrecordable(output):
+                        reason = why
+                        failed = True
                     elif slot.fallback_active:
                         self._leave_fallback(slot, t_s)
                 except Exception as exc:
@@ -439,6 +501,9 @@ class ControllerManager:
                     failed = True
                 elif not _finite(output.torque_nm, joints):
                     reason = "non-finite torque"
+                    failed = True
+                elif why := _unrecordable(output):
+                    reason = why
                     failed = True
                 else:
                     if slot.fallback_active:
@@ -514,7 +579,7 @@ class ControllerManager:
         if fallback is not None and slot.fallback_live:
             try:
                 output = fallback.update(inputs)
-                if output.ok and _finite(output.torque_nm, joints):
+                if output.ok and _finite(output.torque_nm, joints) and not _unrecordable(output):
                     slot.fallback_failed = False
                     return output, True, failed
             except Exception as exc:
