@@ -105,7 +105,7 @@ def _finite(torque: dict[str, float], joints: tuple[str, ...]) -> bool:
 _U8, _U32 = 255, 2**32 - 1
 _QP_STATUSES = frozenset(int(status) for status in QpStatus)  # what readers decode (QpStatus(value))
 #: QpStatus values are 0..n: a range compare on the fast path (an IntEnum's hash is Python code)
-_QP_MAX = max(_QP_STATUSES) if _QP_STATUSES == set(range(len(_QP_STATUSES))) else -1
+_QP_MAX = max(_QP_STATUSES) if set(range(len(_QP_STATUSES))) == _QP_STATUSES else -1
 
 
 def _unrecordable(output: ControllerOutput) -> str:

@@ -198,11 +198,44 @@ def load_config(path: str | Path, overrides: list[str] | None = None,
     data["source_file"] = str(file)
     data["base_dir"] = str(base_dir)
     config = validate_model(RunConfig, data, str(file), lines)
+    if config.gait is not None:
+        check_gait_range(config, str(file), lines.get(("gait",)))
     if check_plugins:
         from framework.registry import default_registry
 
         validate_plugins(config, default_registry(), lines)
     return config
+
+
+#: tau samples a gait's curves are checked at (Bezier curves are smooth: between samples a
+#: curve moves by far less than the limits' tolerance of interest)
+GAIT_CHECK_POINTS = 1001
+
+
+def check_gait_range(config: RunConfig, file: str, line: int | None = None) -> None:
+    """Every curve of the run's gait stays within the device's joint range, or
+    :class:`ConfigError` naming the curve, where it leaves and by how much. A gait that asks
+    for a knee angle the device cannot reach passed validation and left the safety layer's
+    joint-limit guard to fight the controller every step (the soft limits, the range less
+    ``safety.joint_limit_margin_rad``, are the guard's business: gaits may touch them)."""
+    import numpy as np
+
+    from framework.gait import DOMAIN_KEYS, load_gait  # framework.gait imports this module
+
+    assert config.gait is not None
+    gait = load_gait(config.gait)
+    tau = np.linspace(0.0, 1.0, GAIT_CHECK_POINTS)
+    for (domain, joint), curve in gait.curves.items():
+        spec = getattr(config.device.joints, joint)
+        values = curve.values(tau)
+        low, high = spec.position_min_rad, spec.position_max_rad
+        bad = ~np.isfinite(values) | (values < low) | (values > high)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ConfigError.single(
+                file, "gait", f"{config.gait}: the {DOMAIN_KEYS[domain]} {joint} curve reaches {values[i]:.3f} rad "
+                f"at tau {tau[i]:.3f}, outside the device's {joint} range {low} .. {high} rad "
+                f"({config.device.name})", line)
 
 
 def validate_plugins(config: RunConfig, registry: Any, lines: LineMap | None = None) -> None:

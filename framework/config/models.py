@@ -61,6 +61,16 @@ class ControllersConfig(StrictModel):
 
     @model_validator(mode="after")
     def _order_matches_slots(self) -> ControllersConfig:
+        # a given order must name slots, once each: a typo ("ankel") used to be dropped and its
+        # slot appended last, so the knee ran without the ankle's torque; a name twice ran
+        # that controller twice a tick. The default order may name slots this run lacks.
+        if "order" in self.model_fields_set:
+            unknown = [s for s in self.order if s not in self.slots]
+            twice = sorted({s for s in self.order if self.order.count(s) > 1})
+            if unknown or twice:
+                problem = (f"{', '.join(repr(s) for s in unknown)} not a configured slot" if unknown
+                           else f"{', '.join(repr(s) for s in twice)} given more than once")
+                raise ValueError(f"order: {problem} (slots: {', '.join(self.slots) or 'none'})")
         order = [s for s in self.order if s in self.slots]
         missing = [s for s in self.slots if s not in order]
         object.__setattr__(self, "order", order + missing)

@@ -24,8 +24,8 @@ from mcap.records import ChunkIndex
 from mcap.stream_reader import StreamReader
 
 from framework.trial.mcap_io import RecordData, RecordError, TrialWriter, read_record
-from framework.trial.replay import replay_trial
 from framework.trial.repair import repair_trial
+from framework.trial.replay import replay_trial
 from tests.trials.conftest import write_config
 from tests.trials.synthetic import REPO, synthetic_ticks
 from tests.trials.test_schemas import assert_ticks_equal
@@ -63,7 +63,7 @@ def read_or_refuse(path: Path) -> RecordData | None:
 
 
 def test_a_cut_at_any_byte_reads_back_as_a_prefix(record: tuple[bytes, np.ndarray], tmp_path: Path) -> None:
-    raw, ticks = record
+    raw, _ = record
     path = tmp_path / "cut.mcap"
     for cut in range(0, len(raw), max(1, len(raw) // 150)):
         path.write_bytes(raw[:cut])
@@ -75,7 +75,7 @@ def test_a_cut_at_any_byte_reads_back_as_a_prefix(record: tuple[bytes, np.ndarra
 
 
 def test_seeded_byte_flips_are_data_or_a_record_error(record: tuple[bytes, np.ndarray], tmp_path: Path) -> None:
-    raw, ticks = record
+    raw, _ = record
     path = tmp_path / "flip.mcap"
     rng = random.Random(22)
     outcomes = {"read": 0, "refused": 0}

@@ -29,6 +29,12 @@ LIMIT_BYTES = 250_000
 BLOCK = 100
 
 
+def ticks_on_disk(trial_dir: Path) -> int:
+    """Ticks in the (growing) record; the recorder opens it just after it attached."""
+    path = trial_dir / RECORD_FILE
+    return len(read_record(path).ticks) if path.is_file() else 0
+
+
 def _limit_file_size() -> None:
     resource.setrlimit(resource.RLIMIT_FSIZE, (LIMIT_BYTES, LIMIT_BYTES))
 
@@ -50,8 +56,8 @@ def test_a_full_disk_is_one_clear_error_and_keeps_every_flushed_tick(tmp_path: P
             for i in range(start, start + BLOCK):
                 writer.ticks.publish(ticks[i])
 
-            def flushed_or_failed() -> bool:
-                return proc.poll() is not None or len(read_record(trial_dir / RECORD_FILE).ticks) >= start + BLOCK
+            def flushed_or_failed(end: int = start + BLOCK) -> bool:
+                return proc.poll() is not None or ticks_on_disk(trial_dir) >= end
 
             wait_until(flushed_or_failed, what="the block on disk or the recorder gone")
             if proc.poll() is not None:
