@@ -297,6 +297,17 @@ class BipedControllerConfig(StrictModel):
     #: the knee-keyed hip extension at most ``hip_extension_max_nm_per_kg`` either way. It
     #: reads the body's speed, not the prosthesis knee, so it is the same for any partner.
     prosthesis_speed_feedback: bool = False
+    #: Where the speed law's reaction on the pelvis goes (biped.md, "Fourth candidate"):
+    #: "torso" (as the sixth step ran it: the residual hip alone, the torso takes it) or
+    #: "swing_hip": the intact swing hip applies the opposite moment, so the two hip moments
+    #: on the pelvis cancel and the torso law is left as it is (a stance-hip push paired with a
+    #: swing-hip pull, the scissor of the legs in walking).
+    prosthesis_speed_reaction: Literal["torso", "swing_hip"] = "torso"
+    #: The torso law's target (biped.md, "Fifth candidate"): "gait", the gait's torso pitch at
+    #: the phase (its 0.27 rad swing per stride), or "mean": the gait's stride-mean pitch, held
+    #: fixed in the world frame as SIMBICON holds the torso (Yin et al. 2007; the human trunk's
+    #: sagittal pitch moves a few degrees over a stride, Thorstensson et al. 1984) [verify].
+    torso_target: Literal["gait", "mean"] = "gait"
     knee_tolerance_rad: float = Field(0.12, ge=0.0, le=1.0)
     #: Wait for the prosthesis (biped.md, "Waiting for the knee"): in human stance, while the
     #: swinging prosthesis knee is flexed beyond the gait's at this phase by more than the
@@ -351,6 +362,25 @@ class BipedControllerConfig(StrictModel):
     #: ahead of the hip than sqrt(v^2 - v_min^2) / omega (linear inverted pendulum's orbital
     #: energy, Kajita et al. 2001: the body then passes over the foot at v_min or faster).
     prosthesis_step_bound: bool = False
+    #: Foot placement from the prosthesis's own landing point (biped.md, "Seventh step"): in
+    #: human stance, once a landing may end it (``min_domain_fraction`` of the domain) and while
+    #: the prosthesis swings, the residual hip's thigh target is kept at or behind the pitch that
+    #: puts the prosthesis ankle, at the knee angle the person sees, no further ahead of the hip
+    #: than v / omega - b: the extrapolated centre of mass (Hof et al. 2005) less the gait's own
+    #: margin b at its prosthesis strike (foot placement at a constant offset from it, Hof 2008)
+    #: [verify]. It reads the body's speed and the knee as worn, not the prosthesis controller.
+    prosthesis_landing_placement: bool = False
+    #: The person's sense of which foot carries them (biped.md, "Seventh step"): a foot is felt
+    #: loaded at once (leg muscles are active before contact) and unloaded only once it has
+    #: carried nothing for this long, the latency of the automatic postural responses of leg
+    #: muscles (90-100 ms; Nashner 1977, Horak & Nashner 1986) [verify]; every load rule of the
+    #: controller (gains, torso support, push-off, the weight transfer) reads it; the domain
+    #: switches keep the plant-rate strikes. 0: the plant-rate load, as before.
+    load_release_s: float = Field(0.0, ge=0.0, le=0.5)
+    #: Which feet the release applies to: "both", or "stance": only the foot the person expects
+    #: to carry them (the domain's stance foot); the other foot's lift (a planned toe-off) and
+    #: load are felt at once (biped.md, "Third candidate").
+    load_release_feet: Literal["both", "stance"] = "both"
     #: Speed held by the intact stance leg in human single support (biped.md, "Speed in human
     #: stance"): a horizontal virtual force on the hip, m w (v_gait - v) with w the PD bandwidth
     #: (the stance QP's speed task), by the leg's joints through the Jacobian of the hip over
@@ -521,6 +551,9 @@ class BipedController:
         self.omega = math.sqrt(GRAVITY / hip_z)
         # the gait's lowest forward hip speed in prosthesis stance, the prosthesis leg extended
         self.v_min_ps = float(np.min(domains["ps"].qd[0]))
+        # the gait's torso pitch averaged over the stride in time (torso_target: mean)
+        self.torso_mean = float(sum(np.trapezoid(d.q[2], d.s) * d.duration_s for d in domains.values())
+                                / sum(d.duration_s for d in domains.values()))
         self.prosthesis_leg = self.residual_length + links.socket.length_m + links.shank.length_m
         self.config = config
         self.rows = _actuated_rows(report)
@@ -708,6 +741,10 @@ class BipedController:
                 and not loaded["prosthesis"]:
             # the thigh no further forward than the extended prosthesis landing d_max ahead
             thigh_ref = max(thigh_ref, -math.asin(min(self.step_bound(float(v[0])) / self.prosthesis_leg, 1.0)))
+        if c.prosthesis_landing_placement and single and swing == _RES and dom.stance_foot == "human" \
+                and not loaded["prosthesis"] and s >= c.min_domain_fraction:
+            # the prosthesis ankle, at the knee it has now, no further ahead than v / omega - b
+            thigh_ref = max(thigh_ref, self.prosthesis_thigh_for(self.landing_reach(float(v[0])), prosthesis_knee))
         thigh_dot_ref = qdr[2] - qdr[swing]
         err[swing - 3] = q[2] - thigh_ref - q[swing]      # hip target = torso - thigh target
         derr[swing - 3] = v[2] - thigh_dot_ref - v[swing]
@@ -722,10 +759,14 @@ class BipedController:
         # (both turn about -y), so stance hip = torso torque - swing hip (Yin et al. 2007).
         torso_law = loaded[support] or not c.torso_needs_load
         kt, dt = self.gains["torso"]
-        tau_torso = float(kt[0] * (qr[2] - q[2]) + dt[0] * (qdr[2] - v[2]))
+        if c.torso_target == "mean":
+            tau_torso = float(kt[0] * (self.torso_mean - q[2]) - dt[0] * v[2])
+        else:
+            tau_torso = float(kt[0] * (qr[2] - q[2]) + dt[0] * (qdr[2] - v[2]))
         if torso_law:
             u[stance - 3] = tau_torso + c.feedforward * (tau_r[0] + tau_r[3]) - u[swing - 3]
         extension = 0.0
+        speed_law = False
         if c.hip_extension_nm_per_rad > 0.0 and dom.stance_foot == "prosthesis" and loaded["prosthesis"]:
             # a flexing prosthesis knee under load: the residual hip extends (pushes the thigh
             # back, which with the foot planted extends the knee); a positive hip angle is
@@ -739,10 +780,16 @@ class BipedController:
             # speed (extension pushes the foot back, the ground the hip forward): F times the
             # strut's height (the gait's hip height); negative (flexion) brakes a body faster
             # than the gait
+            knee_part = extension
             extension += self.speed_force(v_ref - vel) * float(qr[1])
+            speed_law = True
         if extension != 0.0:
             cap = c.hip_extension_max_nm_per_kg * self.subject_mass_kg
-            u[_RES - 3] -= min(max(extension, -cap), cap)
+            applied = min(max(extension, -cap), cap)
+            u[_RES - 3] -= applied
+            if speed_law and c.prosthesis_speed_reaction == "swing_hip":
+                # the speed law's share of the moment, its reaction taken by the swing hip
+                u[_HIP - 3] += applied - min(knee_part, cap)
         # d(-u)/d(v) of each joint's own PD for the linearly implicit step (0 for the stance
         # hip, whose torque is the torso's and not its own); the limits are applied in the step
         self.implicit_damping[:] = kd + kp * dt_step
@@ -754,6 +801,21 @@ class BipedController:
         """How far ahead of the hip a foot may land for a body at ``speed`` to pass over it at
         the gait's lowest prosthesis-stance speed or faster: sqrt(v^2 - v_min^2) / omega."""
         return math.sqrt(max(speed * speed - self.v_min_ps ** 2, 0.0)) / self.omega
+
+    def landing_reach(self, speed: float) -> float:
+        """How far ahead of the hip the landing prosthesis ankle may be for a body at ``speed``
+        (``prosthesis_landing_placement``): the extrapolated centre of mass v / omega less the
+        gait's own margin at its prosthesis strike (the gait's landing at the gait's speed)."""
+        return speed / self.omega - self.landing_margin
+
+    def prosthesis_thigh_for(self, dx: float, knee: float) -> float:
+        """The residual thigh's world pitch that puts the prosthesis ankle ``dx`` ahead of the hip
+        at prosthesis knee angle ``knee``: -L1 sin(phi) - L2 sin(phi + knee) = dx (L1 hip -> knee,
+        L2 the shank; the reach clipped to the leg's)."""
+        l1, l2 = self.residual_length + self.socket_length, self.prosthesis_shank_length
+        a, b = l1 + l2 * math.cos(knee), l2 * math.sin(knee)
+        r = math.hypot(a, b)
+        return math.asin(min(max(-dx / r, -1.0), 1.0)) - math.atan2(b, a)
 
     def speed_force(self, dv: float) -> float:
         """The speed task's horizontal force on the hip [N]: m w dv, w the PD bandwidth."""
@@ -824,11 +886,7 @@ class BipedController:
         shank)."""
         g, table = self._gait_prosthesis_dx
         dx = float(np.interp(s, g, table)) + shift
-        l1, l2 = self.residual_length + self.socket_length, self.prosthesis_shank_length
-        a, b = l1 + l2 * math.cos(knee), l2 * math.sin(knee)
-        r = math.hypot(a, b)
-        phi = math.asin(min(max(-dx / r, -1.0), 1.0)) - math.atan2(b, a)
-        return float(self.body.q[2]) - phi
+        return float(self.body.q[2]) - self.prosthesis_thigh_for(dx, knee)
 
     def state_phase(self, key: str, d: float) -> float:
         """Phase of domain ``key`` from the hip's forward position over the stance ankle (the
@@ -877,6 +935,10 @@ class BipedController:
         dom = self.domains["hs"]
         self._gait_prosthesis_dx = (dom.s, np.array([prosthesis_ankle(dom.q[:, i], dom.qd[:, i])[0] - dom.q[0, i]
                                                      for i in range(dom.s.size)]))
+        # the gait's margin at its prosthesis strike: extrapolated hip x + v / omega over the
+        # landing ankle (prosthesis_landing_placement; ~0.04 m on the second-pass gait)
+        d0, v0 = self.hip_over_ankle("ps", 0.0)
+        self.landing_margin = d0 + v0 / self.omega
 
 
 # ---------------------------------------------------------------------------- the human
@@ -922,6 +984,7 @@ class BipedHuman(Human):
         self._accepting_since: float | None = None   # the prosthesis has held the share since
         self._stride_s = sum(d.duration_s for d in self.domains.values())
         self._prosthesis_fz = 0.0
+        self._last_loaded = {"human": -math.inf, "prosthesis": -math.inf}   # load_release_s
         self._prosthesis_ankle = (0.0, 0.0)
         self._prosthesis_knee = 0.0
         self._s = 0.0
@@ -1131,7 +1194,8 @@ class BipedHuman(Human):
     def _control(self, t: float, dt: float) -> FloatArray:
         if self.config.controller.hold_pose:
             return self.controller.hold(dt)
-        loaded = {"human": self.body.fz > CONTACT_OFF_N, "prosthesis": self._prosthesis_fz > CONTACT_OFF_N}
+        loaded = self._sensed_load({"human": self.body.fz > CONTACT_OFF_N,
+                                    "prosthesis": self._prosthesis_fz > CONTACT_OFF_N}, t)
         ankles = {"human": self.body.ankle_x(), "prosthesis": self._prosthesis_ankle}
         s = self.phase(t)
         c = self.config.controller
@@ -1151,6 +1215,21 @@ class BipedHuman(Human):
         if self.wbc is not None and loaded["human"]:
             u = self._wbc_torques(s, u, loaded["prosthesis"])
         return u
+
+    def _sensed_load(self, raw: dict[str, bool], t: float) -> dict[str, bool]:
+        """Each foot's load as the person senses it (``load_release_s``): on at once, off once the
+        foot has carried nothing for the release time."""
+        c = self.config.controller
+        if c.load_release_s <= 0.0:
+            return raw
+        expected = self.domains[self.domain].stance_foot
+        sensed = {}
+        for foot, on in raw.items():
+            if on:
+                self._last_loaded[foot] = t
+            held = c.load_release_feet == "both" or foot == expected
+            sensed[foot] = on or (held and t - self._last_loaded[foot] < c.load_release_s)
+        return sensed
 
     def _wbc_torques(self, s: float, u_pd: FloatArray, prosthesis_loaded: bool) -> FloatArray:
         """The intact leg's torques from the whole-body QP (the residual hip: its PD's torque
