@@ -41,7 +41,11 @@ def build_controller(registry: Registry, spec: PluginSpec, slot: str, context: C
     cls = registry.load(CONTROLLERS, spec.type)
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise ControllerLoadError(f"plugin '{spec.type}' is not a Controller subclass")
-    controller = cls.from_params(dict(spec.params), slot)
+    try:
+        controller = cls.from_params(dict(spec.params), slot)
+    except Exception as exc:  # a plugin's __init__ (or its Config) that raises: one message, not a traceback
+        raise ControllerLoadError(f"controllers.{slot} ({spec.type}): cannot be built: "
+                                  f"{type(exc).__name__}: {exc}") from exc
     try:
         controller.configure(context)
     except Exception as exc:  # a plugin's own check (gait, geometry): name the slot and plugin
@@ -186,6 +190,8 @@ class ControllerManager:
         #: one worker per slot builds it (``_builders``), so a flood of gain changes is one build at a
         #: time and the last one wins, never a thread per command in the control process
         self._wanted: dict[str, tuple[int, str, type[Controller[Any]], Any, str]] = {}
+        #: slots whose active controller's activate() raised (-> the error): they run their fallback
+        self._inactive: dict[str, str] = {}
         self._builders: set[str] = set()
         # the safety layer's limits for both joints (a controller may command either)
         # read-only: one mapping is shared by every slot's context (and swaps reuse it)
@@ -260,14 +266,22 @@ class ControllerManager:
 
     # ----- lifecycle ----------------------------------------------------
     def activate(self, state: EstimatedState) -> None:
+        """At the first tick. A controller whose ``activate`` raises is not run: its slot's
+        fallback takes over and activation is tried again each tick (before, the control
+        stage failed every tick and the run stopped 25 ticks in)."""
         for slot in self.slots.values():
-            slot.active.activate(state)
+            error = _lifecycle(slot.active.activate, state)
+            if error:
+                self._inactive[slot.name] = error
+                self._events.append(SafetyEvent(math.nan, "activate_failed", f"{slot.name}: {slot.active_name} could "
+                                                f"not be activated ({error}); its fallback runs"[:192]))
 
     def deactivate(self) -> None:
         """At the end of the run: every controller that is active is told, and one that
         raises is an event, never an exception (the run's summary must still be written)."""
         for slot in self.slots.values():
-            owed = [slot.active] + ([slot.ramp.previous] if slot.ramp is not None else [])
+            owed = [] if slot.name in self._inactive else [slot.active]
+            owed += [slot.ramp.previous] if slot.ramp is not None else []
             if slot.fallback_live and slot.fallback is not None:
                 owed.append(slot.fallback)
                 slot.fallback_live = False
@@ -382,6 +396,7 @@ class ControllerManager:
                 continue
             slot.candidates[name] = ctrl
             slot.active_name = name
+            self._inactive.pop(slot.name, None)
             if previous is not ctrl and self.ramp_s > 0:
                 if slot.ramp is not None and slot.ramp.previous is not ctrl:
                     self._deactivate(slot, slot.ramp.previous, t)  # a swap during a ramp: that one is out now
@@ -444,13 +459,14 @@ class ControllerManager:
         loader checks the claims once). Each branch is _run_slot's, in its order."""
         torques, outputs = decision.torques, decision.outputs
         slots = self.slots
+        inactive = self._inactive
         for slot_name in self.order:
             slot = slots[slot_name]
             active = slot.candidates[slot.active_name]
             joints = active.commanded_joints()
             inputs = _make_inputs(t_s, dt_s, state, sensors, dict(torques), applied)
-            if unusable and active.needs & unusable:  # _run_slot's "inputs unusable" path
-                output, used_fallback, failed = self._run_slot(slot, inputs, unusable)
+            if (unusable and active.needs & unusable) or (inactive and slot_name in inactive):
+                output, used_fallback, failed = self._run_slot(slot, inputs, unusable)  # its own paths
             else:
                 reason = ""
                 used_fallback = failed = False
@@ -488,6 +504,11 @@ class ControllerManager:
                   standby: set[str] | frozenset[str] = frozenset()) -> tuple[ControllerOutput, bool, bool]:
         active = slot.candidates[slot.active_name]  # slot.active without the property call
         joints = active.commanded_joints()
+        if self._inactive and slot.name in self._inactive:
+            error = _lifecycle(active.activate, inputs.state)
+            if error:  # never run a controller that did not start: the fallback, and again next tick
+                return self._fallback_output(slot, inputs, f"could not be activated: {error}", joints, True)
+            del self._inactive[slot.name]
         missing = active.needs & unusable if unusable else unusable  # the common tick: nothing unusable
         reason = ""
         failed = False

@@ -21,13 +21,14 @@ from framework.config import load_config
 from framework.config.base import StrictModel
 from framework.controller import ControlInputs, Controller
 from framework.loop import ControlLoop
+from framework.manager import ControllerLoadError
 from framework.registry import CONTROLLERS, Registry
 from framework.signals import ControllerOutput, EstimatedState
 from tests.conftest import CONFIGS
 
 
 class FaultyConfig(StrictModel):
-    raise_in: str = ""  # activate | deactivate | update
+    raise_in: str = ""  # init | activate | deactivate | update
     torque_nm: float = 1.0
     fail_ticks: tuple[int, int] = (0, 0)  # update raises on ticks [a, b) (counted from 0)
 
@@ -37,6 +38,8 @@ class Faulty(Controller[FaultyConfig]):
 
     def __init__(self, config: FaultyConfig, slot: str) -> None:
         super().__init__(config, slot)
+        if config.raise_in == "init":
+            raise RuntimeError("init boom")
         self.ticks = 0
         self.activations = 0
         self.deactivations = 0
@@ -155,3 +158,24 @@ def test_a_swap_during_a_ramp_deactivates_the_one_ramped_out(ramp: str, telemetr
     step(loop, 7, 40)
     assert isinstance(first, Faulty) and first.activations == 1 and first.deactivations == 1
     assert loop.manager.slots["knee"].ramp is None
+
+
+def test_a_controller_whose_activate_raises_at_the_first_tick_runs_its_fallback(telemetry_name: str) -> None:
+    loop = make_loop(["controllers.knee.type=faulty", "controllers.knee.params={raise_in: activate}",
+                      "controllers.knee.alternatives=[]", "safety.restart_ramp_s=0"], telemetry_name)
+    twin = make_loop([], telemetry_name + "b")
+    torques = step(loop, 0, 100)  # before: the control stage failed every tick, controlled stop at 25
+    assert [a for _, a in torques] == [a for _, a in step(twin, 0, 100)]  # the ankle never noticed
+    assert kinds(loop).count("activate_failed") == 1 and kinds(loop).count("fallback") == 1
+    assert "stage_failed" not in kinds(loop) and bool(loop.rec["fallback_active"][0])
+    faulty = loop.manager.slots["knee"].active
+    assert isinstance(faulty, Faulty) and faulty.ticks == 0  # never run unstarted
+    # the fallback (joint_pd kp 0, kd 3) holds the knee: -3 qd
+    assert float(loop.rec["torque_ctrl_nm"][0]) == -3.0 * float(loop.rec["joint_vel_rad_s"][0])
+
+
+def test_a_controller_whose_init_raises_is_one_load_error_naming_it(telemetry_name: str) -> None:
+    with pytest.raises(ControllerLoadError) as err:  # before: the RuntimeError itself (a traceback)
+        make_loop(["controllers.knee.type=faulty", "controllers.knee.params={raise_in: init}",
+                   "controllers.knee.alternatives=[]"], telemetry_name)
+    assert "controllers.knee (faulty): cannot be built: RuntimeError: init boom" in str(err.value)
