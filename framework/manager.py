@@ -504,15 +504,18 @@ class ControllerManager:
                   standby: set[str] | frozenset[str] = frozenset()) -> tuple[ControllerOutput, bool, bool]:
         active = slot.candidates[slot.active_name]  # slot.active without the property call
         joints = active.commanded_joints()
+        not_started = ""
         if self._inactive and slot.name in self._inactive:
-            error = _lifecycle(active.activate, inputs.state)
-            if error:  # never run a controller that did not start: the fallback, and again next tick
-                return self._fallback_output(slot, inputs, f"could not be activated: {error}", joints, True)
-            del self._inactive[slot.name]
+            not_started = _lifecycle(active.activate, inputs.state)
+            if not not_started:
+                del self._inactive[slot.name]
         missing = active.needs & unusable if unusable else unusable  # the common tick: nothing unusable
         reason = ""
         failed = False
-        if missing:
+        if not_started:  # never run a controller that did not start: its fallback, and again next tick
+            reason = f"could not be activated: {not_started}"
+            failed = True
+        elif missing:
             reason = f"inputs unusable: {', '.join(sorted(missing))}"
         else:
             try:

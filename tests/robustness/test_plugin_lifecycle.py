@@ -62,9 +62,22 @@ class Faulty(Controller[FaultyConfig]):
         return ControllerOutput({self.slot: self.config.torque_nm})
 
 
+class FaultyPair(Faulty):
+    """A two-joint controller (it takes over the other slot, as knee_ankle_id_clf_qp does)."""
+
+    takes_over_slots: ClassVar[bool] = True
+
+    def commanded_joints(self) -> tuple[str, ...]:
+        return ("knee", "ankle")
+
+    def update(self, inputs: ControlInputs) -> ControllerOutput:
+        return ControllerOutput({"knee": 1.0, "ankle": 1.0})
+
+
 def make_loop(overrides: list[str], name: str) -> ControlLoop:
     registry = Registry()
     registry.inject(CONTROLLERS, "faulty", Faulty)
+    registry.inject(CONTROLLERS, "faulty_pair", FaultyPair)
     config = load_config(CONFIGS / "bench_stand.yaml",
                          ["scheduler.realtime=false", f"telemetry.name={name}", *overrides], check_plugins=False)
     return ControlLoop.from_config(config, registry, telemetry=False)
@@ -179,3 +192,15 @@ def test_a_controller_whose_init_raises_is_one_load_error_naming_it(telemetry_na
         make_loop(["controllers.knee.type=faulty", "controllers.knee.params={raise_in: init}",
                    "controllers.knee.alternatives=[]"], telemetry_name)
     assert "controllers.knee (faulty): cannot be built: RuntimeError: init boom" in str(err.value)
+
+
+def test_a_two_joint_controller_that_cannot_start_hands_over_to_the_pair(telemetry_name: str) -> None:
+    ankle = "{type: joint_pd, params: {kp_nm_rad: 60.0, kd_nm_s_rad: 2.0, setpoint_rad: 0.0}}"
+    loop = make_loop(["controllers.order=[ankle, knee]", "controllers.ankle.type=faulty_pair",
+                      "controllers.ankle.params={raise_in: activate}", f"controllers.ankle.fallback={ankle}",
+                      "safety.restart_ramp_s=0"], telemetry_name)
+    twin = make_loop(["controllers.order=[ankle, knee]", "safety.restart_ramp_s=0"], telemetry_name + "b")
+    # the ankle's fallback runs the ankle and the knee slot steps in: both joints as the plain pair
+    assert step(loop, 0, 100) == step(twin, 0, 100)
+    assert kinds(loop).count("activate_failed") == 1 and "fallback_failed" not in kinds(loop)
+    assert "stage_failed" not in kinds(loop)
