@@ -76,7 +76,6 @@ def _ws_protocols(served: Served) -> list[Any]:
 def test_a_client_that_never_reads_costs_a_bounded_buffer_and_nothing_else(
         server: Served, fast_dash: Dashboard, loop: SyntheticLoop) -> None:
     dash = fast_dash
-    loop.start()
     stuck = _stuck_client(server.port)
     try:
         def paused() -> bool:
