@@ -124,10 +124,17 @@ class StepFeed:
                     "steps": steps}
 
 
+#: Comparisons computed at once. Each reads whole trial records (up to 8 of them) into memory
+#: and decodes them; unbounded, any viewer's requests could fill the memory or the worker
+#: threads of the process that serves the e-stop. Beyond this: 503 at once, as password checks.
+COMPARE_CONCURRENCY = 2
+
+
 class Clinic:
     def __init__(self, config: RunConfig) -> None:
         self.config = config
         self.steps = StepFeed(config)
+        self.comparisons = threading.BoundedSemaphore(COMPARE_CONCURRENCY)
         self._db: Any = None
         self._db_lock = threading.Lock()
         study = os.environ.get(STUDY_ENV, "")
@@ -226,7 +233,11 @@ def install(app: FastAPI, dash: Any, viewer: Any, operator: Any) -> Clinic:
         if not 2 <= len(wanted) <= 8:
             raise HTTPException(422, f"ids: give 2 to 8 trial ids, got {len(wanted)}")
 
-        def work() -> dict[str, Any]:
+        if not clinic.comparisons.acquire(blocking=False):
+            raise HTTPException(503, f"{COMPARE_CONCURRENCY} comparisons are being computed: try again",
+                                headers={"Retry-After": "1"})
+
+        def compare_trials() -> dict[str, Any]:
             db = clinic.db()
             out = []
             for trial_id in wanted:
@@ -239,7 +250,11 @@ def install(app: FastAPI, dash: Any, viewer: Any, operator: Any) -> Clinic:
                     raise HTTPException(409, str(exc)) from exc
                 out.append({**p.row(), "profiles": _profiles(p)})
             return {"trials": out}
-        return await asyncio.to_thread(work)
+
+        try:  # released here, not in the thread: a request cancelled before it ran must not keep a place
+            return await asyncio.to_thread(compare_trials)
+        finally:
+            clinic.comparisons.release()
 
     @app.get("/api/steps", tags=["clinic"], responses=READ)
     async def steps(who: viewer, since: int = Query(0, ge=0, le=2**31)) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""Request bodies are bounded before anything reads them (red team, session 22).
+"""Request bodies are bounded before anything reads them, and so are comparisons in flight
+(red team, session 22).
 
 Found: FastAPI reads and parses a request's body before the route's dependencies run, so
 before authentication: anyone who reached the port could make the dashboard (the process that
@@ -15,10 +16,12 @@ from collections.abc import Iterator
 
 import httpx
 import pytest
+from fastapi.testclient import TestClient
 
+from dashboard.api import create_app
 from dashboard.guard import MAX_BODY_BYTES
 from dashboard.server import Dashboard
-from tests.dashboard.conftest import OP
+from tests.dashboard.conftest import OP, VIEW
 from tests.dashboard.test_security import Served
 from tests.waiting import DEFAULT_TIMEOUT_S
 
@@ -69,3 +72,22 @@ def test_a_body_within_the_bound_still_reaches_its_route(server: Served) -> None
                       headers={**OP, "Content-Type": "application/json"}, timeout=DEFAULT_TIMEOUT_S)
     assert resp.status_code == 409  # the route ran: no loop is listening in this test
     assert "control loop" in resp.json()["detail"]
+
+
+def test_comparisons_in_flight_are_bounded_and_their_places_come_back(dash: Dashboard) -> None:
+    from dashboard.clinic import COMPARE_CONCURRENCY
+
+    with TestClient(create_app(dash)) as client:
+        places = client.app.state.clinic.comparisons  # type: ignore[attr-defined]
+        for _ in range(COMPARE_CONCURRENCY):  # as many comparisons as allowed are being computed
+            assert places.acquire(blocking=False)
+        busy = client.get("/api/compare?ids=a,b", headers=VIEW)
+        # before: every request read its trials into memory at once, however many came
+        assert busy.status_code == 503 and busy.headers["retry-after"] == "1"
+        assert f"{COMPARE_CONCURRENCY} comparisons are being computed" in busy.json()["detail"]
+        places.release()
+        ran = client.get("/api/compare?ids=a,b", headers=VIEW)
+        assert ran.status_code == 404 and "no trial 'a'" in ran.json()["detail"]  # the route ran
+        assert places.acquire(blocking=False)  # its place came back (an error inside included)
+        for _ in range(COMPARE_CONCURRENCY):
+            places.release()
