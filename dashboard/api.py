@@ -284,6 +284,8 @@ def create_app(dash: Dashboard) -> FastAPI:
             return RedirectResponse("/login", status_code=303)
         return HTMLResponse(_page("index.html"))
 
+    streams = {"open": 0}  # telemetry streams being served (the event loop's own counter)
+
     @app.websocket("/ws/telemetry")
     async def telemetry(ws: WebSocket, format: str = "msgpack", hz: str = "",
                         fields: str = "") -> None:
@@ -304,7 +306,16 @@ def create_app(dash: Dashboard) -> FastAPI:
         except StreamError as exc:
             await ws.close(code=4422, reason=str(exc))
             return
-        await _stream(ws, dash, enc)
+        # each stream encodes every frame for its client: unbounded, any viewer's connections
+        # could take the CPU of the process that serves the e-stop (the event loop is one thread)
+        if streams["open"] >= MAX_STREAMS:
+            await ws.close(code=4429, reason=f"{MAX_STREAMS} telemetry streams are open: close one first")
+            return
+        streams["open"] += 1
+        try:
+            await _stream(ws, dash, enc)
+        finally:
+            streams["open"] -= 1
 
     relay.install(app, dash, resolve)
     from dashboard import clinic  # subjects, history, comparison, per-step metrics, study
@@ -322,6 +333,8 @@ def create_app(dash: Dashboard) -> FastAPI:
 
 
 HZ_MIN, HZ_MAX = 0.1, 1000.0
+#: telemetry streams served at once (a clinic has a few screens; the bound is far above that)
+MAX_STREAMS = 32
 
 
 def parse_hz(text: str) -> float | None:

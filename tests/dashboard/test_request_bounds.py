@@ -10,6 +10,7 @@ while reading a chunked one. A real uvicorn server on 127.0.0.1, raw sockets and
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 from collections.abc import Iterator
@@ -17,13 +18,15 @@ from collections.abc import Iterator
 import httpx
 import pytest
 from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
 
+from dashboard import api
 from dashboard.api import create_app
 from dashboard.guard import MAX_BODY_BYTES
 from dashboard.server import Dashboard
 from tests.dashboard.conftest import OP, VIEW
 from tests.dashboard.test_security import Served
-from tests.waiting import DEFAULT_TIMEOUT_S
+from tests.waiting import DEFAULT_TIMEOUT_S, wait_until
 
 
 @pytest.fixture
@@ -91,3 +94,27 @@ def test_comparisons_in_flight_are_bounded_and_their_places_come_back(dash: Dash
         assert places.acquire(blocking=False)  # its place came back (an error inside included)
         for _ in range(COMPARE_CONCURRENCY):
             places.release()
+
+
+def test_telemetry_streams_are_bounded_and_a_closed_one_frees_its_place(
+        dash: Dashboard, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(api, "MAX_STREAMS", 3)  # the bound is 32; three show it as well
+    with TestClient(create_app(dash)) as client, contextlib.ExitStack() as open_streams:
+        streams = [open_streams.enter_context(client.websocket_connect("/ws/telemetry?format=json",
+                                                                       headers=dict(OP))) for _ in range(3)]
+        for ws in streams:
+            assert ws.receive_json()["type"] == "hello"
+        with client.websocket_connect("/ws/telemetry", headers=dict(OP)) as extra, \
+                pytest.raises(WebSocketDisconnect) as info:
+            extra.receive_bytes()  # before: a fourth (and a thousandth) stream was served
+        assert info.value.code == 4429 and "3 telemetry streams are open" in str(info.value.reason)
+        streams[0].close()
+
+        def place_free() -> bool:  # a refused stream raises on its first receive: try again
+            try:
+                with client.websocket_connect("/ws/telemetry?format=json", headers=dict(OP)) as again:
+                    return bool(again.receive_json()["type"] == "hello")
+            except WebSocketDisconnect:
+                return False
+
+        assert wait_until(place_free)
