@@ -128,23 +128,25 @@ class Guard:
         if kind == "websocket":
             await self.app(scope, receive, send)
             return
-        if scope.get("method", "GET") in STATE_CHANGING or "content-length" in headers \
-                or "transfer-encoding" in headers:
-            body = await self._bounded_body(headers, receive)
-            if body is None:
-                await self._refuse(scope, receive, send, 413,
-                                   f"request body is larger than {MAX_BODY_BYTES} bytes: refused")
-                return
-            receive = _replay(body, receive)
+        # a declared length is checked before anything is read (the server's framing holds the
+        # body to it); only a chunked body is read here, to its bound. The common request (a
+        # length, or none) goes through untouched: no read ahead, no copy
+        declared = headers.get("content-length", "").strip()
+        too_large = declared.isdigit() and int(declared) > MAX_BODY_BYTES
+        if not too_large and "transfer-encoding" in headers:
+            body = await self._bounded_body(receive)
+            too_large = body is None
+            if body is not None:
+                receive = _replay(body, receive)
+        if too_large:
+            await self._refuse(scope, receive, send, 413,
+                               f"request body is larger than {MAX_BODY_BYTES} bytes: refused")
+            return
         await self.app(scope, receive, self._with_headers(scope, send))
 
     @staticmethod
-    async def _bounded_body(headers: dict[str, str], receive: Receive) -> bytes | None:
-        """The whole request body, or None once it is known to be over the bound (from its
-        ``Content-Length`` before reading anything, or while reading a chunked one)."""
-        declared = headers.get("content-length", "")
-        if declared.strip().isdigit() and int(declared) > MAX_BODY_BYTES:
-            return None
+    async def _bounded_body(receive: Receive) -> bytes | None:
+        """The whole (chunked) request body, or None once it is over the bound."""
         parts: list[bytes] = []
         size = 0
         while True:
