@@ -114,7 +114,12 @@ def create_app(dash: Dashboard) -> FastAPI:
 
     async def send(who: Principal, cmd: str, wait_s: float, track: dict[str, Any] | None = None,
                    **args: Any) -> CommandStatus:
-        pending = dash.commands.send(cmd, who.who, track=track, **args)
+        if cmd == "estop":  # its own socket, never full behind other commands: sent at once
+            pending = dash.commands.send(cmd, who.who, track=track, **args)
+        else:
+            # a full queue is retried (MailboxClient.RETRY_S) with sleeps: in a worker thread,
+            # so a flood of requests waiting for room never stops the server (and the e-stop)
+            pending = await asyncio.to_thread(dash.commands.send, cmd, who.who, track=track, **args)
         if wait_s > 0:
             await asyncio.to_thread(pending.done.wait, wait_s)
         return _status(pending)
@@ -236,8 +241,9 @@ def create_app(dash: Dashboard) -> FastAPI:
         _refuse_blinded(dash, slot)
         dash.commands.validate_swap(slot, slot_type := _active_type(dash, slot))
         params = dash.commands.validate_params(slot, slot_type, dict(body.params))
-        return await send(who, "set_params", wait_s, track={"type": slot_type},
-                          slot=slot, params=params)
+        # the type goes to the loop too: if the slot was swapped since the page looked, the
+        # loop refuses gains that were checked against another controller's bounds
+        return await send(who, "set_params", wait_s, slot=slot, params=params, type=slot_type)
 
     @app.post("/api/trial/start", status_code=202, response_model=CommandStatus,
               responses=OPERATOR, tags=["trial"])
@@ -278,6 +284,8 @@ def create_app(dash: Dashboard) -> FastAPI:
             return RedirectResponse("/login", status_code=303)
         return HTMLResponse(_page("index.html"))
 
+    streams = {"open": 0}  # telemetry streams being served (the event loop's own counter)
+
     @app.websocket("/ws/telemetry")
     async def telemetry(ws: WebSocket, format: str = "msgpack", hz: str = "",
                         fields: str = "") -> None:
@@ -298,7 +306,16 @@ def create_app(dash: Dashboard) -> FastAPI:
         except StreamError as exc:
             await ws.close(code=4422, reason=str(exc))
             return
-        await _stream(ws, dash, enc)
+        # each stream encodes every frame for its client: unbounded, any viewer's connections
+        # could take the CPU of the process that serves the e-stop (the event loop is one thread)
+        if streams["open"] >= MAX_STREAMS:
+            await ws.close(code=4429, reason=f"{MAX_STREAMS} telemetry streams are open: close one first")
+            return
+        streams["open"] += 1
+        try:
+            await _stream(ws, dash, enc)
+        finally:
+            streams["open"] -= 1
 
     relay.install(app, dash, resolve)
     from dashboard import clinic  # subjects, history, comparison, per-step metrics, study
@@ -316,6 +333,8 @@ def create_app(dash: Dashboard) -> FastAPI:
 
 
 HZ_MIN, HZ_MAX = 0.1, 1000.0
+#: telemetry streams served at once (a clinic has a few screens; the bound is far above that)
+MAX_STREAMS = 32
 
 
 def parse_hz(text: str) -> float | None:

@@ -32,6 +32,11 @@ from urllib.parse import parse_qsl
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+#: The largest request body the API takes: every body it has is a few hundred bytes (a login,
+#: gains, a note). FastAPI reads and parses a body before any route's dependency (so before
+#: authentication): without a bound, anyone who reaches the port could fill the dashboard's
+#: memory or hold its event loop parsing, the process that serves the e-stop button.
+MAX_BODY_BYTES = 64 * 1024
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 TOKEN_IN_URL = ("tokens in URLs are refused: send 'Authorization: Bearer <token>' "
                 "or log in at /login for the session cookie")
@@ -123,7 +128,39 @@ class Guard:
         if kind == "websocket":
             await self.app(scope, receive, send)
             return
+        # a declared length is checked before anything is read (the server's framing holds the
+        # body to it); only a chunked body is read here, to its bound. The common request (a
+        # length, or none) goes through untouched: no read ahead, no copy
+        declared = headers.get("content-length", "").strip()
+        too_large = declared.isdigit() and int(declared) > MAX_BODY_BYTES
+        if not too_large and "transfer-encoding" in headers:
+            body = await self._bounded_body(receive)
+            too_large = body is None
+            if body is not None:
+                receive = _replay(body, receive)
+        if too_large:
+            await self._refuse(scope, receive, send, 413,
+                               f"request body is larger than {MAX_BODY_BYTES} bytes: refused")
+            return
         await self.app(scope, receive, self._with_headers(scope, send))
+
+    @staticmethod
+    async def _bounded_body(receive: Receive) -> bytes | None:
+        """The whole (chunked) request body, or None once it is over the bound."""
+        parts: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # the client went away: the app sees an empty body
+                break
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > MAX_BODY_BYTES:
+                return None
+            parts.append(chunk)
+            if not message.get("more_body", False):
+                break
+        return b"".join(parts)
 
     def _headers(self, scope: Scope) -> list[tuple[bytes, bytes]]:
         path = str(scope.get("path", ""))
@@ -162,3 +199,16 @@ class Guard:
             await send({"type": "websocket.http.response.body", "body": body})
         else:
             await send({"type": "websocket.close", "code": 4000 + status, "reason": detail[:120]})
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    """A ``receive`` that gives the app the body already read, then the connection's own."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+    return replay

@@ -509,7 +509,7 @@ class ControlLoop:
         for command in self.mailbox.poll():
             name = cmds.command_name(command)
             who = f"operator:{command.who}"[:32]
-            error = self._handlers[type(command)](t, command, who)
+            error = self.mailbox.refusal(command) or self._handlers[type(command)](t, command, who)
             kind = "command_rejected" if error else "command_applied"
             self._event(t, kind, f"{command.id} {name}{': ' + error if error else ''}", command.who,
                         ref=command.id)
@@ -529,7 +529,7 @@ class ControlLoop:
         return self.manager.request_swap(command.slot, command.type, who)
 
     def _on_set_params(self, t: float, command: cmds.SetParams, who: str) -> str | None:
-        return self.manager.request_params(command.slot, dict(command.params), who)
+        return self.manager.request_params(command.slot, dict(command.params), who, command.type)
 
     def _on_mark(self, t: float, command: cmds.Mark, who: str) -> str | None:
         self._event(t, "mark", command.note, who)
@@ -619,6 +619,8 @@ class ControlLoop:
         finally:
             try:
                 self.manager.deactivate()
+                with contextlib.suppress(Exception):  # a plugin's failed deactivate is in the summary
+                    self._publish_events(self.t)
             finally:
                 self.hal.stop()
                 self.services.stop()

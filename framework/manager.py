@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, ClassVar
@@ -40,7 +41,11 @@ def build_controller(registry: Registry, spec: PluginSpec, slot: str, context: C
     cls = registry.load(CONTROLLERS, spec.type)
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise ControllerLoadError(f"plugin '{spec.type}' is not a Controller subclass")
-    controller = cls.from_params(dict(spec.params), slot)
+    try:
+        controller = cls.from_params(dict(spec.params), slot)
+    except Exception as exc:  # a plugin's __init__ (or its Config) that raises: one message, not a traceback
+        raise ControllerLoadError(f"controllers.{slot} ({spec.type}): cannot be built: "
+                                  f"{type(exc).__name__}: {exc}") from exc
     try:
         controller.configure(context)
     except Exception as exc:  # a plugin's own check (gait, geometry): name the slot and plugin
@@ -65,8 +70,11 @@ class SlotRuntime:
     fallback_active: bool = False
     fallback_reason: str = ""
     fallback_failed: bool = False  # the fallback failed too (events on the edge only)
+    fallback_live: bool = False  # the fallback's activate() succeeded (and deactivate() is owed)
     ramp: Ramp | None = None
-    pending: tuple[str, Controller[Any], str] | None = None  # (name, instance, who)
+    pending: tuple[str, Controller[Any], str] | None = None  # a swap: (name, instance, who)
+    #: a gain change built off the loop: (the controller name it is for, new instance, who)
+    pending_params: tuple[str, Controller[Any], str] | None = None
     standing_by: bool = False  # another slot's controller commands this joint (activate on stepping in)
     #: how many times any slot's recorded state (``active_name``, ``fallback_active``) changed
     #: value: the loop rebuilds the record's slot states when this moved (one int compare a tick)
@@ -98,6 +106,75 @@ def _finite(torque: dict[str, float], joints: tuple[str, ...]) -> bool:
     return True
 
 
+_U8, _U32 = 255, 2**32 - 1
+_QP_STATUSES = frozenset(int(status) for status in QpStatus)  # what readers decode (QpStatus(value))
+#: QpStatus values are 0..n: a range compare on the fast path (an IntEnum's hash is Python code)
+_QP_MAX = max(_QP_STATUSES) if set(range(len(_QP_STATUSES))) == _QP_STATUSES else -1
+
+
+def _unrecordable(output: ControllerOutput) -> str:
+    """Why the tick record cannot hold this output's own fields, or "" (the common case is
+    type checks only, ~0.5 us). A plugin that returned, say, ``qp_iterations=2**70`` or a
+    string CLF value passed the torque checks and then failed the publish stage every tick: 25
+    ticks later the run stopped. Such an output is a failed update (the fallback takes over)."""
+    o = output
+    if (type(o.clf_v) is float and type(o.clf_vdot) is float and type(o.clf_bound) is float
+            and type(o.delta) is float and type(o.solve_time_s) is float and 0 <= o.qp_status <= _QP_MAX
+            and type(o.qp_iterations) is int and 0 <= o.qp_iterations <= _U32
+            and type(o.contact_domain) is int and -1 <= o.contact_domain <= _U8):
+        for value in o.desired_rad.values():
+            if type(value) is not float:
+                return _unrecordable_checked(o)
+        for value in o.desired_vel_rad_s.values():
+            if type(value) is not float:
+                return _unrecordable_checked(o)
+        return ""
+    return _unrecordable_checked(o)
+
+
+def _unrecordable_checked(output: ControllerOutput) -> str:
+    """:func:`_unrecordable` off its fast path: every field converted as the record will."""
+    for name in ("clf_v", "clf_vdot", "clf_bound", "delta", "solve_time_s"):
+        value = getattr(output, name)
+        try:
+            float(value)
+        except (TypeError, ValueError, OverflowError):
+            return f"output field {name}={value!r:.40} is not a number"
+    try:
+        known = output.qp_status in _QP_STATUSES
+    except TypeError:  # unhashable
+        known = False
+    if not known:
+        return f"output field qp_status={output.qp_status!r:.40} is not a QpStatus"
+    for name, low, high in (("qp_iterations", 0, _U32), ("contact_domain", -1, _U8)):
+        value = getattr(output, name)
+        try:
+            number = operator.index(value)
+        except TypeError:
+            return f"output field {name}={value!r:.40} is not an integer"
+        if not low <= number <= high:
+            return f"output field {name}={number:.3g} is outside {low}..{high}"
+    for values in (output.desired_rad, output.desired_vel_rad_s):
+        for joint in ("knee", "ankle"):  # the record's joints; other keys are not recorded
+            value = values.get(joint, 0.0)
+            try:
+                float(value)
+            except (TypeError, ValueError, OverflowError):
+                return f"output {joint} set-point {value!r:.40} is not a number"
+    return ""
+
+
+def _lifecycle(call: Callable[..., object], *args: Any) -> str:
+    """Run a plugin's ``activate`` / ``deactivate``; the error as text, or "" when it
+    returned. A plugin's lifecycle hook that raises must not fail the whole control stage
+    (every joint at zero torque) or, raising every tick, stop the run."""
+    try:
+        call(*args)
+    except Exception as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return ""
+
+
 class ControllerManager:
     def __init__(self, config: RunConfig, registry: Registry) -> None:
         self.config = config
@@ -109,6 +186,13 @@ class ControllerManager:
         self._partner_flags: dict[str, tuple[bool, bool]] = {}  # this tick: standby slots' (fallback, failed)
         self._lock = threading.Lock()
         self._has_pending = False  # set under the lock with a slot's pending; read per tick without it
+        #: per slot, the newest gain change asked for: (version, controller name, its class, config, who);
+        #: one worker per slot builds it (``_builders``), so a flood of gain changes is one build at a
+        #: time and the last one wins, never a thread per command in the control process
+        self._wanted: dict[str, tuple[int, str, type[Controller[Any]], Any, str]] = {}
+        #: slots whose active controller's activate() raised (-> the error): they run their fallback
+        self._inactive: dict[str, str] = {}
+        self._builders: set[str] = set()
         # the safety layer's limits for both joints (a controller may command either)
         # read-only: one mapping is shared by every slot's context (and swaps reuse it)
         limits = MappingProxyType(joint_limits(config.safety, config.device, ("knee", "ankle"),
@@ -182,14 +266,34 @@ class ControllerManager:
 
     # ----- lifecycle ----------------------------------------------------
     def activate(self, state: EstimatedState) -> None:
+        """At the first tick. A controller whose ``activate`` raises is not run: its slot's
+        fallback takes over and activation is tried again each tick (before, the control
+        stage failed every tick and the run stopped 25 ticks in)."""
         for slot in self.slots.values():
-            slot.active.activate(state)
+            error = _lifecycle(slot.active.activate, state)
+            if error:
+                self._inactive[slot.name] = error
+                self._events.append(SafetyEvent(math.nan, "activate_failed", f"{slot.name}: {slot.active_name} could "
+                                                f"not be activated ({error}); its fallback runs"[:192]))
 
     def deactivate(self) -> None:
+        """At the end of the run: every controller that is active is told, and one that
+        raises is an event, never an exception (the run's summary must still be written)."""
         for slot in self.slots.values():
-            slot.active.deactivate()
-            if slot.fallback_active and slot.fallback is not None:
-                slot.fallback.deactivate()
+            owed = [] if slot.name in self._inactive else [slot.active]
+            owed += [slot.ramp.previous] if slot.ramp is not None else []
+            if slot.fallback_live and slot.fallback is not None:
+                owed.append(slot.fallback)
+                slot.fallback_live = False
+            slot.ramp = None
+            for ctrl in owed:
+                self._deactivate(slot, ctrl, math.nan)
+
+    def _deactivate(self, slot: SlotRuntime, ctrl: Controller[Any], t: float) -> None:
+        error = _lifecycle(ctrl.deactivate)
+        if error:
+            self._events.append(SafetyEvent(t, "deactivate_failed",
+                                            f"{slot.name}: {type(ctrl).__name__}.deactivate raised {error}"))
 
     # ----- swaps (requested off the loop or from a command) -------------
     def request_swap(self, slot_name: str, type_name: str, who: str) -> str | None:
@@ -206,55 +310,99 @@ class ControllerManager:
             self._has_pending = True
         return None
 
-    def request_params(self, slot_name: str, params: dict[str, Any], who: str) -> str | None:
-        """Validate new parameters now; build the instance in a worker thread; swap when ready."""
+    def request_params(self, slot_name: str, params: dict[str, Any], who: str, type_name: str = "") -> str | None:
+        """Validate new parameters now; build the instance in a worker thread; apply when ready.
+
+        ``type_name`` (optional) is the controller the parameters were chosen for: a slot that
+        runs another one refuses them (a swap may have happened since the sender looked).
+        Changes asked for while one is being built are merged into the next build, newest
+        value per field."""
         slot = self.slots.get(slot_name)
         if slot is None:
             return f"no controller slot '{slot_name}'"
+        active_name = slot.active_name
+        if type_name and type_name != active_name:
+            return f"parameters for '{type_name}', but slot '{slot_name}' runs '{active_name}'"
         current = slot.active
-        merged = {**current.config.model_dump(), **params}
+        with self._lock:
+            wanted = self._wanted.get(slot_name)
+        # asked for but not active yet: the next change adds to that one
+        base = wanted[3] if wanted is not None and wanted[1] == active_name else current.config
+        merged = {**base.model_dump(), **params}
         try:
             new_config = type(current).Config.model_validate(merged)
         except Exception as exc:
-            return f"invalid parameters for {slot.active_name}: {exc}"
-        active_name = slot.active_name
+            return f"invalid parameters for {active_name}: {exc}"
+        with self._lock:
+            version = (wanted[0] if wanted is not None else 0) + 1
+            self._wanted[slot_name] = (version, active_name, type(current), new_config, who)
+            if slot_name in self._builders:
+                return None  # the running worker builds this one next
+            self._builders.add(slot_name)
+        threading.Thread(target=self._build_params, args=(slot_name,), name=f"prepare-{slot_name}",
+                         daemon=True).start()
+        return None
 
-        def prepare() -> None:
+    def _build_params(self, slot_name: str) -> None:
+        """The slot's gain-change worker: builds the newest wanted change until none is newer."""
+        slot = self.slots[slot_name]
+        built = 0
+        while True:
+            with self._lock:
+                wanted = self._wanted.get(slot_name)
+                if wanted is None or wanted[0] == built:
+                    self._builders.discard(slot_name)
+                    return
+            version, name, cls, config, who = wanted
+            built = version
             try:
-                ctrl = type(current)(new_config, slot_name)
+                ctrl = cls(config, slot_name)
                 ctrl.configure(self._context[slot_name])
             except Exception as exc:
                 with self._lock:
-                    self._events.append(SafetyEvent(math.nan, "params_rejected", f"{slot_name}: {exc}", who))
-                return
+                    self._events.append(SafetyEvent(math.nan, "params_rejected", f"{slot_name}: {exc}"[:192], who))
+                    if self._wanted.get(slot_name, (0,))[0] == version:
+                        del self._wanted[slot_name]  # nothing newer: the next change starts from the active one
+                continue
             with self._lock:
-                slot.pending = (active_name, ctrl, who)
+                slot.pending_params = (name, ctrl, who)
                 self._has_pending = True
-
-        threading.Thread(target=prepare, name=f"prepare-{slot_name}", daemon=True).start()
-        return None
 
     def apply_pending(self, t: float, state: EstimatedState) -> None:
         """Between ticks: activate queued controllers atomically."""
         if not self._has_pending:  # the common tick; a request racing this is applied next tick
             return
         with self._lock:
-            pending = [(s, s.pending) for s in self.slots.values() if s.pending is not None]
-            for slot, _ in pending:
-                slot.pending = None
+            # swaps first: a gain change for the controller swapped out is then refused
+            pending = [(s, s.pending, False) for s in self.slots.values() if s.pending is not None]
+            pending += [(s, s.pending_params, True) for s in self.slots.values() if s.pending_params is not None]
+            for slot in self.slots.values():
+                slot.pending = slot.pending_params = None
             self._has_pending = False
-        for slot, item in pending:
+        for slot, item, is_params in pending:
             assert item is not None
             name, ctrl, who = item
             previous = slot.active
-            ctrl.activate(state)
-            slot.candidates[name] = ctrl
             old_name = slot.active_name
+            if is_params and name != old_name:
+                self._events.append(SafetyEvent(t, "params_rejected", f"{slot.name}: the change was for {name}, "
+                                                f"which was swapped out for {old_name}", who))
+                continue
+            error = _lifecycle(ctrl.activate, state)
+            if error:  # the slot keeps the controller it has; the other slots are untouched
+                kind = "swap_failed" if old_name != name else "params_rejected"
+                self._events.append(SafetyEvent(t, kind, f"{slot.name}: {name} could not be activated "
+                                                f"({error}); {old_name} stays in control"[:192], who))
+                continue
+            slot.candidates[name] = ctrl
             slot.active_name = name
+            self._inactive.pop(slot.name, None)
             if previous is not ctrl and self.ramp_s > 0:
+                if slot.ramp is not None and slot.ramp.previous is not ctrl:
+                    self._deactivate(slot, slot.ramp.previous, t)  # a swap during a ramp: that one is out now
                 slot.ramp = Ramp(previous, t, self.ramp_s)
-            else:
-                previous.deactivate()
+            elif previous is not ctrl:
+                self._deactivate(slot, previous, t)
             kind = "swap" if old_name != name else "params_applied"
             self._events.append(SafetyEvent(t, kind, f"{slot.name}: {old_name} -> {name}", who))
 
@@ -311,13 +459,14 @@ class ControllerManager:
         loader checks the claims once). Each branch is _run_slot's, in its order."""
         torques, outputs = decision.torques, decision.outputs
         slots = self.slots
+        inactive = self._inactive
         for slot_name in self.order:
             slot = slots[slot_name]
             active = slot.candidates[slot.active_name]
             joints = active.commanded_joints()
             inputs = _make_inputs(t_s, dt_s, state, sensors, dict(torques), applied)
-            if unusable and active.needs & unusable:  # _run_slot's "inputs unusable" path
-                output, used_fallback, failed = self._run_slot(slot, inputs, unusable)
+            if (unusable and active.needs & unusable) or (inactive and slot_name in inactive):
+                output, used_fallback, failed = self._run_slot(slot, inputs, unusable)  # its own paths
             else:
                 reason = ""
                 used_fallback = failed = False
@@ -328,6 +477,9 @@ class ControllerManager:
                         failed = True
                     elif not _finite(output.torque_nm, joints):
                         reason = "non-finite torque"
+                        failed = True
+                    elif why := _unrecordable(output):
+                        reason = why
                         failed = True
                     elif slot.fallback_active:
                         self._leave_fallback(slot, t_s)
@@ -352,10 +504,18 @@ class ControllerManager:
                   standby: set[str] | frozenset[str] = frozenset()) -> tuple[ControllerOutput, bool, bool]:
         active = slot.candidates[slot.active_name]  # slot.active without the property call
         joints = active.commanded_joints()
+        not_started = ""
+        if self._inactive and slot.name in self._inactive:
+            not_started = _lifecycle(active.activate, inputs.state)
+            if not not_started:
+                del self._inactive[slot.name]
         missing = active.needs & unusable if unusable else unusable  # the common tick: nothing unusable
         reason = ""
         failed = False
-        if missing:
+        if not_started:  # never run a controller that did not start: its fallback, and again next tick
+            reason = f"could not be activated: {not_started}"
+            failed = True
+        elif missing:
             reason = f"inputs unusable: {', '.join(sorted(missing))}"
         else:
             try:
@@ -365,6 +525,9 @@ class ControllerManager:
                     failed = True
                 elif not _finite(output.torque_nm, joints):
                     reason = "non-finite torque"
+                    failed = True
+                elif why := _unrecordable(output):
+                    reason = why
                     failed = True
                 else:
                     if slot.fallback_active:
@@ -397,11 +560,16 @@ class ControllerManager:
                 out, ran = result[0], own
             elif name in standby and name in joints and name not in own:
                 partner = self.slots[name]
-                if partner.standing_by:  # steps in: start from the measured state (bumpless)
-                    partner.active.activate(inputs.state)
-                    partner.standing_by = False
                 sub = ControlInputs(inputs.t_s, inputs.dt_s, inputs.state, inputs.sensors, dict(known), inputs.applied_nm)
-                out, used, bad = self._run_slot(partner, sub, unusable)
+                error = ""
+                if partner.standing_by:  # steps in: start from the measured state (bumpless)
+                    error = _lifecycle(partner.active.activate, inputs.state)
+                    partner.standing_by = bool(error)  # not started: tried again next tick
+                if error:
+                    out, used, bad = self._fallback_output(
+                        partner, sub, f"could not be activated: {error}", partner.active.commanded_joints(), True)
+                else:
+                    out, used, bad = self._run_slot(partner, sub, unusable)
                 self._partner_flags[name] = (used, bad)
                 ran = set(partner.active.commanded_joints())
             else:
@@ -421,14 +589,21 @@ class ControllerManager:
         if not slot.fallback_active or slot.fallback_reason != reason:
             self._events.append(SafetyEvent(inputs.t_s, "fallback",
                                             f"{slot.name}: {slot.active_name} -> fallback ({reason})"))
-        if not slot.fallback_active and slot.fallback is not None:
-            slot.fallback.activate(inputs.state)
         slot.fallback_active = True
         slot.fallback_reason = reason
-        if slot.fallback is not None:
+        fallback = slot.fallback
+        if fallback is not None and not slot.fallback_live:
+            # a fallback whose activate raises is not run (it never started from the measured
+            # state): zero torque for this slot, and activation is tried again next tick
+            error = _lifecycle(fallback.activate, inputs.state)
+            if error:
+                reason = f"fallback could not be activated: {error}"
+            else:
+                slot.fallback_live = True
+        if fallback is not None and slot.fallback_live:
             try:
-                output = slot.fallback.update(inputs)
-                if output.ok and _finite(output.torque_nm, joints):
+                output = fallback.update(inputs)
+                if output.ok and _finite(output.torque_nm, joints) and not _unrecordable(output):
                     slot.fallback_failed = False
                     return output, True, failed
             except Exception as exc:
@@ -443,17 +618,20 @@ class ControllerManager:
             slot.fallback_active = False
             slot.fallback_failed = False
             slot.fallback_reason = ""
-            if slot.fallback is not None:
-                slot.fallback.deactivate()
             self._events.append(SafetyEvent(t, "fallback_cleared", f"{slot.name}: {slot.active_name} back in control"))
+            if slot.fallback is not None and slot.fallback_live:
+                slot.fallback_live = False
+                # guarded: raising here would discard the active controller's good output and
+                # send the slot back to its fallback, every tick
+                self._deactivate(slot, slot.fallback, t)
 
     def _blend(self, slot: SlotRuntime, inputs: ControlInputs, new: ControllerOutput) -> ControllerOutput:
         ramp = slot.ramp
         assert ramp is not None
         alpha = min(1.0, (inputs.t_s - ramp.start_t) / ramp.duration_s) if ramp.duration_s > 0 else 1.0
         if alpha >= 1.0:
-            ramp.previous.deactivate()
-            slot.ramp = None
+            slot.ramp = None  # first: a deactivate that raises must not leave the ramp (and fail every tick)
+            self._deactivate(slot, ramp.previous, inputs.t_s)
             return new
         try:
             old = ramp.previous.update(inputs)
