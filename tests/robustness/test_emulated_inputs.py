@@ -176,6 +176,15 @@ def test_the_three_cell_datagram_of_issue_11_never_reaches_the_estimator(running
     insole = run.loop.hal.insole
     rejected = getattr(insole, "rejected", None)
     assert rejected is not None
+    # The module's loop is shared: the previous test's datagrams may still be queued behind the
+    # insole's per-tick bound, and their refusals would land in this count. Drain first: three
+    # ticks in which no poll stopped at the bound.
+    def drained() -> bool:
+        deferred = insole.deferred_polls
+        _advance(run, 3)
+        return bool(insole.deferred_polls == deferred)
+
+    wait_until(drained, what="the insole's receive queue drained")
     before = rejected["content"]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
         for _burst in range(5):
