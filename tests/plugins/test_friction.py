@@ -13,28 +13,17 @@ import numpy as np
 import pytest
 
 from framework.config.device import DeviceSpec
-from framework.config.loader import load_data_file
 from framework.controller import ControlInputs
 from framework.estimation import FLAT_FOOT_RAD, SocketWrenchObserver
-from framework.gait import Gait, load_gait
+from framework.gait import Gait
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel, JointFriction
 from framework.signals import Domain, EstimatedState, SensorFrame
 from plugins.id_clf_qp import IdClfQp, IdClfQpForceEstimate, IdClfQpNoSensor
-from tests.control.knee_qp import GAIT, make_knee_qp
+from tests.control.knee_qp import make_knee_qp
 from tests.plugins.test_id_clf_qp_kernel import _agree, _solver_inputs, _states
 
 ROOT = Path(__file__).resolve().parents[2]
 VARIANTS = [IdClfQp, IdClfQpNoSensor, IdClfQpForceEstimate]
-
-
-@pytest.fixture(scope="module")
-def device() -> DeviceSpec:
-    return load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
-
-
-@pytest.fixture(scope="module")
-def gait() -> Gait:
-    return load_gait(GAIT)
 
 
 def _inputs(st: EstimatedState, ankle: float, applied: float | None) -> ControlInputs:

@@ -16,7 +16,6 @@ import pytest
 
 import plugins.id_clf_qp as id_clf_qp
 from framework.config.device import DeviceSpec
-from framework.config.loader import load_data_file
 from framework.config.models import SafetyConfig
 from framework.controller import ControlInputs, ControllerContext
 from framework.gait import load_gait
@@ -28,11 +27,6 @@ from tests.control.knee_qp import GAIT, SUBJECT
 from tests.control.states import stance_state, swing_state
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def device() -> DeviceSpec:
-    return load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
 
 
 def _bits(pair: tuple[float, float]) -> tuple[bytes, bytes]:

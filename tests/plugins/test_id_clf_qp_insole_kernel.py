@@ -13,17 +13,11 @@ import pytest
 from framework import _estimation_kernel as kernel
 from framework.config.device import DeviceSpec
 from framework.config.estimation import EstimationConfig
-from framework.config.loader import load_data_file
 from framework.estimation import Estimator, InsoleProcessor
 from framework.signals import EstimatedState, Health, InsoleFrame, SampleMeta
 
 ROOT = Path(__file__).resolve().parents[2]
 GAIT = str(ROOT / "configs/gaits/normative.yaml")
-
-
-@pytest.fixture(scope="module")
-def device() -> DeviceSpec:
-    return load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
 
 
 def _outputs(p: InsoleProcessor) -> bytes:

@@ -17,10 +17,10 @@ import pytest
 
 import plugins.id_clf_qp as id_clf_qp
 from framework.config.device import DeviceSpec
-from framework.config.loader import load_config, load_data_file
+from framework.config.loader import load_config
 from framework.config.models import SafetyConfig
 from framework.controller import ControlInputs, ControllerContext
-from framework.gait import Gait, load_gait
+from framework.gait import Gait
 from framework.limits import joint_limits
 from framework.loop import ControlLoop
 from framework.model import DeviceModel
@@ -42,16 +42,6 @@ CASES = [
     (IdClfQpForceEstimate, {}),
 ]
 IDS = ["sensed-pivot", "sensed-sole", "saturated", "clf-cost", "no-sensor", "pinned-swing", "force-estimate"]
-
-
-@pytest.fixture(scope="module")
-def device() -> DeviceSpec:
-    return load_data_file("devices", "ampro3", DeviceSpec, ROOT / "configs")
-
-
-@pytest.fixture(scope="module")
-def gait() -> Gait:
-    return load_gait(GAIT)
 
 
 def _states(device: DeviceSpec, gait: Gait, n: int, seed: int) -> list[EstimatedState]:

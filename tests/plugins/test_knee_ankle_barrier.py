@@ -15,7 +15,7 @@ from framework.config.loader import load_data_file
 from framework.config.models import SafetyConfig
 from framework.config.subject import SubjectSpec
 from framework.controller import ControlInputs, ControllerContext
-from framework.gait import Gait, load_gait
+from framework.gait import Gait
 from framework.insole import insole_layout
 from framework.limits import joint_limits
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel
@@ -35,16 +35,6 @@ GAIT = str(CONFIGS / "gaits" / "normative.yaml")
 DATA = Path(__file__).resolve().parent / "data"
 RATE_HZ = 166.0
 DT = 1.0 / RATE_HZ
-
-
-@pytest.fixture(scope="module")
-def device() -> DeviceSpec:
-    return load_data_file("devices", "ampro3", DeviceSpec, CONFIGS)
-
-
-@pytest.fixture(scope="module")
-def gait() -> Gait:
-    return load_gait(GAIT)
 
 
 def make(device: DeviceSpec, safety: SafetyConfig | None = None, **params: object) -> KneeAnkleIdClfQp:

@@ -17,7 +17,7 @@ from framework.config.loader import load_config, load_data_file
 from framework.config.models import SafetyConfig
 from framework.config.subject import SubjectSpec
 from framework.controller import ControlInputs, ControllerContext
-from framework.gait import Gait, load_gait
+from framework.gait import Gait
 from framework.insole import insole_layout
 from framework.limits import joint_limits
 from framework.manager import ControllerLoadError, ControllerManager
@@ -43,16 +43,6 @@ CONFIGS = ROOT / "configs"
 DATA = Path(__file__).resolve().parent / "data"
 GAIT = str(CONFIGS / "gaits" / "normative.yaml")
 H, F, T, N = ContactDomain.HEEL, ContactDomain.FLAT, ContactDomain.TOE, ContactDomain.NON_STANCE
-
-
-@pytest.fixture(scope="module")
-def device() -> DeviceSpec:
-    return load_data_file("devices", "ampro3", DeviceSpec, CONFIGS)
-
-
-@pytest.fixture(scope="module")
-def gait() -> Gait:
-    return load_gait(GAIT)
 
 
 def guard_for(device: DeviceSpec, **params: float) -> HeelToeGuard:
