@@ -10,7 +10,7 @@ from typing import ClassVar
 from pydantic import Field
 
 from framework.config.base import StrictModel, bounded
-from framework.controller import ControlInputs, Controller
+from framework.controller import ControlInputs, Controller, ControllerContext
 from framework.signals import (
     SUBSYSTEM_COORDINATES,
     ControllerOutput,
@@ -69,6 +69,23 @@ class JointPD(Controller[JointPDConfig]):
 
     def commanded_joints(self) -> tuple[str, ...]:
         return (self.joint,)
+
+    def configure(self, context: ControllerContext) -> None:
+        # A target outside the joint's soft range asks the safety layer to fight this controller
+        # every tick, and a set_params from outside could send one: refuse it by name instead.
+        setpoint = self.config.setpoint_rad
+        if setpoint is None:
+            return
+        limits = context.limits.get(self.joint)
+        if limits is not None:
+            low, high = limits.position_min_rad, limits.position_max_rad
+        else:
+            spec = getattr(context.device.joints, self.joint)
+            low, high = spec.position_min_rad, spec.position_max_rad
+        amplitude = self.config.amplitude_rad
+        if not (low <= setpoint - amplitude and setpoint + amplitude <= high):
+            raise ValueError(f"joint_pd: setpoint_rad {setpoint:g} (amplitude_rad {amplitude:g}) leaves the "
+                             f"{self.joint}'s soft range [{low:.3f}, {high:.3f}] rad")
 
     def activate(self, state: EstimatedState) -> None:
         if self.config.setpoint_rad is None:
