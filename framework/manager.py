@@ -11,6 +11,7 @@ applied as a swap once ready.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import operator
 import threading
@@ -193,6 +194,11 @@ class ControllerManager:
         #: slots whose active controller's activate() raised (-> the error): they run their fallback
         self._inactive: dict[str, str] = {}
         self._builders: set[str] = set()
+        # versions never restart: a worker that built version n must not mistake a new change, asked
+        # for after a rejection emptied ``_wanted``, for the one it built
+        self._versions = itertools.count(1)
+        #: per slot, the version of the built change waiting in ``pending_params``
+        self._pending_version: dict[str, int] = {}
         # the safety layer's limits for both joints (a controller may command either)
         # read-only: one mapping is shared by every slot's context (and swaps reuse it)
         limits = MappingProxyType(joint_limits(config.safety, config.device, ("knee", "ankle"),
@@ -334,7 +340,7 @@ class ControllerManager:
         except Exception as exc:
             return f"invalid parameters for {active_name}: {exc}"
         with self._lock:
-            version = (wanted[0] if wanted is not None else 0) + 1
+            version = next(self._versions)
             self._wanted[slot_name] = (version, active_name, type(current), new_config, who)
             if slot_name in self._builders:
                 return None  # the running worker builds this one next
@@ -366,7 +372,14 @@ class ControllerManager:
                 continue
             with self._lock:
                 slot.pending_params = (name, ctrl, who)
+                self._pending_version[slot_name] = version
                 self._has_pending = True
+
+    def _forget_wanted(self, slot_name: str, version: int | None) -> None:
+        with self._lock:
+            wanted = self._wanted.get(slot_name)
+            if wanted is not None and wanted[0] == version:
+                del self._wanted[slot_name]
 
     def apply_pending(self, t: float, state: EstimatedState) -> None:
         """Between ticks: activate queued controllers atomically."""
@@ -376,6 +389,8 @@ class ControllerManager:
             # swaps first: a gain change for the controller swapped out is then refused
             pending = [(s, s.pending, False) for s in self.slots.values() if s.pending is not None]
             pending += [(s, s.pending_params, True) for s in self.slots.values() if s.pending_params is not None]
+            versions = dict(self._pending_version)
+            self._pending_version.clear()
             for slot in self.slots.values():
                 slot.pending = slot.pending_params = None
             self._has_pending = False
@@ -384,6 +399,10 @@ class ControllerManager:
             name, ctrl, who = item
             previous = slot.active
             old_name = slot.active_name
+            if is_params:
+                # applied or refused, this change is done: the next one starts from the controller
+                # that runs (a refused change must not come back merged into a later one)
+                self._forget_wanted(slot.name, versions.get(slot.name))
             if is_params and name != old_name:
                 self._events.append(SafetyEvent(t, "params_rejected", f"{slot.name}: the change was for {name}, "
                                                 f"which was swapped out for {old_name}", who))

@@ -246,7 +246,6 @@ class SafetyLayer:
         for joint, limit, step_normal, step_gentle, q_min, q_max in self._joint_consts:
             tau = requested.get(joint, 0.0)
             state = joints.get(joint)
-            side = 0.0  # +1 beyond the upper soft limit, -1 beyond the lower one
             if not isfinite(tau):
                 flags |= _NON_FINITE
                 tau = 0.0
@@ -259,11 +258,9 @@ class SafetyLayer:
                 if q > q_max:
                     tau = min(tau, 0.0) - self._stiffness * (q - q_max)
                     flags |= _JOINT_LIMIT
-                    side = 1.0
                 elif q < q_min:
                     tau = max(tau, 0.0) + self._stiffness * (q_min - q)
                     flags |= _JOINT_LIMIT
-                    side = -1.0
             # clamp on any excess (the same bits as always); flag only an excess beyond the
             # tolerance: a solver's last digits on a bound it planned to is not an action
             if abs(tau) > limit:
@@ -272,11 +269,6 @@ class SafetyLayer:
                 tau = copysign(limit, tau)
             step = step_gentle if gentle else step_normal
             before = previous[joint]
-            if side * before > 0.0:
-                # beyond a soft limit, torque into the limit is cut at once (as the e-stop cuts):
-                # the slew bounds what the guard adds, never how long it keeps pushing the joint
-                # on (slewing down from the peak took 50 ms: a bench-stand knee ran to 18 rad)
-                before = 0.0
             if not estopped and abs(tau - before) > step:
                 if abs(tau - before) > step + _TOL:
                     flags |= _RATE_LIMITED

@@ -37,10 +37,9 @@ DEVICE = load_config(CONFIGS / "bench_stand.yaml").device
 
 
 class ReferenceSafety(SafetyLayer):
-    """The apply of main before the fast version, verbatim but for two later, deliberate changes:
+    """The apply of main before the fast version, verbatim but for one later, deliberate change:
     the saturation and slew flags fire only on an excess beyond ``ACTION_TOLERANCE_NM`` (the
-    clamp itself is unchanged; framework/limits.py); and beyond a soft limit the slew starts
-    from zero for torque into the limit (it is cut at once; session 22, docs/decisions/testing.md)."""
+    clamp itself is unchanged; framework/limits.py)."""
 
     def apply(self, t: float, requested: dict[str, float], frame: SensorFrame,  # type: ignore[override]
               inputs: InputStatus, extra_flags: SafetyFlag | int = 0) -> tuple[dict[str, float], bool, SafetyFlag]:
@@ -82,11 +81,6 @@ class ReferenceSafety(SafetyLayer):
             rate = min(self.rate_limit[joint], self.gentle_rate[joint]) if gentle else self.rate_limit[joint]
             step = rate * self.dt
             previous = self.previous[joint]
-            if not estopped and state is not None:
-                q = state.position_rad
-                side = 1.0 if q > self.position_max[joint] else -1.0 if q < self.position_min[joint] else 0.0
-                if side * previous > 0.0:
-                    previous = 0.0
             if not estopped and abs(tau - previous) > step:
                 if abs(tau - previous) > step + ACTION_TOLERANCE_NM:
                     flags |= _RATE_LIMITED

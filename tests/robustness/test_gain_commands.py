@@ -150,6 +150,20 @@ def test_a_gain_change_finishing_after_a_swap_does_not_swap_back(telemetry_name:
         refused = [e for e in loop.events if e["kind"] == "params_rejected"]
         assert len(refused) == 1 and "swapped out for zero_torque" in refused[0]["detail"]
         assert "swap" in [e["kind"] for e in loop.events]
+        # the refused change must not come back merged into the next one (review22b: it did)
+        assert loop.manager.request_swap("knee", "slow", "x") is None
+        loop.tick(5, 5 * loop.dt, 0.0)
+        assert loop.manager.slots["knee"].active_name == "slow"
+        assert loop.manager.request_params("knee", {"other": 3.0}, "x", "slow") is None
+        ticks = iter(range(6, 100_000))
+
+        def applied() -> bool:
+            i = next(ticks)
+            loop.tick(i, i * loop.dt, 0.0)
+            return bool(loop.manager.slots["knee"].active.config.other == 3.0)  # type: ignore[attr-defined]
+
+        wait_until(applied)
+        assert loop.manager.slots["knee"].active.config.gain == 1.0  # type: ignore[attr-defined]  # not 5.0
     finally:
         SlowBuild.gate.set()
         loop.hal.stop()
