@@ -14,6 +14,7 @@ validated here before the loop sees them. Every command carries ``who`` and an
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import select
 import socket
@@ -71,6 +72,7 @@ def estop_path(name: str) -> Path:
     return runtime_dir() / f"{name}.estop"
 
 
+_LOG = logging.getLogger(__name__)
 _UCRED = struct.Struct("3i")  # pid, uid, gid (SCM_CREDENTIALS)
 #: SO_TIMESTAMPNS / SCM_TIMESTAMPNS (Linux, asm-generic and x86: 35; the socket module has no
 #: name for it): the kernel stamps each datagram's arrival, the one order both sockets share
@@ -103,8 +105,13 @@ def _bind_private(path: Path) -> socket.socket:
         os.umask(old)
     os.chmod(path, 0o600)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
-    with contextlib.suppress(OSError):  # without it, a reset never clears an e-stop of the same poll
+    try:
         sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError as exc:
+        # without kernel stamps the order within one poll is unknown: MailboxServer.poll then
+        # refuses every reset read in the same poll as an e-stop (the safe side)
+        _LOG.warning("mailbox %s: no kernel arrival stamps (%s); a reset read with an e-stop is refused",
+                     path.name, exc)
     sock.setblocking(False)
     return sock
 
@@ -136,7 +143,7 @@ class MailboxServer:
         self._poller.register(self._estop.fileno(), select.POLLIN)
         self._poller.register(self._sock.fileno(), select.POLLIN)
 
-    def _drain(self, sock: socket.socket, limit: int, only_estop: bool) -> list[Command]:
+    def _drain(self, sock: socket.socket, limit: int, only_estop: bool, unstamped_ns: int = -1) -> list[Command]:
         commands: list[Command] = []
         for _ in range(limit):
             try:
@@ -162,8 +169,10 @@ class MailboxServer:
             if only_estop and not isinstance(command, Estop):
                 self.rejected.append((raw[:64], "only estop is accepted on the e-stop socket"))
                 continue
-            if arrival < 0:  # no kernel stamp: the read time (the order of reading, as before)
-                arrival = time.time_ns()
+            if arrival < 0:
+                # no kernel stamp: an e-stop counts from when it was read, a command from before
+                # this poll read the e-stop socket, so a reset of the same poll is refused
+                arrival = time.time_ns() if only_estop or unstamped_ns < 0 else unstamped_ns
             if only_estop:
                 self.last_estop_ns = max(self.last_estop_ns, arrival)
             elif isinstance(command, Reset) and arrival < self.last_estop_ns:
@@ -185,7 +194,9 @@ class MailboxServer:
         if not ready:
             return []
         # drain both whenever either is readable: the e-stop socket stays first either way
-        return self._drain(self._estop, DRAIN_MAX, True) + self._drain(self._sock, max_commands, False)
+        before_estops = time.time_ns()
+        return (self._drain(self._estop, DRAIN_MAX, True)
+                + self._drain(self._sock, max_commands, False, before_estops))
 
     def close(self) -> None:
         for sock, path in ((self._sock, self.path), (self._estop, self.estop_path)):

@@ -13,6 +13,10 @@ loop stepped in lockstep on the stand-in HAL.
 
 from __future__ import annotations
 
+import socket
+
+import pytest
+
 from framework.config import load_config
 from framework.loop import ControlLoop
 from framework.telemetry import MailboxClient, MailboxError
@@ -32,8 +36,15 @@ def answer(loop: ControlLoop, cid: str) -> dict[str, str]:
     return found
 
 
-def test_a_reset_sent_before_an_estop_in_the_same_tick_does_not_clear_it(telemetry_name: str) -> None:
+@pytest.mark.parametrize("kernel_stamps", [True, False], ids=["kernel-stamps", "no-kernel-stamps"])
+def test_a_reset_sent_before_an_estop_in_the_same_tick_does_not_clear_it(telemetry_name: str,
+                                                                         kernel_stamps: bool) -> None:
     loop = make_loop(telemetry_name)
+    if not kernel_stamps:  # a kernel without SO_TIMESTAMPNS: the mailbox must stay on the safe side
+        mailbox = loop.mailbox
+        assert mailbox is not None
+        for sock in (mailbox._sock, mailbox._estop):
+            sock.setsockopt(socket.SOL_SOCKET, 35, 0)  # SO_TIMESTAMPNS off
     client = MailboxClient(telemetry_name)
     try:
         for i in range(20):
