@@ -249,6 +249,9 @@ def read_record(path: Path) -> RecordData:
     error = ""
     specs = channel_by_topic()
     skipped = 0  # chunks whose bytes are damaged (their CRC or their compression fails)
+    # messages read before their channel: the first chunk (which holds every schema and channel)
+    # was damaged; the summary section repeats the channels, so they are resolved at the end
+    orphans: list[tuple[Any, Any]] = []
 
     def take(record: Any, body: Any = None) -> None:
         # the first copy: the summary section repeats schemas and channels, and a damaged
@@ -260,7 +263,11 @@ def read_record(path: Path) -> RecordData:
         elif isinstance(record, Metadata):
             metadata[record.name] = dict(record.metadata)
         elif isinstance(record, Message):
-            topic = channels[record.channel_id].topic
+            channel = channels.get(record.channel_id)
+            if channel is None:
+                orphans.append((record, body))
+                return
+            topic = channel.topic
             if body is None:
                 body = msgspec.json.decode(record.data)
             if topic == EVENT_TOPIC:
@@ -301,6 +308,11 @@ def read_record(path: Path) -> RecordData:
             if not channels:
                 raise RecordError(f"{path} is not a readable MCAP file: {type(exc).__name__}: {exc}") from exc
             error = f"{type(exc).__name__}: the record is damaged after this point: {exc}"[:300]
+    pending, orphans = orphans, []
+    for record, body in pending:
+        take(record, body)
+    if orphans:
+        error = (f"{len(orphans)} message(s) of unknown channels dropped" + (f"; {error}" if error else ""))[:300]
     if skipped:
         complete = False  # what a reader finds is not what was written: repair rewrites it
         error = f"{skipped} damaged chunk(s) skipped" + (f"; {error}" if error else "")

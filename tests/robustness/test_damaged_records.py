@@ -94,7 +94,11 @@ def test_seeded_byte_flips_are_data_or_a_record_error(record: tuple[bytes, np.nd
     assert outcomes["read"] >= 150  # a flip in the header's schemas is refused (no channel read yet)
 
 
-def test_a_damaged_chunk_costs_its_own_ticks_only(record: tuple[bytes, np.ndarray], tmp_path: Path) -> None:
+@pytest.mark.parametrize("damaged_chunk", [0, 1], ids=["first-chunk", "second-chunk"])
+def test_a_damaged_chunk_costs_its_own_ticks_only(record: tuple[bytes, np.ndarray], tmp_path: Path,
+                                                  damaged_chunk: int) -> None:
+    # the first chunk holds every schema and channel: its damage must not take the rest with it
+    # (the summary repeats them; review22b found the record unreadable)
     raw, ticks = record
     trial = tmp_path / "trial"
     trial.mkdir()
@@ -102,13 +106,13 @@ def test_a_damaged_chunk_costs_its_own_ticks_only(record: tuple[bytes, np.ndarra
     path.write_bytes(raw)
     spans = chunk_spans(path)
     assert len(spans) == N_TICKS // CHUNK
-    start, length = spans[1]
+    start, length = spans[damaged_chunk]
     damaged = bytearray(raw)
-    damaged[start + length // 2] ^= 0x40  # inside the second chunk's compressed data
+    damaged[start + length // 2] ^= 0x40  # inside that chunk's compressed data
     path.write_bytes(bytes(damaged))
     data = read_record(path)
     assert not data.complete and data.error.startswith("1 damaged chunk(s) skipped")
-    kept = np.r_[0:CHUNK, 2 * CHUNK:N_TICKS]
+    kept = np.r_[0:damaged_chunk * CHUNK, (damaged_chunk + 1) * CHUNK:N_TICKS]
     assert_ticks_equal(data.ticks, ticks[kept])  # every other tick, exactly
     result = repair_trial(trial)
     assert result.repaired and result.ticks == N_TICKS - CHUNK and read_record(path).complete
