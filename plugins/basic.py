@@ -66,6 +66,7 @@ class JointPD(Controller[JointPDConfig]):
         # instance); the same values, so the same torques to the bit
         self._kp, self._kd, self._amplitude = config.kp_nm_rad, config.kd_nm_s_rad, config.amplitude_rad
         self._omega = 2.0 * math.pi * config.frequency_hz
+        self._range = (-math.inf, math.inf)  # the joint's soft range, known from configure
 
     def commanded_joints(self) -> tuple[str, ...]:
         return (self.joint,)
@@ -73,15 +74,16 @@ class JointPD(Controller[JointPDConfig]):
     def configure(self, context: ControllerContext) -> None:
         # A target outside the joint's soft range asks the safety layer to fight this controller
         # every tick, and a set_params from outside could send one: refuse it by name instead.
-        setpoint = self.config.setpoint_rad
-        if setpoint is None:
-            return
         limits = context.limits.get(self.joint)
         if limits is not None:
             low, high = limits.position_min_rad, limits.position_max_rad
         else:
             spec = getattr(context.device.joints, self.joint)
             low, high = spec.position_min_rad, spec.position_max_rad
+        self._range = (low, high)
+        setpoint = self.config.setpoint_rad
+        if setpoint is None:
+            return
         amplitude = self.config.amplitude_rad
         if not (low <= setpoint - amplitude and setpoint + amplitude <= high):
             raise ValueError(f"joint_pd: setpoint_rad {setpoint:g} (amplitude_rad {amplitude:g}) leaves the "
@@ -89,7 +91,10 @@ class JointPD(Controller[JointPDConfig]):
 
     def activate(self, state: EstimatedState) -> None:
         if self.config.setpoint_rad is None:
-            self.target = float(state.q[self.index])
+            # hold where activated, but never a position beyond the soft range (a swap to this
+            # controller while the joint is past its limit would hold it there)
+            low, high = self._range
+            self.target = min(max(float(state.q[self.index]), low), high)
 
     def update(self, inputs: ControlInputs) -> ControllerOutput:
         state = inputs.state

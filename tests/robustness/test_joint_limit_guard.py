@@ -42,3 +42,28 @@ def test_a_setpoint_outside_the_soft_range_is_refused_by_name(telemetry_name: st
         client.close()
         loop.hal.stop()
         loop.close()
+
+
+def test_joint_pd_holding_where_activated_never_holds_beyond_the_soft_range() -> None:
+    import numpy as np
+
+    from framework.config.device import DeviceSpec
+    from framework.config.loader import load_data_file
+    from framework.config.models import SafetyConfig
+    from framework.config.subject import SubjectSpec
+    from framework.controller import ControllerContext
+    from framework.limits import joint_limits
+    from framework.signals import Domain, EstimatedState
+    from plugins.basic import JointPD, JointPDConfig
+
+    device = load_data_file("devices", "ampro3", DeviceSpec, CONFIGS)
+    limits = joint_limits(SafetyConfig(), device, ("knee", "ankle"), 1000.0)
+    ctrl = JointPD(JointPDConfig(kp_nm_rad=40.0), "knee")
+    ctrl.configure(ControllerContext("knee", 1000.0, device, SubjectSpec(name="s", height_m=1.7, mass_kg=70.0),
+                                     limits=limits))
+    high = limits["knee"].position_max_rad
+    for q_knee, expected in ((2.4, high), (0.7, 0.7), (-0.3, limits["knee"].position_min_rad)):
+        q = np.zeros(5)
+        q[3] = q_knee  # the knee coordinate
+        ctrl.activate(EstimatedState(0.0, q, np.zeros(5), Domain.STANCE, 0.0, np.zeros(3), np.zeros(3), False))
+        assert ctrl.target == expected, (q_knee, ctrl.target)
