@@ -345,7 +345,7 @@ class ControlLoop:
         inputs_status = self.safety.check_inputs(frame)
         try:
             if not self._activated:
-                self.manager.activate(state)
+                self.manager.activate(state, t)
                 self._activated = True
             self.manager.apply_pending(t, state)
             # the common tick: every input usable, no set built

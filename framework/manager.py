@@ -30,6 +30,14 @@ from framework.safety import SafetyEvent
 from framework.signals import ControllerOutput, EstimatedState, QpStatus, SensorFrame
 
 _NO_SLOTS: frozenset[str] = frozenset()
+#: A controller whose ``activate`` raised is tried again this long after (seconds of the
+#: loop's clock), the wait doubling with each failure up to the cap: a transient failure is
+#: back within half a second (the fallback holds the joint meanwhile), and a failing build
+#: that takes milliseconds costs them once every few seconds, not every tick (where it
+#: would overrun the period for both joints). See docs/decisions/testing.md, session 23.
+ACTIVATE_RETRY_S = 0.5
+ACTIVATE_RETRY_MAX_S = 4.0
+_CLOCK_EPS_S = 1e-9  # t = i * dt is not exact: a retry due at 0.5 s is due at tick 500 of 1 kHz
 _RECORDED = frozenset({"active_name", "fallback_active"})  # the SlotRuntime fields the tick record shows
 _UNSET = object()
 
@@ -165,6 +173,21 @@ def _unrecordable_checked(output: ControllerOutput) -> str:
     return ""
 
 
+@dataclass
+class ActivateRetry:
+    """A controller whose ``activate`` raised: the first error of this run of failures (the
+    fallback's reason, so it stays one fallback event), how many times in a row it failed,
+    and the loop time it is tried again at."""
+
+    error: str
+    failures: int
+    next_t: float
+
+    @staticmethod
+    def delay_s(failures: int) -> float:
+        return float(min(ACTIVATE_RETRY_S * 2.0 ** (failures - 1), ACTIVATE_RETRY_MAX_S))
+
+
 def _lifecycle(call: Callable[..., object], *args: Any) -> str:
     """Run a plugin's ``activate`` / ``deactivate``; the error as text, or "" when it
     returned. A plugin's lifecycle hook that raises must not fail the whole control stage
@@ -191,8 +214,12 @@ class ControllerManager:
         #: one worker per slot builds it (``_builders``), so a flood of gain changes is one build at a
         #: time and the last one wins, never a thread per command in the control process
         self._wanted: dict[str, tuple[int, str, type[Controller[Any]], Any, str]] = {}
-        #: slots whose active controller's activate() raised (-> the error): they run their fallback
-        self._inactive: dict[str, str] = {}
+        #: slots whose active controller's activate() raised: they run their fallback, and it
+        #: is tried again on a back-off (ActivateRetry); the same for a slot's fallback and for
+        #: a standby slot stepping in whose activate() raised
+        self._inactive: dict[str, ActivateRetry] = {}
+        self._fallback_retry: dict[str, ActivateRetry] = {}
+        self._standby_retry: dict[str, ActivateRetry] = {}
         self._builders: set[str] = set()
         # versions never restart: a worker that built version n must not mistake a new change, asked
         # for after a rejection emptied ``_wanted``, for the one it built
@@ -263,6 +290,14 @@ class ControllerManager:
         return {j for s in self.slots.values() if s.active.takes_over_slots
                 for j in s.active.commanded_joints() if j != s.name and j in self.slots}
 
+    def _owner_on_fallback(self, slot_name: str) -> bool:
+        """Whether the controller that takes over ``slot_name`` is on its fallback (so that
+        slot has stepped in)."""
+        for s in self.slots.values():
+            if s.fallback_active and s.active.takes_over_slots and slot_name in s.active.commanded_joints():
+                return True
+        return False
+
     def joint_names(self) -> tuple[str, ...]:
         joints = [j for s in self.slots.values() for j in s.active.commanded_joints()]
         return tuple(j for j in ("knee", "ankle") if j in joints)
@@ -271,16 +306,37 @@ class ControllerManager:
         return {name: list(slot.names) for name, slot in self.slots.items()}
 
     # ----- lifecycle ----------------------------------------------------
-    def activate(self, state: EstimatedState) -> None:
-        """At the first tick. A controller whose ``activate`` raises is not run: its slot's
-        fallback takes over and activation is tried again each tick (before, the control
-        stage failed every tick and the run stopped 25 ticks in)."""
+    def activate(self, state: EstimatedState, t: float | None = None) -> None:
+        """At the first tick (``t``, the loop's time; the state's by default). A controller
+        whose ``activate`` raises is not run: its slot's fallback takes over and activation
+        is tried again after ACTIVATE_RETRY_S, the wait doubling to ACTIVATE_RETRY_MAX_S
+        (before: the control stage failed every tick and the run stopped 25 ticks in; then:
+        tried every tick, a slow failing build costing its time each tick)."""
+        now = state.t_s if t is None else t
         for slot in self.slots.values():
-            error = _lifecycle(slot.active.activate, state)
-            if error:
-                self._inactive[slot.name] = error
-                self._events.append(SafetyEvent(math.nan, "activate_failed", f"{slot.name}: {slot.active_name} could "
-                                                f"not be activated ({error}); its fallback runs"[:192]))
+            self._try_activate(self._inactive, slot, slot.active, slot.active_name, state, now, "its fallback runs")
+
+    def _try_activate(self, retries: dict[str, ActivateRetry], slot: SlotRuntime, ctrl: Controller[Any],
+                      name: str, state: EstimatedState, t: float, meanwhile: str) -> str:
+        """Activate ``ctrl`` unless its back-off in ``retries`` is still running: "" when it
+        started, else the first error of its failures in a row. Each failure is one event
+        with its own error, its count and the next try, so a controller that never starts
+        writes one event per ACTIVATE_RETRY_MAX_S at most, not one a tick."""
+        retry = retries.get(slot.name)
+        if retry is not None and t + _CLOCK_EPS_S < retry.next_t:
+            return retry.error
+        error = _lifecycle(ctrl.activate, state)
+        if not error:
+            if retry is not None:
+                del retries[slot.name]
+            return ""
+        failures = 1 if retry is None else retry.failures + 1
+        delay = ActivateRetry.delay_s(failures)
+        retries[slot.name] = ActivateRetry(error if retry is None else retry.error, failures, t + delay)
+        again = "" if failures == 1 else f" again (failure {failures} in a row)"
+        self._events.append(SafetyEvent(t, "activate_failed", f"{slot.name}: {name} could not be activated{again}; "
+                                        f"{meanwhile}, next try in {delay:g} s ({error})"[:192]))
+        return retries[slot.name].error
 
     def deactivate(self) -> None:
         """At the end of the run: every controller that is active is told, and one that
@@ -446,7 +502,12 @@ class ControllerManager:
         standby = self._standby()
         for slot_name in self.order:
             if takeover and slot_name in standby:
-                slots[slot_name].standing_by = True
+                # back to standby only while the controller that took it over runs: a slot that
+                # stepped in was activated once, and must not be activated again every tick
+                if not self._owner_on_fallback(slot_name):
+                    slots[slot_name].standing_by = True
+                    if self._standby_retry:
+                        self._standby_retry.pop(slot_name, None)
                 continue
             slot = slots[slot_name]
             inputs = ControlInputs(t_s, dt_s, state, sensors, dict(torques), applied)
@@ -525,13 +586,12 @@ class ControllerManager:
         joints = active.commanded_joints()
         not_started = ""
         if self._inactive and slot.name in self._inactive:
-            not_started = _lifecycle(active.activate, inputs.state)
-            if not not_started:
-                del self._inactive[slot.name]
+            not_started = self._try_activate(self._inactive, slot, active, slot.active_name, inputs.state,
+                                             inputs.t_s, "its fallback runs")
         missing = active.needs & unusable if unusable else unusable  # the common tick: nothing unusable
         reason = ""
         failed = False
-        if not_started:  # never run a controller that did not start: its fallback, and again next tick
+        if not_started:  # never run a controller that did not start: its fallback until the next try
             reason = f"could not be activated: {not_started}"
             failed = True
         elif missing:
@@ -582,8 +642,9 @@ class ControllerManager:
                 sub = ControlInputs(inputs.t_s, inputs.dt_s, inputs.state, inputs.sensors, dict(known), inputs.applied_nm)
                 error = ""
                 if partner.standing_by:  # steps in: start from the measured state (bumpless)
-                    error = _lifecycle(partner.active.activate, inputs.state)
-                    partner.standing_by = bool(error)  # not started: tried again next tick
+                    error = self._try_activate(self._standby_retry, partner, partner.active, partner.active_name,
+                                               inputs.state, inputs.t_s, "its fallback runs")
+                    partner.standing_by = bool(error)  # not started: tried again after its back-off
                 if error:
                     out, used, bad = self._fallback_output(
                         partner, sub, f"could not be activated: {error}", partner.active.commanded_joints(), True)
@@ -613,8 +674,9 @@ class ControllerManager:
         fallback = slot.fallback
         if fallback is not None and not slot.fallback_live:
             # a fallback whose activate raises is not run (it never started from the measured
-            # state): zero torque for this slot, and activation is tried again next tick
-            error = _lifecycle(fallback.activate, inputs.state)
+            # state): zero torque for this slot, and activation is tried again after its back-off
+            error = self._try_activate(self._fallback_retry, slot, fallback, f"its fallback {type(fallback).__name__}",
+                                       inputs.state, inputs.t_s, "zero torque")
             if error:
                 reason = f"fallback could not be activated: {error}"
             else:
@@ -634,6 +696,8 @@ class ControllerManager:
 
     def _leave_fallback(self, slot: SlotRuntime, t: float) -> None:
         if slot.fallback_active:
+            if self._fallback_retry:  # the next time it is needed, its activation is tried at once
+                self._fallback_retry.pop(slot.name, None)
             slot.fallback_active = False
             slot.fallback_failed = False
             slot.fallback_reason = ""

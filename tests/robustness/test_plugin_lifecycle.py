@@ -133,7 +133,9 @@ def test_a_fallback_whose_activate_raises_gives_zero_torque_not_a_stop(telemetry
     assert "fallback could not be activated: RuntimeError: activate boom" in next(
         e["detail"] for e in loop.events if e["kind"] == "fallback_failed")
     assert "stage_failed" not in kinds(loop)
-    assert loop.manager.slots["knee"].fallback.activations == 100  # tried again each tick, never run
+    # tried once in these 0.1 s, never run: the next try is 0.5 s on (session 23: the back-off;
+    # it was every tick)
+    assert loop.manager.slots["knee"].fallback.activations == 1
 
 
 def test_leaving_a_fallback_whose_deactivate_raises_gives_control_back(telemetry_name: str) -> None:
