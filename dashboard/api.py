@@ -117,11 +117,12 @@ def create_app(dash: Dashboard) -> FastAPI:
         if cmd == "estop":  # its own socket, never full behind other commands: sent at once
             pending = dash.commands.send(cmd, who.who, track=track, **args)
         else:
-            # a full queue is retried (MailboxClient.RETRY_S) with sleeps: in a worker thread,
-            # so a flood of requests waiting for room never stops the server (and the e-stop)
-            pending = await asyncio.to_thread(dash.commands.send, cmd, who.who, track=track, **args)
+            # a full queue is retried (MailboxClient.RETRY_S) with sleeps: in the command
+            # sender's own thread (not the shared pool), so a flood of requests waiting for
+            # room never stops the server (and the e-stop), and commands keep their order
+            pending = await asyncio.wrap_future(dash.commands.submit(cmd, who.who, track=track, **args))
         if wait_s > 0:
-            await asyncio.to_thread(pending.done.wait, wait_s)
+            await pending.wait(wait_s)
         return _status(pending)
 
     # -- session -------------------------------------------------------------

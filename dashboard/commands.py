@@ -6,10 +6,19 @@ configured for that slot, gains only inside the bounds its pydantic
 ``Config`` declares. The loop remains the authority (it may still reject),
 and its answer (``command_applied`` / ``command_rejected`` naming the
 command id) is matched back to the request.
+
+Commands to the queue are sent by one sender thread of their own, in the order the
+requests were accepted (:meth:`CommandService.submit`): never behind work in the
+server's shared thread pool (clinic reads, password checks), and never reordered by
+two threads racing for room in a full queue. Waiting for an answer takes no thread
+(:meth:`Pending.wait`).
 """
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -70,6 +79,38 @@ class Pending:
     detail: str = ""
     answered_tick: int | None = None
     done: threading.Event = field(default_factory=threading.Event)
+    _wakers: list[Callable[[], None]] = field(default_factory=list, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def finish(self) -> None:
+        """Mark the command answered (or given up on) and wake every :meth:`wait`."""
+        with self._lock:
+            self.done.set()
+            wakers, self._wakers = self._wakers, []
+        for wake in wakers:
+            wake()
+
+    async def wait(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for :meth:`finish`, on the event loop: a waiting request
+        holds no worker thread (before, each held one of the shared pool's few threads for
+        up to 5 s, and a handful of waiting viewers delayed an operator's reset)."""
+        loop = asyncio.get_running_loop()
+        woken = asyncio.Event()
+
+        def wake() -> None:
+            with contextlib.suppress(RuntimeError):  # the event loop closed (server shutdown)
+                loop.call_soon_threadsafe(woken.set)
+
+        with self._lock:
+            if self.done.is_set():
+                return
+            self._wakers.append(wake)
+        try:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(woken.wait(), timeout_s)
+        finally:
+            with self._lock, contextlib.suppress(ValueError):
+                self._wakers.remove(wake)
 
 
 def _tunables(model: type[BaseModel]) -> tuple[Tunable, ...]:
@@ -104,6 +145,8 @@ class CommandService:
         self._params: dict[tuple[str, str], dict[str, Any]] = {}
         self._models: dict[str, type[BaseModel] | None] = {}
         self.answer_timeout_ns = int(config.dashboard.command_answer_timeout_s * 1e9)
+        # one thread, first in first out: commands reach the mailbox in the order submitted
+        self._sender = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="command-sender")
 
     # -- what may be asked -------------------------------------------------
     def slots(self) -> list[str]:
@@ -178,6 +221,14 @@ class CommandService:
         return dict(params)
 
     # -- sending and tracking ----------------------------------------------
+    def submit(self, cmd: str, who: str, track: dict[str, Any] | None = None,
+               **args: Any) -> concurrent.futures.Future[Pending]:
+        """Queue :meth:`send` for the sender thread, in call order (call it where the request
+        is accepted, on the event loop). A send may wait for room in a full queue
+        (``MailboxClient.retry_s``); the commands behind it wait their turn, as they would in
+        the loop's own queue."""
+        return self._sender.submit(self.send, cmd, who, track, **args)
+
     def send(self, cmd: str, who: str, track: dict[str, Any] | None = None,
              **args: Any) -> Pending:
         """Send ``cmd`` with ``args``; ``track`` is kept with the record only."""
@@ -213,7 +264,7 @@ class CommandService:
                 pending = self._pending[cid]
                 if pending.status == "sent" and now - pending.sent_wall_ns > self.answer_timeout_ns:
                     pending.status = "unanswered"
-                    pending.done.set()
+                    pending.finish()
         return answered
 
     def _answer(self, pending: Pending, kind: str, event: dict[str, Any]) -> None:
@@ -223,11 +274,12 @@ class CommandService:
         if pending.status == "applied" and pending.cmd == "set_params":
             key = (str(pending.args["slot"]), str(pending.args.get("type", "")))
             self._params.setdefault(key, {}).update(pending.args["params"])
-        pending.done.set()
+        pending.finish()
 
     def get(self, cid: str) -> Pending | None:
         with self._lock:
             return self._pending.get(cid)
 
     def close(self) -> None:
+        self._sender.shutdown(wait=True, cancel_futures=True)  # the send in progress ends first
         self._mailbox.close()
