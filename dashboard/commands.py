@@ -250,14 +250,16 @@ class CommandService:
         now = self._wall_ns()
         answered: list[Pending] = []
         with self._lock:
-            open_ids = [cid for cid in self._order if self._pending[cid].status == "sent"]
+            # an "unanswered" command still takes a late answer: a gain change is answered
+            # after its build, which may outlast the answer timeout
+            open_ids = [cid for cid in self._order if self._pending[cid].status in ("sent", "unanswered")]
             for event in events:
                 kind = event["kind"]
                 if kind not in ("command_applied", "command_rejected"):
                     continue
                 for cid in open_ids:
                     pending = self._pending[cid]
-                    if pending.status == "sent" and event.get("ref") == cid:
+                    if pending.status in ("sent", "unanswered") and event.get("ref") == cid:
                         self._answer(pending, kind, event)
                         answered.append(pending)
             for cid in open_ids:

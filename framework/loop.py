@@ -65,6 +65,9 @@ _CONTROLLER_FAILED = int(SafetyFlag.CONTROLLER_FAILED)
 _DRIVES_LOST = int(SafetyFlag.DRIVES_LOST)
 MAX_SUMMARY_EVENTS = 2000
 _NO_INPUTS: frozenset[str] = frozenset()
+#: commands the manager answers with their outcome (a swap once applied, later in the tick;
+#: a gain change after its build), not the loop when it reads them
+_ANSWERED_LATER = (cmds.SetParams, cmds.Swap)
 _ESTIMATE_FAILED = frozenset({"load_cell", "insole", "imu"})
 _NOT_APPLICABLE = int(QpStatus.NOT_APPLICABLE)
 #: the joint-only estimate's constant record values: domain, phase, in_contact (R_DOMAIN ...
@@ -510,6 +513,8 @@ class ControlLoop:
             name = cmds.command_name(command)
             who = f"operator:{command.who}"[:32]
             error = self.mailbox.refusal(command) or self._handlers[type(command)](t, command, who)
+            if error is None and type(command) in _ANSWERED_LATER:
+                continue  # queued (a gain change for its build): the manager answers with the outcome
             kind = "command_rejected" if error else "command_applied"
             self._event(t, kind, f"{command.id} {name}{': ' + error if error else ''}", command.who,
                         ref=command.id)
@@ -526,10 +531,11 @@ class ControlLoop:
         return None if self.safety.reset(t, who) else "not e-stopped"
 
     def _on_swap(self, t: float, command: cmds.Swap, who: str) -> str | None:
-        return self.manager.request_swap(command.slot, command.type, who)
+        return self.manager.request_swap(command.slot, command.type, who, ref=command.id, source=command.who)
 
     def _on_set_params(self, t: float, command: cmds.SetParams, who: str) -> str | None:
-        return self.manager.request_params(command.slot, dict(command.params), who, command.type)
+        return self.manager.request_params(command.slot, dict(command.params), who, command.type,
+                                           ref=command.id, source=command.who)
 
     def _on_mark(self, t: float, command: cmds.Mark, who: str) -> str | None:
         self._event(t, "mark", command.note, who)
@@ -592,7 +598,7 @@ class ControlLoop:
             return
         pending: list[SafetyEvent] = safety_events + manager_events
         for ev in pending:
-            self._event(t if math.isnan(ev.t) else ev.t, ev.kind, ev.detail, ev.source)
+            self._event(t if math.isnan(ev.t) else ev.t, ev.kind, ev.detail, ev.source, ev.ref)
 
     # ------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:

@@ -226,6 +226,14 @@ class ControllerManager:
         self._versions = itertools.count(1)
         #: per slot, the version of the built change waiting in ``pending_params``
         self._pending_version: dict[str, int] = {}
+        #: per slot, the gain-change commands not answered yet: (version, command id, source).
+        #: A change is answered when it is applied (``command_applied``) or refused
+        #: (``command_rejected``), never when it is only queued: a build or an activation may
+        #: still refuse it. Changes merged into one build share its outcome.
+        self._unanswered: dict[str, list[tuple[int, str, str]]] = {}
+        #: per slot, the swap command waiting for the next tick: (command id, source); answered
+        #: when the swap is applied or its activation fails (the same tick), not when queued
+        self._swap_refs: dict[str, tuple[str, str]] = {}
         # the safety layer's limits for both joints (a controller may command either)
         # read-only: one mapping is shared by every slot's context (and swaps reuse it)
         limits = MappingProxyType(joint_limits(config.safety, config.device, ("knee", "ankle"),
@@ -341,6 +349,13 @@ class ControllerManager:
     def deactivate(self) -> None:
         """At the end of the run: every controller that is active is told, and one that
         raises is an event, never an exception (the run's summary must still be written)."""
+        with self._lock:  # gain changes still being built or waiting, swaps not reached: never applied
+            for slot_name in list(self._unanswered):
+                self._answer_params(slot_name, 2**62, math.nan, "the run ended before it was applied")
+            for ref, source in self._swap_refs.values():
+                self._events.append(SafetyEvent(math.nan, "command_rejected",
+                                                f"{ref} swap: the run ended before it was applied", source, ref))
+            self._swap_refs.clear()
         for slot in self.slots.values():
             owed = [] if slot.name in self._inactive else [slot.active]
             owed += [slot.ramp.previous] if slot.ramp is not None else []
@@ -358,8 +373,10 @@ class ControllerManager:
                                             f"{slot.name}: {type(ctrl).__name__}.deactivate raised {error}"))
 
     # ----- swaps (requested off the loop or from a command) -------------
-    def request_swap(self, slot_name: str, type_name: str, who: str) -> str | None:
-        """Queue a swap for the next tick; returns an error message or None."""
+    def request_swap(self, slot_name: str, type_name: str, who: str, ref: str = "", source: str = "") -> str | None:
+        """Queue a swap for the next tick; returns an error message or None. With ``ref``
+        (the command's id) its outcome is answered as an event naming it once applied or
+        refused (None here means queued)."""
         slot = self.slots.get(slot_name)
         if slot is None:
             return f"no controller slot '{slot_name}' (slots: {', '.join(self.slots)})"
@@ -368,17 +385,26 @@ class ControllerManager:
         if type_name == slot.active_name:
             return f"'{type_name}' is already active in slot '{slot_name}'"
         with self._lock:
+            replaced = self._swap_refs.pop(slot_name, None)
+            if replaced is not None:  # two swaps before a tick: the later one wins
+                self._events.append(SafetyEvent(math.nan, "command_rejected", f"{replaced[0]} swap: replaced by a "
+                                                f"later swap to {type_name} before it was applied", *replaced[::-1]))
             slot.pending = (type_name, slot.candidates[type_name], who)
+            if ref:
+                self._swap_refs[slot_name] = (ref, source)
             self._has_pending = True
         return None
 
-    def request_params(self, slot_name: str, params: dict[str, Any], who: str, type_name: str = "") -> str | None:
+    def request_params(self, slot_name: str, params: dict[str, Any], who: str, type_name: str = "",
+                       ref: str = "", source: str = "") -> str | None:
         """Validate new parameters now; build the instance in a worker thread; apply when ready.
 
         ``type_name`` (optional) is the controller the parameters were chosen for: a slot that
         runs another one refuses them (a swap may have happened since the sender looked).
         Changes asked for while one is being built are merged into the next build, newest
-        value per field."""
+        value per field. With ``ref`` (the command's id) the outcome is answered later as a
+        ``command_applied`` / ``command_rejected`` event naming it (from ``source``): None
+        here means queued, not applied."""
         slot = self.slots.get(slot_name)
         if slot is None:
             return f"no controller slot '{slot_name}'"
@@ -398,6 +424,8 @@ class ControllerManager:
         with self._lock:
             version = next(self._versions)
             self._wanted[slot_name] = (version, active_name, type(current), new_config, who)
+            if ref:
+                self._unanswered.setdefault(slot_name, []).append((version, ref, source))
             if slot_name in self._builders:
                 return None  # the running worker builds this one next
             self._builders.add(slot_name)
@@ -422,7 +450,9 @@ class ControllerManager:
                 ctrl.configure(self._context[slot_name])
             except Exception as exc:
                 with self._lock:
-                    self._events.append(SafetyEvent(math.nan, "params_rejected", f"{slot_name}: {exc}"[:192], who))
+                    self._events.append(SafetyEvent(math.nan, "params_rejected",
+                                                    f"{slot_name}: version {version}: {exc}"[:192], who))
+                    self._answer_params(slot_name, version, math.nan, f"cannot be built: {exc}")
                     if self._wanted.get(slot_name, (0,))[0] == version:
                         del self._wanted[slot_name]  # nothing newer: the next change starts from the active one
                 continue
@@ -430,6 +460,19 @@ class ControllerManager:
                 slot.pending_params = (name, ctrl, who)
                 self._pending_version[slot_name] = version
                 self._has_pending = True
+
+    def _answer_params(self, slot_name: str, version: int | None, t: float, refused: str = "") -> None:
+        """Answer the gain-change commands of ``slot_name`` up to ``version`` (the ones merged
+        into the change that was applied or refused). Called with the lock held."""
+        waiting = self._unanswered.get(slot_name)
+        if not waiting or version is None:
+            return
+        done = [w for w in waiting if w[0] <= version]
+        self._unanswered[slot_name] = [w for w in waiting if w[0] > version]
+        kind = "command_rejected" if refused else "command_applied"
+        for _version, ref, source in done:
+            self._events.append(SafetyEvent(t, kind, f"{ref} set_params{': ' + refused if refused else ''}"[:192],
+                                            source, ref))
 
     def _forget_wanted(self, slot_name: str, version: int | None) -> None:
         with self._lock:
@@ -447,6 +490,7 @@ class ControllerManager:
             pending += [(s, s.pending_params, True) for s in self.slots.values() if s.pending_params is not None]
             versions = dict(self._pending_version)
             self._pending_version.clear()
+            swap_refs, self._swap_refs = self._swap_refs, {}
             for slot in self.slots.values():
                 slot.pending = slot.pending_params = None
             self._has_pending = False
@@ -459,15 +503,26 @@ class ControllerManager:
                 # applied or refused, this change is done: the next one starts from the controller
                 # that runs (a refused change must not come back merged into a later one)
                 self._forget_wanted(slot.name, versions.get(slot.name))
+            version = versions.get(slot.name) if is_params else None
             if is_params and name != old_name:
-                self._events.append(SafetyEvent(t, "params_rejected", f"{slot.name}: the change was for {name}, "
-                                                f"which was swapped out for {old_name}", who))
+                why = f"the change was for {name}, which was swapped out for {old_name}"
+                self._events.append(SafetyEvent(t, "params_rejected", f"{slot.name}: version {version}: {why}", who))
+                with self._lock:
+                    self._answer_params(slot.name, version, t, why)
                 continue
             error = _lifecycle(ctrl.activate, state)
+            swap_ref = None if is_params else swap_refs.get(slot.name)
             if error:  # the slot keeps the controller it has; the other slots are untouched
                 kind = "swap_failed" if old_name != name else "params_rejected"
-                self._events.append(SafetyEvent(t, kind, f"{slot.name}: {name} could not be activated "
+                change = f" version {version}" if is_params else ""
+                self._events.append(SafetyEvent(t, kind, f"{slot.name}: {name}{change} could not be activated "
                                                 f"({error}); {old_name} stays in control"[:192], who))
+                if is_params:
+                    with self._lock:
+                        self._answer_params(slot.name, version, t, f"could not be activated ({error})")
+                elif swap_ref is not None:
+                    self._events.append(SafetyEvent(t, "command_rejected", f"{swap_ref[0]} swap: {name} could not "
+                                                    f"be activated ({error})"[:192], swap_ref[1], swap_ref[0]))
                 continue
             slot.candidates[name] = ctrl
             slot.active_name = name
@@ -479,7 +534,13 @@ class ControllerManager:
             elif previous is not ctrl:
                 self._deactivate(slot, previous, t)
             kind = "swap" if old_name != name else "params_applied"
-            self._events.append(SafetyEvent(t, kind, f"{slot.name}: {old_name} -> {name}", who))
+            change = f" (version {version})" if is_params else ""
+            self._events.append(SafetyEvent(t, kind, f"{slot.name}: {old_name} -> {name}{change}", who))
+            if is_params:
+                with self._lock:
+                    self._answer_params(slot.name, version, t)
+            elif swap_ref is not None:
+                self._events.append(SafetyEvent(t, "command_applied", f"{swap_ref[0]} swap", swap_ref[1], swap_ref[0]))
 
     # ----- per tick -----------------------------------------------------
     def update(self, base: ControlInputs, unusable: frozenset[str]) -> TickDecision:

@@ -68,6 +68,7 @@ class SafetyEvent:
     kind: str
     detail: str
     source: str = "safety"
+    ref: str = ""  # the command this event answers (a gain change's ``command_applied``), if any
 
     def as_dict(self) -> dict[str, object]:
         return {"t": self.t, "kind": self.kind, "detail": self.detail, "source": self.source}

@@ -38,3 +38,26 @@ def test_answer_timeout_is_validated(tmp_path: Path, telemetry_name: str) -> Non
     with pytest.raises(ConfigError, match="command_answer_timeout_s"):
         load_config(write_config(tmp_path / "trial.yaml", telemetry_name,
                                  command_answer_timeout_s=0.0))
+
+
+def test_a_late_answer_replaces_unanswered(tmp_path: Path, telemetry_name: str) -> None:
+    """A gain change is answered after its build (session 23), which may outlast the answer
+    timeout: the answer that comes later is still taken (before: it stayed "unanswered")."""
+    config = load_config(write_config(tmp_path / "trial.yaml", telemetry_name,
+                                      command_answer_timeout_s=2.0))
+    clock = [1_000_000_000_000]
+    loop = SyntheticLoop(telemetry_name)
+    try:
+        commands = CommandService(config, wall_ns=lambda: clock[0])
+        change = commands.send("set_params", who="olivia", slot="knee", params={"kp_nm_rad": 55.0}, type="joint_pd")
+        clock[0] += 2_001_000_000
+        commands.observe([])
+        assert change.status == "unanswered"
+        late = {"kind": "command_applied", "ref": change.id, "detail": f"{change.id} set_params", "tick_seq": 9}
+        assert commands.observe([late]) == [change]
+        assert (change.status, change.answered_tick) == ("applied", 9)
+        knee = next(c for c in commands.candidates("knee") if c.type == "joint_pd")
+        assert knee.params["kp_nm_rad"] == 55.0  # the dashboard now shows the applied gain
+    finally:
+        commands.close()
+        loop.stop()

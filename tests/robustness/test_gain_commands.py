@@ -90,11 +90,11 @@ def test_a_flood_of_gain_changes_is_one_build_at_a_time_and_the_last_wins(teleme
                 except MailboxError:  # the kernel queue is full: the loop drains it on its tick
                     assert loop.tick(tick, tick * loop.dt, 0.0)
                     tick += 1
-        while len(answers(loop, ids)) < len(ids):
+        for _ in range(5):  # every command read; none built yet (the gate holds the build)
             assert loop.tick(tick, tick * loop.dt, 0.0)
             tick += 1
-            assert tick < 10_000
-        assert set(answers(loop, ids).values()) == {"command_applied"}  # all valid: all accepted
+        # session 23: a gain change is answered with its outcome, not when it is queued
+        assert answers(loop, ids) == {}
         assert SlowBuild.most_at_once == 1  # before: dozens of builds at once in the control process
         SlowBuild.gate.set()
         wait_until(lambda: not loop.manager._builders)
@@ -103,9 +103,11 @@ def test_a_flood_of_gain_changes_is_one_build_at_a_time_and_the_last_wins(teleme
             nonlocal tick
             loop.tick(tick, tick * loop.dt, 0.0)
             tick += 1
-            return loop.manager.slots["knee"].active.config.gain == 199.0  # type: ignore[attr-defined]
+            return len(answers(loop, ids)) == len(ids)
 
         wait_until(applied)
+        assert set(answers(loop, ids).values()) == {"command_applied"}  # all valid: merged, all applied
+        assert loop.manager.slots["knee"].active.config.gain == 199.0  # type: ignore[attr-defined]
         assert SlowBuild.builds <= 3  # the one in flight, then the newest (never one per command)
     finally:
         SlowBuild.gate.set()
