@@ -21,6 +21,7 @@ import concurrent.futures
 import contextlib
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -232,16 +233,24 @@ class CommandService:
     def send(self, cmd: str, who: str, track: dict[str, Any] | None = None,
              **args: Any) -> Pending:
         """Send ``cmd`` with ``args``; ``track`` is kept with the record only."""
-        try:
-            cid = self._mailbox.send(cmd, who=who, **args)
-        except MailboxError as exc:
-            raise LoopUnavailable(f"control loop not reachable: {exc}") from exc
+        # tracked before it is sent: the loop may answer, and the frame pump see the answer,
+        # before this thread runs again after the send (before, such an answer matched no
+        # command and the command read "unanswered")
+        cid = uuid.uuid4().hex[:12]
         pending = Pending(cid, cmd, who, {**args, **(track or {})}, self._wall_ns())
         with self._lock:
             self._pending[cid] = pending
             self._order.append(cid)
             while len(self._order) > 500:
                 self._pending.pop(self._order.pop(0), None)
+        try:
+            self._mailbox.send(cmd, who=who, id=cid, **args)
+        except MailboxError as exc:
+            with self._lock:
+                self._pending.pop(cid, None)
+                with contextlib.suppress(ValueError):
+                    self._order.remove(cid)
+            raise LoopUnavailable(f"control loop not reachable: {exc}") from exc
         return pending
 
     def observe(self, events: tuple[dict[str, Any], ...] | list[dict[str, Any]]) -> list[Pending]:

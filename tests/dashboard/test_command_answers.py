@@ -61,3 +61,29 @@ def test_a_late_answer_replaces_unanswered(tmp_path: Path, telemetry_name: str) 
     finally:
         commands.close()
         loop.stop()
+
+
+def test_an_answer_seen_before_the_send_returns_is_not_lost(tmp_path: Path, telemetry_name: str) -> None:
+    """The loop may answer, and the frame pump observe the answer, between the datagram's
+    send and the sending thread's next step (a loaded machine: session 23's browser run saw
+    a swap "unanswered" so). Before: the command was tracked only after the send returned,
+    so that answer matched nothing and the command read "unanswered" after the timeout."""
+    config = load_config(write_config(tmp_path / "trial.yaml", telemetry_name))
+    loop = SyntheticLoop(telemetry_name)
+    commands = CommandService(config)
+    try:
+        real_send = commands._mailbox.send
+
+        def send(cmd: str, who: str = "unknown", **args: object) -> str:  # the real send, observed
+            cid = real_send(cmd, who=who, **args)
+            loop.run_ticks(1)  # the loop reads it and answers
+            assert [c[0] for c in loop.commands_seen] == ["mark"]
+            commands.observe([{"kind": "command_applied", "ref": cid, "detail": f"{cid} mark", "tick_seq": 0}])
+            return cid
+
+        commands._mailbox.send = send  # type: ignore[method-assign]
+        mark = commands.send("mark", who="olivia", note="quick")
+        assert (mark.status, mark.answered_tick) == ("applied", 0) and mark.done.is_set()
+    finally:
+        commands.close()
+        loop.stop()
