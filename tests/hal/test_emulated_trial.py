@@ -158,8 +158,12 @@ def test_imu_kill_is_detected_within_one_tick_and_recovers(
     # no sample during the kill window (one IMU period of slack at its edge); the upper
     # bound only rules out a stream that never came back properly
     assert KILL_S - 0.01 < gap < KILL_S + 0.5
-    # stale within one tick of the limit: the first tick with the last sample too old
-    window = [n for n in notes if t_last < n.t < first_back.t]
+    # stale within one tick of the limit: the first tick with the last sample too old. The
+    # window starts at the first tick that holds that sample: on a loaded machine a tick
+    # between its sample time and its arrival may still show an older sample, rightly stale
+    # (seen in CI: stale 0.7 ms after the last sample's time), which is not the kill
+    first_held = next(n for n in notes if n.imu_seq == held.imu_seq)
+    window = [n for n in notes if first_held.t <= n.t < first_back.t]
     stale_ticks = [n for n in window if "imu" in n.stale]
     assert stale_ticks, "the safety layer never saw the IMU as stale"
     t_detect = stale_ticks[0].t

@@ -448,14 +448,17 @@ def test_biped_walk_what_it_achieves() -> None:
     # what it does today (docs/decisions/biped.md, "Fourth step"; the default adopted there:
     # joint PDs, no feedforward, the weight transfer held through the loading response, the
     # trailing leg on pre-swing gains after it, the gait's push-off, the residual hip's
-    # extension against a flexed prosthesis knee): seed 1 walks the 10 s, seven strides over
-    # ~7 m (in the 40 s run it falls at 27.7 s after 21 strides)
-    assert falls == [] and t_end >= WALK_S - 0.01, (t_end, falls)
-    assert human.strides >= 7, (human.strides, t_end, falls)
+    # extension against a flexed prosthesis knee). On the pinned numerics (framework/_numerics.py,
+    # session 23) seed 1 falls at 8.23 s after five strides, 35 human strikes, 4.2 m (seeds 2, 3:
+    # 6.89 s and 17.42 s); on the AVX-512 machine's bits it walked the 10 s (fall at 27.7 s):
+    # how long it walks is chaotic to the last bit, so the bounds leave room
+    assert t_end >= 6.0, (t_end, falls)
+    assert all("biped human hip" in f for f in falls), falls
+    assert human.strides >= 4, (human.strides, t_end, falls)
     assert len(human.stride_t) == human.strides and human.stride_t == sorted(human.stride_t)
     assert 1.0 < human.stride_t[0] < human.stride_t[-1] < t_end
     assert human.human_strikes >= 20
-    assert human.body.q[0] > 6.0      # it went forward of where it started (x = -0.13 m)
+    assert human.body.q[0] > 3.0      # it went forward of where it started (x = -0.13 m)
     assert human.wbc is None          # the stance QP is off by default (biped3)
 
 
@@ -465,11 +468,14 @@ GAIT_SPEED_M_S = 0.73
 GAIT_STRIDE_S = 1.43
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "on the pinned numerics seed 1 falls at 8.23 s (seeds 2, 3: 6.89, 17.42 s); it walked the 10 s "
+    "only on the AVX-512 machine's bits (docs/decisions/biped.md, 'Session 23')"))
 def test_biped_walks_ten_seconds_without_a_fall() -> None:
     """No fall in 10 s, at least half the gait's speed, a stride at least every two gait strides
-    (seed 1). A strict xfail until biped4 (docs/decisions/biped.md, "Fourth step"). Not the
-    issue's 40 s: seed 1 falls at 27.7 s, seeds 2 and 3 at 11.8 and 20.5 s, and of seeds 4-12
-    none walks 40 s either."""
+    (seed 1). A strict xfail until biped4 (docs/decisions/biped.md, "Fourth step"), passing from
+    biped4 to session 22 on an AVX-512 machine's bits, a strict xfail again on the pinned
+    numerics (session 23: seed 1 falls at 8.23 s). Not the issue's 40 s either way."""
     _, world, falls = _run(WALK_S)
     human = world.human
     assert isinstance(human, BipedHuman)
@@ -930,10 +936,12 @@ def test_four_domain_switches_follow_the_contact_guards() -> None:
 def test_two_domain_runs_are_bit_identical_to_before_the_four_domain_change() -> None:
     """The digest of the 2 s state (plant, body, coupling) on the shipped two-domain config,
     taken on main before biped5's change (seed 1 and 2): the four-domain path changes nothing
-    for a two-domain report."""
+    for a two-domain report. Re-taken in session 23 on the pinned numerics
+    (framework/_numerics.py) from the same commit before biped5 (d5d5b3b^), which gives these
+    digests as main does; the first pins were an AVX-512 machine's bits."""
     import hashlib
-    pinned = {1: "4f32dc6ecd1b257a1193981fd063b7b882a6552035589921f774d4a220ac6a08",
-              2: "a45d456b5958aa76e5745ce46e246746ad5e4623105252abd0d6d4f2fd45361d"}
+    pinned = {1: "a579778d395079ee957c6e0c9ca3fe8a8fbd882be34cb268687a1136f7b3c84d",
+              2: "e4a2ee8c14c57bb3ddd20cb0ea0599215f81df3fdf013e3452cd0386c9658d46"}
     for seed, digest in pinned.items():
         _, world, falls = _run(2.0, [f"sim.seed={seed}"])
         human = world.human
@@ -1133,7 +1141,10 @@ def test_the_protocols_epsilon_tracks_the_stance_knee_and_the_body_falls_in_its_
     c = {name: k for k, name in enumerate(COLUMNS)}
     stiff, fall = trace(2.0, ["controllers.knee.params.epsilon=0.025", "sim.seed=1"])
     soft, fall_soft = trace(2.0, ["controllers.knee.params.epsilon=0.1", "sim.seed=1"])
-    assert "biped human hip" in fall and fall_soft == ""
+    # the fall's kind: the hip down (the AVX-512 machine's bits) or, on the pinned numerics,
+    # the torso past its limit first (1.77 s), both in the second stance (checked below)
+    assert ("biped human hip" in fall or "biped human torso" in fall) and fall_soft == ""
+    t_fall = float(fall.split()[0].removeprefix("t="))
     a, b = stances(stiff), stances(soft)
     assert a[0]["knee_err_mean_rad"] < 0.03 < 0.08 < b[0]["knee_err_mean_rad"]
     assert len(a) == 2 and 1.0 < a[1]["start_s"] < 1.2
@@ -1141,6 +1152,7 @@ def test_the_protocols_epsilon_tracks_the_stance_knee_and_the_body_falls_in_its_
     unloaded = np.flatnonzero(second[:, c["prosthesis_fz"]] < 50.0)
     down = np.flatnonzero(second[:, c["hip_h"]] < 0.80)
     assert unloaded.size and down.size and unloaded[0] < down[0]
+    assert a[1]["start_s"] < t_fall
     assert float(soft[-1, c["t"]]) > 1.99
 
 
