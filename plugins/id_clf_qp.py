@@ -25,6 +25,7 @@ model) adds the joints' friction and gear losses to the model's H
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from math import isfinite
 from pathlib import Path
@@ -51,10 +52,14 @@ from framework.limits import JointLimits
 from framework.model import ANKLE_INDEX, KNEE_INDEX, NQ, DeviceModel, JointFriction
 from framework.signals import ControllerOutput, Domain, EstimatedState, FloatArray, QpStatus
 from plugins import _kernels
+from plugins._barrier import JointBarrier, soft_range_barrier
 from plugins._kernels import assemble_small, ctrl_tick, post_tick, qp_tick
 from plugins.qp_backends import INF, DaqpNative, QpResult, make_backend
 
 N_VAR = NQ + 1 + 3 + 1
+#: with position_barrier: x = (x, s), the barrier's slack after the paper's variables, and two
+#: inequality rows after the CLF's (qdd_knee - s <= high, -qdd_knee - s <= -low)
+SLACK = N_VAR
 U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
 _L0, _L1, _L2 = range(NQ + 1, NQ + 4)  # LAM's three entries, for element writes
 ForceSource = Literal["sensed", "holonomic_zero", "holonomic_estimate"]
@@ -128,6 +133,17 @@ class IdClfQpConfig(StrictModel):
         "true: the tick from the model terms to the solver's input in one compiled call "
         "(plugins/_kernels.qp_tick, native daqp's C entry point; the same bits as the numpy path, "
         "docs/decisions/performance.md, 'Controller, compiled'); false: the numpy path"))
+    position_barrier: bool = Field(False, description=(
+        "plan the knee within its soft range: knee_ankle_id_clf_qp's exponential control barrier rows "
+        "(plugins/_barrier.JointBarrier) on the knee's qdd, relaxed by one slack. Off by default (the "
+        "paper's QP). Needs the safety layer's limits in the controller context: without them it is "
+        "off (as knee_ankle_id_clf_qp's). On: the numpy path (the compiled tick's layout is fixed) "
+        "(docs/decisions/control.md, 'Soft-range barrier on the knee QP')"))
+    w_barrier_slack: float = bounded(1e6, ge=1.0, le=1e9, description=(
+        "weight on the barrier slack^2 (knee_ankle_id_clf_qp's: four orders above w_contact)"))
+    barrier_order: Literal[2, 3] = Field(3, description=(
+        "3: with the jerk over one tick from last tick's qdd (knee_ankle_id_clf_qp's adopted order); "
+        "2: hdd + k1 hd + k0 h >= 0"))
 
 
 class IdClfQp(Controller[IdClfQpConfig]):
@@ -186,6 +202,40 @@ class IdClfQp(Controller[IdClfQpConfig]):
         #: (knee, ankle) friction torque the last tick's model had in H (zeros without it)
         self.last_friction_nm = (0.0, 0.0)
         self._init_fast_path(config)
+        self._init_barrier(config)
+
+    def _init_barrier(self, p: IdClfQpConfig) -> None:
+        """With position_barrier, a second problem of one more variable (the slack) and two more
+        inequality rows: the paper's problem, assembled as without the option, is copied into it
+        each tick (the paper's buffers and the compiled layout stay as they are)."""
+        #: the knee's barrier (position_barrier on and the context's limits given), else None
+        self.barrier: JointBarrier | None = None
+        #: ticks solved with the barrier rows, ticks a row was active (binding), ticks the slack
+        #: was used (relaxed: it moves the knee by more than 1 micro-rad in one tick)
+        self.barrier_ticks = self.barrier_active = self.barrier_relaxed = 0
+        #: the last barrier tick's (active, relaxed, slack [rad/s^2])
+        self.last_barrier: tuple[bool, bool, float] | None = None
+        self.barrier_retries = 0  # barrier problems daqp's equality reduction refused, solved without it
+        self._relax_tol = 0.0
+        self._s_prev = 0.0
+        if not p.position_barrier:
+            return
+        n = N_VAR + 1
+        self._bbackend = make_backend(p.backend, n, NQ, 3, p.warm_start)
+        buf = self._bbackend.buffers
+        assert buf is not None
+        self._bbuf = buf
+        buf.lb[SLACK], buf.ub[SLACK] = 0.0, INF
+        buf.a_eq[:, SLACK] = 0.0
+        buf.a_in[:, :] = 0.0
+        buf.a_in[1, KNEE_INDEX], buf.a_in[1, SLACK] = 1.0, -1.0  # qdd - s <= high
+        buf.a_in[2, KNEE_INDEX], buf.a_in[2, SLACK] = -1.0, -1.0  # -qdd - s <= -low
+        self._bh = np.zeros((n, n))
+        self._bf = np.zeros(n)
+        self._bx_prev = np.zeros(n)
+        # the slack's cost rows as knee_ankle_id_clf_qp's: w_b s^2 + sigma (s - s_prev)^2
+        self._bh[SLACK, SLACK] = 2.0 * p.w_barrier_slack + 2.0 * p.sigma
+        self._two_sigma = 2.0 * p.sigma
 
     def _init_fast_path(self, p: IdClfQpConfig) -> None:
         """Cache parameters as plain floats and preallocate the per-tick scratch arrays.
@@ -277,6 +327,14 @@ class IdClfQp(Controller[IdClfQpConfig]):
                              self.gait.curve(Domain.NON_STANCE, "knee"))
         self._a_eq[:, U] = -self.model.B[:, 0]
         self._heel_x, self._toe_x = context.device.foot.heel_x_m, context.device.foot.toe_x_m
+        # the barrier on the knee's soft range (as knee_ankle_id_clf_qp: the context's limits,
+        # whether or not plan_within_limits; without them the option is off)
+        knee_limits = context.limits.get("knee")
+        self.barrier = (soft_range_barrier(context.device, self.config.include_armature, knee_limits, self.gait,
+                                           "knee", KNEE_INDEX, self.config.barrier_order, context.rate_hz)
+                        if self.config.position_barrier and knee_limits is not None else None)
+        # relaxed: the slack moves the knee by more than 1e-6 rad over one tick (s dt^2 / 2)
+        self._relax_tol = 2e-6 * context.rate_hz * context.rate_hz
         self._init_fused()
 
     def _init_fused(self) -> None:
@@ -289,7 +347,8 @@ class IdClfQp(Controller[IdClfQpConfig]):
         backend, p, ws = self.backend, self.config, self._ws
         self._fused = bool(p.kernel and _kernels.BLAS_AGREES
                            and isinstance(backend, DaqpNative) and backend.c_solver is not None
-                           and not p.warm_start and self.model.D is self._a_eq_d and self.model.jf_constant)
+                           and not p.warm_start and self.model.D is self._a_eq_d and self.model.jf_constant
+                           and self.barrier is None)  # the barrier's problem is the numpy path's
         if not self._fused:
             return
         assert isinstance(backend, DaqpNative)
@@ -336,6 +395,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
     def activate(self, state: EstimatedState) -> None:
         self._blend.reset()
         self.x_prev[:] = 0.0
+        self._s_prev = 0.0
         self._u_prev[:] = 0.0
         if self.force_estimator is not None:
             self.force_estimator.reset()
@@ -588,16 +648,71 @@ class IdClfQp(Controller[IdClfQpConfig]):
         u_ankle = float(inputs.known_torques_nm.get("ankle", 0.0))
         self._assemble(model, jc, jdc, jy, by, nu, u_ankle, clf)
         window = self._window(inputs)
-        res = self.backend.solve_buffers(self._h, self._f, self.x_prev)
+        barrier = self.barrier
+        if barrier is None:
+            res = self.backend.solve_buffers(self._h, self._f, self.x_prev)
+        else:
+            res = self._solve_barrier(barrier, state)
         if res.x is None and window is not None:
             # the window is feasible (qdd is free) but an active-set solver may refuse a narrow
             # box: solve on the full box, then clamp u (a scalar convex problem: the clamp is the
             # windowed optimum's torque)
             self.window_retries += 1
             self._lb[U], self._ub[U] = -self.u_max, self.u_max
-            res = self.backend.solve_buffers(self._h, self._f, self.x_prev)
+            if barrier is None:
+                res = self.backend.solve_buffers(self._h, self._f, self.x_prev)
+            else:
+                res = self._solve_barrier(barrier, state)
         v, lf, lg = clf
         return self._result(res, window, v, lf, lg, jy, by, u_ankle, yd, yd_dot)
+
+    def _solve_barrier(self, barrier: JointBarrier, state: EstimatedState) -> QpResult:
+        """The assembled problem with the barrier's slack and rows; the result without the slack.
+        A problem daqp's forced equality reduction calls infeasible is solved again without it
+        (knee_ankle_id_clf_qp's retry: the problem is feasible, qdd and the slack are free)."""
+        n = N_VAR
+        buf = self._bbuf
+        buf.lb[:n] = self._lb
+        buf.ub[:n] = self._ub
+        buf.a_eq[:, :n] = self._a_eq
+        buf.b_eq[:] = self._b_eq
+        buf.a_in[0, :n] = self._a_in[0]
+        buf.b_in[0] = self._b_in[0]
+        x_prev = self.x_prev
+        low, high = barrier.qdd_bounds(state.q.item(KNEE_INDEX), state.qd.item(KNEE_INDEX),
+                                       x_prev.item(KNEE_INDEX))
+        buf.b_in[1], buf.b_in[2] = high, -low
+        h, f, xp = self._bh, self._bf, self._bx_prev
+        h[:n, :n] = self._h
+        f[:n] = self._f
+        f[SLACK] = -self._two_sigma * self._s_prev
+        xp[:n] = x_prev
+        xp[SLACK] = self._s_prev
+        backend = self._bbackend
+        res = backend.solve_buffers(h, f, xp)
+        if res.x is None and res.status == QpStatus.INFEASIBLE and backend.name == "daqp_native":
+            # imported here: that module imports this one
+            from plugins.knee_ankle_id_clf_qp import daqp_without_reduction
+
+            self.barrier_retries += 1
+            t0 = time.perf_counter()
+            x, iters = daqp_without_reduction(buf, h, f)
+            dt = res.solve_time_s + time.perf_counter() - t0
+            res = QpResult(x, res.status if x is None else QpStatus.SOLVED, res.iterations + iters, dt)
+        x = res.x
+        if x is None:
+            return res
+        # counted on the solved tick (the window's clamp of u does not move the rows' qdd)
+        gap_high = high - x.item(KNEE_INDEX) + x.item(SLACK)
+        gap_low = x.item(KNEE_INDEX) - low + x.item(SLACK)
+        s = x.item(SLACK)
+        active, relaxed = min(gap_high, gap_low) <= 1e-6, s > self._relax_tol
+        self.barrier_ticks += 1
+        self.barrier_active += active
+        self.barrier_relaxed += relaxed
+        self.last_barrier = (active, relaxed, s)
+        self._s_prev = s
+        return QpResult(x[:n].copy(), res.status, res.iterations, res.solve_time_s)
 
     def _result(self, res: QpResult, window: tuple[float, float] | None, v: float, lf: float, lg: float,
                 jy: FloatArray, by: float, u_ankle: float, yd: float, yd_dot: float) -> ControllerOutput:

@@ -32,7 +32,7 @@ import numpy as np
 from framework.config.loader import load_config
 from framework.gait import load_gait
 from framework.signals import Domain
-from framework.trial.executors import REPORTED_KINDS, simulate
+from framework.trial.executors import REPORTED_KINDS, _read_all
 from framework.trial.scoring import falls_in, min_run_ticks, score_arrays, step_cycles
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -103,12 +103,34 @@ def rmse_vs_optimum(ticks: np.ndarray, subject: str) -> dict[str, float | None]:
     return {"stance": float(score.stance_rmse_rad), "swing": float(score.swing_rmse_rad)}
 
 
+def simulate(config: Any) -> tuple[np.ndarray, list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
+    """framework.trial.executors.simulate, also returning the knee QP's barrier counters (empty
+    without its position_barrier): what the barrier did per tick."""
+    from framework.loop import ControlLoop
+
+    loop = ControlLoop.from_config(config)
+    try:
+        summary = loop.run()
+        ticks, events = _read_all(config.telemetry.name)
+        knee = loop.manager.slots["knee"].active
+        counters: dict[str, Any] = {}
+        if getattr(knee, "barrier", None) is not None:
+            n = knee.barrier_ticks
+            counters = {"ticks": n, "active": knee.barrier_active, "relaxed": knee.barrier_relaxed,
+                        "active_share": round(knee.barrier_active / n, 5) if n else None,
+                        "relaxed_share": round(knee.barrier_relaxed / n, 5) if n else None,
+                        "daqp_reduction_retries": knee.barrier_retries, "window_retries": knee.window_retries}
+    finally:
+        loop.close()
+    return ticks, events, summary, counters
+
+
 def run(config_file: str, overrides: list[str], knee_ankle: bool, optimum_of: str = "") -> dict[str, Any]:
     name = f"acc{os.getpid()}_{Path(config_file).stem}"
     config = load_config(ROOT / "configs" / config_file, [
         *overrides, f"duration_s={DURATION_S}", "scheduler.realtime=false", "dashboard.enabled=false",
         "recording.enabled=false", f"telemetry.name={name}", "telemetry.capacity=16384"])
-    ticks, events, summary = simulate(config)
+    ticks, events, summary, barrier = simulate(config)
     t = np.asarray(ticks["t_s"], dtype=np.float64)
     kinds = Counter(str(e.get("kind", "")) for e in events)
     result: dict[str, Any] = {
@@ -120,6 +142,8 @@ def run(config_file: str, overrides: list[str], knee_ankle: bool, optimum_of: st
         "safety_actions": {k: n for k, n in sorted(kinds.items()) if k in REPORTED_KINDS},
         "events_by_kind": dict(sorted(kinds.items())),
     }
+    if barrier:
+        result["knee_barrier"] = barrier
     if optimum_of:
         result["knee_rmse_vs_optimum_rad"] = rmse_vs_optimum(ticks, optimum_of)
     if knee_ankle:
@@ -135,6 +159,8 @@ PREVIOUS_ANKLE = ["controllers.ankle.params.stance_law=bandwidth", "controllers.
                   "controllers.ankle.fallback.params.ground_bound=false"]
 
 
+BARRIER = "controllers.knee.params.position_barrier=true"
+
 #: the multi-contact optimised gait (gaitopt.md "Multi-contact gait") has a loading response, so
 #: its rows run main's default ankle law; the baselines beside it: the committed two-domain
 #: optimum (previous ankle law, as its rows above) and the normative gait (default law)
@@ -147,7 +173,19 @@ MULTICONTACT_ROWS = {"multicontact": ["gait=optimized_subject1_multicontact"],
                      "normative_subject2": ["subject=subject2"],
                      # the same optimum, stance in one piece per sub-domain (gaitopt.md "exact stance curves")
                      "multicontact_exact": ["gait=optimized_subject1_exact_multicontact"],
-                     "multicontact_exact_subject2": ["subject=subject2", "gait=optimized_subject2_exact_multicontact"]}
+                     "multicontact_exact_subject2": ["subject=subject2", "gait=optimized_subject2_exact_multicontact"],
+                     # the knee QP's soft-range barrier (docs/decisions/control.md, "Soft-range barrier
+                     # on the knee QP"; its criterion written before these rows ran)
+                     "multicontact_barrier": ["gait=optimized_subject1_multicontact", BARRIER],
+                     "multicontact_barrier_subject2": ["subject=subject2", "gait=optimized_subject2_multicontact",
+                                                       BARRIER],
+                     "normative_barrier": [BARRIER],
+                     "normative_barrier_subject2": ["subject=subject2", BARRIER],
+                     # seeds 2 and 3, barrier off and on (information only)
+                     **{f"multicontact{b}_seed{s}{sub}": [*(["subject=subject2"] if sub else []),
+                                                          f"gait=optimized_subject{2 if sub else 1}_multicontact",
+                                                          f"sim.seed={s}", *([BARRIER] if b else [])]
+                        for b in ("", "_barrier") for s in (2, 3) for sub in ("", "_subject2")}}
 DEFAULT_MULTICONTACT_ROWS = ["multicontact", "two_domain", "normative"]
 
 
