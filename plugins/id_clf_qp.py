@@ -60,6 +60,7 @@ N_VAR = NQ + 1 + 3 + 1
 #: with position_barrier: x = (x, s), the barrier's slack after the paper's variables, and two
 #: inequality rows after the CLF's (qdd_knee - s <= high, -qdd_knee - s <= -low)
 SLACK = N_VAR
+_REDUCTION_REFUSED = (QpStatus.INFEASIBLE, QpStatus.MAX_ITER)
 U, LAM, DELTA = NQ, slice(NQ + 1, NQ + 4), NQ + 4
 _L0, _L1, _L2 = range(NQ + 1, NQ + 4)  # LAM's three entries, for element writes
 ForceSource = Literal["sensed", "holonomic_zero", "holonomic_estimate"]
@@ -668,8 +669,10 @@ class IdClfQp(Controller[IdClfQpConfig]):
 
     def _solve_barrier(self, barrier: JointBarrier, state: EstimatedState) -> QpResult:
         """The assembled problem with the barrier's slack and rows; the result without the slack.
-        A problem daqp's forced equality reduction calls infeasible is solved again without it
-        (knee_ankle_id_clf_qp's retry: the problem is feasible, qdd and the slack are free)."""
+        A problem daqp's forced equality reduction calls infeasible, or on which it cycles to its
+        iteration limit (measured on drawn states of the force-estimating variant: daqp without the
+        reduction solves them in 6 iterations), is solved again without it (knee_ankle_id_clf_qp's
+        retry: the problem is always feasible, qdd and the slack are free)."""
         n = N_VAR
         buf = self._bbuf
         buf.lb[:n] = self._lb
@@ -690,7 +693,7 @@ class IdClfQp(Controller[IdClfQpConfig]):
         xp[SLACK] = self._s_prev
         backend = self._bbackend
         res = backend.solve_buffers(h, f, xp)
-        if res.x is None and res.status == QpStatus.INFEASIBLE and backend.name == "daqp_native":
+        if res.x is None and res.status in _REDUCTION_REFUSED and backend.name == "daqp_native":
             # imported here: that module imports this one
             from plugins.knee_ankle_id_clf_qp import daqp_without_reduction
 
