@@ -10,7 +10,7 @@ terms (``DeviceModel.compute`` timed on the same state), the QP solve (the
 controller's own ``solve_time_s``) and the rest (assembly and per-tick overhead).
 
 Usage: python bench/controller_tick.py [--strides 30] [--rate 166] [--priority N] [--cpu K] [--profile]
-       [--floor c|python] [--numpy]
+       [--floor c|python] [--numpy] [--friction-model device] [--position-barrier]
 ``--numpy`` runs the controller and the estimator without their compiled parts (the ID-CLF-QP's
 ``kernel: false``, the estimator's and the insole scan's ``compiled=False``; the same bits), for a
 same-tree A/B.
@@ -406,6 +406,9 @@ def main() -> None:
     parser.add_argument("--numpy", action="store_true", help="without the compiled tick and insole scan")
     parser.add_argument("--friction-model", choices=("none", "device"), default="none",
                         help="the QP's friction option (docs/decisions/control.md, 'Friction in the QP's model')")
+    parser.add_argument("--position-barrier", action="store_true",
+                        help="the knee QP's soft-range barrier (docs/decisions/control.md, 'Soft-range barrier "
+                        "on the knee QP'; it runs the numpy path)")
     parser.add_argument("--floor", choices=("c", "python"), default="c",
                         help="the floor's daqp call: the C entry point (default) or daqp.solve")
     args = parser.parse_args()
@@ -423,6 +426,8 @@ def main() -> None:
         if hasattr(est, "compiled"):  # the estimator's compiled tick (third step)
             est.compiled = False
     params["friction_model"] = args.friction_model
+    if args.position_barrier:
+        params["position_barrier"] = True
     ctrl = IdClfQp.from_params(params, "knee")
     assert isinstance(ctrl, IdClfQp)
     # the run's limits (the safety layer's defaults), as the loop passes them
@@ -472,6 +477,8 @@ def main() -> None:
         },
         "backends": backends,
         "friction_model": args.friction_model,
+        "position_barrier": {"on": args.position_barrier, "ticks": ctrl.barrier_ticks, "active": ctrl.barrier_active,
+                             "relaxed": ctrl.barrier_relaxed} if args.position_barrier else {"on": False},
         **({"friction_term_us": friction_cost(ctrl, frames, est)} if ctrl.friction is not None else {}),
         "reference": "quadprog",
         "ticks": len(frames),
