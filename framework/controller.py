@@ -25,7 +25,7 @@ from framework.config.device import DeviceSpec
 from framework.config.estimation import EstimationConfig
 from framework.config.subject import SubjectSpec
 from framework.limits import JointLimits
-from framework.signals import ControllerOutput, EstimatedState, SensorFrame, _fast_init, _maker
+from framework.signals import ControllerOutput, EstimatedState, SensorFrame, _fast_new, _maker
 
 #: Input names a controller may declare in ``needs``.
 INPUT_KINDS: frozenset[str] = frozenset({"joints", "load_cell", "insole", "imu"})
@@ -55,7 +55,7 @@ class ControllerContext:
     limits: Mapping[str, JointLimits] = field(default_factory=dict)
 
 
-@_fast_init  # built once per slot per tick: the slots' setters, not object.__setattr__ (1.7 -> 0.8 us)
+@_fast_new  # built once per slot per tick: the class call as cheap as the maker (1.2 -> 0.5 us)
 @dataclass(frozen=True, slots=True)
 class ControlInputs:
     """Per-tick inputs. ``known_torques_nm`` holds torques already decided this

@@ -38,7 +38,8 @@ def _fast_init(cls: type[_T]) -> type[_T]:
     once is ~40 % cheaper (2.9 -> 1.9 us for ControllerOutput), and the controller and
     estimator build one frame each per tick. The class stays frozen and slotted (its
     ``__setattr__`` still raises), with the same parameters, defaults and default
-    factories; ``tests/control/test_signals_fast_init.py`` pins that.
+    factories. The frames themselves now use :func:`_fast_new` (cheaper still); this one
+    stays for classes outside this module (``framework.safety.InputStatus``).
     """
     if hasattr(cls, "__post_init__"):  # the generated __init__ would skip it
         raise TypeError(f"_fast_init cannot build {cls.__name__}: it has a __post_init__")
@@ -70,36 +71,33 @@ def _fast_init(cls: type[_T]) -> type[_T]:
     return cls
 
 
-_MAKER_NAMES = frozenset({"o", "_twin", "_cls", "_NOF"})
+_MAKER_NAMES = frozenset({"o", "_twin", "_cls", "_NOF", "_c", "self"})
 
 
-def _maker(cls: type[_T]) -> Callable[..., _T]:
-    """A constructor of ``cls`` for the tick's hot sites, without the class call.
-
-    Why: a frozen class's own ``__setattr__`` keeps CPython from specialising slot stores
-    (every ``_fast_init`` store is a descriptor call), and ``cls(...)`` adds the type call.
-    The maker stores the fields into a plain twin with the same slots (specialised
-    ``STORE_ATTR_SLOT``) and then makes it an instance of ``cls`` (``__class__`` assignment,
-    allowed because the layouts are the same: CPython checks that and raises otherwise).
-    The result is an ordinary ``cls`` instance: same fields, defaults, default factories,
-    frozen (assigning a field raises ``FrozenInstanceError``), equal and hashing as one made
-    by ``cls(...)``; ``tests/foundation/test_signals_maker.py`` pins that. SampleMeta
-    0.49 -> 0.2 us, DeviceHealth 1.4 -> 0.35 (warm, this machine).
-    """
+def _check_swappable(cls: type, what: str) -> tuple[Any, ...]:
+    """The fields of ``cls`` if a plain twin with its slots can become an instance of it
+    (the makers' and :func:`_fast_new`'s condition), else a ``TypeError`` naming why."""
     fields = dataclasses.fields(cls)  # type: ignore[arg-type]
     slots = tuple(getattr(cls, "__slots__", ()))
     if cls.__bases__ != (object,) or slots != tuple(f.name for f in fields):
-        raise TypeError(f"_maker needs a slotted dataclass of object only: {cls.__name__}")
-    if hasattr(cls, "__post_init__"):  # the maker does not call __init__, so it would be skipped
-        raise TypeError(f"_maker cannot build {cls.__name__}: it has a __post_init__")
-    if cls.__new__ is not object.__new__:  # nor __new__
-        raise TypeError(f"_maker cannot build {cls.__name__}: it has its own __new__")
+        raise TypeError(f"{what} needs a slotted dataclass of object only: {cls.__name__}")
+    if hasattr(cls, "__post_init__"):  # __init__ is not called, so it would be skipped
+        raise TypeError(f"{what} cannot build {cls.__name__}: it has a __post_init__")
+    new = cls.__new__
+    if new is not object.__new__ and getattr(new, "_frame_new_of", None) is not cls:  # nor a foreign __new__
+        raise TypeError(f"{what} cannot build {cls.__name__}: it has its own __new__")
     for f in fields:
         if not f.init or f.kw_only:
-            raise TypeError(f"_maker does not handle field {cls.__name__}.{f.name} (init/kw_only)")
+            raise TypeError(f"{what} does not handle field {cls.__name__}.{f.name} (init/kw_only)")
         if f.name in _MAKER_NAMES or f.name.startswith(("_d_", "_f_")):  # the generated code's own names
-            raise TypeError(f"_maker cannot build {cls.__name__}: field name {f.name!r} is reserved")
-    twin = type(f"_{cls.__name__}Twin", (), {"__slots__": slots})
+            raise TypeError(f"{what} cannot build {cls.__name__}: field name {f.name!r} is reserved")
+    return fields
+
+
+def _twin_code(cls: type, fields: tuple[Any, ...], twin_suffix: str) -> tuple[list[str], list[str], dict[str, Any]]:
+    """Parameters (the dataclass ``__init__``'s, defaults and factories included), the body
+    that builds the object in a plain twin and makes it a ``cls``, and its namespace."""
+    twin = type(f"_{cls.__name__}{twin_suffix}", (), {"__slots__": tuple(f.name for f in fields)})
     params, body = [], ["    o = _twin()"]
     ns: dict[str, Any] = {"_NOF": _NO_FACTORY_VALUE, "_twin": twin, "_cls": cls}
     for f in fields:
@@ -115,12 +113,85 @@ def _maker(cls: type[_T]) -> Callable[..., _T]:
             params.append(f.name)
             body.append(f"    o.{f.name} = {f.name}")
     body += ["    o.__class__ = _cls", "    return o"]
+    return params, body, ns
+
+
+def _maker(cls: type[_T]) -> Callable[..., _T]:
+    """A constructor of ``cls`` for the tick's hot sites, without the class call.
+
+    Why: a frozen class's own ``__setattr__`` keeps CPython from specialising slot stores
+    (every ``_fast_init`` store is a descriptor call), and ``cls(...)`` adds the type call.
+    The maker stores the fields into a plain twin with the same slots (specialised
+    ``STORE_ATTR_SLOT``) and then makes it an instance of ``cls`` (``__class__`` assignment,
+    allowed because the layouts are the same: CPython checks that and raises otherwise).
+    The result is an ordinary ``cls`` instance: same fields, defaults, default factories,
+    frozen (assigning a field raises ``FrozenInstanceError``), equal and hashing as one made
+    by ``cls(...)``; ``tests/foundation/test_signals_maker.py`` pins that. SampleMeta
+    0.49 -> 0.2 us, DeviceHealth 1.4 -> 0.35 (warm, this machine).
+    """
+    fields = _check_swappable(cls, "_maker")
+    params, body, ns = _twin_code(cls, fields, "Twin")
     src = f"def make_{cls.__name__}({', '.join(params)}):\n" + "\n".join(body) + "\n"
-    exec(src, ns)  # the source is built above from the class's own field names
+    # a file name of its own: profiles tell the makers apart (all "<string>:1" otherwise)
+    exec(compile(src, f"<make_{cls.__name__}>", "exec"), ns)  # built above from the class's own field names
     make: Callable[..., _T] = ns[f"make_{cls.__name__}"]
     make.__qualname__ = make.__name__
     make.__module__ = cls.__module__
     return make
+
+
+def _fast_new(cls: type[_T]) -> type[_T]:
+    """Make the class call ``cls(...)`` build the frame as :func:`_maker` does.
+
+    Why: ``cls(...)`` with ``_fast_init``'s ``__init__`` costs the type call plus one slot
+    descriptor call per field (the frozen ``__setattr__`` keeps CPython 3.11 from
+    specialising the stores): ControllerOutput 2.5 us, EstimatedState 1.7, ControlInputs 1.2
+    (warm, this machine), and the controller tick builds one of each, in code that calls the
+    class (plugins, the estimator). Here ``__new__`` is the maker's body (a plain twin's
+    specialised slot stores, then ``__class__`` set to ``cls``, which CPython allows only
+    for the same layout) and ``__init__`` is ``object.__init__`` (nothing left to do):
+    0.9 / 0.7 / 0.5 us in the same process (docs/decisions/performance.md, "Controller,
+    fifth step").
+
+    The object is the same as before: an ordinary, frozen, slotted ``cls`` instance with the
+    same parameters, defaults, default factories, values, equality, hash and repr;
+    ``dataclasses.replace`` calls the class. What changes with it:
+    - pickling and ``copy`` go through ``__reduce__`` (the class called with the field values:
+      the default reduction would call ``cls.__new__(cls)`` without them);
+    - the class cannot be subclassed (``TypeError`` at the subclass's definition): a subclass
+      would inherit this ``__new__`` with the parent's fields only and ``object.__init__``,
+      and a subclass could also turn a field into a property that reads differently each
+      time, which is what frozen frames exist to rule out (README "Safety").
+    ``tests/control/test_signals_fast_init.py`` pins all of it.
+    """
+    fields = _check_swappable(cls, "_fast_new")
+    params, body, ns = _twin_code(cls, fields, "NewTwin")
+    name = cls.__name__
+    # _c is always cls: the class call passes it; a direct cls.__new__(other) is refused
+    body.insert(0, f"    if _c is not _cls:\n        raise TypeError(f'{name}.__new__({{_c!r}}): not {name}')")
+    names = ", ".join(f"self.{f.name}" for f in fields)
+    src = (f"def {name}(_c, {', '.join(params)}):\n" + "\n".join(body) + "\n"
+           f"def __reduce__(self):\n    return (_cls, ({names}{',' if len(fields) == 1 else ''}))\n")
+    exec(compile(src, f"<{name}.__new__>", "exec"), ns)  # built above from the class's own field names
+    new = ns[name]
+    # the function is named as the class, so a wrong call reads "EstimatedState() missing 1
+    # required positional argument: 'q'", as the class call's did ("__init__() ...")
+    new.__qualname__ = name
+    new.__module__ = cls.__module__
+    new._frame_new_of = cls
+    reduce = ns["__reduce__"]
+    reduce.__qualname__ = f"{cls.__qualname__}.__reduce__"
+    reduce.__module__ = cls.__module__
+
+    def refuse_subclass(sub: type, **kwargs: Any) -> None:
+        raise TypeError(f"{name} cannot be subclassed ({sub.__name__}): frames are final "
+                        "(framework/signals._fast_new)")
+
+    setattr(cls, "__new__", staticmethod(new))
+    setattr(cls, "__init__", object.__init__)
+    setattr(cls, "__reduce__", reduce)
+    setattr(cls, "__init_subclass__", classmethod(refuse_subclass))
+    return cls
 
 #: Joint names of the prosthesis subsystem, in model order after the base.
 JOINT_NAMES: tuple[str, ...] = ("knee", "ankle")
@@ -143,7 +214,7 @@ class Domain(enum.IntEnum):
     NON_STANCE = 1
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class SampleMeta:
     """Bookkeeping every sensor sample carries.
@@ -166,7 +237,7 @@ NO_SAMPLE = SampleMeta(t_sample_s=float("-inf"), t_receive_s=float("-inf"), seq=
                        health=Health.STALE, reason="no sample yet")
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class JointState:
     """Output-side state of one actuated joint."""
@@ -178,7 +249,7 @@ class JointState:
     meta: SampleMeta
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class Wrench:
     """Six-axis wrench in the sensor frame (load cell)."""
@@ -195,7 +266,7 @@ class Wrench:
         return np.array([self.fx_n, self.fy_n, self.fz_n, self.mx_nm, self.my_nm, self.mz_nm])
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class InsoleFrame:
     """Insole pressure map and its summary.
@@ -216,7 +287,7 @@ class InsoleFrame:
     saturated: bool = False
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     """IMU on the socket adapter: orientation quaternion (w, x, y, z), rates, accel."""
@@ -237,7 +308,7 @@ class ImuSample:
         return float(self.gyro_rad_s[1])
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class DeviceHealth:
     """What every device reports about itself."""
@@ -252,7 +323,7 @@ class DeviceHealth:
     reason: str = ""
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class SensorFrame:
     """Everything the loop read in one tick, snapshotted at ``t_s``."""
@@ -265,7 +336,7 @@ class SensorFrame:
     devices: tuple[DeviceHealth, ...] = ()
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class EstimatedState:
     """State of the prosthesis equivalent subsystem.
@@ -293,7 +364,7 @@ class EstimatedState:
     non_stance_duration_s: float = math.nan
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class JointCommand:
     """Torques to write to the actuators, output side, N m."""
@@ -313,7 +384,7 @@ class QpStatus(enum.IntEnum):
     MAX_ITER = 4
 
 
-@_fast_init
+@_fast_new
 @dataclass(frozen=True, slots=True)
 class ControllerOutput:
     """One controller's decision for one tick.
