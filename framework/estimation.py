@@ -49,6 +49,7 @@ FLAT_FOOT_RAD = 0.02
 _NAN3_LIST = [math.nan, math.nan, math.nan]
 # enum members as module constants: attribute lookups on the enum class cost per tick
 _OK = Health.OK
+_NDARRAY, _F64, _F64_STRIDES = np.ndarray, np.dtype(np.float64), (8,)
 _STANCE, _NON_STANCE = Domain.STANCE, Domain.NON_STANCE
 
 
@@ -103,6 +104,7 @@ class InsoleProcessor:
         weights = np.ascontiguousarray(rows @ self.smooth) * (1000.0 * self.area_m2)
         self.window = window
         n = self.n_cells = layout.n_cells
+        self._cells_shape = (n,)
         self._n_per_kpa = 1000.0 * self.area_m2
         # one buffer (the estimator's compiled tick gets it as one argument; ``head`` floats
         # in front are its own state): the scan state, the weights, the ring of clipped raw
@@ -177,13 +179,20 @@ class InsoleProcessor:
         seq = frame.meta.seq
         if seq == self._last_seq:
             return None
-        cells = np.asarray(frame.cells_kpa, dtype=float)
-        if cells.shape != (self.n_cells,):
-            raise ValueError(f"insole frame has {cells.size} cells, layout has {self.n_cells}")
+        cells = frame.cells_kpa
+        # the usual cells (a float64 ndarray of the layout's size, contiguous) as they are;
+        # anything else through asarray and the checks (the same array reaches the scan)
+        if not (type(cells) is _NDARRAY and cells.dtype is _F64 and cells.shape == self._cells_shape
+                and cells.strides == _F64_STRIDES):
+            cells = np.asarray(cells, dtype=float)
+            if cells.shape != (self.n_cells,):
+                raise ValueError(f"insole frame has {cells.size} cells, layout has {self.n_cells}")
+            if not cells.flags.c_contiguous:
+                cells = np.ascontiguousarray(cells)
         self._last_seq = seq
         self._summary = None
         self._in_state = True
-        return cells if cells.flags.c_contiguous else np.ascontiguousarray(cells)
+        return cells
 
     @property
     def summary(self) -> InsoleSummary:
@@ -207,8 +216,9 @@ class InsoleProcessor:
             raise ValueError(f"insole frame has {cells.size} cells, layout has {self.n_cells}")
         self._last_seq = seq
         if self.compiled:
-            if not cells.flags.c_contiguous:
-                cells = np.ascontiguousarray(cells)
+            flags = cells.flags
+            if not (flags.c_contiguous and flags.writeable):  # the scan's signature: a writable array
+                cells = np.array(cells)  # (a read-only one was a numba TypeError here)
             st = self._st
             self._scan(cells, self._cells, self._parts, self.weights, st)
             self._set(*st[_RAW_FZ:_COP_Y1].tolist())
@@ -586,9 +596,9 @@ class Estimator:
 
     # ------------------------------------------------------------------ tick
 
-    def update(self, frame: SensorFrame) -> EstimatedState:
-        if self.compiled and self.insole.compiled:  # (the tick runs the compiled scan)
-            return self._update_compiled(frame)
+    def _update_python(self, frame: SensorFrame) -> EstimatedState:
+        """:meth:`update` without the compiled tick (``compiled=False``, or the kernel's
+        import-time check failed): the same bits."""
         t = frame.t_s
         reasons: list[str] = []
         self._read_joints(frame, reasons)
@@ -631,9 +641,13 @@ class Estimator:
                               np.array(ground), stance, valid=not reasons, reason="; ".join(reasons),
                               non_stance_duration_s=self._expected_ns)
 
-    def _update_compiled(self, frame: SensorFrame) -> EstimatedState:
-        """:meth:`update` with the float work in ``est_tick``: the frame's reads, the health
-        checks, the reasons and the insole scan stay here (the same order of effects)."""
+    def update(self, frame: SensorFrame) -> EstimatedState:
+        """This tick's state from ``frame``. The float work is in ``est_tick``; the frame's
+        reads, the health checks, the reasons and the insole scan stay here (the same order
+        of effects as :meth:`_update_python`, which runs without the compiled parts; the
+        compiled path is this method itself, not a call from it: one frame less per tick)."""
+        if not (self.compiled and self.insole.compiled):  # (the tick runs the compiled scan)
+            return self._update_python(frame)
         t = frame.t_s
         reasons: list[str] = []
         joints = frame.joints
