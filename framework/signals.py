@@ -77,7 +77,7 @@ _MAKER_NAMES = frozenset({"o", "_twin", "_cls", "_NOF", "_c", "self"})
 def _check_swappable(cls: type, what: str) -> tuple[Any, ...]:
     """The fields of ``cls`` if a plain twin with its slots can become an instance of it
     (the makers' and :func:`_fast_new`'s condition), else a ``TypeError`` naming why."""
-    fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+    fields = dataclasses.fields(cls)
     slots = tuple(getattr(cls, "__slots__", ()))
     if cls.__bases__ != (object,) or slots != tuple(f.name for f in fields):
         raise TypeError(f"{what} needs a slotted dataclass of object only: {cls.__name__}")
@@ -187,10 +187,10 @@ def _fast_new(cls: type[_T]) -> type[_T]:
         raise TypeError(f"{name} cannot be subclassed ({sub.__name__}): frames are final "
                         "(framework/signals._fast_new)")
 
-    setattr(cls, "__new__", staticmethod(new))
-    setattr(cls, "__init__", object.__init__)
-    setattr(cls, "__reduce__", reduce)
-    setattr(cls, "__init_subclass__", classmethod(refuse_subclass))
+    cls.__new__ = staticmethod(new)  # type: ignore[method-assign]
+    cls.__init__ = object.__init__  # type: ignore[method-assign]
+    cls.__reduce__ = reduce  # type: ignore[method-assign]
+    cls.__init_subclass__ = classmethod(refuse_subclass)  # type: ignore[assignment]
     return cls
 
 #: Joint names of the prosthesis subsystem, in model order after the base.

@@ -70,6 +70,7 @@ def test_cells_of_any_array_kind_give_the_same_states(device: DeviceSpec, walkin
                                                       kind: str, compiled: bool) -> None:
     usual = Estimator(device, GAIT, 166.0, EstimationConfig(), compiled=compiled)
     other = Estimator(device, GAIT, 166.0, EstimationConfig(), compiled=compiled)
+    converted = Estimator(device, GAIT, 166.0, EstimationConfig(), compiled=compiled)
     assert usual.compiled is compiled
     for i, frame in enumerate(walking):
         assert frame.insole is not None
@@ -78,8 +79,7 @@ def test_cells_of_any_array_kind_give_the_same_states(device: DeviceSpec, walkin
         alt = KINDS[kind](cells)
         b = other.update(_with_cells(frame, alt))
         if kind == "float32":  # another value: the same as passing its float64 conversion
-            c = Estimator(device, GAIT, 166.0, EstimationConfig(), compiled=compiled) if i == 0 else c
-            assert _bits(b) == _bits(c.update(_with_cells(frame, alt.astype(np.float64)))), f"tick {i}"
+            assert _bits(b) == _bits(converted.update(_with_cells(frame, alt.astype(np.float64)))), f"tick {i}"
         else:
             assert _bits(a) == _bits(b), f"tick {i}"
     assert usual.insole.summary == other.insole.summary or kind == "float32"
