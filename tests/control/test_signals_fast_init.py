@@ -19,6 +19,7 @@ import pytest
 from framework import signals
 from framework.controller import ControlInputs
 from framework.signals import ControllerOutput, EstimatedState, QpStatus
+from tests.frames import same_fields
 
 FRAMES = [obj for obj in vars(signals).values()
           if isinstance(obj, type) and dataclasses.is_dataclass(obj) and obj.__module__ == signals.__name__]
@@ -108,16 +109,6 @@ def _values(rng: random.Random, n: int) -> list[object]:
                         "r" * rng.randint(0, 3), {"knee": rng.random()}, (1.0, 2.0)]) for _ in range(n)]
 
 
-def _same_fields(a: object, b: object) -> None:
-    assert type(a) is type(b)
-    for f in dataclasses.fields(b):  # type: ignore[arg-type]
-        va, vb = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(vb, float) and math.isnan(vb):
-            assert isinstance(va, float) and math.isnan(va), f.name
-        else:
-            assert va == vb and type(va) is type(vb), f.name
-
-
 @pytest.mark.parametrize("cls", BUILT, ids=lambda c: c.__name__)
 def test_random_values_as_the_generated_init(cls: type) -> None:
     """The class call against the dataclass-generated __init__ of the same fields: 300 random
@@ -137,7 +128,7 @@ def test_random_values_as_the_generated_init(cls: type) -> None:
             assert va is vb or (isinstance(vb, float) and math.isnan(vb)) or va == vb, f.name
         assert repr(a).split("(", 1)[1] == repr(b).split("(", 1)[1]
         kw = {f.name: v for f, v in zip(fields, values, strict=False)}
-        _same_fields(cls(**kw), a)
+        same_fields(cls(**kw), a)
         assert not hasattr(a, "__dict__")
         name = rng.choice(fields).name
         with pytest.raises(dataclasses.FrozenInstanceError):
@@ -158,7 +149,7 @@ def test_pickle_copy_and_replace_give_equal_frames(cls: type) -> None:
         a = cls(*_values(rng, len(fields)))
         for b in (pickle.loads(pickle.dumps(a)), pickle.loads(pickle.dumps(a, protocol=0)), copy.copy(a),
                   copy.deepcopy(a)):
-            _same_fields(b, a)
+            same_fields(b, a)
         shallow = copy.copy(a)
         assert all(getattr(shallow, f.name) is getattr(a, f.name) for f in fields)
         name = rng.choice(fields).name

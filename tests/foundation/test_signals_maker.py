@@ -28,6 +28,7 @@ from framework.signals import (
     SampleMeta,
     SensorFrame,
 )
+from tests.frames import same_fields
 
 MAKERS: list[tuple[type, Any]] = [
     (SampleMeta, signals.make_sample_meta),
@@ -42,23 +43,13 @@ IDS = [cls.__name__ for cls, _ in MAKERS]
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _same(a: object, b: object) -> None:
-    assert type(a) is type(b)
-    for f in dataclasses.fields(b):  # type: ignore[arg-type]
-        va, vb = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(vb, float) and math.isnan(vb):
-            assert isinstance(va, float) and math.isnan(va), f.name
-        else:
-            assert va is vb or (va == vb and type(va) is type(vb)), f.name
-
-
 @pytest.mark.parametrize(("cls", "make"), MAKERS, ids=IDS)
 def test_required_only_same_values_defaults_and_frozen(cls: type, make: Any) -> None:
     fields = dataclasses.fields(cls)
     required = [f for f in fields if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
     args = [object() for _ in required]
     a, b = make(*args), cls(*args)
-    _same(a, b)
+    same_fields(a, b)
     assert type(a) is cls and isinstance(a, cls) and dataclasses.is_dataclass(a)
     assert not hasattr(a, "__dict__")
     for f in fields:  # every field refuses assignment, and deletion, as the class call's object does
@@ -72,7 +63,7 @@ def test_required_only_same_values_defaults_and_frozen(cls: type, make: Any) -> 
             obj.not_a_field = 1
         errors.add((type(caught.value), str(caught.value)))
     assert len(errors) == 1
-    _same(a, b)  # unchanged by the refused writes
+    same_fields(a, b)  # unchanged by the refused writes
 
 
 @pytest.mark.parametrize(("cls", "make"), MAKERS, ids=IDS)
@@ -83,10 +74,10 @@ def test_every_field_given_random_values_positional_and_keyword(cls: type, make:
         values = [rng.choice([rng.uniform(-1e3, 1e3), rng.randint(-5, 10**6), math.nan, -0.0, math.inf,
                               "r" * rng.randint(0, 3), {"knee": rng.random()}, None]) for _ in fields]
         a, b = make(*values), cls(*values)
-        _same(a, b)
+        same_fields(a, b)
         assert repr(a) == repr(b)
         kw = {f.name: v for f, v in zip(fields, values, strict=True)}
-        _same(make(**kw), cls(**kw))
+        same_fields(make(**kw), cls(**kw))
     hashable = [1.5, 2.5, 3, Health.STALE, "x", 0, 0, ""][:len(fields)]
     if cls in (SampleMeta, DeviceHealth):  # all fields hashable: equal and the same hash
         a, b = make(*hashable[:len(fields)]), cls(*hashable[:len(fields)])
