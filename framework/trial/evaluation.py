@@ -29,6 +29,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
+from framework._numerics import dispatch
 from framework.trial.executors import (
     EvaluationError,
     TrialOutcome,
@@ -398,6 +399,9 @@ def run_evaluation(protocol_path: Path, out: Path, workers: int = 2, executor: s
            "trials": len(every), "trials_named": len(sweep_outcomes) + len(jobs),
            "wall_s": time.perf_counter() - start, "scaling": scaling(every),
            "headline_epsilon": protocol.shared_gains.get("epsilon"),
+           # which kernels the numbers came from (workers inherit this process's environment):
+           # the same seeds give the same bits only on the same numerics (framework/_numerics.py)
+           "numerics": dispatch(),
            "trials_detail": {o.key: {"stance_rmse_rad": o.stance_rmse_rad, "swing_rmse_rad": o.swing_rmse_rad,
                                      "cycles_scored": o.cycles_scored, "steps": o.steps, "falls": o.falls,
                                      "epsilon": o.epsilon, "stance_saturation": o.stance_saturation,

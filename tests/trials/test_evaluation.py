@@ -4,6 +4,7 @@ tables, figures, local and Ray executors giving the same results."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -186,6 +187,9 @@ def test_sweep_runs_first_and_its_criterion_sets_the_headline_epsilon(tmp_path: 
     assert by_ctrl["id_clf_qp"]["stance_rmse_rad"] == twin["stance_rmse_rad"]
     run = json.loads((tmp_path / "out" / "run.json").read_text())
     assert run["trials"] == 5 and run["headline_epsilon"] == chosen  # 4 sweep + the tuned PD
+    # the run says which numerics its bits are (framework/_numerics.py)
+    assert run["numerics"]["OPENBLAS_CORETYPE"] == os.environ.get("OPENBLAS_CORETYPE", "")
+    assert run["numerics"]["numpy_sin_float64"] and "X86_V4" not in run["numerics"]["numpy_sin_float64"]
     assert (tmp_path / "out" / "figure_sweep.png").stat().st_size > 10_000
     assert "Headline epsilon" in (tmp_path / "out" / "tables.md").read_text()
 
