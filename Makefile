@@ -15,7 +15,7 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet -e ".[dev,cluster,conformance]"
 	# every interpreter of the venv pins the CPU dispatch before numpy loads (framework/_numerics.py)
-	echo 'import sys; exec("try:\\n import framework._numerics\\nexcept ImportError:\\n pass")' > "$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/prosthesis_numerics.pth"
+	printf '%s\n' 'import sys; exec("try:\n import framework._numerics\nexcept ImportError:\n pass")' > "$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/prosthesis_numerics.pth"
 	touch $(STAMP)
 
 install: $(STAMP)

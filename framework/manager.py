@@ -185,7 +185,10 @@ class ActivateRetry:
 
     @staticmethod
     def delay_s(failures: int) -> float:
-        return float(min(ACTIVATE_RETRY_S * 2.0 ** (failures - 1), ACTIVATE_RETRY_MAX_S))
+        # the exponent is capped before the power: 2.0 ** 1024 overflows (failure 1025 of a
+        # controller that never starts, ~68 min into a run, would fail the control stage)
+        doublings = min(max(failures - 1, 0), 32)
+        return float(min(ACTIVATE_RETRY_S * 2.0 ** doublings, ACTIVATE_RETRY_MAX_S))
 
 
 def _lifecycle(call: Callable[..., object], *args: Any) -> str:
@@ -457,6 +460,12 @@ class ControllerManager:
                         del self._wanted[slot_name]  # nothing newer: the next change starts from the active one
                 continue
             with self._lock:
+                superseded = slot.pending_params
+                if superseded is not None and superseded[0] != name:
+                    # a change built for the controller swapped out, not yet applied: answered
+                    # refused now, so the newer build's answer cannot claim it applied
+                    self._answer_params(slot_name, self._pending_version.get(slot_name), math.nan,
+                                        f"swapped out: {superseded[0]} is no longer the slot's controller")
                 slot.pending_params = (name, ctrl, who)
                 self._pending_version[slot_name] = version
                 self._has_pending = True
@@ -706,6 +715,9 @@ class ControllerManager:
                     error = self._try_activate(self._standby_retry, partner, partner.active, partner.active_name,
                                                inputs.state, inputs.t_s, "its fallback runs")
                     partner.standing_by = bool(error)  # not started: tried again after its back-off
+                    if not error and self._inactive:
+                        # started now: a failed first activation's back-off no longer applies
+                        self._inactive.pop(partner.name, None)
                 if error:
                     out, used, bad = self._fallback_output(
                         partner, sub, f"could not be activated: {error}", partner.active.commanded_joints(), True)

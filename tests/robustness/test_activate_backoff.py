@@ -116,6 +116,9 @@ def test_the_schedule_is_half_a_second_doubling_to_four() -> None:
 
     assert (ACTIVATE_RETRY_S, ACTIVATE_RETRY_MAX_S) == (0.5, 4.0)
     assert [ActivateRetry.delay_s(n) for n in range(1, 7)] == [0.5, 1.0, 2.0, 4.0, 4.0, 4.0]
+    # a controller that never starts: failure 1025 (~68 min of 4 s tries) and far beyond stay at
+    # the cap (2.0 ** 1024 overflowed and failed the control stage every tick; review23)
+    assert [ActivateRetry.delay_s(n) for n in (1025, 2000, 10**9)] == [4.0, 4.0, 4.0]
 
 
 @pytest.mark.parametrize("rate_hz", [500, 1000])
