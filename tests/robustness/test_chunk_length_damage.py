@@ -16,11 +16,7 @@ mcap library itself.
 
 from __future__ import annotations
 
-import os
 import struct
-import subprocess
-import sys
-import uuid
 from collections import Counter
 from pathlib import Path
 
@@ -31,8 +27,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from framework.trial.mcap_io import read_record
 from framework.trial.schemas import EVENT_TOPIC, TICK_CHANNELS
-from tests.trials.conftest import write_config
-from tests.trials.synthetic import REPO
+from tests.trials.conftest import record_trial
 from tests.trials.test_schemas import assert_ticks_equal
 
 #: the first required tick topic: one message per tick (a tick is whole in one chunk)
@@ -41,12 +36,8 @@ TICK_TOPIC = next(s.topic for s in TICK_CHANNELS if not s.optional)
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    base = tmp_path_factory.mktemp("run")
-    config = write_config(base / "run.yaml", f"cl{os.getpid()}_{uuid.uuid4().hex[:6]}",
-                          "duration_s: 1.0\nrecording: {flush_interval_s: 0.1}\n")
-    result = subprocess.run([sys.executable, "-m", "framework.cli", "run", str(config), "--record",
-                             str(base / "trials")], capture_output=True, text=True, cwd=REPO, timeout=120, check=True)
-    return Path(result.stdout.splitlines()[0].split("=", 1)[1]) / "record.mcap"
+    return record_trial(tmp_path_factory.mktemp("run"), "cl", "duration_s: 1.0\nrecording: {flush_interval_s: 0.1}\n",
+                        120) / "record.mcap"
 
 
 def library_view(path: Path) -> tuple[list[ChunkIndex], list[Counter[str]]]:

@@ -14,8 +14,6 @@ Real parts: records written by the recorder's TrialWriter (and one by ``prosthes
 from __future__ import annotations
 
 import random
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +24,8 @@ from mcap.stream_reader import StreamReader
 from framework.trial.mcap_io import RecordData, RecordError, TrialWriter, read_record
 from framework.trial.repair import repair_trial
 from framework.trial.replay import replay_trial
-from tests.trials.conftest import write_config
-from tests.trials.synthetic import REPO, synthetic_ticks
+from tests.trials.conftest import record_trial
+from tests.trials.synthetic import synthetic_ticks
 from tests.trials.test_schemas import assert_ticks_equal
 
 CHUNK = 50
@@ -120,15 +118,8 @@ def test_a_damaged_chunk_costs_its_own_ticks_only(record: tuple[bytes, np.ndarra
 
 @pytest.fixture(scope="module")
 def recorded_trial(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    import os
-    import uuid
-
-    base = tmp_path_factory.mktemp("run")
-    config = write_config(base / "run.yaml", f"dr{os.getpid()}_{uuid.uuid4().hex[:6]}",
-                          "duration_s: 1.0\nrecording: {flush_interval_s: 0.1}\n")
-    result = subprocess.run([sys.executable, "-m", "framework.cli", "run", str(config), "--record",
-                             str(base / "trials")], capture_output=True, text=True, cwd=REPO, timeout=120, check=True)
-    return Path(result.stdout.splitlines()[0].split("=", 1)[1])
+    return record_trial(tmp_path_factory.mktemp("run"), "dr", "duration_s: 1.0\nrecording: {flush_interval_s: 0.1}\n",
+                        120)
 
 
 def test_replay_of_a_damaged_record_replays_what_it_holds_and_says_so(recorded_trial: Path) -> None:

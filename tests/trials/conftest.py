@@ -31,6 +31,18 @@ def write_config(path: Path, telemetry_name: str, extra: str = "") -> Path:
     return path
 
 
+def record_trial(base: Path, telemetry_prefix: str, extra: str, timeout_s: float) -> Path:
+    """A trial recorded by the real loop and recorder (``prosthesis run --record``) on
+    :func:`write_config`'s config plus ``extra``: the trial directory it printed."""
+    import uuid
+
+    config = write_config(base / "run.yaml", f"{telemetry_prefix}{os.getpid()}_{uuid.uuid4().hex[:6]}", extra)
+    result = subprocess.run([sys.executable, "-m", "framework.cli", "run", str(config), "--record",
+                             str(base / "trials")], capture_output=True, text=True, cwd=REPO,
+                            timeout=timeout_s, check=True)
+    return Path(result.stdout.splitlines()[0].split("=", 1)[1])
+
+
 @pytest.fixture
 def config_file(tmp_path: Path, telemetry_name: str) -> Path:
     return write_config(tmp_path / "run.yaml", telemetry_name)

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -14,20 +10,13 @@ import pytest
 from framework.trial import replay_main
 from framework.trial.mcap_io import read_record
 from framework.trial.replay import ReplayError
-from tests.trials.conftest import write_config
-from tests.trials.synthetic import REPO
+from tests.trials.conftest import record_trial
 
 
 @pytest.fixture(scope="module")
 def bench_trial(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 2 s bench-stand trial recorded by the real loop and recorder."""
-    base = tmp_path_factory.mktemp("bench")
-    config = write_config(base / "run.yaml", f"rp{os.getpid()}_{uuid.uuid4().hex[:6]}",
-                          "duration_s: 2.0\n")
-    result = subprocess.run([sys.executable, "-m", "framework.cli", "run", str(config), "--record",
-                             str(base / "trials")], capture_output=True, text=True, cwd=REPO,
-                            timeout=60, check=True)
-    return Path(result.stdout.splitlines()[0].split("=", 1)[1])
+    return record_trial(tmp_path_factory.mktemp("bench"), "rp", "duration_s: 2.0\n", 60)
 
 
 @pytest.mark.slow
